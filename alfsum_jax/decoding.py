@@ -1,0 +1,240 @@
+"""Greedy and beam-search decoding as ``jax.lax.while_loop``s, for any model.
+
+Both searches drive a generic
+
+    step_fn(tokens_B, state, step) -> (logits_BxV, state)
+
+where ``tokens_B`` is the previous token of each row (the start token at step
+0), ``step`` the traced int32 position of that token, and ``state`` any pytree
+whose leaves are batch-leading (for models: the encoder output and the decoder
+cache, see :func:`decode_batch`). Being loops with a static output buffer, they
+jit once per (batch, max_len, beam) shape and stop as soon as every row is done.
+
+Output convention (both): the generated tokens *excluding* the start token, EOS
+kept, ``pad_id`` after EOS; rows that never emit EOS are cut at ``max_len``.
+
+Padding rows of an eval batch (``valid_B`` False) count as finished before the
+first step, i.e. as if they had emitted EOS at once: they never keep the loop
+running and their output is all ``pad_id`` (beam scores 0).
+
+Beam search scoring (GNMT / T5 / t5x length penalty)
+    score = sum of token log-probs / ((5 + length) / 6) ** alpha
+    with ``length`` counting the generated tokens including EOS. A hypothesis is
+    finished when it emits EOS or reaches ``max_len`` tokens (then scored with
+    length ``max_len``, no EOS). Finished hypotheses are kept in their own
+    top-K set, separate from the K alive beams. As in fairseq (t5x admits the
+    best 2K instead), an EOS extension can finish only if it ranks among the K
+    best extensions of its step, i.e. only if it would have been kept as a beam;
+    with K = 1 and alpha = 0 beam search is then exactly greedy decoding.
+
+    Early stopping: a row is done when its K-th best finished score is at least
+    the best score any alive beam can still reach. Log-probs only fall as a
+    beam grows, and for alpha >= 0 the penalty is largest at ``max_len``, so
+    that bound is ``best_alive_logprob / lp(max_len)`` (for alpha < 0 the
+    current length's penalty is the larger one; we use the max of the two).
+    The rule is exact: stopping never changes the result.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+
+from alfsum_jax.models.interface import DECODER_START_ID, EOS_ID, PAD_ID
+
+StepFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, Any]]
+
+NEG_INF = -1.0e9   # finite, so sums and comparisons never produce NaN
+
+
+def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:
+    if valid_B is None:
+        return jnp.ones((batch_size,), dtype=bool)
+    return jnp.asarray(valid_B).astype(bool)
+
+
+# ------------------------------------------------------------------------ greedy
+
+
+def greedy_decode(step_fn: StepFn, state: Any, *, batch_size: int, max_len: int,
+                  eos_id: int = EOS_ID, start_id: int = DECODER_START_ID,
+                  pad_id: int = PAD_ID, valid_B: jax.Array | None = None) -> jax.Array:
+    """Argmax decoding; returns tokens_BxT (int32, T = max_len)."""
+    tokens_BxT = jnp.full((batch_size, max_len), pad_id, dtype=jnp.int32)
+    prev_B = jnp.full((batch_size,), start_id, dtype=jnp.int32)
+    finished_B = ~_valid_or_all(valid_B, batch_size)
+
+    def cond(carry):
+        step, _, _, finished_B, _ = carry
+        return (step < max_len) & ~jnp.all(finished_B)
+
+    def body(carry):
+        step, tokens_BxT, prev_B, finished_B, state = carry
+        logits_BxV, state = step_fn(prev_B, state, step)
+        next_B = jnp.argmax(logits_BxV, axis=-1).astype(jnp.int32)
+        next_B = jnp.where(finished_B, pad_id, next_B)
+        tokens_BxT = tokens_BxT.at[:, step].set(next_B)
+        finished_B = finished_B | (next_B == eos_id)
+        return step + 1, tokens_BxT, next_B, finished_B, state
+
+    carry = (jnp.int32(0), tokens_BxT, prev_B, finished_B, state)
+    return jax.lax.while_loop(cond, body, carry)[1]
+
+
+# ------------------------------------------------------------------- beam search
+
+
+def length_penalty_factor(length: jax.Array | int, alpha: float) -> jax.Array:
+    """GNMT length penalty ((5 + length) / 6) ** alpha, as used by T5 / t5x."""
+    return ((5.0 + jnp.asarray(length, jnp.float32)) / 6.0) ** alpha
+
+
+def tile_beams(tree: Any, beam_size: int) -> Any:
+    """[B, ...] leaves -> [B*K, ...], row b*K + k being beam k of example b."""
+    return jax.tree_util.tree_map(lambda x: jnp.repeat(x, beam_size, axis=0), tree)
+
+
+def gather_beams(tree: Any, beam_idx_BxK: jax.Array) -> Any:
+    """Reorder [B*K, ...] leaves so that beam k of example b is old beam beam_idx[b, k]."""
+    batch_size, beam_size = beam_idx_BxK.shape
+    offsets_Bx1 = jnp.arange(batch_size, dtype=jnp.int32)[:, None] * beam_size
+    flat_idx = (offsets_Bx1 + beam_idx_BxK).reshape(-1)
+    return jax.tree_util.tree_map(lambda x: jnp.take(x, flat_idx, axis=0), tree)
+
+
+def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
+    """Gather along axis 1 of a [B, N, ...] array."""
+    idx = idx_BxK.reshape(idx_BxK.shape + (1,) * (x_BxN.ndim - 2))
+    return jnp.take_along_axis(x_BxN, idx, axis=1)
+
+
+def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step):
+    """All K*V one-token extensions, cut to the best 2K by log-prob.
+
+    2K suffices: at most K of them (one per beam) end in EOS, so at least K
+    non-EOS candidates remain to refill the alive set.
+    """
+    batch_size, beam_size, _ = alive_seq_BxKxT.shape
+    logp_BKxV = jax.nn.log_softmax(logits_BKxV.astype(jnp.float32), axis=-1)
+    vocab_size = logp_BKxV.shape[-1]
+    cand_BxKV = (alive_logp_BxK[:, :, None]
+                 + logp_BKxV.reshape(batch_size, beam_size, vocab_size)
+                 ).reshape(batch_size, beam_size * vocab_size)
+    num_cand = min(2 * beam_size, beam_size * vocab_size)
+    cand_logp_BxC, flat_idx_BxC = jax.lax.top_k(cand_BxKV, num_cand)
+    cand_beam_BxC = (flat_idx_BxC // vocab_size).astype(jnp.int32)
+    cand_tok_BxC = (flat_idx_BxC % vocab_size).astype(jnp.int32)
+    cand_seq_BxCxT = _take_BxK(alive_seq_BxKxT, cand_beam_BxC)
+    cand_seq_BxCxT = jax.lax.dynamic_update_slice_in_dim(
+        cand_seq_BxCxT, cand_tok_BxC[:, :, None], step, axis=2)
+    return cand_logp_BxC, cand_beam_BxC, cand_tok_BxC, cand_seq_BxCxT
+
+
+def _top_k_merge(scores_BxN, seq_BxNxT, k):
+    top_scores_BxK, idx_BxK = jax.lax.top_k(scores_BxN, k)
+    return top_scores_BxK, _take_BxK(seq_BxNxT, idx_BxK), idx_BxK
+
+
+def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
+                max_len: int, eos_id: int = EOS_ID, start_id: int = DECODER_START_ID,
+                pad_id: int = PAD_ID, length_penalty: float = 0.6,
+                valid_B: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Beam search; returns (tokens_BxKxT int32, scores_BxK float32), best first.
+
+    ``state`` leaves are [B, ...]; they are tiled to [B*K, ...] and gathered by
+    parent beam after every step. Scores are length-penalised log-probs (see
+    module doc) with alpha = ``length_penalty``; slots with no real hypothesis
+    (K larger than the number of possible sequences) get a score near NEG_INF.
+    """
+    K, T = beam_size, max_len
+    valid_B = _valid_or_all(valid_B, batch_size)
+    lp_max = jnp.maximum(length_penalty_factor(1, length_penalty),
+                         length_penalty_factor(T, length_penalty))
+
+    # Only beam 0 is live at the start, so the K identical copies do not
+    # produce K duplicate hypotheses.
+    first_beam_1xK = jnp.where(jnp.arange(K) == 0, 0.0, NEG_INF)[None, :]
+    alive_logp_BxK = jnp.where(valid_B[:, None], first_beam_1xK, NEG_INF).astype(jnp.float32)
+    alive_seq_BxKxT = jnp.full((batch_size, K, T), pad_id, dtype=jnp.int32)
+    # Padding rows start with K finished empty hypotheses of score 0, which no
+    # real candidate (score < 0) can beat, so they are done from the start.
+    fin_score_BxK = jnp.broadcast_to(
+        jnp.where(valid_B[:, None], NEG_INF, 0.0), (batch_size, K)).astype(jnp.float32)
+    fin_seq_BxKxT = jnp.full((batch_size, K, T), pad_id, dtype=jnp.int32)
+    prev_BK = jnp.full((batch_size * K,), start_id, dtype=jnp.int32)
+    state = tile_beams(state, K)
+
+    def row_done(alive_logp_BxK, fin_score_BxK):
+        best_reachable_B = jnp.max(alive_logp_BxK, axis=1) / lp_max
+        return (fin_score_BxK[:, -1] >= best_reachable_B) | ~valid_B
+
+    def cond(carry):
+        step, alive_logp_BxK, _, fin_score_BxK, _, _, _ = carry
+        return (step < T) & ~jnp.all(row_done(alive_logp_BxK, fin_score_BxK))
+
+    def body(carry):
+        step, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT, prev_BK, state = carry
+        logits_BKxV, state = step_fn(prev_BK, state, step)
+        cand_logp_BxC, cand_beam_BxC, cand_tok_BxC, cand_seq_BxCxT = _expand(
+            alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step)
+
+        # Finished set: EOS candidates among the K best (or any candidate at the
+        # last step), length-penalised, merged with the previous finished top-K.
+        in_top_k_1xC = (jnp.arange(cand_tok_BxC.shape[1]) < K)[None, :]
+        ends_BxC = ((cand_tok_BxC == eos_id) & in_top_k_1xC) | (step == T - 1)
+        new_fin_BxC = jnp.where(
+            ends_BxC, cand_logp_BxC / length_penalty_factor(step + 1, length_penalty), NEG_INF)
+        fin_score_BxK, fin_seq_BxKxT, _ = _top_k_merge(
+            jnp.concatenate([fin_score_BxK, new_fin_BxC], axis=1),
+            jnp.concatenate([fin_seq_BxKxT, cand_seq_BxCxT], axis=1), K)
+
+        # Alive set: the best K non-EOS candidates; the state follows its parents.
+        alive_cand_BxC = jnp.where(cand_tok_BxC == eos_id, NEG_INF, cand_logp_BxC)
+        alive_logp_BxK, alive_seq_BxKxT, pick_BxK = _top_k_merge(
+            alive_cand_BxC, cand_seq_BxCxT, K)
+        state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK))
+        prev_BK = _take_BxK(cand_tok_BxC, pick_BxK).reshape(-1)
+        return (step + 1, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT,
+                prev_BK, state)
+
+    carry = (jnp.int32(0), alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT,
+             prev_BK, state)
+    carry = jax.lax.while_loop(cond, body, carry)
+    fin_score_BxK, fin_seq_BxKxT = carry[3], carry[4]
+    fin_seq_BxKxT = jnp.where(valid_B[:, None, None], fin_seq_BxKxT, pad_id)
+    return fin_seq_BxKxT, fin_score_BxK
+
+
+# ----------------------------------------------------------------------- models
+
+
+def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int = 1,
+                 length_penalty: float = 0.6) -> jax.Array:
+    """Decode a batch with a model implementing ``models.interface``.
+
+    Encodes once, then drives ``decode_step`` with state = {'encoded', 'cache'}.
+    ``beam_size == 1`` is greedy; otherwise the best beam is returned. Padding
+    rows (``batch['example_valid']`` False) come back all PAD. Returns
+    tokens_BxT (int32, T = max_len). Jit with ``module``, ``max_len`` and
+    ``beam_size`` bound (e.g. by functools.partial).
+    """
+    encoded = module.apply(variables, batch, method=module.encode)
+    cache = module.apply(variables, encoded, max_len, method=module.init_cache)
+    batch_size = jax.tree_util.tree_leaves(encoded)[0].shape[0]
+    valid_B = batch.get('example_valid')
+
+    def step_fn(tokens_B, state, step):
+        logits_BxV, cache = module.apply(variables, state['encoded'], state['cache'],
+                                         tokens_B, step, method=module.decode_step)
+        return logits_BxV, {'encoded': state['encoded'], 'cache': cache}
+
+    state = {'encoded': encoded, 'cache': cache}
+    if beam_size == 1:
+        return greedy_decode(step_fn, state, batch_size=batch_size, max_len=max_len,
+                             valid_B=valid_B)
+    tokens_BxKxT, _ = beam_search(step_fn, state, batch_size=batch_size, beam_size=beam_size,
+                                  max_len=max_len, length_penalty=length_penalty,
+                                  valid_B=valid_B)
+    return tokens_BxKxT[:, 0]
