@@ -1,0 +1,440 @@
+"""ALFRED episodes: the official layout + split file -> one example per annotation.
+
+Layout (``json_2.1.0``)::
+
+    <root>/<split>/<task folder>/<trial>/traj_data.json
+
+``root`` may also be a ``.tar``, ``.tar.gz``/``.tgz`` or ``.tar.xz`` archive of
+that layout (with any leading folder such as ``json_2.1.0/``); it is streamed
+once, never unpacked to disk.
+
+The split file (``oct21.json``) decides membership: each entry
+``{"task": "<task folder>/<trial>", "repeat_idx": k}`` is one example, the
+annotation ``turk_annotations.anns[k]`` of that trajectory. Every entry of a
+split that is present ends up as an :class:`Example` or as a
+:class:`Rejected` with its path, field and reason; nothing is dropped
+silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tarfile
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+from alfsum_jax.data import views
+
+SPLITS = ("train", "valid_seen", "valid_unseen")
+TRAJ_FILE = "traj_data.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+  """The parts of one ``traj_data.json`` that every annotation shares."""
+  task_type: str
+  scene: int
+  pddl_steps: tuple[tuple[str, tuple[str, ...]], ...]
+  action_steps: tuple[str, ...]
+  frame_indices: tuple[int, ...]
+  num_images: int
+  pddl_params: dict
+  annotations: tuple[tuple[str, tuple[str, ...]], ...]  # (task_desc, high_descs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Example:
+  split: str
+  task: str             # "<task folder>/<trial>"
+  repeat_idx: int
+  task_type: str
+  scene: int
+  summary: str
+  instructions: str
+  high_descs: tuple[str, ...]
+  pddl: str
+  actions: str
+  actions_compact: str
+  pddl_params: dict
+  frame_indices: tuple[int, ...]   # num_low_actions + 1 (see views.frame_indices)
+  num_images: int
+  num_low_actions: int
+  pddl_in_train: bool = False      # the paper's dedup removes these from validation
+
+  @property
+  def task_folder(self) -> str:
+    return self.task.rsplit("/", 1)[0] if "/" in self.task else ""
+
+  @property
+  def trial(self) -> str:
+    return self.task.rsplit("/", 1)[-1]
+
+  @property
+  def example_id(self) -> str:
+    return f"{self.split}/{self.task}/{self.repeat_idx}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Rejected:
+  path: str
+  reason: str
+  field: str = ""
+  split: str = ""
+  task: str = ""
+  repeat_idx: int = -1
+
+  def to_json(self) -> dict:
+    return dataclasses.asdict(self)
+
+
+class AlfredError(ValueError):
+  """Bad input, with the file and the field that is wrong."""
+
+  def __init__(self, path: str, field: str, reason: str):
+    where = f"{path}: field {field!r}" if field else path
+    super().__init__(f"{where}: {reason}")
+    self.path, self.field, self.reason = path, field, reason
+
+
+# ----------------------------------------------------------------------------- split file
+
+
+def read_split_file(path: str) -> dict[str, list[tuple[str, int]]]:
+  """``{split: [(task, repeat_idx), ...]}`` from an official split file."""
+  try:
+    with open(path, "rb") as f:
+      data = json.loads(f.read().decode("utf-8"))
+  except FileNotFoundError:
+    raise AlfredError(path, "", "split file not found") from None
+  except (UnicodeDecodeError, json.JSONDecodeError) as e:
+    raise AlfredError(path, "", f"not a UTF-8 JSON split file ({e})") from None
+  if not isinstance(data, dict):
+    raise AlfredError(path, "", "expected an object {split: [entries]}")
+  out = {}
+  for split, entries in data.items():
+    if not isinstance(entries, list):
+      raise AlfredError(path, split, "expected a list of {task, repeat_idx} entries")
+    parsed = []
+    for i, entry in enumerate(entries):
+      field = f"{split}[{i}]"
+      if not isinstance(entry, dict):
+        raise AlfredError(path, field, "expected an object")
+      task, repeat = entry.get("task"), entry.get("repeat_idx")
+      if not isinstance(task, str) or not task.strip("/"):
+        raise AlfredError(path, field + ".task", f"expected '<task folder>/<trial>', got {task!r}")
+      if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 0:
+        raise AlfredError(path, field + ".repeat_idx", f"expected an int >= 0, got {repeat!r}")
+      parsed.append((task, repeat))
+    out[split] = parsed
+  return out
+
+
+# ----------------------------------------------------------------------------- sources
+
+
+class _Missing:
+  """Placeholder for a file that could not be read; carries the reason."""
+
+  def __init__(self, reason: str):
+    self.reason = reason
+
+
+class DirectorySource:
+  """Reads ``<root>/<split>/<task>/traj_data.json`` from an unpacked tree."""
+
+  def __init__(self, root: str):
+    self.root = _find_layout_root(root)
+    self.description = os.path.abspath(root)
+
+  def has_split(self, split: str) -> bool:
+    return os.path.isdir(os.path.join(self.root, split))
+
+  def path(self, split: str, task: str) -> str:
+    return os.path.join(self.root, split, task, TRAJ_FILE)
+
+  def read(self, split: str, tasks: Sequence[str]) -> Iterator[tuple[str, bytes | _Missing]]:
+    for task in tasks:
+      path = self.path(split, task)
+      try:
+        with open(path, "rb") as f:
+          yield task, f.read()
+      except FileNotFoundError:
+        yield task, _Missing("file not found")
+      except IsADirectoryError:
+        yield task, _Missing("is a directory, expected a file")
+      except OSError as e:
+        yield task, _Missing(f"unreadable ({e.strerror or e})")
+
+
+def _find_layout_root(root: str) -> str:
+  """Accepts ``json_2.1.0`` itself or a folder holding it."""
+  if any(os.path.isdir(os.path.join(root, s)) for s in SPLITS):
+    return root
+  nested = os.path.join(root, "json_2.1.0")
+  return nested if os.path.isdir(nested) else root
+
+
+class TarSource:
+  """Streams a tar archive of the layout once, keeping only the wanted files."""
+
+  def __init__(self, archive: str):
+    self.archive = archive
+    self.description = os.path.abspath(archive)
+    self._files: dict[tuple[str, str], bytes | _Missing] | None = None
+
+  def _load(self, wanted: set[tuple[str, str]]) -> None:
+    files: dict[tuple[str, str], bytes | _Missing] = {}
+    try:
+      with tarfile.open(self.archive, mode="r|*") as tar:
+        for member in tar:
+          parts = member.name.strip("/").split("/")
+          if len(parts) < 4 or parts[-1] != TRAJ_FILE:
+            continue
+          key = (parts[-4], f"{parts[-3]}/{parts[-2]}")
+          if key not in wanted:
+            continue
+          if not member.isfile():
+            files[key] = _Missing("not a regular file in the archive")
+            continue
+          handle = tar.extractfile(member)
+          files[key] = handle.read() if handle else _Missing("unreadable archive member")
+    except (tarfile.TarError, OSError, EOFError) as e:
+      raise AlfredError(self.archive, "", f"cannot read the archive ({e})") from None
+    self._files = files
+    self._splits = {split for split, _ in files}
+
+  def prepare(self, wanted: set[tuple[str, str]]) -> None:
+    if self._files is None:
+      self._load(wanted)
+
+  def has_split(self, split: str) -> bool:
+    assert self._files is not None, "call prepare() first"
+    return split in self._splits
+
+  def path(self, split: str, task: str) -> str:
+    return f"{self.archive}!{split}/{task}/{TRAJ_FILE}"
+
+  def read(self, split: str, tasks: Sequence[str]) -> Iterator[tuple[str, bytes | _Missing]]:
+    assert self._files is not None, "call prepare() first"
+    for task in tasks:
+      yield task, self._files.pop((split, task), _Missing("not in the archive"))
+
+
+def open_source(root: str) -> DirectorySource | TarSource:
+  if os.path.isdir(root):
+    return DirectorySource(root)
+  if not os.path.exists(root):
+    raise AlfredError(root, "", "ALFRED root not found (expected a json_2.1.0 folder or a .tar.* archive)")
+  if root.endswith(".7z"):
+    raise AlfredError(root, "", "7z archives are not streamed: unpack with `7z x` and pass the folder")
+  if not tarfile.is_tarfile(root):
+    raise AlfredError(root, "", "not a folder and not a tar archive (.tar, .tar.gz, .tar.xz)")
+  return TarSource(root)
+
+
+# ----------------------------------------------------------------------------- parsing
+
+
+def parse_trajectory(raw: bytes) -> Trajectory:
+  """Parses ``traj_data.json`` bytes; raises :class:`views.FieldError`."""
+  try:
+    text = raw.decode("utf-8")
+  except UnicodeDecodeError as e:
+    raise views.FieldError("", f"not UTF-8 ({e.reason} at byte {e.start})") from None
+  try:
+    data = json.loads(text)
+  except json.JSONDecodeError as e:
+    raise views.FieldError("", f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+  if not isinstance(data, dict):
+    raise views.FieldError("", f"expected a JSON object, got {type(data).__name__}")
+  req = views._require  # pylint: disable=protected-access
+  plan = req(data, "plan", dict, "plan")
+  pddl = views.pddl_steps(req(plan, "high_pddl", list, "plan.high_pddl"))
+  actions = views.action_steps(req(plan, "low_actions", list, "plan.low_actions"))
+  images = req(data, "images", list, "images")
+  frames = views.frame_indices(images, len(actions))
+  scene = req(req(data, "scene", dict, "scene"), "scene_num", int, "scene.scene_num")
+  anns = req(req(data, "turk_annotations", dict, "turk_annotations"), "anns", list, "turk_annotations.anns")
+  annotations = []
+  for i, ann in enumerate(anns):
+    where = f"turk_annotations.anns[{i}]"
+    desc = req(ann, "task_desc", str, where + ".task_desc")
+    highs = req(ann, "high_descs", list, where + ".high_descs")
+    if not all(isinstance(h, str) for h in highs):
+      raise views.FieldError(where + ".high_descs", "expected a list of strings")
+    annotations.append((desc, tuple(highs)))
+  return Trajectory(
+      task_type=req(data, "task_type", str, "task_type"),
+      scene=scene,
+      pddl_steps=pddl,
+      action_steps=actions,
+      frame_indices=frames,
+      num_images=len(images),
+      pddl_params=req(data, "pddl_params", dict, "pddl_params"),
+      annotations=tuple(annotations),
+  )
+
+
+def make_example(traj: Trajectory, split: str, task: str, repeat_idx: int) -> Example:
+  """The example of annotation ``repeat_idx``; raises :class:`views.FieldError`."""
+  if repeat_idx >= len(traj.annotations):
+    raise views.FieldError(
+        "turk_annotations.anns",
+        f"repeat_idx {repeat_idx} but only {len(traj.annotations)} annotation(s)")
+  desc, highs = traj.annotations[repeat_idx]
+  where = f"turk_annotations.anns[{repeat_idx}]"
+  summary = views.normalize_text(desc)
+  if not summary:
+    raise views.FieldError(where + ".task_desc", "empty")
+  high_descs = tuple(views.normalize_text(h) for h in highs)
+  if not high_descs or not all(high_descs):
+    raise views.FieldError(where + ".high_descs", "empty or holds an empty instruction")
+  return Example(
+      split=split, task=task, repeat_idx=repeat_idx, task_type=traj.task_type,
+      scene=traj.scene, summary=summary, instructions=" ".join(high_descs),
+      high_descs=high_descs, pddl=views.pddl_text(traj.pddl_steps),
+      actions=views.actions_text(traj.action_steps),
+      actions_compact=views.actions_compact_text(traj.action_steps),
+      pddl_params=traj.pddl_params, frame_indices=traj.frame_indices,
+      num_images=traj.num_images, num_low_actions=len(traj.action_steps))
+
+
+# ----------------------------------------------------------------------------- splits
+
+
+@dataclasses.dataclass
+class SplitResult:
+  split: str
+  examples: list[Example]
+  rejected: list[Rejected]
+  pddl_keys: dict[str, tuple]   # task -> dedup key, for every parsed trajectory
+  entries: int
+
+  @property
+  def trajectories(self) -> int:
+    return len({e.task for e in self.examples})
+
+  def counts(self) -> dict[str, Any]:
+    kept = [e for e in self.examples if not e.pddl_in_train]
+    return {
+        "entries": self.entries,
+        "trajectories": self.trajectories,
+        "examples": len(self.examples),
+        "dedup_trajectories": len({e.task for e in kept}),
+        "dedup_examples": len(kept),
+        "rejected_count": len(self.rejected),
+        "rejected": [r.to_json() for r in self.rejected],
+    }
+
+
+def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
+               on_error: str = "skip", hasher=None, progress=None) -> SplitResult:
+  """Parses every trajectory of ``entries`` once and makes one example per entry.
+
+  ``on_error='fail'`` raises :class:`AlfredError` at the first bad input;
+  ``'skip'`` records it in ``rejected`` and continues.
+  """
+  if on_error not in ("skip", "fail"):
+    raise ValueError(f"on_error must be 'skip' or 'fail', got {on_error!r}")
+  by_task: dict[str, list[int]] = {}
+  for task, repeat in entries:
+    by_task.setdefault(task, []).append(repeat)
+  result = SplitResult(split, [], [], {}, len(entries))
+
+  def reject(task, repeats, field, reason):
+    path = source.path(split, task)
+    if on_error == "fail":
+      raise AlfredError(path, field, reason)
+    for repeat in repeats:
+      result.rejected.append(Rejected(path, reason, field, split, task, repeat))
+
+  for task, raw in source.read(split, list(by_task)):
+    repeats = by_task[task]
+    if progress is not None:
+      progress.update(1)
+    if isinstance(raw, _Missing):
+      reject(task, repeats, "", raw.reason)
+      continue
+    if hasher is not None:
+      hasher.update(task.encode())
+      hasher.update(hashlib.sha256(raw).digest())
+    try:
+      traj = parse_trajectory(raw)
+    except views.FieldError as e:
+      reject(task, repeats, e.field, e.reason)
+      continue
+    result.pddl_keys[task] = traj.pddl_steps
+    for repeat in repeats:
+      try:
+        result.examples.append(make_example(traj, split, task, repeat))
+      except views.FieldError as e:
+        reject(task, [repeat], e.field, e.reason)
+  return result
+
+
+def mark_train_overlap(result: SplitResult, train_keys: set[tuple]) -> SplitResult:
+  """Flags the validation examples whose PDDL sequence also occurs in train."""
+  result.examples = [
+      dataclasses.replace(e, pddl_in_train=result.pddl_keys[e.task] in train_keys)
+      for e in result.examples]
+  return result
+
+
+def load_alfred(root: str, split_file: str, splits: Sequence[str] = SPLITS, *,
+                on_error: str = "skip", progress_factory=None) -> tuple[dict[str, SplitResult], dict]:
+  """Loads every requested split that is present; returns results and provenance.
+
+  Splits with no folder at all under ``root`` (e.g. ``valid_unseen`` when only
+  train + valid_seen are downloaded) are reported as absent, not rejected.
+  Validation splits are flagged against train (the paper's dedup), so train
+  is always read when a validation split is requested.
+  """
+  entries = read_split_file(split_file)
+  unknown = [s for s in splits if s not in entries]
+  if unknown:
+    raise AlfredError(split_file, unknown[0], f"split not in the split file (has {sorted(entries)})")
+  wanted_splits = list(dict.fromkeys((["train"] if any(s != "train" for s in splits) else []) + list(splits)))
+  source = open_source(root)
+  if isinstance(source, TarSource):
+    source.prepare({(s, t) for s in wanted_splits for t, _ in entries[s]})
+  hasher = hashlib.sha256()
+  with open(split_file, "rb") as f:
+    hasher.update(hashlib.sha256(f.read()).digest())
+  results: dict[str, SplitResult] = {}
+  absent = []
+  for split in wanted_splits:
+    if not source.has_split(split):
+      absent.append(split)
+      continue
+    tasks = {t for t, _ in entries[split]}
+    bar = progress_factory(total=len(tasks), desc=split) if progress_factory else None
+    results[split] = load_split(source, split, entries[split], on_error=on_error,
+                                hasher=hasher, progress=bar)
+    if bar is not None:
+      bar.close()
+  if "train" in results:
+    train_keys = set(results["train"].pddl_keys.values())
+    for split, result in results.items():
+      if split != "train":
+        mark_train_overlap(result, train_keys)
+  elif any(s != "train" for s in results):
+    raise AlfredError(root, "train", "the train split is needed for the validation dedup but is absent")
+  provenance = {"source": source.description, "split_file": os.path.abspath(split_file),
+                "inputs_sha256": hasher.hexdigest(), "absent_splits": absent}
+  return {s: r for s, r in results.items() if s in splits}, provenance
+
+
+def example_from_json_bytes(raw: bytes, *, split: str = "predict", task: str = "input/trajectory",
+                            repeat_idx: int = 0, path: str = "<bytes>") -> Example:
+  """One example from a single ``traj_data.json`` (``main --mode=predict``)."""
+  try:
+    traj = parse_trajectory(raw)
+    if not traj.annotations:  # a robot log has no human annotation: views only
+      traj = dataclasses.replace(traj, annotations=(("(none)", ("(none)",)),))
+    return make_example(traj, split, task, min(repeat_idx, len(traj.annotations) - 1))
+  except views.FieldError as e:
+    raise AlfredError(path, e.field, e.reason) from None
+

@@ -1,0 +1,196 @@
+"""grain input pipeline: shards -> tokenized, length-bucketed, padded batches.
+
+Train::
+
+    source[process_index::process_count] -> shuffle(seed) -> repeat -> tokenize
+      -> batch(per-process batch, pad to the smallest bucket that fits)
+
+The shuffle is per epoch (grain reseeds each epoch), the iterator state is
+grain's (``get_state``/``set_state``) so a restored iterator continues
+identically. Shapes are static under jit: every batch is padded to one of a
+few bucket lengths (``source_buckets`` / ``target_buckets``), texts longer than
+the largest bucket are truncated (keeping EOS) and counted.
+
+Eval: the split in file order (optionally the paper's dedup subset), padded
+to full batches whose extra rows have ``example_valid = False``, so no
+example is ever dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+from alfsum_jax.data import shards, tokenizers
+
+SOURCE_VIEWS = ("pddl", "actions", "actions_compact", "summary", "instructions")
+TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineSpec:
+  """What a model sees: which views, tokenizers and shapes."""
+  source_view: str | None          # None: frames only
+  target_view: str
+  source_buckets: tuple[int, ...] = (32, 64, 128, 256)
+  target_buckets: tuple[int, ...] = (16, 32, 64)
+  batch_size: int = 32             # global batch; each process takes batch_size / process_count
+  dedup_eval: bool = True          # evaluate on the paper's deduplicated validation subset
+
+  def __post_init__(self):
+    if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
+      raise ValueError(f"source_view: expected one of {SOURCE_VIEWS} or None, got {self.source_view!r}")
+    if self.target_view not in TARGET_VIEWS:
+      raise ValueError(f"target_view: expected one of {TARGET_VIEWS}, got {self.target_view!r}")
+    for name in ("source_buckets", "target_buckets"):
+      buckets = getattr(self, name)
+      if not buckets or list(buckets) != sorted(set(buckets)) or buckets[0] < 2:
+        raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
+
+
+def _text(record: dict, field: str) -> str:
+  value = record[field]
+  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def _bucket(length: int, buckets: Sequence[int]) -> int:
+  for b in buckets:
+    if length <= b:
+      return b
+  return buckets[-1]
+
+
+def _with_eos(ids: Sequence[int], max_len: int) -> tuple[list[int], bool]:
+  ids = list(ids)
+  truncated = len(ids) + 1 > max_len
+  return ids[:max_len - 1] + [tokenizers.EOS_ID], truncated
+
+
+class Tokenize(grain.transforms.Map):
+  """Record -> token arrays (+ the record index, for looking references up)."""
+
+  def __init__(self, spec: PipelineSpec, source_tok, target_tok):
+    self.spec, self.source_tok, self.target_tok = spec, source_tok, target_tok
+
+  def map(self, element: tuple[int, dict]) -> dict[str, Any]:
+    index, record = element
+    out = {"index": index}
+    target, out["target_truncated"] = _with_eos(
+        self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1])
+    out["target"] = np.asarray(target, np.int32)
+    if self.spec.source_view is not None:
+      source, out["source_truncated"] = _with_eos(
+          self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1])
+      out["source"] = np.asarray(source, np.int32)
+    return out
+
+
+def _pad_rows(rows: Sequence[np.ndarray], length: int) -> np.ndarray:
+  out = np.zeros((len(rows), length), np.int32)
+  for i, row in enumerate(rows):
+    out[i, :len(row)] = row
+  return out
+
+
+class PadBatch:
+  """Stacks tokenized examples into model batches (see models/interface.py)."""
+
+  def __init__(self, spec: PipelineSpec, batch_size: int | None = None):
+    self.spec = spec
+    self.batch_size = batch_size   # eval: pad to this many rows with example_valid False
+
+  def __call__(self, elements: Sequence[dict]) -> dict[str, np.ndarray]:
+    rows = len(elements) if self.batch_size is None else self.batch_size
+    valid = np.zeros(rows, bool)
+    valid[:len(elements)] = True
+    targets = [e["target"] for e in elements] + [np.asarray([tokenizers.EOS_ID], np.int32)] * (rows - len(elements))
+    t_len = _bucket(max(len(t) for t in targets), self.spec.target_buckets)
+    target = _pad_rows(targets, t_len)
+    batch = {
+        "decoder_target_tokens": target,
+        "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),  # shift right, start 0
+        "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
+        "example_valid": valid,
+        "example_index": np.asarray([e["index"] for e in elements] + [-1] * (rows - len(elements)), np.int32),
+        "target_truncated": np.asarray([e["target_truncated"] for e in elements] + [False] * (rows - len(elements))),
+    }
+    if self.spec.source_view is not None:
+      sources = [e["source"] for e in elements] + [np.asarray([tokenizers.EOS_ID], np.int32)] * (rows - len(elements))
+      batch["encoder_input_tokens"] = _pad_rows(sources, _bucket(max(len(s) for s in sources), self.spec.source_buckets))
+      batch["source_truncated"] = np.asarray(
+          [e["source_truncated"] for e in elements] + [False] * (rows - len(elements)))
+    return batch
+
+
+class _Indexed:
+  """A random-access source that yields ``(index, record)``, optionally a subset."""
+
+  def __init__(self, source, indices: Sequence[int] | None = None):
+    self._source = source
+    self._indices = None if indices is None else np.asarray(indices, np.int64)
+
+  def __len__(self) -> int:
+    return len(self._source) if self._indices is None else len(self._indices)
+
+  def __getitem__(self, i: int):
+    index = int(i if self._indices is None else self._indices[i])
+    return index, self._source[index]
+
+
+def _fields(spec: PipelineSpec) -> tuple[str, ...]:
+  views = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
+  return tuple(dict.fromkeys(views + ("pddl_in_train",)))
+
+
+def per_process_batch(global_batch: int, process_count: int) -> int:
+  if global_batch % process_count:
+    raise ValueError(f"batch_size {global_batch} is not divisible by process_count {process_count}")
+  return global_batch // process_count
+
+
+def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, seed: int,
+                  split: str = "train", process_index: int = 0, process_count: int = 1,
+                  extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.IterDataset:
+  """Infinite, shuffled, per-process training batches as a grain IterDataset."""
+  batch = per_process_batch(spec.batch_size, process_count)
+  ds = grain.MapDataset.source(_Indexed(shards.open_split(data_dir, split, _fields(spec))))
+  ds = ds[process_index::process_count].shuffle(seed=seed).repeat()
+  ds = ds.map(Tokenize(spec, source_tok, target_tok))
+  for m in extra_maps:
+    ds = ds.map(m)
+  ds = ds.batch(batch, drop_remainder=True, batch_fn=PadBatch(spec))
+  return ds.to_iter_dataset()
+
+
+def eval_indices(source, dedup: bool) -> list[int]:
+  """Record indices of an eval split, in record order (dedup: drop PDDL seen in train)."""
+  if not dedup:
+    return list(range(len(source)))
+  return [i for i in range(len(source)) if not bool(source[i]["pddl_in_train"])]
+
+
+def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, split: str,
+                 dedup: bool | None = None, process_index: int = 0, process_count: int = 1,
+                 extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.MapDataset:
+  """Every example of ``split`` once, in full padded batches (``example_valid`` marks real rows)."""
+  batch = per_process_batch(spec.batch_size, process_count)
+  source = shards.open_split(data_dir, split, _fields(spec))
+  dedup = spec.dedup_eval if dedup is None else dedup
+  indices = eval_indices(source, dedup and split != "train")
+  ds = grain.MapDataset.source(_Indexed(source, indices))[process_index::process_count]
+  ds = ds.map(Tokenize(spec, source_tok, target_tok))
+  for m in extra_maps:
+    ds = ds.map(m)
+  return ds.batch(batch, drop_remainder=False, batch_fn=PadBatch(spec, batch_size=batch))
+
+
+def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], list[dict]]:
+  """The indices and decoded records an eval run scores against (references, ids)."""
+  source = shards.open_split(data_dir, split)
+  indices = eval_indices(source, dedup and split != "train")
+  return indices, [source[i] for i in indices]
+

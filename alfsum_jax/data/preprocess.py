@@ -1,0 +1,140 @@
+r"""ALFRED -> ArrayRecord shards of text views, tokenizers and a manifest.
+
+    python -m alfsum_jax.data.preprocess \
+        --alfred_root ../shared/alfred/json_2.1.0-train-valid_seen.tar.xz \
+        --split_file ../shared/alfred/oct21.json --out data/alfred
+
+``--alfred_root`` is a ``json_2.1.0`` folder (or a folder holding one) or a
+``.tar.*`` archive of it. Every split of ``--splits`` that is present is
+written; absent ones (e.g. ``valid_unseen`` before it is downloaded) are listed
+in the manifest under ``absent_splits``. ``--on_error=skip`` (default) records
+each bad input in the manifest's ``rejected`` list and goes on;
+``--on_error=fail`` stops at the first one.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+
+from absl import app, flags
+import tqdm
+
+from alfsum_jax.data import alfred, shards, tokenizers
+
+WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
+
+_ROOT = flags.DEFINE_string("alfred_root", None, "json_2.1.0 folder or .tar.* archive.", required=True)
+_SPLIT_FILE = flags.DEFINE_string("split_file", None, "Official split file (oct21.json).", required=True)
+_OUT = flags.DEFINE_string("out", None, "Output folder.", required=True)
+_SPLITS = flags.DEFINE_list("splits", list(alfred.SPLITS), "Splits to write (when present).")
+_ON_ERROR = flags.DEFINE_enum("on_error", "skip", ["skip", "fail"], "Bad input: record and go on, or stop.")
+_SPM_VOCAB = flags.DEFINE_integer("spm_vocab_size", 4000, "SentencePiece vocabulary size (0: none).")
+_WORD_MIN_COUNT = flags.DEFINE_integer("word_min_count", 1, "Min train count of a word in a word vocabulary.")
+_FEATURES = flags.DEFINE_string(
+    "features", None, "Folder of ALFRED feat_conv.pt files (<split>/<task>/feat_conv.pt) to add frames.")
+
+
+def train_texts(examples: Sequence[alfred.Example]) -> list[str]:
+  """Distinct train texts of every view, in a stable order (tokenizer training input)."""
+  seen: dict[str, None] = {}
+  for e in examples:
+    for text in (e.summary, *e.high_descs, e.pddl, e.actions_compact):
+      seen.setdefault(text, None)
+  return list(seen)
+
+
+def build_tokenizers(train: Sequence[alfred.Example], out_dir: str, spm_vocab_size: int,
+                     word_min_count: int) -> dict:
+  tok_dir = tokenizers.tokenizer_dir(out_dir)
+  os.makedirs(tok_dir, exist_ok=True)
+  info = {}
+  if spm_vocab_size:
+    path = tokenizers.train_sentencepiece(train_texts(train), os.path.join(tok_dir, "spm.model"),
+                                          spm_vocab_size)
+    info["spm"] = {"path": os.path.relpath(path, out_dir),
+                   "vocab_size": tokenizers.SentencePieceTokenizer(path).vocab_size}
+  for view in WORD_VIEWS:
+    vocab = tokenizers.WordTokenizer.build((getattr(e, view) for e in train), min_count=word_min_count)
+    path = os.path.join(tok_dir, f"words_{view}.json")
+    vocab.save(path)
+    info[f"words:{view}"] = {"path": os.path.relpath(path, out_dir), "vocab_size": vocab.vocab_size}
+  return info
+
+
+def preprocess(alfred_root: str, split_file: str, out_dir: str, splits: Sequence[str] = alfred.SPLITS,
+               *, on_error: str = "skip", spm_vocab_size: int = 4000, word_min_count: int = 1,
+               features_root: str | None = None, show_progress: bool = True) -> dict:
+  """Runs the whole preprocessing; returns the manifest (also written to ``out/manifest.json``)."""
+  start = time.perf_counter()
+  progress = (lambda **kw: tqdm.tqdm(unit="traj", dynamic_ncols=True, **kw)) if show_progress else None
+  results, provenance = alfred.load_alfred(alfred_root, split_file, splits, on_error=on_error,
+                                           progress_factory=progress)
+  if not results:
+    raise alfred.AlfredError(alfred_root, "", f"none of the splits {list(splits)} is present")
+  load_s = time.perf_counter() - start
+  os.makedirs(out_dir, exist_ok=True)
+  shutil.rmtree(os.path.join(out_dir, shards.BUILDER_NAME), ignore_errors=True)
+  examples = {s: r.examples for s, r in results.items() if r.examples}
+  shards.write_shards(examples, out_dir)
+  write_s = time.perf_counter() - start - load_s
+  tok_info = {}
+  if "train" in results:
+    tok_info = build_tokenizers(results["train"].examples, out_dir, spm_vocab_size, word_min_count)
+  frames = None
+  if features_root:
+    from alfsum_jax.data import frames as frames_lib  # pylint: disable=import-outside-toplevel
+    frames = frames_lib.write_frames(features_root, results, out_dir, on_error=on_error,
+                                     show_progress=show_progress)
+  manifest = {
+      "format": f"{shards.BUILDER_NAME}/{shards.VERSION}",
+      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+      "provenance": provenance,
+      "splits": {s: r.counts() for s, r in results.items()},
+      "tokenizers": tok_info,
+      "frames": frames,
+      "timing_s": {"load": round(load_s, 2), "write_shards": round(write_s, 2),
+                   "total": round(time.perf_counter() - start, 2)},
+  }
+  with open(os.path.join(out_dir, "manifest.json"), "w") as f:
+    json.dump(manifest, f, indent=1)
+  return manifest
+
+
+def summary_table(manifest: dict) -> str:
+  rows = ["| split | trajectories | examples | dedup trajectories | dedup examples | rejected |",
+          "|---|---|---|---|---|---|"]
+  for split, c in manifest["splits"].items():
+    rows.append(f"| {split} | {c['trajectories']} | {c['examples']} | {c['dedup_trajectories']} | "
+                f"{c['dedup_examples']} | {c['rejected_count']} |")
+  return "\n".join(rows)
+
+
+def main(argv):
+  del argv
+  try:
+    manifest = preprocess(_ROOT.value, _SPLIT_FILE.value, _OUT.value, _SPLITS.value,
+                          on_error=_ON_ERROR.value, spm_vocab_size=_SPM_VOCAB.value,
+                          word_min_count=_WORD_MIN_COUNT.value, features_root=_FEATURES.value)
+  except alfred.AlfredError as e:
+    print(f"error: {e}", file=sys.stderr)
+    return 2
+  print(summary_table(manifest))
+  for split, c in manifest["splits"].items():
+    for r in c["rejected"][:20]:
+      print(f"rejected [{split}] {r['path']}: {r['field'] or '-'}: {r['reason']}")
+    if c["rejected_count"] > 20:
+      print(f"... {c['rejected_count'] - 20} more in manifest.json")
+  if manifest["provenance"]["absent_splits"]:
+    print("absent splits:", ", ".join(manifest["provenance"]["absent_splits"]))
+  print(f"wrote {_OUT.value} in {manifest['timing_s']['total']:.1f} s")
+  return 0
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,147 @@
+"""ArrayRecord shards of the ALFRED text views, written through a TFDS builder.
+
+The builder is only a writer: examples are loaded by :mod:`alfsum_jax.data.alfred`
+first and handed to it. Readers never need this class: the written directory
+is self-describing (``features.json``, ``dataset_info.json``) and is opened
+with :func:`open_split` (``tfds.builder_from_directory``), which gives a
+random-access ``tfds`` data source that ``grain.MapDataset.source`` takes.
+
+Layout under the preprocessing output ``O``::
+
+    O/manifest.json                  counts, rejected inputs, provenance
+    O/alfred_text/1.0.0/*.array_record-*   one file set per split (group_size:1)
+    O/tokenizers/                    the SentencePiece model and word vocabularies
+    O/frames/                        frame features (added by the --features pass)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import tensorflow_datasets as tfds
+
+from alfsum_jax.data import alfred
+
+BUILDER_NAME = "alfred_text"
+VERSION = "1.0.0"
+
+TEXT_FIELDS = ("example_id", "split", "task", "task_folder", "trial", "task_type",
+               "summary", "instructions", "pddl", "actions", "actions_compact", "pddl_params")
+
+
+def _features() -> tfds.features.FeaturesDict:
+  spec = {name: tfds.features.Text() for name in TEXT_FIELDS}
+  spec.update({
+      "repeat_idx": np.int32,
+      "scene": np.int32,
+      "num_images": np.int32,
+      "num_low_actions": np.int32,
+      "pddl_in_train": np.bool_,
+      "high_descs": tfds.features.Sequence(tfds.features.Text()),
+      "frame_indices": tfds.features.Sequence(np.int32),
+  })
+  return tfds.features.FeaturesDict(spec)
+
+
+def example_record(example: alfred.Example) -> dict:
+  record = {f.name: getattr(example, f.name) for f in dataclasses.fields(example)}
+  record.update(example_id=example.example_id, task_folder=example.task_folder,
+                trial=example.trial, pddl_params=json.dumps(example.pddl_params, sort_keys=True),
+                high_descs=list(example.high_descs), frame_indices=list(example.frame_indices))
+  return record
+
+
+class AlfredText(tfds.core.GeneratorBasedBuilder):
+  """ALFRED text views, one record per split-file annotation."""
+
+  VERSION = tfds.core.Version(VERSION)  # module VERSION string
+  RELEASE_NOTES = {str(VERSION): "Text views of json_2.1.0 (summary, instructions, pddl, actions)."}
+
+  def __init__(self, *, examples: dict[str, Sequence[alfred.Example]] | None = None, **kwargs):
+    self._examples = examples or {}
+    super().__init__(**kwargs)
+
+  def _info(self) -> tfds.core.DatasetInfo:
+    return tfds.core.DatasetInfo(
+        builder=self, description=__doc__, features=_features(),
+        homepage="https://askforalfred.com/", citation="Shridhar et al., ALFRED, CVPR 2020")
+
+  def _split_generators(self, dl_manager):
+    del dl_manager
+    return {split: self._generate_examples(split) for split in self._examples}
+
+  def _generate_examples(self, split: str = ""):
+    for example in self._examples[split]:
+      yield example.example_id, example_record(example)
+
+
+def write_shards(examples: dict[str, Sequence[alfred.Example]], out_dir: str) -> str:
+  """Writes every split as ArrayRecord; returns the builder's data directory."""
+  builder = AlfredText(examples=examples, data_dir=out_dir, file_format="array_record")
+  builder.download_and_prepare(
+      download_config=tfds.download.DownloadConfig(
+          manual_dir=out_dir, compute_stats=tfds.download.ComputeStatsMode.SKIP))
+  return builder.data_dir
+
+
+def shard_dir(out_dir: str) -> str:
+  return os.path.join(out_dir, BUILDER_NAME, VERSION)
+
+
+SCALAR_INT_FIELDS = ("repeat_idx", "scene", "num_images", "num_low_actions", "pddl_in_train")
+
+
+class FieldSource:
+  """Random access to a few scalar fields of each record, without full decoding.
+
+  TFDS's numpy decoding of a whole record runs at a few thousand records/s
+  here; parsing the stored ``tf.train.Example`` and reading only the fields a
+  pipeline needs is ~50x faster. Values are exactly TFDS's: text as bytes,
+  ints as Python ints (bools as 0/1).
+  """
+
+  def __init__(self, tfds_source, fields: tuple[str, ...]):
+    from tensorflow_datasets.proto import tf_example_pb2  # pylint: disable=import-outside-toplevel
+    unknown = [f for f in fields if f not in TEXT_FIELDS + SCALAR_INT_FIELDS]
+    if unknown:
+      raise KeyError(f"not scalar record fields: {unknown} (have {TEXT_FIELDS + SCALAR_INT_FIELDS})")
+    self._raw = tfds_source.data_source
+    self._parse = tf_example_pb2.Example.FromString
+    self._fields = tuple((f, f in TEXT_FIELDS) for f in fields)
+
+  def __len__(self) -> int:
+    return len(self._raw)
+
+  def __getitem__(self, index: int) -> dict:
+    feature = self._parse(self._raw[index]).features.feature
+    return {name: (feature[name].bytes_list.value[0] if is_text else feature[name].int64_list.value[0])
+            for name, is_text in self._fields}
+
+
+def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):
+  """Random-access data source of one split.
+
+  ``fields=None``: TFDS's own source, full records decoded to numpy/bytes.
+  Otherwise a :class:`FieldSource` over just those scalar fields.
+  """
+  path = shard_dir(out_dir)
+  if not os.path.isdir(path):
+    raise FileNotFoundError(f"{out_dir}: no shards at {path}; run python -m alfsum_jax.data.preprocess first")
+  builder = tfds.builder_from_directory(path)
+  if split not in builder.info.splits:
+    raise KeyError(f"{path}: split {split!r} not preprocessed (have {sorted(builder.info.splits)})")
+  source = builder.as_data_source(split=split)
+  return source if fields is None else FieldSource(source, tuple(fields))
+
+
+def read_manifest(out_dir: str) -> dict:
+  path = os.path.join(out_dir, "manifest.json")
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{path} not found: run python -m alfsum_jax.data.preprocess first") from None

@@ -1,0 +1,216 @@
+"""Tokenizers: a Hugging Face tokenizer, the dataset's SentencePiece model, word vocabularies.
+
+All three share one small interface (``encode(text) -> list[int]`` without EOS,
+``decode(ids) -> str`` stopping at EOS, ``vocab_size``) and the id
+conventions of :mod:`alfsum_jax.models.interface`: PAD = 0, EOS = 1, UNK = 2.
+
+Specs accepted by :func:`load_tokenizer`:
+
+``spm``            the SentencePiece unigram model trained on the train split by
+                   the preprocessing (``<data_dir>/tokenizers/spm.model``)
+``words:<view>``   the word vocabulary of one text view (``summary``,
+                   ``instructions``, ``pddl``, ``actions``, ...), the RNN models'
+                   "task-dependent word vocabulary"
+``hf:<dir|hub id>`` a Hugging Face tokenizer (e.g. the ``t5-base`` one, or the
+                   directory of a checkpoint); offline, a hub id fails clearly
+a path             a ``.model`` SentencePiece file or a words ``.json`` file
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import os
+import re
+from collections.abc import Iterable
+
+PAD_ID, EOS_ID, UNK_ID = 0, 1, 2
+_SPECIALS = ("<pad>", "</s>", "<unk>")
+MIN_PLAUSIBLE_VOCAB = 1000
+_WORD_RE = re.compile(r"[A-Za-z0-9]+(?:'[A-Za-z]+)?|[^\sA-Za-z0-9]")
+_NO_SPACE_BEFORE = set(".,;:!?)'")
+
+
+class TokenizerError(ValueError):
+  pass
+
+
+def _cut_at_eos(ids: Iterable[int]) -> list[int]:
+  out = []
+  for i in ids:
+    i = int(i)
+    if i == EOS_ID:
+      break
+    if i != PAD_ID:
+      out.append(i)
+  return out
+
+
+class SentencePieceTokenizer:
+  """A SentencePiece model used directly (fast; no transformers wrapper)."""
+
+  def __init__(self, model_path: str):
+    import sentencepiece as spm  # pylint: disable=import-outside-toplevel
+    if not os.path.isfile(model_path):
+      raise TokenizerError(f"{model_path}: SentencePiece model not found")
+    self.path = model_path
+    self._sp = spm.SentencePieceProcessor(model_file=model_path)
+    if (self._sp.pad_id(), self._sp.eos_id(), self._sp.unk_id()) != (PAD_ID, EOS_ID, UNK_ID):
+      raise TokenizerError(
+          f"{model_path}: expected pad/eos/unk ids 0/1/2 (T5 convention), got "
+          f"{self._sp.pad_id()}/{self._sp.eos_id()}/{self._sp.unk_id()}")
+    self.vocab_size = self._sp.get_piece_size()
+
+  def encode(self, text: str) -> list[int]:
+    return self._sp.encode(text)
+
+  def encode_batch(self, texts: list[str]) -> list[list[int]]:
+    return self._sp.encode(texts)
+
+  def decode(self, ids: Iterable[int]) -> str:
+    return self._sp.decode(_cut_at_eos(ids))
+
+
+def train_sentencepiece(texts: Iterable[str], out_path: str, vocab_size: int = 4000) -> str:
+  """Trains a unigram model on ``texts`` (T5 ids: pad 0, eos 1, unk 2, no bos)."""
+  import sentencepiece as spm  # pylint: disable=import-outside-toplevel
+  os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
+  prefix = out_path[:-len(".model")] if out_path.endswith(".model") else out_path
+  spm.SentencePieceTrainer.train(
+      sentence_iterator=iter(texts), model_prefix=prefix, vocab_size=vocab_size,
+      model_type="unigram", character_coverage=1.0, pad_id=PAD_ID, eos_id=EOS_ID,
+      unk_id=UNK_ID, bos_id=-1, hard_vocab_limit=False, num_threads=os.cpu_count() or 1,
+      minloglevel=2, split_digits=True)
+  return prefix + ".model"
+
+
+def split_words(text: str) -> list[str]:
+  """Words and single punctuation marks; case kept."""
+  return _WORD_RE.findall(text)
+
+
+def join_words(words: Iterable[str]) -> str:
+  out = ""
+  for word in words:
+    if out and not (word[0] in _NO_SPACE_BEFORE or word.startswith("'")):
+      out += " "
+    out += word
+  return out
+
+
+class WordTokenizer:
+  """A word-level vocabulary (``split_words`` tokens) with PAD/EOS/UNK first."""
+
+  def __init__(self, words: list[str], path: str = "<memory>"):
+    if tuple(words[:3]) != _SPECIALS:
+      raise TokenizerError(f"{path}: a word vocabulary must start with {_SPECIALS}")
+    self.path = path
+    self.words = list(words)
+    self._ids = {w: i for i, w in enumerate(self.words)}
+    self.vocab_size = len(self.words)
+
+  @classmethod
+  def build(cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None) -> "WordTokenizer":
+    counts = collections.Counter(w for t in texts for w in split_words(t))
+    ranked = sorted((w for w, c in counts.items() if c >= min_count), key=lambda w: (-counts[w], w))
+    if max_size is not None:
+      ranked = ranked[:max_size - len(_SPECIALS)]
+    return cls(list(_SPECIALS) + ranked)
+
+  @classmethod
+  def load(cls, path: str) -> "WordTokenizer":
+    try:
+      with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    except FileNotFoundError:
+      raise TokenizerError(f"{path}: word vocabulary not found") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+      raise TokenizerError(f"{path}: not a JSON word vocabulary ({e})") from None
+    if not isinstance(data, dict) or not isinstance(data.get("words"), list):
+      raise TokenizerError(f"{path}: field 'words': expected a list of strings")
+    return cls(data["words"], path)
+
+  def save(self, path: str) -> None:
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    with open(path, "w", encoding="utf-8") as f:
+      json.dump({"words": self.words}, f, ensure_ascii=False)
+
+  def encode(self, text: str) -> list[int]:
+    return [self._ids.get(w, UNK_ID) for w in split_words(text)]
+
+  def encode_batch(self, texts: list[str]) -> list[list[int]]:
+    return [self.encode(t) for t in texts]
+
+  def decode(self, ids: Iterable[int]) -> str:
+    return join_words(self.words[i] for i in _cut_at_eos(ids))
+
+
+class HFTokenizer:
+  """A transformers tokenizer (fast where available) from a directory or hub id."""
+
+  def __init__(self, name_or_path: str, expected_vocab: int | None = None):
+    from transformers import AutoTokenizer  # pylint: disable=import-outside-toplevel
+    local = os.path.isdir(name_or_path)
+    try:
+      tok = AutoTokenizer.from_pretrained(name_or_path, local_files_only=local or _offline())
+    except (OSError, ValueError) as e:
+      raise TokenizerError(
+          f"{name_or_path}: cannot load a tokenizer ({e}). Offline, pass a local directory "
+          "holding spiece.model or tokenizer.json (e.g. a saved t5-base checkpoint).") from None
+    check_tokenizer(tok, name_or_path, expected_vocab)
+    self.path = name_or_path
+    self._tok = tok
+    self.vocab_size = len(tok)
+
+  def encode(self, text: str) -> list[int]:
+    return self._tok(text, add_special_tokens=False)["input_ids"]
+
+  def encode_batch(self, texts: list[str]) -> list[list[int]]:
+    return self._tok(texts, add_special_tokens=False)["input_ids"]
+
+  def decode(self, ids: Iterable[int]) -> str:
+    return self._tok.decode(_cut_at_eos(ids), skip_special_tokens=True)
+
+
+def _offline() -> bool:
+  return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes")
+
+
+def check_tokenizer(tokenizer, path: str, expected_vocab: int | None = None) -> None:
+  """Refuses the offline placeholder and vocabularies that do not fit the model.
+
+  ``T5Tokenizer.from_pretrained('t5-small')`` without a hub can hand back a
+  ~100-token placeholder vocabulary without any error; training on it would
+  silently produce garbage.
+  """
+  size = len(tokenizer)
+  if size < MIN_PLAUSIBLE_VOCAB:
+    raise TokenizerError(
+        f"{path}: tokenizer has only {size} tokens: this looks like the offline placeholder, "
+        "not a real T5 vocabulary. Pass a local directory holding the real spiece.model / tokenizer.json.")
+  if expected_vocab is not None and not size <= expected_vocab <= size + 256:
+    raise TokenizerError(f"{path}: tokenizer has {size} tokens but the model expects {expected_vocab}")
+  ids = (tokenizer.pad_token_id, tokenizer.eos_token_id)
+  if ids != (PAD_ID, EOS_ID):
+    raise TokenizerError(f"{path}: expected pad/eos ids 0/1 (T5 convention), got {ids[0]}/{ids[1]}")
+
+
+def tokenizer_dir(data_dir: str) -> str:
+  return os.path.join(data_dir, "tokenizers")
+
+
+def load_tokenizer(spec: str, data_dir: str | None = None):
+  """A tokenizer from a spec (see the module docstring)."""
+  if spec == "spm" or spec.startswith("words:"):
+    if data_dir is None:
+      raise TokenizerError(f"tokenizer {spec!r} lives with a preprocessed dataset: pass data_dir")
+    if spec == "spm":
+      return SentencePieceTokenizer(os.path.join(tokenizer_dir(data_dir), "spm.model"))
+    return WordTokenizer.load(os.path.join(tokenizer_dir(data_dir), f"words_{spec[6:]}.json"))
+  if spec.startswith("hf:"):
+    return HFTokenizer(spec[3:])
+  if spec.endswith(".model"):
+    return SentencePieceTokenizer(spec)
+  if spec.endswith(".json"):
+    return WordTokenizer.load(spec)
+  raise TokenizerError(f"unknown tokenizer spec {spec!r} (expected spm, words:<view>, hf:<path>, or a file)")

@@ -1,0 +1,167 @@
+"""Text views of an ALFRED trajectory, in documented textual forms.
+
+Every model input and target is one of these strings:
+
+``summary``
+    The annotation's ``task_desc`` after :func:`normalize_text`.
+``instructions``
+    The annotation's ``high_descs``, each normalised, joined in order with a
+    single space.
+``pddl`` (high-level PDDL)
+    The ``plan.high_pddl[*].discrete_action`` sequence with ``NoOp`` dropped,
+    one step as ``Action arg1 arg2`` (args as stored: lower-cased object
+    types), steps joined with ``", "``. Example::
+
+        GotoLocation dresser, PickupObject alarmclock, GotoLocation desklamp,
+        ToggleObject desklamp
+
+``actions`` (the paper's "simplified" low-level actions)
+    One step per ``plan.low_actions`` entry: the ``api_action.action`` name,
+    followed for interactions by the lower-cased object type taken from
+    ``api_action.objectId`` and, when present, the receptacle type from
+    ``api_action.receptacleObjectId``. The type is the first ``|`` field of
+    the id (``AlarmClock|-01.35|+01.24|-00.65`` -> ``alarmclock``), or for a
+    slice the fifth field without its ``_N`` suffix
+    (``Apple|...|AppleSliced_1`` -> ``applesliced``). Steps joined with
+    ``", "``, e.g. ``LookDown, MoveAhead, RotateLeft, PickupObject
+    alarmclock, PutObject alarmclock desk``.
+``actions_compact``
+    ``actions`` with runs of an identical step collapsed to ``Step xN``
+    (``MoveAhead x3``): the same information in far fewer tokens (the low
+    level plans are mostly navigation).
+
+The dedup key of a trajectory is its high-level PDDL sequence as the tuple of
+``(action, args)`` pairs with ``NoOp`` dropped; exact equality decides.
+
+Frame per action: ALFRED's ``images`` list holds several frames per low-level
+action (smooth rotations, filler frames). As ALFRED's own feature loader does,
+the frame of low-level action ``i`` is the FIRST image whose ``low_idx == i``;
+the frame sequence of a trajectory is those frames followed by the last image
+(the frame after the final action, ALFRED's "stop" frame).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from typing import Any
+
+_WHITESPACE = re.compile(r"\s+")
+_SPACE_BEFORE_PUNCT = re.compile(r"\s+([.,;:!?])")
+_REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
+
+
+class FieldError(ValueError):
+  """A trajectory field is missing or has the wrong type / value."""
+
+  def __init__(self, field: str, reason: str):
+    super().__init__(f"field {field!r}: {reason}")
+    self.field = field
+    self.reason = reason
+
+
+def normalize_text(text: str) -> str:
+  """Normalises an annotation string; case is kept.
+
+  - all runs of whitespace (tabs, newlines) become one space, ends stripped;
+  - no space before ``. , ; : ! ?`` (``"the table ."`` -> ``"the table."``);
+  - repeated sentence-final punctuation collapses to its first mark
+    (``"lamp.."`` -> ``"lamp."``); a text without final punctuation keeps
+    none (the reference is scored as the annotator wrote it).
+  """
+  text = _WHITESPACE.sub(" ", text).strip()
+  text = _SPACE_BEFORE_PUNCT.sub(r"\1", text)
+  return _REPEATED_END_PUNCT.sub(r"\1", text)
+
+
+def _require(container: Any, key: str, kind: type | tuple[type, ...], field: str) -> Any:
+  if not isinstance(container, dict):
+    raise FieldError(field.rsplit(".", 1)[0] or field, f"expected an object, got {type(container).__name__}")
+  if key not in container:
+    raise FieldError(field, "missing")
+  value = container[key]
+  if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+    names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+    raise FieldError(field, f"expected {names}, got {type(value).__name__}")
+  return value
+
+
+def pddl_steps(high_pddl: Any) -> tuple[tuple[str, tuple[str, ...]], ...]:
+  """The ``(action, args)`` sequence of ``plan.high_pddl`` without NoOp."""
+  if not isinstance(high_pddl, list):
+    raise FieldError("plan.high_pddl", f"expected a list, got {type(high_pddl).__name__}")
+  steps = []
+  for i, entry in enumerate(high_pddl):
+    where = f"plan.high_pddl[{i}].discrete_action"
+    discrete = _require(entry, "discrete_action", dict, where)
+    action = _require(discrete, "action", str, where + ".action")
+    args = _require(discrete, "args", list, where + ".args")
+    if not all(isinstance(a, str) for a in args):
+      raise FieldError(where + ".args", "expected a list of strings")
+    if action != "NoOp":
+      steps.append((action, tuple(args)))
+  if not steps:
+    raise FieldError("plan.high_pddl", "no step other than NoOp")
+  return tuple(steps)
+
+
+def pddl_text(steps: Sequence[tuple[str, Sequence[str]]]) -> str:
+  return ", ".join(" ".join((action, *args)) for action, args in steps)
+
+
+def object_type(object_id: str) -> str:
+  """``AlarmClock|x|y|z`` -> ``alarmclock``; ``Apple|x|y|z|AppleSliced_1`` -> ``applesliced``."""
+  parts = object_id.split("|")
+  name = parts[4].rsplit("_", 1)[0] if len(parts) > 4 else parts[0]
+  return name.lower()
+
+
+def action_steps(low_actions: Any) -> tuple[str, ...]:
+  """The simplified low-level actions, one string per ``plan.low_actions`` entry."""
+  if not isinstance(low_actions, list):
+    raise FieldError("plan.low_actions", f"expected a list, got {type(low_actions).__name__}")
+  if not low_actions:
+    raise FieldError("plan.low_actions", "empty")
+  steps = []
+  for i, entry in enumerate(low_actions):
+    where = f"plan.low_actions[{i}].api_action"
+    api = _require(entry, "api_action", dict, where)
+    words = [_require(api, "action", str, where + ".action")]
+    for key in ("objectId", "receptacleObjectId"):
+      if key in api:
+        words.append(object_type(_require(api, key, str, f"{where}.{key}")))
+    steps.append(" ".join(words))
+  return tuple(steps)
+
+
+def actions_text(steps: Sequence[str]) -> str:
+  return ", ".join(steps)
+
+
+def actions_compact_text(steps: Sequence[str]) -> str:
+  runs: list[list] = []
+  for step in steps:
+    if runs and runs[-1][0] == step:
+      runs[-1][1] += 1
+    else:
+      runs.append([step, 1])
+  return ", ".join(step if n == 1 else f"{step} x{n}" for step, n in runs)
+
+
+def frame_indices(images: Any, num_low_actions: int) -> tuple[int, ...]:
+  """Index into ``images`` of the frame of each low-level action, then the stop frame.
+
+  Returns ``num_low_actions + 1`` indices (see the module docstring).
+  """
+  if not isinstance(images, list) or not images:
+    raise FieldError("images", "expected a non-empty list")
+  first: dict[int, int] = {}
+  for i, image in enumerate(images):
+    low_idx = _require(image, "low_idx", int, f"images[{i}].low_idx")
+    if not 0 <= low_idx < num_low_actions:
+      raise FieldError(f"images[{i}].low_idx", f"{low_idx} out of range [0, {num_low_actions})")
+    first.setdefault(low_idx, i)
+  missing = [a for a in range(num_low_actions) if a not in first]
+  if missing:
+    raise FieldError("images", f"no frame for low-level action(s) {missing[:10]}")
+  return tuple(first[a] for a in range(num_low_actions)) + (len(images) - 1,)
