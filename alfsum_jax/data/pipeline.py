@@ -76,8 +76,14 @@ class Tokenize(grain.transforms.Map):
   def __init__(self, spec: PipelineSpec, source_tok, target_tok):
     self.spec, self.source_tok, self.target_tok = spec, source_tok, target_tok
 
-  def map(self, element: tuple[int, dict]) -> dict[str, Any]:
+  def map(self, element: tuple[int, dict | None]) -> dict[str, Any]:
     index, record = element
+    if record is None:  # eval padding that keeps every process's batch count equal
+      eos = np.asarray([tokenizers.EOS_ID], np.int32)
+      out = {"index": -1, "target": eos, "target_truncated": False}
+      if self.spec.source_view is not None:
+        out.update(source=eos, source_truncated=False)
+      return out
     out = {"index": index}
     target, out["target_truncated"] = _with_eos(
         self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1])
@@ -106,7 +112,7 @@ class PadBatch:
   def __call__(self, elements: Sequence[dict]) -> dict[str, np.ndarray]:
     rows = len(elements) if self.batch_size is None else self.batch_size
     valid = np.zeros(rows, bool)
-    valid[:len(elements)] = True
+    valid[:len(elements)] = [e["index"] >= 0 for e in elements]
     targets = [e["target"] for e in elements] + [np.asarray([tokenizers.EOS_ID], np.int32)] * (rows - len(elements))
     t_len = _bucket(max(len(t) for t in targets), self.spec.target_buckets)
     target = _pad_rows(targets, t_len)
@@ -138,7 +144,7 @@ class _Indexed:
 
   def __getitem__(self, i: int):
     index = int(i if self._indices is None else self._indices[i])
-    return index, self._source[index]
+    return (index, self._source[index]) if index >= 0 else (-1, None)
 
 
 def _fields(spec: PipelineSpec) -> tuple[str, ...]:
@@ -174,13 +180,15 @@ def eval_indices(source, dedup: bool) -> list[int]:
 
 
 def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, split: str,
-                 dedup: bool | None = None, process_index: int = 0, process_count: int = 1,
-                 extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.MapDataset:
+                 dedup: bool | None = None, max_examples: int = 0, process_index: int = 0,
+                 process_count: int = 1, extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.MapDataset:
   """Every example of ``split`` once, in full padded batches (``example_valid`` marks real rows)."""
   batch = per_process_batch(spec.batch_size, process_count)
   source = shards.open_split(data_dir, split, _fields(spec))
   dedup = spec.dedup_eval if dedup is None else dedup
-  indices = eval_indices(source, dedup and split != "train")
+  indices = eval_indices(source, dedup and split != "train")[:max_examples or None]
+  per_round = batch * process_count   # pad so that every process runs the same number of batches
+  indices += [-1] * (-len(indices) % per_round)
   ds = grain.MapDataset.source(_Indexed(source, indices))[process_index::process_count]
   ds = ds.map(Tokenize(spec, source_tok, target_tok))
   for m in extra_maps:
@@ -189,7 +197,7 @@ def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, s
 
 
 def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], list[dict]]:
-  """The indices and decoded records an eval run scores against (references, ids)."""
+  """The indices and decoded records of an eval subset (references, ids), all of it."""
   source = shards.open_split(data_dir, split)
   indices = eval_indices(source, dedup and split != "train")
   return indices, [source[i] for i in indices]

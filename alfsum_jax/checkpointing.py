@@ -1,0 +1,87 @@
+"""Orbax checkpoints holding the train state, the data iterator and the config together.
+
+One ``ocp.CheckpointManager`` per workdir (``<workdir>/checkpoints``) with three
+items per step: ``state`` (params + optimizer state + step, restored with the
+shardings of the current mesh), ``data`` (the grain iterator state, JSON) and
+``config`` (JSON, for the record). Orbax writes each step to a temporary
+folder and renames it only when complete, so a crash during a save never
+leaves the latest readable checkpoint broken: an unfinished step is ignored.
+
+No pickles anywhere: arrays go through tensorstore/OCDBT, the rest is JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+  pass
+
+
+def make_manager(workdir: str, *, keep: int = 3, async_save: bool = True,
+                 save_interval_steps: int = 1) -> ocp.CheckpointManager:
+  directory = os.path.abspath(os.path.join(workdir, "checkpoints"))
+  options = ocp.CheckpointManagerOptions(
+      max_to_keep=keep, save_interval_steps=save_interval_steps,
+      enable_async_checkpointing=async_save, create=True, cleanup_tmp_directories=True)
+  return ocp.CheckpointManager(directory, options=options, item_names=("state", "data", "config"))
+
+
+def save(manager: ocp.CheckpointManager, step: int, state: Any, data_state: dict | None,
+         config_json: dict, *, force: bool = False) -> bool:
+  args = ocp.args.Composite(
+      state=ocp.args.StandardSave(state),
+      data=ocp.args.JsonSave(data_state or {}),
+      config=ocp.args.JsonSave(config_json))
+  return manager.save(step, args=args, force=force)
+
+
+def restore(manager: ocp.CheckpointManager, abstract_state: Any, step: int | None = None
+            ) -> tuple[int, Any, dict]:
+  """Restores ``(step, state, data_state)``; ``abstract_state`` carries the target shardings."""
+  step = manager.latest_step() if step is None else step
+  if step is None:
+    raise CheckpointError(f"{manager.directory}: no checkpoint to restore")
+  args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore())
+  try:
+    restored = manager.restore(step, args=args)
+  except (FileNotFoundError, ValueError, KeyError) as e:
+    raise CheckpointError(f"{manager.directory}: cannot restore step {step}: {e}") from e
+  return step, restored.state, restored.data
+
+
+def abstract_like(tree: Any, shardings: Any) -> Any:
+  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+
+
+def restore_params(checkpoint_dir: str, abstract_params: Any, step: int | None = None) -> Any:
+  """Params only from another run's workdir (``init_from``), optimizer state ignored."""
+  manager = ocp.CheckpointManager(os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
+                                  item_names=("state", "data", "config"))
+  step = manager.latest_step() if step is None else step
+  if step is None:
+    raise CheckpointError(f"{checkpoint_dir}: no checkpoint found under checkpoints/")
+  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
+      item={"params": abstract_params},
+      restore_args=jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), {"params": abstract_params}),
+      partial_restore=True)))
+  return restored.state["params"]
+
+
+def read_config(checkpoint_dir: str) -> dict:
+  manager = ocp.CheckpointManager(os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
+                                  item_names=("state", "data", "config"))
+  step = manager.latest_step()
+  if step is None:
+    raise CheckpointError(f"{checkpoint_dir}: no checkpoint found")
+  return manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
+
+
+def config_to_json(config) -> dict:
+  return json.loads(config.to_json_best_effort())

@@ -1,0 +1,109 @@
+"""Shared config defaults and the ``key=value`` argument parser of the config files.
+
+Config files in ``configs/`` define ``get_config(arg)``; ``arg`` is the text
+after ``:`` in ``--config configs/t5.py:input=pddl,target=summary,size=base``.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VIEW_ALIASES = {"pddl": "pddl", "actions": "actions", "actions_compact": "actions_compact",
+                "summary": "summary", "sum": "summary", "instructions": "instructions", "inst": "instructions",
+                "images": None, "frames": None}
+
+
+def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
+  """``"a=1,b=x,smoke"`` -> ConfigDict; keys must exist in ``defaults`` (typo -> error)."""
+  out = ml_collections.ConfigDict(defaults)
+  for item in filter(None, (arg or "").split(",")):
+    key, _, value = item.partition("=")
+    if key not in defaults:
+      raise KeyError(f"config argument {key!r} unknown; expected one of {sorted(defaults)}")
+    default = defaults[key]
+    if not value and isinstance(default, bool):
+      out[key] = True
+    elif isinstance(default, bool):
+      out[key] = value.lower() in ("1", "true", "yes")
+    elif isinstance(default, int):
+      out[key] = int(value)
+    elif isinstance(default, float):
+      out[key] = float(value)
+    else:
+      out[key] = value
+  return out
+
+
+def view(name: str) -> str | None:
+  if name not in VIEW_ALIASES:
+    raise KeyError(f"unknown text view {name!r}; expected one of {sorted(VIEW_ALIASES)}")
+  return VIEW_ALIASES[name]
+
+
+def base_config() -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.seed = 0
+  c.init_from = ""     # Hugging Face T5 dir / hub id, or another run's workdir (params only)
+  c.resume = ""        # another run's workdir: continue its state and data iterator
+
+  c.model = ml_collections.ConfigDict()
+  c.model.name = "t5"
+  c.model.t5 = ml_collections.ConfigDict(dict(
+      preset="small", d_model=0, d_kv=0, d_ff=0, num_layers=0, num_decoder_layers=0, num_heads=0,
+      dropout_rate=0.1, feed_forward_proj="relu", tie_word_embeddings=True, dtype="float32",
+      param_dtype="float32", scan_layers=False, remat=False))
+  c.model.rnn = ml_collections.ConfigDict(dict(
+      conv_channels=(128, 32), hidden=512, num_layers=3, embed_dim=512, decoder_input_dim=512,
+      dropout=0.1, batch_norm=False, attention="image", dtype="float32"))
+
+  c.data = ml_collections.ConfigDict(dict(
+      data_dir="data/alfred", source_view="pddl", target_view="summary",
+      source_tokenizer="spm", target_tokenizer="spm",
+      source_buckets=(32, 64, 128), target_buckets=(16, 32, 64),
+      frame_buckets=(64, 128, 256), feature_channels=512,
+      batch_size=32, dedup_eval=True))
+
+  c.optimizer = ml_collections.ConfigDict(dict(
+      name="adamw", learning_rate=1e-3, warmup_steps=200, schedule="cosine", final_lr_fraction=0.05,
+      b1=0.9, b2=0.98, eps=1e-9, weight_decay=0.01, grad_clip=1.0))
+  c.loss = ml_collections.ConfigDict(dict(label_smoothing=0.0, z_loss=0.0, normalizing_factor=0.0))
+  c.accum_steps = 1
+
+  c.num_train_steps = 2000
+  c.log_every = 50
+  c.eval_every = 500
+  c.checkpoint_every = 500
+  c.keep_checkpoints = 3
+  c.async_checkpoints = True
+  c.progress_bar = True
+  c.num_samples_logged = 8
+
+  c.decode = ml_collections.ConfigDict(dict(beam_size=1, length_penalty=0.6, max_len=0))
+  c.evals = ml_collections.ConfigDict()
+  c.evals.valid_seen = ml_collections.ConfigDict(dict(split="valid_seen", dedup=True, max_examples=0))
+
+  c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))
+  c.peak_flops_per_device = 0.0   # e.g. 197e12 (v5e bf16), 989e12 (H100 bf16); 0: no MFU
+
+  # main --mode=eval / predict
+  c.eval_split = "valid_seen"
+  c.eval_dedup = True
+  c.predict_input = ""
+  return c
+
+
+def apply_smoke(c: ml_collections.ConfigDict) -> None:
+  """Shrinks a config so that it runs in seconds on one CPU."""
+  c.model.t5.preset = "tiny"
+  c.model.rnn.update(dict(conv_channels=(8, 4), hidden=32, num_layers=1, embed_dim=32, decoder_input_dim=32))
+  c.data.batch_size = 8
+  c.data.source_buckets = (64, 256)
+  c.data.target_buckets = (32, 128)
+  c.data.frame_buckets = (32, 128)
+  c.num_train_steps = 6
+  c.log_every = 2
+  c.eval_every = 0
+  c.checkpoint_every = 3
+  c.optimizer.warmup_steps = 2
+  c.evals.valid_seen.max_examples = 16
+  c.decode.max_len = 24

@@ -1,0 +1,162 @@
+"""The pure train and eval steps every model shares.
+
+``train_step(state, batch, rng) -> (state, metrics)`` knows a model only
+through ``module.apply(variables, batch, deterministic=...)`` returning
+logits (see :mod:`alfsum_jax.models.interface`), so T5, the RNN seq2seq and
+the multimodal models are trained by the same function, jitted once.
+
+Loss: token cross-entropy averaged over the real target tokens of the whole
+(global) batch, as the paper's PyTorch code does (``CrossEntropyLoss`` mean
+over non-pad tokens). Options: label smoothing, z-loss, and a constant
+``loss_normalizing_factor`` (t5x style) in place of the token count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import flax
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+
+Array = jax.Array
+MODEL_KEYS = ("encoder_input_tokens", "encoder_features", "encoder_feature_mask",
+              "decoder_input_tokens", "decoder_target_tokens", "decoder_loss_weights", "example_valid")
+
+
+class TrainState(flax.struct.PyTreeNode):
+  step: Array
+  params: Any
+  opt_state: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+  label_smoothing: float = 0.0
+  z_loss: float = 0.0
+  loss_normalizing_factor: float | None = None   # None: number of real target tokens
+
+
+def model_inputs(batch: Mapping[str, Any]) -> dict[str, Any]:
+  """The keys a model may read (host-side bookkeeping such as ids stays out)."""
+  return {k: v for k, v in batch.items() if k in MODEL_KEYS}
+
+
+def token_losses(logits_BxTxV: Array, targets_BxT: Array, loss_cfg: LossConfig) -> tuple[Array, Array]:
+  """Per-token cross-entropy (with smoothing and z-loss) and the z-loss part, float32."""
+  logits_BxTxV = logits_BxTxV.astype(jnp.float32)
+  log_z_BxT = jax.nn.logsumexp(logits_BxTxV, axis=-1)
+  log_probs = logits_BxTxV - log_z_BxT[..., None]
+  target_lp_BxT = jnp.take_along_axis(log_probs, targets_BxT[..., None], axis=-1)[..., 0]
+  if loss_cfg.label_smoothing:
+    eps = loss_cfg.label_smoothing
+    nll_BxT = -(1.0 - eps) * target_lp_BxT - eps * jnp.mean(log_probs, axis=-1)
+  else:
+    nll_BxT = -target_lp_BxT
+  z_BxT = loss_cfg.z_loss * jnp.square(log_z_BxT)
+  return nll_BxT + z_BxT, z_BxT
+
+
+def loss_and_stats(logits_BxTxV: Array, batch: Mapping[str, Array], loss_cfg: LossConfig,
+                   normalizer: Array) -> tuple[Array, dict[str, Array]]:
+  targets_BxT = batch["decoder_target_tokens"]
+  weights_BxT = batch["decoder_loss_weights"].astype(jnp.float32)
+  losses_BxT, z_BxT = token_losses(logits_BxTxV, targets_BxT, loss_cfg)
+  correct_BxT = (jnp.argmax(logits_BxTxV, axis=-1) == targets_BxT).astype(jnp.float32)
+  stats = {
+      "loss_sum": jnp.sum(losses_BxT * weights_BxT),
+      "z_loss_sum": jnp.sum(z_BxT * weights_BxT),
+      "correct_sum": jnp.sum(correct_BxT * weights_BxT),
+      "weight_sum": jnp.sum(weights_BxT),
+  }
+  return stats["loss_sum"] / normalizer, stats
+
+
+def _normalizer(batch: Mapping[str, Array], loss_cfg: LossConfig) -> Array:
+  if loss_cfg.loss_normalizing_factor is not None:
+    return jnp.float32(loss_cfg.loss_normalizing_factor)
+  return jnp.maximum(jnp.sum(batch["decoder_loss_weights"].astype(jnp.float32)), 1.0)
+
+
+def _split_micro(batch: Mapping[str, Array], accum_steps: int) -> dict[str, Array]:
+  def split(x):
+    if x.shape[0] % accum_steps:
+      raise ValueError(f"batch of {x.shape[0]} rows is not divisible by accum_steps={accum_steps}")
+    return x.reshape((accum_steps, x.shape[0] // accum_steps) + x.shape[1:])
+  return jax.tree.map(split, dict(batch))
+
+
+def make_train_step(module: nn.Module, tx: optax.GradientTransformation, *,
+                    loss_cfg: LossConfig = LossConfig(), accum_steps: int = 1,
+                    learning_rate_fn: Callable[[Array], Array] | None = None):
+  """Builds the pure ``train_step(state, batch, rng) -> (state, metrics)``."""
+
+  def micro_loss(params, micro, rng, normalizer):
+    logits = module.apply({"params": params}, micro, deterministic=False, rngs={"dropout": rng})
+    return loss_and_stats(logits, micro, loss_cfg, normalizer)
+
+  grad_fn = jax.value_and_grad(micro_loss, has_aux=True)
+
+  def train_step(state: TrainState, batch: Mapping[str, Array], rng: Array):
+    batch = model_inputs(batch)
+    rng = jax.random.fold_in(rng, state.step)
+    normalizer = _normalizer(batch, loss_cfg)
+    if accum_steps == 1:
+      (_, stats), grads = grad_fn(state.params, batch, rng, normalizer)
+    else:
+      micros = _split_micro(batch, accum_steps)
+      zeros = jax.tree.map(jnp.zeros_like, state.params)
+
+      def body(carry, xs):
+        grads_acc, stats_acc = carry
+        micro, i = xs
+        (_, stats), grads = grad_fn(state.params, micro, jax.random.fold_in(rng, i), normalizer)
+        return (jax.tree.map(jnp.add, grads_acc, grads), jax.tree.map(jnp.add, stats_acc, stats)), None
+
+      stats0 = {k: jnp.float32(0) for k in ("loss_sum", "z_loss_sum", "correct_sum", "weight_sum")}
+      (grads, stats), _ = jax.lax.scan(body, (zeros, stats0), (micros, jnp.arange(accum_steps)))
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    weight = jnp.maximum(stats["weight_sum"], 1.0)
+    metrics = {
+        "loss": stats["loss_sum"] / normalizer,
+        "token_loss": stats["loss_sum"] / weight,
+        "z_loss": stats["z_loss_sum"] / weight,
+        "accuracy": stats["correct_sum"] / weight,
+        "grad_norm": optax.global_norm(grads),
+        "param_norm": optax.global_norm(params),
+        "update_norm": optax.global_norm(updates),
+        "target_tokens": stats["weight_sum"],
+    }
+    if learning_rate_fn is not None:
+      metrics["learning_rate"] = learning_rate_fn(state.step)
+    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+
+  return train_step
+
+
+def make_eval_step(module: nn.Module, loss_cfg: LossConfig = LossConfig()):
+  """``eval_step(params, batch) -> sums`` of loss, correct tokens and weights (padding rows weigh 0)."""
+
+  def eval_step(params, batch):
+    batch = model_inputs(batch)
+    logits = module.apply({"params": params}, batch, deterministic=True)
+    _, stats = loss_and_stats(logits, batch, loss_cfg, jnp.float32(1.0))
+    stats["examples"] = jnp.sum(batch["example_valid"].astype(jnp.float32)) if "example_valid" in batch \
+        else jnp.float32(batch["decoder_target_tokens"].shape[0])
+    return stats
+
+  return eval_step
+
+
+def init_state(module: nn.Module, tx: optax.GradientTransformation, batch: Mapping[str, Array],
+               rng: Array, params: Any | None = None) -> TrainState:
+  """A fresh state (``params`` given: e.g. pretrained weights, optimizer state new)."""
+  if params is None:
+    params = module.init({"params": rng, "dropout": rng}, model_inputs(batch), deterministic=True)["params"]
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+

@@ -1,0 +1,35 @@
+r"""T5 from high-level PDDL or low-level actions to summaries or instructions (Table 1 rows 1-2, 5-6).
+
+    python -m alfsum_jax.main --workdir runs/pddl_sum \
+      --config configs/t5.py:input=pddl,target=summary,size=base \
+      --config.init_from=/path/to/t5-base --config.data.data_dir=data/alfred
+
+``size``: a preset (tiny, cpu_small, small, base, large). With ``init_from`` a
+Hugging Face checkpoint, its own shapes win and its tokenizer is used
+(``hf:<dir>``) unless ``tokenizer=`` says otherwise. ``smoke``: seconds on CPU.
+"""
+
+from alfsum_jax import config_lib
+
+
+def get_config(arg=None):
+  a = config_lib.parse_arg(arg, input="pddl", target="summary", size="small", smoke=False, init_from="",
+                           tokenizer="", data_dir="data/alfred")
+  c = config_lib.base_config()
+  c.model.name = "t5"
+  c.model.t5.preset = a.size
+  c.init_from = a.init_from
+  c.data.data_dir = a.data_dir
+  c.data.source_view = config_lib.view(a.input)
+  c.data.target_view = config_lib.view(a.target)
+  tokenizer = a.tokenizer or (f"hf:{a.init_from}" if a.init_from else "spm")
+  c.data.source_tokenizer = c.data.target_tokenizer = tokenizer
+  long_input = c.data.source_view == "actions"
+  instructions = c.data.target_view == "instructions"
+  c.data.source_buckets = (128, 256, 512, 768) if long_input else (32, 64, 128)
+  c.data.target_buckets = (64, 128, 192) if instructions else (16, 32, 48)
+  if a.init_from:   # fine-tuning a pretrained t5-base as the paper does
+    c.optimizer.update(dict(name="adamw", learning_rate=3e-4, warmup_steps=100, weight_decay=0.0))
+  if a.smoke:
+    config_lib.apply_smoke(c)
+  return c
