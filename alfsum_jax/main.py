@@ -29,7 +29,8 @@ def main(argv):
   import jax  # pylint: disable=import-outside-toplevel
   if _DISTRIBUTED.value:
     kwargs = {}
-    if _COORDINATOR.value:
+    if _COORDINATOR.value:   # explicit CPU processes: collectives over gloo
+      jax.config.update("jax_cpu_collectives_implementation", "gloo")
       kwargs = dict(coordinator_address=_COORDINATOR.value, num_processes=_NUM_PROCESSES.value,
                     process_id=_PROCESS_ID.value)
     jax.distributed.initialize(**kwargs)

@@ -109,7 +109,8 @@ def dummy_batch(exp: Experiment, rows: int) -> dict[str, np.ndarray]:
   return batch
 
 
-def extra_maps(exp: Experiment) -> list:
+def batch_maps(exp: Experiment) -> list:
+  """Per-process batch transforms: frame features for the models that read them."""
   if exp.config.model.name not in registry.USES_FRAMES:
     return []
   from alfsum_jax.data import frames  # pylint: disable=import-outside-toplevel
@@ -147,7 +148,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
   train_ds = pipeline.train_dataset(
       config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, seed=config.seed,
-      process_index=jax.process_index(), process_count=jax.process_count(), extra_maps=extra_maps(exp))
+      process_index=jax.process_index(), process_count=jax.process_count(), batch_maps=batch_maps(exp))
   train_iter = iter(train_ds)
 
   manager = checkpointing.make_manager(workdir, keep=config.keep_checkpoints, async_save=config.async_checkpoints)

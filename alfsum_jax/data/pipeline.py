@@ -2,8 +2,9 @@
 
 Train::
 
-    source[process_index::process_count] -> shuffle(seed) -> repeat -> tokenize
-      -> batch(per-process batch, pad to the smallest bucket that fits)
+    source -> shuffle(seed) -> repeat -> tokenize
+      -> batch(global batch, pad to the smallest bucket that fits all of it,
+               keep this process's contiguous chunk of rows)
 
 The shuffle is per epoch (grain reseeds each epoch), the iterator state is
 grain's (``get_state``/``set_state``) so a restored iterator continues
@@ -12,8 +13,12 @@ few bucket lengths (``source_buckets`` / ``target_buckets``), texts longer than
 the largest bucket are truncated (keeping EOS) and counted.
 
 Eval: the split in file order (optionally the paper's dedup subset), padded
-to full batches whose extra rows have ``example_valid = False``, so no
+to full global batches whose extra rows have ``example_valid = False``, so no
 example is ever dropped.
+
+Multi-process: all processes see the same global batches; process ``p`` keeps
+rows ``[p * B / P, (p + 1) * B / P)``, so training is identical for any
+number of processes (a per-process batch is ``batch_size / process_count``).
 """
 
 from __future__ import annotations
@@ -103,32 +108,38 @@ def _pad_rows(rows: Sequence[np.ndarray], length: int) -> np.ndarray:
 
 
 class PadBatch:
-  """Stacks tokenized examples into model batches (see models/interface.py)."""
+  """Stacks tokenized examples into this process's part of a global batch.
 
-  def __init__(self, spec: PipelineSpec, batch_size: int | None = None):
+  ``elements`` is the whole global batch: the bucket lengths are chosen from
+  all of it, so every process pads to the same shapes (a requirement of
+  ``jax.make_array_from_process_local_data``), then this process keeps its
+  contiguous chunk of rows. The global batch, rows in order, is therefore the
+  same whatever the number of processes.
+  """
+
+  def __init__(self, spec: PipelineSpec, process_index: int = 0, process_count: int = 1):
     self.spec = spec
-    self.batch_size = batch_size   # eval: pad to this many rows with example_valid False
+    self.process_index, self.process_count = process_index, process_count
 
   def __call__(self, elements: Sequence[dict]) -> dict[str, np.ndarray]:
-    rows = len(elements) if self.batch_size is None else self.batch_size
-    valid = np.zeros(rows, bool)
-    valid[:len(elements)] = [e["index"] >= 0 for e in elements]
-    targets = [e["target"] for e in elements] + [np.asarray([tokenizers.EOS_ID], np.int32)] * (rows - len(elements))
-    t_len = _bucket(max(len(t) for t in targets), self.spec.target_buckets)
-    target = _pad_rows(targets, t_len)
+    t_len = _bucket(max(len(e["target"]) for e in elements), self.spec.target_buckets)
+    s_len = (_bucket(max(len(e["source"]) for e in elements), self.spec.source_buckets)
+             if self.spec.source_view is not None else 0)
+    per = len(elements) // self.process_count
+    mine = elements[self.process_index * per:(self.process_index + 1) * per]
+    valid = np.asarray([e["index"] >= 0 for e in mine], bool)
+    target = _pad_rows([e["target"] for e in mine], t_len)
     batch = {
         "decoder_target_tokens": target,
         "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),  # shift right, start 0
         "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
         "example_valid": valid,
-        "example_index": np.asarray([e["index"] for e in elements] + [-1] * (rows - len(elements)), np.int32),
-        "target_truncated": np.asarray([e["target_truncated"] for e in elements] + [False] * (rows - len(elements))),
+        "example_index": np.asarray([e["index"] for e in mine], np.int32),
+        "target_truncated": np.asarray([e["target_truncated"] for e in mine], bool),
     }
     if self.spec.source_view is not None:
-      sources = [e["source"] for e in elements] + [np.asarray([tokenizers.EOS_ID], np.int32)] * (rows - len(elements))
-      batch["encoder_input_tokens"] = _pad_rows(sources, _bucket(max(len(s) for s in sources), self.spec.source_buckets))
-      batch["source_truncated"] = np.asarray(
-          [e["source_truncated"] for e in elements] + [False] * (rows - len(elements)))
+      batch["encoder_input_tokens"] = _pad_rows([e["source"] for e in mine], s_len)
+      batch["source_truncated"] = np.asarray([e["source_truncated"] for e in mine], bool)
     return batch
 
 
@@ -160,15 +171,20 @@ def per_process_batch(global_batch: int, process_count: int) -> int:
 
 def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, seed: int,
                   split: str = "train", process_index: int = 0, process_count: int = 1,
-                  extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.IterDataset:
-  """Infinite, shuffled, per-process training batches as a grain IterDataset."""
-  batch = per_process_batch(spec.batch_size, process_count)
+                  batch_maps: Sequence[Any] = ()) -> grain.IterDataset:
+  """Infinite, shuffled training batches (this process's rows) as a grain IterDataset.
+
+  Every process walks the same globally shuffled order and takes its chunk of
+  each global batch (see :class:`PadBatch`), so the global batches do not
+  depend on the number of processes. ``batch_maps`` run on this process's
+  batch (e.g. loading frame features only for its own rows).
+  """
+  per_process_batch(spec.batch_size, process_count)
   ds = grain.MapDataset.source(_Indexed(shards.open_split(data_dir, split, _fields(spec))))
-  ds = ds[process_index::process_count].shuffle(seed=seed).repeat()
-  ds = ds.map(Tokenize(spec, source_tok, target_tok))
-  for m in extra_maps:
+  ds = ds.shuffle(seed=seed).repeat().map(Tokenize(spec, source_tok, target_tok))
+  ds = ds.batch(spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count))
+  for m in batch_maps:
     ds = ds.map(m)
-  ds = ds.batch(batch, drop_remainder=True, batch_fn=PadBatch(spec))
   return ds.to_iter_dataset()
 
 
@@ -181,19 +197,22 @@ def eval_indices(source, dedup: bool) -> list[int]:
 
 def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, split: str,
                  dedup: bool | None = None, max_examples: int = 0, process_index: int = 0,
-                 process_count: int = 1, extra_maps: Sequence[grain.transforms.Map] = ()) -> grain.MapDataset:
-  """Every example of ``split`` once, in full padded batches (``example_valid`` marks real rows)."""
-  batch = per_process_batch(spec.batch_size, process_count)
+                 process_count: int = 1, batch_maps: Sequence[Any] = ()) -> grain.MapDataset:
+  """Every example of ``split`` once, in full batches (``example_valid`` marks real rows).
+
+  The index list is padded with empty rows to a whole number of global
+  batches, so every process runs the same number of batches.
+  """
+  per_process_batch(spec.batch_size, process_count)
   source = shards.open_split(data_dir, split, _fields(spec))
   dedup = spec.dedup_eval if dedup is None else dedup
   indices = eval_indices(source, dedup and split != "train")[:max_examples or None]
-  per_round = batch * process_count   # pad so that every process runs the same number of batches
-  indices += [-1] * (-len(indices) % per_round)
-  ds = grain.MapDataset.source(_Indexed(source, indices))[process_index::process_count]
-  ds = ds.map(Tokenize(spec, source_tok, target_tok))
-  for m in extra_maps:
+  indices += [-1] * (-len(indices) % spec.batch_size)
+  ds = grain.MapDataset.source(_Indexed(source, indices)).map(Tokenize(spec, source_tok, target_tok))
+  ds = ds.batch(spec.batch_size, drop_remainder=False, batch_fn=PadBatch(spec, process_index, process_count))
+  for m in batch_maps:
     ds = ds.map(m)
-  return ds.batch(batch, drop_remainder=False, batch_fn=PadBatch(spec, batch_size=batch))
+  return ds
 
 
 def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], list[dict]]:
