@@ -58,7 +58,7 @@ class Evaluator:
     from alfsum_jax import train  # pylint: disable=import-outside-toplevel
     ds = pipeline.eval_dataset(cfg.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split=split,
                                dedup=dedup, max_examples=max_examples, process_index=jax.process_index(),
-                               process_count=jax.process_count(), batch_maps=train.batch_maps(exp))
+                               process_count=jax.process_count(), batch_maps=train.batch_maps(exp, split))
     indices, records = pipeline.eval_records(cfg.data.data_dir, split, dedup)
     position = {index: i for i, index in enumerate(indices)}
     limit = max_examples or len(indices)

@@ -63,7 +63,7 @@ def _train_flops(module, shapes: tuple) -> float:
   if name == "T5":
     fwd = t5_forward_flops(cfg, batch, src, tgt)
   elif name == "T5Multimodal":
-    fwd = t5_forward_flops(cfg, batch, src + frames, tgt)
+    fwd = t5_forward_flops(cfg.t5, batch, src + frames, tgt)
   else:
     fwd = rnn_forward_flops(cfg, batch, src, tgt, frames, text=src > 0, image=frames > 0)
   return TRAIN_MULTIPLIER * fwd

@@ -67,7 +67,8 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
   spec = pipeline.PipelineSpec(
       source_view=data.source_view if uses_text else None, target_view=data.target_view,
       source_buckets=tuple(data.source_buckets), target_buckets=tuple(data.target_buckets),
-      batch_size=data.batch_size, dedup_eval=data.dedup_eval)
+      batch_size=data.batch_size, dedup_eval=data.dedup_eval,
+      frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else ())
   pretrained, t5_cfg = None, None
   init_from = config.init_from
   target_tok = tokenizers.load_tokenizer(data.target_tokenizer, data.data_dir)
@@ -109,12 +110,12 @@ def dummy_batch(exp: Experiment, rows: int) -> dict[str, np.ndarray]:
   return batch
 
 
-def batch_maps(exp: Experiment) -> list:
+def batch_maps(exp: Experiment, split: str) -> list:
   """Per-process batch transforms: frame features for the models that read them."""
-  if exp.config.model.name not in registry.USES_FRAMES:
+  if not exp.spec.frame_buckets:
     return []
   from alfsum_jax.data import frames  # pylint: disable=import-outside-toplevel
-  return [frames.AddFrames(exp.config.data.data_dir, tuple(exp.config.data.frame_buckets))]
+  return [frames.AddFrames(exp.config.data.data_dir, split)]
 
 
 def _state_and_shardings(exp: Experiment, tx, rng):
@@ -148,7 +149,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
 
   train_ds = pipeline.train_dataset(
       config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, seed=config.seed,
-      process_index=jax.process_index(), process_count=jax.process_count(), batch_maps=batch_maps(exp))
+      process_index=jax.process_index(), process_count=jax.process_count(), batch_maps=batch_maps(exp, "train"))
   train_iter = iter(train_ds)
 
   manager = checkpointing.make_manager(workdir, keep=config.keep_checkpoints, async_save=config.async_checkpoints)

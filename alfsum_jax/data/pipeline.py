@@ -45,13 +45,14 @@ class PipelineSpec:
   target_buckets: tuple[int, ...] = (16, 32, 64)
   batch_size: int = 32             # global batch; each process takes batch_size / process_count
   dedup_eval: bool = True          # evaluate on the paper's deduplicated validation subset
+  frame_buckets: tuple[int, ...] = ()   # frame models: frame sequence lengths; () = no frames
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
       raise ValueError(f"source_view: expected one of {SOURCE_VIEWS} or None, got {self.source_view!r}")
     if self.target_view not in TARGET_VIEWS:
       raise ValueError(f"target_view: expected one of {TARGET_VIEWS}, got {self.target_view!r}")
-    for name in ("source_buckets", "target_buckets"):
+    for name in ("source_buckets", "target_buckets") + (("frame_buckets",) if self.frame_buckets else ()):
       buckets = getattr(self, name)
       if not buckets or list(buckets) != sorted(set(buckets)) or buckets[0] < 2:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
@@ -88,8 +89,12 @@ class Tokenize(grain.transforms.Map):
       out = {"index": -1, "target": eos, "target_truncated": False}
       if self.spec.source_view is not None:
         out.update(source=eos, source_truncated=False)
+      if self.spec.frame_buckets:
+        out.update(task=b"", num_frames=1)
       return out
     out = {"index": index}
+    if self.spec.frame_buckets:
+      out.update(task=record["task"], num_frames=int(record["num_low_actions"]) + 1)
     target, out["target_truncated"] = _with_eos(
         self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1])
     out["target"] = np.asarray(target, np.int32)
@@ -140,6 +145,9 @@ class PadBatch:
     if self.spec.source_view is not None:
       batch["encoder_input_tokens"] = _pad_rows([e["source"] for e in mine], s_len)
       batch["source_truncated"] = np.asarray([e["source_truncated"] for e in mine], bool)
+    if self.spec.frame_buckets:   # frames.AddFrames loads them for these rows
+      batch["frame_tasks"] = np.asarray([e["task"] for e in mine], object)
+      batch["frame_length"] = np.int32(_bucket(max(e["num_frames"] for e in elements), self.spec.frame_buckets))
     return batch
 
 
@@ -160,7 +168,17 @@ class _Indexed:
 
 def _fields(spec: PipelineSpec) -> tuple[str, ...]:
   views = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
-  return tuple(dict.fromkeys(views + ("pddl_in_train",)))
+  extra = ("task", "num_low_actions") if spec.frame_buckets else ()
+  return tuple(dict.fromkeys(views + ("pddl_in_train",) + extra))
+
+
+def _with_frames(data_dir: str, split: str, spec: PipelineSpec, source, indices: list[int]) -> list[int]:
+  """Frame models: only the examples whose trajectory has frames (the rest are in the manifest)."""
+  if not spec.frame_buckets:
+    return indices
+  from alfsum_jax.data import frames  # pylint: disable=import-outside-toplevel
+  store = frames.FrameStore(data_dir, split)
+  return [i for i in indices if source[i]["task"].decode() in store]
 
 
 def per_process_batch(global_batch: int, process_count: int) -> int:
@@ -180,7 +198,9 @@ def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, 
   batch (e.g. loading frame features only for its own rows).
   """
   per_process_batch(spec.batch_size, process_count)
-  ds = grain.MapDataset.source(_Indexed(shards.open_split(data_dir, split, _fields(spec))))
+  source = shards.open_split(data_dir, split, _fields(spec))
+  indices = _with_frames(data_dir, split, spec, source, list(range(len(source))))
+  ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
   ds = ds.shuffle(seed=seed).repeat().map(Tokenize(spec, source_tok, target_tok))
   ds = ds.batch(spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count))
   for m in batch_maps:
@@ -206,7 +226,8 @@ def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, s
   per_process_batch(spec.batch_size, process_count)
   source = shards.open_split(data_dir, split, _fields(spec))
   dedup = spec.dedup_eval if dedup is None else dedup
-  indices = eval_indices(source, dedup and split != "train")[:max_examples or None]
+  indices = _with_frames(data_dir, split, spec, source, eval_indices(source, dedup and split != "train"))
+  indices = indices[:max_examples or None]
   indices += [-1] * (-len(indices) % spec.batch_size)
   ds = grain.MapDataset.source(_Indexed(source, indices)).map(Tokenize(spec, source_tok, target_tok))
   ds = ds.batch(spec.batch_size, drop_remainder=False, batch_fn=PadBatch(spec, process_index, process_count))

@@ -78,8 +78,10 @@ def build_model(config: ml_collections.ConfigDict, target_vocab: int, source_voc
     return t5_lib.T5(t5_cfg or t5_config(config.model.t5, target_vocab))
   from alfsum_jax.models import multimodal, rnn  # pylint: disable=import-outside-toplevel
   if name == "t5_multimodal":
-    return multimodal.T5Multimodal(t5_cfg or t5_config(config.model.t5, target_vocab),
-                                   **multimodal_kwargs(config.model.rnn))
+    return multimodal.T5Multimodal(multimodal.T5MultimodalConfig(
+        t5=t5_cfg or t5_config(config.model.t5, target_vocab),
+        conv_channels=tuple(config.model.rnn.conv_channels), dropout=config.model.rnn.dropout,
+        use_text=bool(config.data.source_view)))
   rcfg = rnn_config(config.model.rnn, target_vocab, source_vocab)
   if name == "rnn_text":
     return rnn.TextSeq2Seq(rcfg)
@@ -87,6 +89,3 @@ def build_model(config: ml_collections.ConfigDict, target_vocab: int, source_voc
     return rnn.FrameSeq2Seq(rcfg)
   return multimodal.MultimodalSeq2Seq(rcfg)
 
-
-def multimodal_kwargs(cfg: ml_collections.ConfigDict) -> dict:
-  return {"conv_channels": tuple(cfg.conv_channels)}
