@@ -8,7 +8,7 @@ import os
 import jax
 import numpy as np
 
-from alfsum_jax import decoding
+from alfsum_jax import decoding, steps
 from alfsum_jax.data import alfred, pipeline, tokenizers
 
 
@@ -23,20 +23,26 @@ def source_text(path_or_text: str, view: str) -> str:
   return path_or_text.strip()
 
 
+def _element(index: int, ids: list[int]) -> dict:
+  eos = np.asarray([tokenizers.EOS_ID], np.int32)
+  return {"index": index, "source": np.asarray(ids, np.int32), "source_truncated": False,
+          "target": eos, "target_truncated": False}
+
+
 def predict_texts(exp, params, texts: list[str], *, max_len: int = 64, beam_size: int = 1,
                   length_penalty: float = 0.6) -> list[str]:
-  """Decodes one output per input text (batched to the pipeline's buckets)."""
+  """Decodes one output per input text, in batches of the config's batch size."""
   spec = exp.spec
-  rows = []
-  for text in texts:
-    ids, _ = pipeline._with_eos(exp.source_tok.encode(text), spec.source_buckets[-1])  # pylint: disable=protected-access
-    rows.append({"index": len(rows), "source": np.asarray(ids, np.int32),
-                 "target": np.asarray([tokenizers.EOS_ID], np.int32), "target_truncated": False,
-                 "source_truncated": False})
-  batch = pipeline.PadBatch(spec)(rows)
-  fn = functools.partial(decoding.decode_batch, exp.module, max_len=max_len, beam_size=beam_size,
-                         length_penalty=length_penalty)
-  model_batch = {k: batch[k] for k in ("encoder_input_tokens", "decoder_input_tokens",
-                                       "decoder_target_tokens", "decoder_loss_weights", "example_valid")}
-  tokens = np.asarray(jax.jit(fn)({"params": params}, model_batch))
-  return [exp.target_tok.decode(row) for row in tokens]
+  fn = jax.jit(functools.partial(decoding.decode_batch, exp.module, max_len=max_len, beam_size=beam_size,
+                                 length_penalty=length_penalty))
+  rows = spec.batch_size
+  outputs = []
+  for start in range(0, len(texts), rows):
+    chunk = texts[start:start + rows]
+    elements = [_element(i, pipeline._with_eos(exp.source_tok.encode(t), spec.source_buckets[-1])[0])  # pylint: disable=protected-access
+                for i, t in enumerate(chunk)]
+    elements += [_element(-1, [])] * (rows - len(chunk))
+    batch = steps.model_inputs(pipeline.PadBatch(spec)(elements))
+    tokens = np.asarray(fn({"params": params}, batch))
+    outputs += [exp.target_tok.decode(row) for row in tokens[:len(chunk)]]
+  return outputs

@@ -1,0 +1,67 @@
+"""The paper's pipeline rows: frames -> generated PDDL/actions -> the T5 text model -> text.
+
+``main --mode=pipeline`` with ``configs/pipeline.py``: ``pipeline.frames_workdir``
+is a trained frames -> PDDL (or actions) run, ``pipeline.text_workdir`` a
+trained PDDL (or actions) -> summary/instructions run; each is rebuilt from
+the ``config.json`` it saved. Both stages are scored: the intermediate text
+against the gold PDDL/actions, the final text against the references, in both
+metric protocols. Predictions of both stages are written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import ml_collections
+
+from alfsum_jax import evaluation, metrics, predict, sharding, train
+from alfsum_jax.data import pipeline
+
+
+def load_run_config(workdir: str) -> ml_collections.ConfigDict:
+  path = os.path.join(workdir, "config.json")
+  try:
+    with open(path) as f:
+      return ml_collections.ConfigDict(json.load(f))
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{path} not found: is {workdir!r} a trained alfsum_jax run?") from None
+
+
+def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
+  pcfg = config.pipeline
+  frames_cfg = load_run_config(pcfg.frames_workdir)
+  text_cfg = load_run_config(pcfg.text_workdir)
+  split, dedup = config.eval_split, config.eval_dedup
+  if text_cfg.data.source_view != frames_cfg.data.target_view:
+    raise ValueError(f"pipeline: the frames model generates {frames_cfg.data.target_view!r} but the text "
+                     f"model reads {text_cfg.data.source_view!r}")
+
+  exp1, params1, _ = train.load_for_inference(frames_cfg, pcfg.frames_workdir)
+  ev1 = evaluation.Evaluator(exp1, frames_cfg, sharding.batch_sharding(exp1.mesh), sharding.replicated(exp1.mesh))
+  stage1, rows1 = ev1.evaluate(params1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples)
+
+  exp2, params2, _ = train.load_for_inference(text_cfg, pcfg.text_workdir)
+  generated = [r["prediction"] for r in rows1]
+  outputs = predict.predict_texts(exp2, params2, generated, max_len=text_cfg.decode.max_len or 64,
+                                  beam_size=text_cfg.decode.beam_size,
+                                  length_penalty=text_cfg.decode.length_penalty)
+  _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
+  by_id = {evaluation._text(r["example_id"]): r for r in records}  # pylint: disable=protected-access
+  target = text_cfg.data.target_view
+  rows2 = [{"example_id": r["example_id"], "task": r["task"], "repeat_idx": r["repeat_idx"],
+            "input": r["prediction"], "gold_input": r["reference"],
+            "reference": evaluation._text(by_id[r["example_id"]][target]), "prediction": out}  # pylint: disable=protected-access
+           for r, out in zip(rows1, outputs)]
+  final = evaluation.score_rows(rows2, records, target)
+  result = {"intermediate": stage1, "final": final, "split": split, "dedup": dedup}
+  if jax.process_index() == 0:
+    out_dir = os.path.join(workdir, "eval")
+    name = f"pipeline_{split}{'_dedup' if dedup else ''}"
+    evaluation.write_eval_outputs(out_dir, name + "_intermediate", stage1, rows1)
+    evaluation.write_eval_outputs(out_dir, name, final, rows2)
+    cols = lambda res, p: {k[len(p) + 1:]: v for k, v in res.items() if k.startswith(p + "/")}  # noqa: E731
+    print(metrics.paper_table(cols(stage1, "single"), cols(stage1, "multi"), name=f"frames -> {frames_cfg.data.target_view}"))
+    print(metrics.paper_table(cols(final, "single"), cols(final, "multi"), name=f"generated {frames_cfg.data.target_view} -> {target}"))
+  return result
