@@ -1,0 +1,638 @@
+"""A pure-functional Flax (linen) T5 that matches Hugging Face's PyTorch T5.
+
+transformers 5.x dropped its Flax T5, so this module owns one. It covers both
+families that share the architecture:
+
+* T5 v1.0 (``t5-small/base/large``): ReLU feed-forward, LM head tied to the
+  shared embedding, decoder output scaled by ``d_model**-0.5`` before the head.
+* T5 v1.1 / flan-t5: gated-GELU (tanh GELU) feed-forward, separate
+  ``lm_head``, no output scaling.
+
+The relative position bias is computed once per stack (layer 0 of each stack
+owns the table, exactly as in the original), so every layer of a stack is the
+same function of its own parameters and the stack can be ``nn.scan``-ed
+(``scan_layers``) and rematerialised (``remat``).
+
+The model implements ``alfsum_jax.models.interface``: ``__call__``,
+``encode``, ``init_cache`` and ``decode_step``, plus the lower-level
+``embed_tokens`` / ``encode_embeds`` / ``decode`` used by multimodal
+wrappers that feed projected frame features through the encoder.
+
+Numerics: RMS norm, softmax, the position bias and the mask arithmetic run in
+float32 whatever ``dtype`` is; logits are always float32. Attention logits are
+not scaled by 1/sqrt(d_kv) (T5 folds that into the initialisation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, Mapping
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from alfsum_jax.models.interface import PAD_ID
+
+Array = jax.Array
+Cache = Any
+
+_F32 = jnp.float32
+_MASK_VALUE = float(np.finfo(np.float32).min)
+
+# Hugging Face activation names (config.dense_act_fn) -> functions.
+_ACTIVATIONS = {
+    "relu": jax.nn.relu,
+    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+    "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
+    "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
+    "silu": jax.nn.silu,
+}
+
+
+# --------------------------------------------------------------------------
+# Configuration
+# --------------------------------------------------------------------------
+
+
+def _as_dtype(value: Any) -> jnp.dtype:
+    return jnp.dtype(value)
+
+
+@dataclasses.dataclass(frozen=True)
+class T5Config:
+    """Architecture and numerics of a T5 model (hashable: usable as a static arg).
+
+    ``tie_word_embeddings`` says whether the LM head reuses the shared
+    embedding; ``scale_decoder_outputs`` whether the decoder output is
+    multiplied by ``d_model**-0.5`` before the head. transformers 5.x treats
+    these as independent facts (tying is decided by whether the checkpoint
+    stores a distinct ``lm_head.weight``), so they are two fields here too.
+    """
+
+    vocab_size: int = 32128
+    d_model: int = 512
+    d_kv: int = 64
+    d_ff: int = 2048
+    num_layers: int = 6
+    num_decoder_layers: int | None = None
+    num_heads: int = 8
+    relative_attention_num_buckets: int = 32
+    relative_attention_max_distance: int = 128
+    dropout_rate: float = 0.1
+    layer_norm_epsilon: float = 1e-6
+    feed_forward_proj: str = "relu"
+    tie_word_embeddings: bool = True
+    scale_decoder_outputs: bool = True
+    dtype: Any = jnp.float32
+    param_dtype: Any = jnp.float32
+    scan_layers: bool = False
+    remat: bool = False
+
+    def __post_init__(self):
+        if self.num_decoder_layers is None:
+            object.__setattr__(self, "num_decoder_layers", self.num_layers)
+        object.__setattr__(self, "dtype", _as_dtype(self.dtype))
+        object.__setattr__(self, "param_dtype", _as_dtype(self.param_dtype))
+        _ = self.activation  # validates feed_forward_proj
+
+    @property
+    def is_gated(self) -> bool:
+        return self.feed_forward_proj.startswith("gated-")
+
+    @property
+    def dense_act_fn(self) -> str:
+        """The Hugging Face activation name; 'gated-gelu' means the tanh GELU."""
+        if self.feed_forward_proj == "gated-gelu":
+            return "gelu_new"
+        return self.feed_forward_proj.split("-")[-1]
+
+    @property
+    def activation(self):
+        parts = self.feed_forward_proj.split("-")
+        valid = len(parts) == 1 or (len(parts) == 2 and parts[0] == "gated")
+        if not valid or self.dense_act_fn not in _ACTIVATIONS:
+            raise ValueError(
+                f"feed_forward_proj={self.feed_forward_proj!r} is not supported; use "
+                f"'ACT' or 'gated-ACT' with ACT in {sorted(_ACTIVATIONS)}"
+            )
+        return _ACTIVATIONS[self.dense_act_fn]
+
+    @classmethod
+    def from_hf_dict(cls, hf: Mapping[str, Any], **overrides) -> "T5Config":
+        """Builds a config from a Hugging Face ``config.json`` dict.
+
+        ``scale_decoder_outputs`` follows transformers 5.x: the stored key wins,
+        otherwise it is ``tie_word_embeddings is not False`` (older configs used
+        ``tie_word_embeddings: false`` to mark v1.1). ``tie_word_embeddings``
+        here is only the config's word; ``t5_hf.from_pretrained`` overrides it
+        with what the weights say.
+        """
+        defaults = cls()
+        if "scale_decoder_outputs" in hf:
+            scale = bool(hf["scale_decoder_outputs"])
+        else:
+            scale = hf.get("tie_word_embeddings", None) is not False
+        kwargs = {
+            name: hf.get(name, getattr(defaults, name))
+            for name in (
+                "vocab_size", "d_model", "d_kv", "d_ff", "num_layers", "num_heads",
+                "relative_attention_num_buckets", "relative_attention_max_distance",
+                "dropout_rate", "layer_norm_epsilon", "feed_forward_proj",
+            )
+        }
+        kwargs["num_decoder_layers"] = hf.get("num_decoder_layers") or kwargs["num_layers"]
+        kwargs["tie_word_embeddings"] = bool(hf.get("tie_word_embeddings", True))
+        kwargs["scale_decoder_outputs"] = scale
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+    def to_hf_dict(self) -> dict[str, Any]:
+        """The ``config.json`` dict transformers (4.x and 5.x) reads back the same way."""
+        return {
+            "architectures": ["T5ForConditionalGeneration"],
+            "model_type": "t5",
+            "vocab_size": self.vocab_size,
+            "d_model": self.d_model,
+            "d_kv": self.d_kv,
+            "d_ff": self.d_ff,
+            "num_layers": self.num_layers,
+            "num_decoder_layers": self.num_decoder_layers,
+            "num_heads": self.num_heads,
+            "relative_attention_num_buckets": self.relative_attention_num_buckets,
+            "relative_attention_max_distance": self.relative_attention_max_distance,
+            "dropout_rate": self.dropout_rate,
+            "layer_norm_epsilon": self.layer_norm_epsilon,
+            "initializer_factor": 1.0,
+            "feed_forward_proj": self.feed_forward_proj,
+            "dense_act_fn": self.dense_act_fn,
+            "is_gated_act": self.is_gated,
+            "tie_word_embeddings": self.tie_word_embeddings,
+            "scale_decoder_outputs": self.scale_decoder_outputs,
+            "is_encoder_decoder": True,
+            "use_cache": True,
+            "pad_token_id": 0,
+            "eos_token_id": 1,
+            "decoder_start_token_id": 0,
+            "dtype": jnp.dtype(self.param_dtype).name,
+        }
+
+
+# --------------------------------------------------------------------------
+# Building blocks
+# --------------------------------------------------------------------------
+
+
+def relative_position_bucket(
+    relative_position: Array, *, bidirectional: bool, num_buckets: int, max_distance: int
+) -> Array:
+    """T5's bucketing of ``memory_position - query_position`` (int32 in, int32 out).
+
+    Half the buckets are exact small distances, the rest log-spaced up to
+    ``max_distance``. The float arithmetic mirrors transformers' order of
+    operations in float32 so that bucket boundaries fall on the same integers.
+    """
+    buckets = jnp.zeros_like(relative_position)
+    if bidirectional:
+        num_buckets //= 2
+        buckets = buckets + (relative_position > 0).astype(jnp.int32) * num_buckets
+        distance = jnp.abs(relative_position)
+    else:
+        distance = -jnp.minimum(relative_position, 0)
+    max_exact = num_buckets // 2
+    is_small = distance < max_exact
+    # Clamp below only to keep log() finite where the result is discarded.
+    safe = jnp.maximum(distance, max_exact).astype(_F32)
+    large = max_exact + (
+        jnp.log(safe / max_exact) / math.log(max_distance / max_exact) * (num_buckets - max_exact)
+    ).astype(jnp.int32)
+    large = jnp.minimum(large, num_buckets - 1)
+    return buckets + jnp.where(is_small, distance, large)
+
+
+class RMSNorm(nn.Module):
+    """T5 layer norm: scale only, no mean subtraction, statistics in float32."""
+
+    config: T5Config
+
+    @nn.compact
+    def __call__(self, x: Array) -> Array:
+        cfg = self.config
+        scale = self.param("scale", nn.initializers.ones, (x.shape[-1],), cfg.param_dtype)
+        x32 = x.astype(_F32)
+        variance = jnp.mean(jnp.square(x32), axis=-1, keepdims=True)
+        y = x32 * jax.lax.rsqrt(variance + cfg.layer_norm_epsilon)
+        return (scale.astype(_F32) * y).astype(cfg.dtype)
+
+
+class RelativePositionBias(nn.Module):
+    """The per-stack learned bias table: [num_buckets, H] -> bias [1, H, Q, K] (float32)."""
+
+    config: T5Config
+    bidirectional: bool
+
+    @nn.compact
+    def __call__(self, query_pos_Q: Array, key_pos_K: Array) -> Array:
+        cfg = self.config
+        table_NxH = self.param(
+            "embedding",
+            nn.initializers.normal(cfg.d_model**-0.5),
+            (cfg.relative_attention_num_buckets, cfg.num_heads),
+            cfg.param_dtype,
+        )
+        bucket_QxK = relative_position_bucket(
+            key_pos_K[None, :] - query_pos_Q[:, None],
+            bidirectional=self.bidirectional,
+            num_buckets=cfg.relative_attention_num_buckets,
+            max_distance=cfg.relative_attention_max_distance,
+        )
+        bias_QxKxH = jnp.take(table_NxH.astype(_F32), bucket_QxK, axis=0)
+        return jnp.transpose(bias_QxKxH, (2, 0, 1))[None]
+
+
+def _dense(cfg: T5Config, features: int, fan_in: float, name: str) -> nn.Dense:
+    """Bias-free projection initialised like Hugging Face's T5 (std = fan_in**-0.5)."""
+    return nn.Dense(
+        features,
+        use_bias=False,
+        dtype=cfg.dtype,
+        param_dtype=cfg.param_dtype,
+        kernel_init=nn.initializers.normal(fan_in**-0.5),
+        name=name,
+    )
+
+
+class Attention(nn.Module):
+    """Multi-head attention without 1/sqrt(d) scaling; bias/mask/softmax in float32.
+
+    Split into projections and ``attend`` so the decoder can cache K/V.
+    """
+
+    config: T5Config
+    deterministic: bool = True
+
+    def setup(self):
+        cfg = self.config
+        inner = cfg.num_heads * cfg.d_kv
+        self.q = _dense(cfg, inner, cfg.d_model * cfg.d_kv, "q")
+        self.k = _dense(cfg, inner, cfg.d_model, "k")
+        self.v = _dense(cfg, inner, cfg.d_model, "v")
+        self.o = _dense(cfg, cfg.d_model, inner, "o")
+        self.dropout = nn.Dropout(cfg.dropout_rate, deterministic=self.deterministic)
+
+    def _split_heads(self, x_BxTxI: Array) -> Array:
+        cfg = self.config
+        return x_BxTxI.reshape(*x_BxTxI.shape[:-1], cfg.num_heads, cfg.d_kv)
+
+    def project_q(self, x_BxTxD: Array) -> Array:
+        return self._split_heads(self.q(x_BxTxD))
+
+    def project_kv(self, x_BxSxD: Array) -> tuple[Array, Array]:
+        return self._split_heads(self.k(x_BxSxD)), self._split_heads(self.v(x_BxSxD))
+
+    def attend(self, q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
+        """Softmax(q.k + bias) @ v, masked where ``mask`` is False; returns BxTxD."""
+        logits_BxHxTxS = jnp.einsum(
+            "bthk,bshk->bhts", q_BxTxHxK, k_BxSxHxK, preferred_element_type=_F32
+        )
+        if bias_1xHxTxS is not None:
+            logits_BxHxTxS = logits_BxHxTxS + bias_1xHxTxS
+        logits_BxHxTxS = jnp.where(mask_Bx1xTxS, logits_BxHxTxS, _MASK_VALUE)
+        probs_BxHxTxS = jax.nn.softmax(logits_BxHxTxS, axis=-1)
+        probs_BxHxTxS = self.dropout(probs_BxHxTxS).astype(self.config.dtype)
+        out_BxTxHxK = jnp.einsum("bhts,bshk->bthk", probs_BxHxTxS, v_BxSxHxK)
+        return self.o(out_BxTxHxK.reshape(*out_BxTxHxK.shape[:2], -1))
+
+    def __call__(self, x_BxTxD, kv_BxSxD, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
+        return self.attend(self.project_q(x_BxTxD), *self.project_kv(kv_BxSxD), bias_1xHxTxS, mask_Bx1xTxS)
+
+
+class MLP(nn.Module):
+    """T5 feed-forward: wi -> act (-> * wi_1 when gated) -> dropout -> wo."""
+
+    config: T5Config
+    deterministic: bool = True
+
+    @nn.compact
+    def __call__(self, x_BxTxD: Array) -> Array:
+        cfg = self.config
+        if cfg.is_gated:
+            h = cfg.activation(_dense(cfg, cfg.d_ff, cfg.d_model, "wi_0")(x_BxTxD))
+            h = h * _dense(cfg, cfg.d_ff, cfg.d_model, "wi_1")(x_BxTxD)
+        else:
+            h = cfg.activation(_dense(cfg, cfg.d_ff, cfg.d_model, "wi")(x_BxTxD))
+        h = nn.Dropout(cfg.dropout_rate)(h, deterministic=self.deterministic)
+        return _dense(cfg, cfg.d_model, cfg.d_ff, "wo")(h)
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm self-attention + feed-forward. Scan-compatible: (x, cache, ctx) -> (x, None)."""
+
+    config: T5Config
+    deterministic: bool = True
+
+    @nn.compact
+    def __call__(self, x_BxLxD: Array, cache: None, ctx: Mapping[str, Array]):
+        cfg, det = self.config, self.deterministic
+        drop = nn.Dropout(cfg.dropout_rate, deterministic=det)
+        h = RMSNorm(cfg, name="pre_self_attention_norm")(x_BxLxD)
+        h = Attention(cfg, det, name="self_attention")(h, h, ctx["bias"], ctx["mask"])
+        x_BxLxD = x_BxLxD + drop(h)
+        h = MLP(cfg, det, name="mlp")(RMSNorm(cfg, name="pre_mlp_norm")(x_BxLxD))
+        return x_BxLxD + drop(h), None
+
+
+class DecoderBlock(nn.Module):
+    """Causal self-attention + cross-attention + feed-forward, in one of three modes.
+
+    ``mode='full'``: teacher forcing over all positions (no cache).
+    ``mode='step'``: one position; writes this step's K/V into ``cache`` at
+    ``ctx['step']`` and reads cross-attention K/V from it.
+    ``mode='cross_kv'``: only projects ``ctx['encoder_outputs']`` to this
+    layer's cross-attention K/V (the carry passes through untouched).
+    One ``__call__`` keeps the block scan/remat-able in every mode.
+    """
+
+    config: T5Config
+    deterministic: bool = True
+    mode: str = "full"
+
+    @nn.compact
+    def __call__(self, x_BxTxD: Array, cache: Cache, ctx: Mapping[str, Array]):
+        cfg, det = self.config, self.deterministic
+        self_attn = Attention(cfg, det, name="self_attention")
+        cross_attn = Attention(cfg, det, name="cross_attention")
+        if self.mode == "cross_kv":
+            cross_k, cross_v = cross_attn.project_kv(ctx["encoder_outputs"])
+            return x_BxTxD, {"cross_k": cross_k, "cross_v": cross_v}
+
+        drop = nn.Dropout(cfg.dropout_rate, deterministic=det)
+        h = RMSNorm(cfg, name="pre_self_attention_norm")(x_BxTxD)
+        q = self_attn.project_q(h)
+        k, v = self_attn.project_kv(h)
+        new_cache = None
+        if self.mode == "step":
+            step = ctx["step"]
+            k = jax.lax.dynamic_update_slice_in_dim(cache["self_k"], k.astype(cache["self_k"].dtype), step, 1)
+            v = jax.lax.dynamic_update_slice_in_dim(cache["self_v"], v.astype(cache["self_v"].dtype), step, 1)
+            new_cache = dict(cache, self_k=k, self_v=v)
+        h = self_attn.attend(q, k, v, ctx["self_bias"], ctx["self_mask"])
+        x_BxTxD = x_BxTxD + drop(h)
+
+        h = RMSNorm(cfg, name="pre_cross_attention_norm")(x_BxTxD)
+        if self.mode == "step":
+            cross_k, cross_v = cache["cross_k"], cache["cross_v"]
+        else:
+            cross_k, cross_v = cross_attn.project_kv(ctx["encoder_outputs"])
+        h = cross_attn.attend(cross_attn.project_q(h), cross_k, cross_v, None, ctx["cross_mask"])
+        x_BxTxD = x_BxTxD + drop(h)
+
+        h = MLP(cfg, det, name="mlp")(RMSNorm(cfg, name="pre_mlp_norm")(x_BxTxD))
+        return x_BxTxD + drop(h), new_cache
+
+
+def run_layers(block_cls, cfg: T5Config, num_layers: int, x, caches, ctx, **block_kwargs):
+    """Applies ``num_layers`` copies of ``block_cls`` (called inside a compact method).
+
+    With ``scan_layers`` the parameters live under ``layers`` with a leading
+    layer axis, and per-layer caches/outputs are stacked on axis 1 so that every
+    cache leaf stays batch-leading ([B, num_layers, ...]). Otherwise the blocks
+    are ``layers_0..layers_{n-1}`` and caches are a list, one dict per layer.
+    """
+    if cfg.remat:
+        block_cls = nn.remat(block_cls, prevent_cse=not cfg.scan_layers)
+    if cfg.scan_layers:
+        scanned = nn.scan(
+            block_cls,
+            variable_axes={"params": 0},
+            split_rngs={"params": True, "dropout": True},
+            in_axes=(1, nn.broadcast),
+            out_axes=1,
+            length=num_layers,
+            metadata_params={nn.PARTITION_NAME: "layers"},
+        )
+        return scanned(cfg, name="layers", **block_kwargs)(x, caches, ctx)
+    outputs = []
+    for i in range(num_layers):
+        layer_cache = None if caches is None else caches[i]
+        x, out = block_cls(cfg, name=f"layers_{i}", **block_kwargs)(x, layer_cache, ctx)
+        outputs.append(out)
+    return x, (None if all(o is None for o in outputs) else outputs)
+
+
+class Encoder(nn.Module):
+    """Bidirectional stack over already-embedded inputs (tokens or projected features)."""
+
+    config: T5Config
+
+    @nn.compact
+    def __call__(self, x_BxLxD: Array, mask_BxL: Array, *, deterministic: bool) -> Array:
+        cfg = self.config
+        positions_L = jnp.arange(x_BxLxD.shape[1])
+        ctx = {
+            "bias": RelativePositionBias(cfg, bidirectional=True, name="relative_attention_bias")(
+                positions_L, positions_L
+            ),
+            "mask": mask_BxL.astype(bool)[:, None, None, :],
+        }
+        x_BxLxD = nn.Dropout(cfg.dropout_rate)(x_BxLxD.astype(cfg.dtype), deterministic=deterministic)
+        x_BxLxD, _ = run_layers(EncoderBlock, cfg, cfg.num_layers, x_BxLxD, None, ctx, deterministic=deterministic)
+        x_BxLxD = RMSNorm(cfg, name="final_norm")(x_BxLxD)
+        return nn.Dropout(cfg.dropout_rate)(x_BxLxD, deterministic=deterministic)
+
+
+class Decoder(nn.Module):
+    """Causal stack with cross-attention; see ``DecoderBlock`` for the modes."""
+
+    config: T5Config
+
+    @nn.compact
+    def __call__(
+        self,
+        x_BxTxD: Array | None,
+        encoder_mask_BxL: Array,
+        *,
+        mode: str = "full",
+        encoder_outputs_BxLxD: Array | None = None,
+        cache: Cache = None,
+        step: Array | None = None,
+        deterministic: bool = True,
+    ):
+        cfg = self.config
+        position_bias = RelativePositionBias(cfg, bidirectional=False, name="relative_attention_bias")
+        ctx = {"cross_mask": encoder_mask_BxL.astype(bool)[:, None, None, :]}
+        if mode == "cross_kv":
+            ctx["encoder_outputs"] = encoder_outputs_BxLxD
+            carry = encoder_outputs_BxLxD
+            _, cross = run_layers(DecoderBlock, cfg, cfg.num_decoder_layers, carry, None, ctx, mode=mode)
+            return cross
+        if mode == "full":
+            positions_T = jnp.arange(x_BxTxD.shape[1])
+            ctx["encoder_outputs"] = encoder_outputs_BxLxD
+            ctx["self_bias"] = position_bias(positions_T, positions_T)
+            ctx["self_mask"] = (positions_T[None, :] <= positions_T[:, None])[None, None]
+        elif mode == "step":
+            max_len = _cache_max_len(cache)
+            key_pos_S = jnp.arange(max_len)
+            ctx["step"] = step
+            ctx["self_bias"] = position_bias(jnp.reshape(step, (1,)), key_pos_S)
+            ctx["self_mask"] = (key_pos_S <= step)[None, None, None, :]
+        else:
+            raise ValueError(f"unknown decoder mode {mode!r}")
+        x_BxTxD = nn.Dropout(cfg.dropout_rate)(x_BxTxD.astype(cfg.dtype), deterministic=deterministic)
+        x_BxTxD, new_cache = run_layers(
+            DecoderBlock, cfg, cfg.num_decoder_layers, x_BxTxD, cache, ctx,
+            deterministic=deterministic, mode=mode,
+        )
+        x_BxTxD = RMSNorm(cfg, name="final_norm")(x_BxTxD)
+        return nn.Dropout(cfg.dropout_rate)(x_BxTxD, deterministic=deterministic), new_cache
+
+
+def _cache_max_len(cache: Cache) -> int:
+    """Decode length from a cache leaf: [B, max_len, H, K] or [B, n, max_len, H, K]."""
+    layer = cache[0] if isinstance(cache, (list, tuple)) else cache
+    return layer["self_k"].shape[-3]
+
+
+class LMHead(nn.Module):
+    """Untied output projection; kernel [D, V] (= Hugging Face ``lm_head.weight``.T)."""
+
+    config: T5Config
+
+    @nn.compact
+    def __call__(self, x_BxTxD: Array) -> Array:
+        cfg = self.config
+        kernel = self.param(
+            "kernel", nn.initializers.normal(cfg.d_model**-0.5), (cfg.d_model, cfg.vocab_size), cfg.param_dtype
+        )
+        return jnp.einsum("btd,dv->btv", x_BxTxD, kernel.astype(cfg.dtype), preferred_element_type=_F32)
+
+
+# --------------------------------------------------------------------------
+# The model
+# --------------------------------------------------------------------------
+
+
+class T5(nn.Module):
+    """T5 encoder-decoder implementing ``alfsum_jax.models.interface``.
+
+    ``encoded`` = {'encoder_outputs': [B, L, D], 'encoder_mask': bool [B, L]}.
+    ``cache`` = {'layers': per-layer {'self_k', 'self_v': [B, max_len, H, d_kv],
+    'cross_k', 'cross_v': [B, L, H, d_kv]}} as a list (``scan_layers=False``)
+    or one dict of leaves stacked on axis 1 ([B, n_layers, ...]) when scanning.
+    """
+
+    config: T5Config
+
+    def setup(self):
+        cfg = self.config
+        self.shared = nn.Embed(
+            cfg.vocab_size,
+            cfg.d_model,
+            dtype=cfg.dtype,
+            param_dtype=cfg.param_dtype,
+            embedding_init=nn.initializers.normal(1.0),
+            name="shared",
+        )
+        self.encoder = Encoder(cfg, name="encoder")
+        self.decoder = Decoder(cfg, name="decoder")
+        if not cfg.tie_word_embeddings:
+            self.lm_head = LMHead(cfg, name="lm_head")
+
+    @property
+    def vocab_size(self) -> int:
+        return self.config.vocab_size
+
+    # -- pieces a multimodal wrapper reuses ------------------------------
+
+    def embed_tokens(self, tokens_BxL: Array) -> Array:
+        """Shared token embedding (compute dtype), to concatenate with other features."""
+        return self.shared(tokens_BxL)
+
+    def encode_embeds(self, embeds_BxLxD: Array, mask_BxL: Array, *, deterministic: bool = True) -> dict:
+        """Runs the encoder over given input embeddings (``inputs_embeds`` in HF terms)."""
+        outputs = self.encoder(embeds_BxLxD, mask_BxL, deterministic=deterministic)
+        return {"encoder_outputs": outputs, "encoder_mask": mask_BxL.astype(bool)}
+
+    def decode(self, encoded: dict, decoder_input_tokens_BxT: Array, *, deterministic: bool = True) -> Array:
+        """Teacher-forced float32 logits [B, T, V] given the encoder's output."""
+        y_BxTxD, _ = self.decoder(
+            self.shared(decoder_input_tokens_BxT),
+            encoded["encoder_mask"],
+            mode="full",
+            encoder_outputs_BxLxD=encoded["encoder_outputs"],
+            deterministic=deterministic,
+        )
+        return self.logits(y_BxTxD)
+
+    def logits(self, y_BxTxD: Array) -> Array:
+        """Decoder output -> float32 vocabulary logits (scaled + tied for v1.0)."""
+        cfg = self.config
+        if cfg.scale_decoder_outputs:
+            y_BxTxD = y_BxTxD * (cfg.d_model**-0.5)
+        if not cfg.tie_word_embeddings:
+            return self.lm_head(y_BxTxD)
+        embedding_VxD = self.shared.embedding.astype(cfg.dtype)
+        return jnp.einsum("btd,vd->btv", y_BxTxD, embedding_VxD, preferred_element_type=_F32)
+
+    # -- the model interface ----------------------------------------------
+
+    def __call__(self, batch: Mapping[str, Array], *, deterministic: bool) -> Array:
+        tokens_BxL = batch["encoder_input_tokens"]
+        encoded = self.encode_embeds(
+            self.shared(tokens_BxL), tokens_BxL != PAD_ID, deterministic=deterministic
+        )
+        return self.decode(encoded, batch["decoder_input_tokens"], deterministic=deterministic)
+
+    def encode(self, batch: Mapping[str, Array]) -> dict:
+        tokens_BxL = batch["encoder_input_tokens"]
+        return self.encode_embeds(self.shared(tokens_BxL), tokens_BxL != PAD_ID, deterministic=True)
+
+    def init_cache(self, encoded: dict, max_decode_len: int) -> dict:
+        """Zero self-attention K/V for ``max_decode_len`` steps + cross K/V computed once."""
+        cfg = self.config
+        cross = self.decoder(
+            None, encoded["encoder_mask"], mode="cross_kv", encoder_outputs_BxLxD=encoded["encoder_outputs"]
+        )
+        batch = encoded["encoder_outputs"].shape[0]
+        kv_shape = (batch, max_decode_len, cfg.num_heads, cfg.d_kv)
+        if cfg.scan_layers:
+            kv_shape = (batch, cfg.num_decoder_layers) + kv_shape[1:]
+            zeros = jnp.zeros(kv_shape, cfg.dtype)
+            return {"layers": dict(cross, self_k=zeros, self_v=zeros)}
+        zeros = jnp.zeros(kv_shape, cfg.dtype)
+        return {"layers": [dict(layer, self_k=zeros, self_v=zeros) for layer in cross]}
+
+    def decode_step(self, encoded: dict, cache: dict, tokens_B: Array, step: Array):
+        """One cached decoder step at position ``step`` -> (float32 logits [B, V], cache)."""
+        y_Bx1xD, layers = self.decoder(
+            self.shared(tokens_B[:, None]),
+            encoded["encoder_mask"],
+            mode="step",
+            cache=cache["layers"],
+            step=jnp.asarray(step, jnp.int32),
+        )
+        return self.logits(y_Bx1xD)[:, 0], {"layers": layers}
+
+
+# --------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------
+
+
+def dummy_batch(batch_size: int = 1, length: int = 1) -> dict:
+    """Smallest batch that ``T5.init`` needs (parameter shapes do not depend on it)."""
+    tokens = jnp.ones((batch_size, length), jnp.int32)
+    return {"encoder_input_tokens": tokens, "decoder_input_tokens": tokens}
+
+
+def init_params(config: T5Config, rng: Array) -> dict:
+    """Freshly initialised parameters (the ``'params'`` collection)."""
+    return T5(config).init(rng, dummy_batch(), deterministic=True)["params"]
+
+
+def param_shapes(config: T5Config) -> dict:
+    """The params pytree of ``jax.ShapeDtypeStruct`` leaves, without allocating."""
+    return jax.eval_shape(lambda: init_params(config, jax.random.PRNGKey(0)))
