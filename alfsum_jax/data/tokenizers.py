@@ -176,23 +176,31 @@ def _offline() -> bool:
   return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes")
 
 
-def check_tokenizer(tokenizer, path: str, expected_vocab: int | None = None) -> None:
-  """Refuses the offline placeholder and vocabularies that do not fit the model.
+def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, *,
+                    min_vocab: int = MIN_PLAUSIBLE_VOCAB):
+  """Refuses the offline placeholder and vocabularies that do not fit the model; returns it.
 
   ``T5Tokenizer.from_pretrained('t5-small')`` without a hub can hand back a
   ~100-token placeholder vocabulary without any error; training on it would
-  silently produce garbage.
+  "work" and silently produce garbage. A T5 tokenizer (``len`` with
+  sentinels, e.g. 32100) must also fit the model's padded vocabulary (e.g.
+  32128) and not be far smaller than it.
   """
   size = len(tokenizer)
-  if size < MIN_PLAUSIBLE_VOCAB:
+  if size < min_vocab:
     raise TokenizerError(
-        f"{path}: tokenizer has only {size} tokens: this looks like the offline placeholder, "
-        "not a real T5 vocabulary. Pass a local directory holding the real spiece.model / tokenizer.json.")
-  if expected_vocab is not None and not size <= expected_vocab <= size + 256:
-    raise TokenizerError(f"{path}: tokenizer has {size} tokens but the model expects {expected_vocab}")
+        f"Tokenizer from {path} has only {size} tokens (< {min_vocab}): this looks like the offline "
+        "placeholder, not the real vocabulary. Pass a local directory that holds the checkpoint's spiece.model "
+        "or tokenizer.json.")
+  if expected_vocab is not None and not 0.9 * expected_vocab <= size <= expected_vocab:
+    raise TokenizerError(
+        f"Tokenizer from {path} has {size} tokens but the model expects {expected_vocab} "
+        f"(its vocab_size is {expected_vocab}): they do not belong together (ids would be out of "
+        "range or the model unused).")
   ids = (tokenizer.pad_token_id, tokenizer.eos_token_id)
   if ids != (PAD_ID, EOS_ID):
     raise TokenizerError(f"{path}: expected pad/eos ids 0/1 (T5 convention), got {ids[0]}/{ids[1]}")
+  return tokenizer
 
 
 def tokenizer_dir(data_dir: str) -> str:

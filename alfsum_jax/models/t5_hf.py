@@ -362,30 +362,11 @@ def save_pretrained(cfg: T5Config, params: Mapping, out_dir: str | os.PathLike) 
 # Tokenizer
 # --------------------------------------------------------------------------
 
-MIN_PLAUSIBLE_VOCAB = 1000
+def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, **kwargs):
+    """See :func:`alfsum_jax.data.tokenizers.check_tokenizer` (the one implementation)."""
+    from alfsum_jax.data import tokenizers  # tokenizers are the data layer's; imported lazily
 
-
-def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, *, min_vocab: int = MIN_PLAUSIBLE_VOCAB):
-    """Raises if ``tokenizer`` looks like a placeholder or does not fit the model.
-
-    Offline, ``T5Tokenizer.from_pretrained('t5-small')`` can silently return a
-    ~100-token vocabulary; training on it "works" and produces garbage. A T5
-    tokenizer (``len`` incl. sentinels, e.g. 32100) must also fit in the
-    model's (padded, e.g. 32128) vocabulary and not be far smaller than it.
-    """
-    size = len(tokenizer)
-    if size < min_vocab:
-        raise ValueError(
-            f"Tokenizer from {path} has only {size} tokens (< {min_vocab}): this looks like a "
-            f"placeholder, not the real vocabulary. Pass a local directory that holds the "
-            f"checkpoint's spiece.model or tokenizer.json."
-        )
-    if expected_vocab is not None and not (0.9 * expected_vocab <= size <= expected_vocab):
-        raise ValueError(
-            f"Tokenizer from {path} has {size} tokens but the model's vocab_size is {expected_vocab}: "
-            f"they do not belong together (ids would be out of range or the model unused)."
-        )
-    return tokenizer
+    return tokenizers.check_tokenizer(tokenizer, path, expected_vocab, **kwargs)
 
 
 def load_tokenizer(path: str | os.PathLike, expected_vocab: int | None = None, **kwargs):
