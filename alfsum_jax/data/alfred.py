@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import stat
 import tarfile
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -30,6 +31,10 @@ from alfsum_jax.data import views
 
 SPLITS = ("train", "valid_seen", "valid_unseen")
 TRAJ_FILE = "traj_data.json"
+# Input limits, far above real ALFRED (largest traj_data.json 0.86 MB; longest task_desc
+# 164 characters, longest high_desc 292): anything beyond is corrupt, rejected with a reason.
+MAX_FILE_BYTES = 64 * 2 ** 20
+MAX_TEXT_CHARS = 10_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -157,16 +162,28 @@ class DirectorySource:
 
   def read(self, split: str, tasks: Sequence[str]) -> Iterator[tuple[str, bytes | _Missing]]:
     for task in tasks:
-      path = self.path(split, task)
-      try:
-        with open(path, "rb") as f:
-          yield task, f.read()
-      except FileNotFoundError:
-        yield task, _Missing("file not found")
-      except IsADirectoryError:
-        yield task, _Missing("is a directory, expected a file")
-      except OSError as e:
-        yield task, _Missing(f"unreadable ({e.strerror or e})")
+      yield task, self._read_one(split, task)
+
+  def _read_one(self, split: str, task: str) -> bytes | _Missing:
+    # A split-file task must stay inside its split folder: no absolute path, no '..'.
+    if os.path.isabs(task) or ".." in task.replace("\\", "/").split("/"):
+      return _Missing("task path is absolute or contains '..' (outside the split folder)")
+    path = self.path(split, task)
+    try:
+      info = os.stat(path)
+      # Only regular files are opened: a FIFO would block forever, /dev/zero never end.
+      if stat.S_ISDIR(info.st_mode):
+        return _Missing("is a directory, expected a file")
+      if not stat.S_ISREG(info.st_mode):
+        return _Missing("not a regular file (FIFO, socket or device)")
+      if info.st_size > MAX_FILE_BYTES:
+        return _Missing(f"{info.st_size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed")
+      with open(path, "rb") as f:
+        return f.read()
+    except FileNotFoundError:
+      return _Missing("file not found" + (" (dangling symbolic link)" if os.path.islink(path) else ""))
+    except (OSError, ValueError) as e:   # ValueError: a task name that is not encodable as a path
+      return _Missing(f"unreadable ({getattr(e, 'strerror', None) or e})")
 
 
 def _find_layout_root(root: str) -> str:
@@ -187,6 +204,7 @@ class TarSource:
 
   def _load(self, wanted: set[tuple[str, str]]) -> None:
     files: dict[tuple[str, str], bytes | _Missing] = {}
+    splits: set[str] = set()
     try:
       with tarfile.open(self.archive, mode="r|*") as tar:
         for member in tar:
@@ -194,17 +212,21 @@ class TarSource:
           if len(parts) < 4 or parts[-1] != TRAJ_FILE:
             continue
           key = (parts[-4], f"{parts[-3]}/{parts[-2]}")
+          splits.add(key[0])  # present even if none of its wanted files is (as a folder would be)
           if key not in wanted:
             continue
           if not member.isfile():
             files[key] = _Missing("not a regular file in the archive")
+            continue
+          if member.size > MAX_FILE_BYTES:
+            files[key] = _Missing(f"{member.size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed")
             continue
           handle = tar.extractfile(member)
           files[key] = handle.read() if handle else _Missing("unreadable archive member")
     except (tarfile.TarError, OSError, EOFError) as e:
       raise AlfredError(self.archive, "", f"cannot read the archive ({e})") from None
     self._files = files
-    self._splits = {split for split, _ in files}
+    self._splits = splits
 
   def prepare(self, wanted: set[tuple[str, str]]) -> None:
     if self._files is None:
@@ -248,6 +270,10 @@ def parse_trajectory(raw: bytes) -> Trajectory:
     data = json.loads(text)
   except json.JSONDecodeError as e:
     raise views.FieldError("", f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+  except RecursionError:
+    raise views.FieldError("", "not valid JSON (nested too deeply)") from None
+  except ValueError as e:   # e.g. an integer literal of more than 4300 digits
+    raise views.FieldError("", f"not valid JSON ({e})") from None
   if not isinstance(data, dict):
     raise views.FieldError("", f"expected a JSON object, got {type(data).__name__}")
   req = views._require  # pylint: disable=protected-access
@@ -266,8 +292,12 @@ def parse_trajectory(raw: bytes) -> Trajectory:
     if not all(isinstance(h, str) for h in highs):
       raise views.FieldError(where + ".high_descs", "expected a list of strings")
     annotations.append((desc, tuple(highs)))
+  task_type = req(data, "task_type", str, "task_type")
+  for field, text in (("task_type", task_type), ("plan.high_pddl", views.pddl_text(pddl)),
+                      ("plan.low_actions", views.actions_text(actions))):
+    _check_text(text, field, max_chars=None)
   return Trajectory(
-      task_type=req(data, "task_type", str, "task_type"),
+      task_type=task_type,
       scene=scene,
       pddl_steps=pddl,
       action_steps=actions,
@@ -276,6 +306,18 @@ def parse_trajectory(raw: bytes) -> Trajectory:
       pddl_params=req(data, "pddl_params", dict, "pddl_params"),
       annotations=tuple(annotations),
   )
+
+
+def _check_text(text: str, field: str, max_chars: int | None = MAX_TEXT_CHARS) -> None:
+  """Rejects a text that the shards cannot store (a lone surrogate, e.g. JSON ``"\\ud800"``) or
+  that is implausibly long for an annotation (see ``MAX_TEXT_CHARS``)."""
+  if max_chars is not None and len(text) > max_chars:
+    raise views.FieldError(field, f"{len(text):,} characters, more than the {max_chars:,} allowed")
+  try:
+    text.encode("utf-8")
+  except UnicodeEncodeError as e:
+    raise views.FieldError(field, f"not encodable as UTF-8 ({e.reason}: {text[e.start]!r} at "
+                           f"character {e.start})") from None
 
 
 def make_example(traj: Trajectory, split: str, task: str, repeat_idx: int) -> Example:
@@ -289,9 +331,12 @@ def make_example(traj: Trajectory, split: str, task: str, repeat_idx: int) -> Ex
   summary = views.normalize_text(desc)
   if not summary:
     raise views.FieldError(where + ".task_desc", "empty")
+  _check_text(summary, where + ".task_desc")
   high_descs = tuple(views.normalize_text(h) for h in highs)
   if not high_descs or not all(high_descs):
     raise views.FieldError(where + ".high_descs", "empty or holds an empty instruction")
+  for j, high in enumerate(high_descs):
+    _check_text(high, f"{where}.high_descs[{j}]")
   return Example(
       split=split, task=task, repeat_idx=repeat_idx, task_type=traj.task_type,
       scene=traj.scene, summary=summary, instructions=" ".join(high_descs),
@@ -340,8 +385,12 @@ def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
   if on_error not in ("skip", "fail"):
     raise ValueError(f"on_error must be 'skip' or 'fail', got {on_error!r}")
   by_task: dict[str, list[int]] = {}
+  duplicates = []   # a repeated (task, repeat_idx) entry would give two examples with one id
   for task, repeat in entries:
-    by_task.setdefault(task, []).append(repeat)
+    if repeat in by_task.get(task, ()):
+      duplicates.append((task, repeat))
+    else:
+      by_task.setdefault(task, []).append(repeat)
   result = SplitResult(split, [], [], {}, len(entries))
 
   def reject(task, repeats, field, reason):
@@ -350,6 +399,9 @@ def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
       raise AlfredError(path, field, reason)
     for repeat in repeats:
       result.rejected.append(Rejected(path, reason, field, split, task, repeat))
+
+  for task, repeat in duplicates:
+    reject(task, [repeat], "repeat_idx", f"split-file entry (task, repeat_idx {repeat}) listed more than once")
 
   for task, raw in source.read(split, list(by_task)):
     repeats = by_task[task]

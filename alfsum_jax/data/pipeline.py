@@ -181,6 +181,17 @@ def _with_frames(data_dir: str, split: str, spec: PipelineSpec, source, indices:
   return [i for i in indices if source[i]["task"].decode() in store]
 
 
+def _in_memory(source) -> list[dict]:
+  """Every record of a :class:`shards.FieldSource`, read once, in order.
+
+  A split's few scalar fields are small (ALFRED train: ~21k records, tens of
+  MB), while a random ArrayRecord read + ``tf.train.Example`` parse per example
+  was the larger part of the pipeline's time; after this one pass (a few
+  seconds for train) every epoch reads from memory. Same records, same order.
+  """
+  return [source[i] for i in range(len(source))]
+
+
 def per_process_batch(global_batch: int, process_count: int) -> int:
   if global_batch % process_count:
     raise ValueError(f"batch_size {global_batch} is not divisible by process_count {process_count}")
@@ -198,7 +209,7 @@ def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, 
   batch (e.g. loading frame features only for its own rows).
   """
   per_process_batch(spec.batch_size, process_count)
-  source = shards.open_split(data_dir, split, _fields(spec))
+  source = _in_memory(shards.open_split(data_dir, split, _fields(spec)))
   indices = _with_frames(data_dir, split, spec, source, list(range(len(source))))
   ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
   ds = ds.shuffle(seed=seed).repeat().map(Tokenize(spec, source_tok, target_tok))

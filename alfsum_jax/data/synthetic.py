@@ -104,13 +104,19 @@ def _annotation(task_type, obj, recep, start, high, rng):
   return {"task_desc": summary, "high_descs": descs, "votes": [1, 1, 1], "assignment_id": "synthetic"}
 
 
-def make_trajectory(index: int, seed: int, num_annotations: int = 3) -> tuple[str, dict]:
-  """``(task folder, traj_data dict)``; deterministic in ``(index, seed)``."""
+def make_trajectory(index: int, seed: int, num_annotations: int = 3,
+                    plan_of: int | None = None) -> tuple[str, dict]:
+  """``(task folder, traj_data dict)``; deterministic in ``(index, seed, plan_of)``.
+
+  ``plan_of``: take the task (type, objects, scene), hence the high-level PDDL,
+  of trajectory ``plan_of``; the low-level actions and annotations stay this one's.
+  """
   rng = random.Random(seed * 100_003 + index)
-  task_type = rng.choice(TASK_TYPES)
-  obj = rng.choice(OBJECTS)
-  recep, start = rng.sample(RECEPTACLES, 2)
-  scene = rng.randint(1, 30)
+  choice_rng = rng if plan_of is None else random.Random(seed * 100_003 + plan_of)
+  task_type = choice_rng.choice(TASK_TYPES)
+  obj = choice_rng.choice(OBJECTS)
+  recep, start = choice_rng.sample(RECEPTACLES, 2)
+  scene = choice_rng.randint(1, 30)
   high, low_per_step = _plan(task_type, obj, recep, start, rng)
   high_pddl, low_actions, images = [], [], []
   for h, ((action, args), lows) in enumerate(zip(high, low_per_step)):
@@ -148,16 +154,18 @@ def write_synthetic_alfred(out_dir: str, *, num_train: int = 60, num_valid_seen:
   """Writes ``out/json_2.1.0/<split>/<task>/<trial>/traj_data.json`` and ``out/oct21.json``.
 
   Returns ``(alfred_root, split_file)``. Validation plans are drawn from the
-  same distribution as train, so some repeat a train plan exactly and the
-  dedup has something to remove.
+  same distribution as train, and every third validation trajectory repeats the
+  task of a train trajectory (same high-level PDDL, other low-level actions), so
+  the dedup has something to remove.
   """
   root = os.path.join(out_dir, "json_2.1.0")
   split_entries = {"train": [], "valid_seen": [], "valid_unseen": [], "tests_seen": [], "tests_unseen": []}
   sizes = {"train": num_train, "valid_seen": num_valid_seen, "valid_unseen": num_valid_unseen}
   index = 0
   for split, count in sizes.items():
-    for _ in range(count):
-      folder, traj = make_trajectory(index, seed, num_annotations)
+    for k in range(count):
+      plan_of = k % num_train if split != "train" and num_train and k % 3 == 0 else None
+      folder, traj = make_trajectory(index, seed, num_annotations, plan_of=plan_of)
       task = f"{folder}/trial_T{seed:04d}{index:08d}"
       path = os.path.join(root, split, task)
       os.makedirs(path, exist_ok=True)
@@ -171,19 +179,23 @@ def write_synthetic_alfred(out_dir: str, *, num_train: int = 60, num_valid_seen:
   return root, split_file
 
 
-_OUT = flags.DEFINE_string("out", None, "Output folder.", required=True)
-_NUM_TRAIN = flags.DEFINE_integer("num_train", 60, "Train trajectories.")
-_NUM_VALID = flags.DEFINE_integer("num_valid", 12, "valid_seen and valid_unseen trajectories each.")
-_SEED = flags.DEFINE_integer("seed", 0, "Seed.")
+def _define_flags() -> None:
+  # Defined only when run as a script: at import time they would clash with
+  # preprocess.py's --out when both modules are imported in one process.
+  flags.DEFINE_string("out", None, "Output folder.", required=True)
+  flags.DEFINE_integer("num_train", 60, "Train trajectories.")
+  flags.DEFINE_integer("num_valid", 12, "valid_seen and valid_unseen trajectories each.")
+  flags.DEFINE_integer("seed", 0, "Seed.")
 
 
 def main(argv):
   del argv
-  root, split_file = write_synthetic_alfred(_OUT.value, num_train=_NUM_TRAIN.value,
-                                            num_valid_seen=_NUM_VALID.value,
-                                            num_valid_unseen=_NUM_VALID.value, seed=_SEED.value)
+  f = flags.FLAGS
+  root, split_file = write_synthetic_alfred(f.out, num_train=f.num_train, num_valid_seen=f.num_valid,
+                                            num_valid_unseen=f.num_valid, seed=f.seed)
   print(f"wrote SYNTHETIC ALFRED data: {root} and {split_file}")
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

@@ -46,6 +46,7 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
+_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1b\x7f-\x84\x86-\x9f]")  # control characters that \s does not cover
 _WHITESPACE = re.compile(r"\s+")
 _SPACE_BEFORE_PUNCT = re.compile(r"\s+([.,;:!?])")
 _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
@@ -63,13 +64,15 @@ class FieldError(ValueError):
 def normalize_text(text: str) -> str:
   """Normalises an annotation string; case is kept.
 
+  - control characters that are not whitespace are dropped (two train
+    ``task_desc`` start with a backspace, ``"\\x08Put cold lettuce ..."``);
   - all runs of whitespace (tabs, newlines) become one space, ends stripped;
   - no space before ``. , ; : ! ?`` (``"the table ."`` -> ``"the table."``);
   - repeated sentence-final punctuation collapses to its first mark
     (``"lamp.."`` -> ``"lamp."``); a text without final punctuation keeps
     none (the reference is scored as the annotator wrote it).
   """
-  text = _WHITESPACE.sub(" ", text).strip()
+  text = _WHITESPACE.sub(" ", _CONTROL.sub("", text)).strip()
   text = _SPACE_BEFORE_PUNCT.sub(r"\1", text)
   return _REPEATED_END_PUNCT.sub(r"\1", text)
 

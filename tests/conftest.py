@@ -1,0 +1,115 @@
+"""Shared pytest fixtures.
+
+Real ALFRED data lives in ``<repo>/../shared/alfred`` (see its README.md). Every
+test that uses the ``alfred_shared`` fixture, directly or through another
+fixture, is marked ``real_data`` and is skipped, with the reason, only when that
+folder does not exist. A folder that exists but is incomplete is an error.
+
+Expensive things are done once per session: unpacking the archive (a few
+seconds, 1.3 GB in a temporary folder removed at the end), the full real
+preprocessing (~40 s) and a small synthetic dataset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import subprocess
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import pytest  # pylint: disable=wrong-import-position
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+ALFRED_SHARED = REPO_ROOT.parent / "shared" / "alfred"
+ALFRED_ARCHIVE = "json_2.1.0-train-valid_seen.tar.xz"
+ALFRED_SPLIT_FILE = "oct21.json"
+
+
+def pytest_collection_modifyitems(items):
+  for item in items:
+    if "alfred_shared" in getattr(item, "fixturenames", ()):
+      item.add_marker(pytest.mark.real_data)
+
+
+# ----------------------------------------------------------------------------- real ALFRED data
+
+
+@dataclasses.dataclass(frozen=True)
+class AlfredShared:
+  folder: pathlib.Path
+
+  @property
+  def archive(self) -> str:
+    return str(self.folder / ALFRED_ARCHIVE)
+
+  @property
+  def split_file(self) -> str:
+    return str(self.folder / ALFRED_SPLIT_FILE)
+
+
+@pytest.fixture(scope="session")
+def alfred_shared() -> AlfredShared:
+  """The shared real-data folder (``.archive``, ``.split_file``); skips when absent."""
+  if not ALFRED_SHARED.is_dir():
+    pytest.skip(f"real ALFRED data not available: {ALFRED_SHARED} does not exist")
+  shared = AlfredShared(ALFRED_SHARED)
+  for path in (shared.archive, shared.split_file):
+    assert os.path.isfile(path), f"{ALFRED_SHARED} exists but {path} is missing"
+  return shared
+
+
+@pytest.fixture(scope="session")
+def alfred_unpacked(alfred_shared, tmp_path_factory) -> str:
+  """The archive unpacked once (``tar -xJf``); returns the folder holding ``json_2.1.0``."""
+  out = tmp_path_factory.mktemp("alfred_unpacked")
+  subprocess.run(["tar", "-xJf", alfred_shared.archive, "-C", str(out)], check=True)
+  assert (out / "json_2.1.0" / "train").is_dir(), f"unexpected archive layout under {out}"
+  yield str(out)
+  # Deleting 1.3 GB can take half a minute on a busy overlay disk: let a detached
+  # `rm` do it after the session instead of making every run wait for it.
+  trash = out.with_name(out.name + ".trash")
+  out.rename(trash)
+  subprocess.Popen(["rm", "-rf", str(trash)], start_new_session=True,  # pylint: disable=consider-using-with
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+@dataclasses.dataclass(frozen=True)
+class Preprocessed:
+  data_dir: str
+  manifest: dict
+  alfred_root: str
+  split_file: str
+
+
+@pytest.fixture(scope="session")
+def real_preprocessed(alfred_shared, alfred_unpacked, tmp_path_factory) -> Preprocessed:
+  """The full real preprocessing (train + valid_seen shards, tokenizers, manifest), once."""
+  from alfsum_jax.data import preprocess  # pylint: disable=import-outside-toplevel
+  out = str(tmp_path_factory.mktemp("alfred_real_data"))
+  manifest = preprocess.preprocess(alfred_unpacked, alfred_shared.split_file, out, show_progress=False)
+  return Preprocessed(out, manifest, alfred_unpacked, alfred_shared.split_file)
+
+
+# ----------------------------------------------------------------------------- synthetic data
+
+SYNTHETIC_SIZES = {"num_train": 60, "num_valid_seen": 12, "num_valid_unseen": 12, "num_annotations": 3}
+
+
+@pytest.fixture(scope="session")
+def synthetic_alfred(tmp_path_factory) -> tuple[str, str]:
+  """``(alfred_root, split_file)`` of a small synthetic dataset (read-only: do not modify)."""
+  from alfsum_jax.data import synthetic  # pylint: disable=import-outside-toplevel
+  out = tmp_path_factory.mktemp("synthetic_alfred")
+  return synthetic.write_synthetic_alfred(str(out), seed=0, **SYNTHETIC_SIZES)
+
+
+@pytest.fixture(scope="session")
+def synthetic_data(synthetic_alfred, tmp_path_factory) -> Preprocessed:
+  """The synthetic dataset preprocessed (SentencePiece vocabulary ~300)."""
+  from alfsum_jax.data import preprocess  # pylint: disable=import-outside-toplevel
+  root, split_file = synthetic_alfred
+  out = str(tmp_path_factory.mktemp("synthetic_data"))
+  manifest = preprocess.preprocess(root, split_file, out, spm_vocab_size=300, show_progress=False)
+  return Preprocessed(out, manifest, root, split_file)
