@@ -1,0 +1,146 @@
+r"""T5 train step: alfsum_jax vs transformers + PyTorch, side by side, f32 and bf16.
+
+    python bench/bench_t5_train.py --out_json bench/results/t5_train.json
+
+T5-small shape (d_model 512, d_ff 2048, 6+6 layers, 8 heads, vocab 32128),
+batch 16, source 128, target 32, AdamW, dropout 0.1 in both. Ours in bf16 is
+bf16 compute with f32 params; theirs is ``torch.autocast('cpu', torch.bfloat16)``.
+Both run alternately in one process after warm-up; the table gives medians,
+the ratio, and achieved GFLOP/s (analytic matmul FLOPs, alfsum_jax.flops)
+against the measured matmul peak of this machine at that precision.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  pylint: disable=wrong-import-position
+
+from alfsum_jax import flops, steps  # noqa: E402
+from alfsum_jax.models import t5  # noqa: E402
+
+SHAPE = dict(vocab_size=32128, d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8)
+
+
+def matmul_peak(dtype: str, n: int = 2048, repeats: int = 10) -> float:
+  """Achieved GFLOP/s of an n^3 matmul in XLA (bf16: bf16 inputs, f32 accumulation)."""
+  rng = np.random.default_rng(0)
+  a = jnp.asarray(rng.normal(size=(n, n)), dtype)
+  b = jnp.asarray(rng.normal(size=(n, n)), dtype)
+  f = jax.jit(lambda a, b: jax.lax.dot(a, b, preferred_element_type=jnp.float32))
+  t = common.time_calls(lambda: f(a, b), warmup=2, repeats=repeats, sync=jax.block_until_ready)
+  return 2 * n ** 3 / t["min_s"] / 1e9
+
+
+def torch_matmul_peak(dtype: str, n: int = 2048, repeats: int = 10) -> float:
+  import torch  # pylint: disable=import-outside-toplevel
+  dt = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
+  a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
+  t = common.time_calls(lambda: a @ b, warmup=2, repeats=repeats, sync=lambda _: None)
+  return 2 * n ** 3 / t["min_s"] / 1e9
+
+
+def make_batch(batch: int, src: int, tgt: int, vocab: int, seed: int = 0) -> dict:
+  rng = np.random.default_rng(seed)
+  source = rng.integers(3, vocab, (batch, src)).astype(np.int32)
+  target = rng.integers(3, vocab, (batch, tgt)).astype(np.int32)
+  target[:, -1] = 1
+  return {"encoder_input_tokens": source, "decoder_target_tokens": target,
+          "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
+          "decoder_loss_weights": np.ones((batch, tgt), np.float32)}
+
+
+def ours(dtype: str, batch: dict, scan: bool, remat: bool):
+  cfg = t5.T5Config(**SHAPE, dropout_rate=0.1, dtype=dtype, param_dtype="float32",
+                    scan_layers=scan, remat=remat)
+  module = t5.T5(cfg)
+  tx = optax.adamw(1e-4)
+  state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
+  step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
+  device_batch = jax.device_put(batch)
+  holder = {"state": state}
+  rng = jax.random.PRNGKey(1)
+
+  def run():
+    holder["state"], metrics = step(holder["state"], device_batch, rng)
+    return metrics["loss"]
+
+  return cfg, run
+
+
+def theirs(dtype: str, batch: dict, threads: int):
+  import torch  # pylint: disable=import-outside-toplevel
+  import transformers  # pylint: disable=import-outside-toplevel
+  torch.set_num_threads(threads)
+  torch.manual_seed(0)
+  config = transformers.T5Config(**SHAPE, dropout_rate=0.1, feed_forward_proj="relu",
+                                 decoder_start_token_id=0, pad_token_id=0, eos_token_id=1)
+  model = transformers.T5ForConditionalGeneration(config).train()
+  opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+  input_ids = torch.from_numpy(batch["encoder_input_tokens"]).long()
+  labels = torch.from_numpy(batch["decoder_target_tokens"]).long()
+  mask = torch.ones_like(input_ids)
+
+  def run():
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+      loss = model(input_ids=input_ids, attention_mask=mask, labels=labels).loss
+    loss.backward()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    return loss
+
+  return run
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--batch", type=int, default=16)
+  parser.add_argument("--src", type=int, default=128)
+  parser.add_argument("--tgt", type=int, default=32)
+  parser.add_argument("--dtypes", default="float32,bfloat16")
+  parser.add_argument("--rounds", type=int, default=5)
+  parser.add_argument("--warmup", type=int, default=2)
+  parser.add_argument("--scan", action="store_true")
+  parser.add_argument("--remat", action="store_true")
+  parser.add_argument("--threads", type=int, default=os.cpu_count())
+  parser.add_argument("--out_json", default="")
+  args = parser.parse_args()
+
+  batch = make_batch(args.batch, args.src, args.tgt, SHAPE["vocab_size"])
+  rows = []
+  for dtype in args.dtypes.split(","):
+    cfg, run_ours = ours(dtype, batch, args.scan, args.remat)
+    run_theirs = theirs(dtype, batch, args.threads)
+    times = common.interleaved({"ours": run_ours, "theirs": run_theirs},
+                               {"ours": jax.block_until_ready, "theirs": lambda _: None},
+                               warmup=args.warmup, rounds=args.rounds)
+    step_flops = 3 * flops.t5_forward_flops(cfg, args.batch, args.src, args.tgt)
+    tokens = args.batch * (args.src + args.tgt)
+    peak = matmul_peak(dtype)
+    torch_peak = torch_matmul_peak(dtype)
+    for name, t in times.items():
+      gflops = step_flops / t["median_s"] / 1e9
+      rows.append({"impl": "alfsum_jax" if name == "ours" else "transformers+torch", "dtype": dtype,
+                   "step_s": t["median_s"], "tokens_per_s": tokens / t["median_s"],
+                   "GFLOP/s": gflops, "peak_GFLOP/s (XLA)": peak, "peak_GFLOP/s (torch)": torch_peak,
+                   "MFU vs XLA peak": gflops / peak})
+    rows.append({"impl": "ratio ours/theirs (tokens/s)", "dtype": dtype,
+                 "tokens_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"]})
+  cols = ["impl", "dtype", "step_s", "tokens_per_s", "GFLOP/s", "peak_GFLOP/s (XLA)", "peak_GFLOP/s (torch)",
+          "MFU vs XLA peak"]
+  print(common.table(rows, cols))
+  payload = {"machine": common.machine(), "args": vars(args), "rows": rows, "jax": jax.__version__}
+  print(payload["machine"])
+  common.write_json(args.out_json, payload)
+
+
+if __name__ == "__main__":
+  main()

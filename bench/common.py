@@ -1,0 +1,78 @@
+"""Shared helpers of the benchmarks: timing, tables, JSON, machine description."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+
+
+def machine() -> dict:
+  info = {"python": platform.python_version(), "cpu_count": os.cpu_count(), "machine": platform.machine()}
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("model name"):
+          info["cpu"] = line.split(":", 1)[1].strip()
+          break
+    with open("/proc/cpuinfo") as f:
+      flags = next((l for l in f if l.startswith("flags")), "")
+    info["amx_bf16"] = "amx_bf16" in flags
+    info["avx512f"] = "avx512f" in flags
+  except OSError:
+    pass
+  try:
+    info["load_avg_1m"] = os.getloadavg()[0]
+  except OSError:
+    pass
+  return info
+
+
+def time_calls(fn: Callable[[], object], *, warmup: int, repeats: int, sync: Callable[[object], None]) -> dict:
+  """Median / min seconds of ``fn()`` after ``warmup`` calls; ``sync`` waits for the result."""
+  for _ in range(warmup):
+    sync(fn())
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    sync(fn())
+    times.append(time.perf_counter() - start)
+  return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
+
+
+def interleaved(fns: dict[str, Callable[[], object]], syncs: dict[str, Callable], *, warmup: int,
+                rounds: int, per_round: int = 1) -> dict[str, dict]:
+  """Times several implementations alternately (a round of each in turn) so drift hits all alike."""
+  for name, fn in fns.items():
+    for _ in range(warmup):
+      syncs[name](fn())
+  times = {name: [] for name in fns}
+  for _ in range(rounds):
+    for name, fn in fns.items():
+      for _ in range(per_round):
+        start = time.perf_counter()
+        syncs[name](fn())
+        times[name].append(time.perf_counter() - start)
+  return {name: {"median_s": statistics.median(t), "min_s": min(t), "n": len(t)} for name, t in times.items()}
+
+
+def table(rows: list[dict], columns: list[str]) -> str:
+  lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+  for row in rows:
+    cells = []
+    for c in columns:
+      v = row.get(c, "")
+      cells.append(f"{v:.3g}" if isinstance(v, float) else str(v))
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def write_json(path: str | None, payload: dict) -> None:
+  if not path:
+    return
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(payload, f, indent=1)
