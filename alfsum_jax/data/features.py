@@ -54,8 +54,8 @@ def _import_torch(path: str):
 def load_feat_conv(path: str) -> np.ndarray:
   """Reads a ``feat_conv.pt`` as float32 ``[N, 512, 7, 7]`` (NCHW, as ALFRED saves it)."""
   torch = _import_torch(path)
-  if not os.path.isfile(path):
-    raise FeatureError(path, "file", "not found")
+  if not os.path.isfile(path):   # checked first: torch.load would block on a FIFO
+    raise FeatureError(path, "file", "not a regular file" if os.path.exists(path) else "not found")
   try:
     obj = torch.load(path, map_location="cpu", weights_only=True)
   except Exception as e:  # weights_only refusals are UnpicklingError; corrupt zips others

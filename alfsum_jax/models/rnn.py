@@ -1,0 +1,532 @@
+"""Conv + BiGRU seq2seq with attention (the paper's Appendix A), and its text-only twin.
+
+Reading of Appendix A ("Image to text CNN + RNN")
+-------------------------------------------------
+Encoder, per frame: 1x1 conv 512->128, ReLU, 1x1 conv 128->32, ReLU (masked
+batch norm before each ReLU as an option), flatten to 32*7*7 = 1568, then a
+3-layer bidirectional GRU (hidden 512) over the frames, giving 1024-d outputs.
+
+Decoder step t (query = previous decoder state ``h_{t-1}``, Bahdanau order):
+
+    ctx_t = attention(h_{t-1}, encoder outputs)                      # 1024
+    x_t   = tanh(Linear(1536 -> 512)([embed(y_{t-1}) (512); ctx_t]))  # "Linear (1536, 512)"
+    h_t   = GRU(512 -> 512)(x_t, h_{t-1})                            # "GRU (hidden 512)"
+    logits_t = Linear(1024 -> V)([h_t (512); x_t (512)])              # "Linear (1024, vocab)"
+
+So 1536 = token embedding (512) + bidirectional context (1024), and the
+output layer sees the new state and the fused input of the step (which carries
+the embedding and the context), 512 + 512 = 1024. Attention is Luong's
+"general" score ``h_{t-1}^T W_k m_j`` with ``W_k: 1024 -> 512`` (no bias),
+applied to the memory once in :meth:`encode`; padded frames are masked out.
+The initial decoder state is ``tanh(Linear(1024 -> 512)([fwd state at the
+last real frame; bwd state at the first frame]))`` of the top encoder layer.
+
+GRUs use PyTorch's parameter layout (``w_ih``, ``w_hh`` and both bias vectors
+``b_ih``, ``b_hh``, gate order r, z, n), so parameter counts are those of
+``torch.nn.GRU``, which the paper's numbers presumably come from, and torch
+weights could be imported one to one.
+
+Padding: each GRU direction runs over the valid prefix only. The forward scan
+holds its state on padded steps; the backward direction reverses each row
+*within its length* (:func:`reverse_within_length`), scans forward, and
+reverses back, so it starts at each row's last real frame (checked against
+``torch.nn.GRU`` on packed sequences in the tests). Outputs at padded
+positions are zeros and are masked out of the attention, so padding frames or
+tokens never change any logit.
+
+Parameter count at paper sizes (see :func:`param_count`)
+--------------------------------------------------------
+With output vocabulary V (and, for :class:`TextSeq2Seq`, source vocabulary
+V_src), counted with :func:`count_params` on ``jax.eval_shape`` shapes::
+
+    convs            65,664 + 4,128                =     69,792
+    BiGRU (3 x 512)  6,395,904 + 2 * 4,724,736      = 15,845,376
+    attention W_k    1024 * 512                     =    524,288
+    bridge           1024 * 512 + 512               =    524,800
+    Linear(1536,512)                                =    786,944
+    GRU(512, 512)                                   =  1,575,936
+    embedding + output   512 V + 1025 V             =      1,537 V
+    FrameSeq2Seq total                              = 19,327,136 + 1,537 V
+
+The paper's 26,467,579 gives V = 4,645.70: V = 4,646 yields 26,468,038 (459
+more, 0.002 %), V = 4,645 yields 26,466,501 (1,078 fewer). No integer V is
+exact under this reading (nor with batch norm on, +320 parameters: V =
+4,645.49). Closeness proves little: the count moves in steps of 1,537 per
+vocabulary word, so every reading lands within 769 of the target for some V.
+What the listed sizes do pin is 18,278,048 parameters (convs, BiGRU,
+Linear(1536,512), GRU); the attention form, the initial-state bridge and the
+embedding/output sizes are our choices and trade against V.
+
+For scale, word vocabularies of the ALFRED train split (21,023 annotations;
+this project's ``split_words``, cased, + PAD/EOS/UNK) are: summaries 1,383,
+instructions 2,271, PDDL 92, actions 101. With V = 1,383 (frames -> summary)
+this reading has 21,452,807 parameters, 5,014,772 fewer than the paper. So
+either the paper's vocabulary was larger than a train word vocabulary, or its
+model holds ~5M parameters the appendix does not list (a 3-layer decoder GRU
+would add 3,151,872 and give V = 2,595.04). We could not find a natural
+variant (attention Luong/Bahdanau with or without biases, bridge or not,
+batch norm, output bias) that makes V an integer.
+
+:class:`TextSeq2Seq` replaces the frame encoder with ``Embed(V_src, 512)`` +
+BiGRU whose first layer sees 512 inputs: 16,013,312 + 512 V_src + 1,537 V
+(the paper reports no count for it).
+
+Efficiency: both directions of a layer run in one ``lax.scan`` (stacked
+weights), the input projections of all steps are one matmul before the scan,
+and the decoder's embedding part of the fuse layer is computed for all steps
+outside its scan.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from alfsum_jax.models.interface import PAD_ID
+
+Array = jax.Array
+# A memory the decoder attends to: keys [B, M, H], values [B, M, C], mask [B, M].
+Memory = dict[str, Array]
+
+NEG_INF = -1.0e9
+
+
+@dataclasses.dataclass(frozen=True)
+class RNNConfig:
+  """Sizes of the conv + GRU seq2seq models; defaults are Appendix A's.
+
+  The paper gives no dropout or batch-norm setting (both were tuned), so those
+  defaults are ours. ``batch_norm=True`` adds a 'batch_stats' collection: the
+  train step must apply with ``mutable=['batch_stats']`` and eval/decoding
+  must pass it in ``variables`` (steps that pass only 'params' cannot use it).
+
+  ``source_vocab_size`` is the text encoder's vocabulary (None: same as
+  ``vocab_size``). ``attention`` is read by the multimodal model only: 'image'
+  attends over the image memory (the paper) and feeds a text summary, 'both'
+  attends over image and text memories.
+  """
+  vocab_size: int
+  source_vocab_size: int | None = None
+  conv_channels: tuple[int, ...] = (128, 32)
+  hidden: int = 512
+  num_layers: int = 3
+  embed_dim: int = 512
+  decoder_input_dim: int = 512
+  dropout: float = 0.1
+  batch_norm: bool = False
+  bn_momentum: float = 0.99
+  attention: str = "image"
+  dtype: Any = jnp.float32
+
+  @property
+  def src_vocab_size(self) -> int:
+    return self.vocab_size if self.source_vocab_size is None else self.source_vocab_size
+
+
+def count_params(params: Any) -> int:
+  """Number of scalars in a parameter pytree (a ``variables`` dict counts only 'params')."""
+  if isinstance(params, dict) and "params" in params:
+    params = params["params"]
+  return int(sum(np.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(params)))
+
+
+# ----------------------------------------------------------------- helpers
+
+
+def _mm(x: Array, w: Array, dtype: Any) -> Array:
+  """Matmul in the compute dtype, accumulated and returned in float32."""
+  return jnp.dot(x.astype(dtype), w.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def lengths_from_mask(mask_BxT: Array) -> Array:
+  return jnp.sum(mask_BxT.astype(jnp.int32), axis=1)
+
+
+def prefix_mask(lengths_B: Array, length: int) -> Array:
+  return jnp.arange(length)[None, :] < lengths_B[:, None]
+
+
+def reverse_within_length(x_BxTxD: Array, lengths_B: Array) -> Array:
+  """Reverses each row's first ``lengths_B[b]`` steps, leaving its padding in place.
+
+  Self-inverse. A backward GRU run forward on the result starts at the row's
+  last real step instead of at padding.
+  """
+  t_1xT = jnp.arange(x_BxTxD.shape[1])[None, :]
+  len_Bx1 = lengths_B[:, None]
+  src_BxT = jnp.where(t_1xT < len_Bx1, len_Bx1 - 1 - t_1xT, t_1xT)
+  return jax.vmap(lambda row, idx: row[idx])(x_BxTxD, src_BxT)
+
+
+def gru_gates(gx_x3H: Array, gh_x3H: Array, h_xH: Array) -> Array:
+  """PyTorch's GRU update from the input and hidden projections (gate order r, z, n)."""
+  xr, xz, xn = jnp.split(gx_x3H, 3, axis=-1)
+  hr, hz, hn = jnp.split(gh_x3H, 3, axis=-1)
+  r = jax.nn.sigmoid(xr + hr)
+  z = jax.nn.sigmoid(xz + hz)
+  n = jnp.tanh(xn + r * hn)
+  return (1.0 - z) * n + z * h_xH
+
+
+def declare_gru(module: nn.Module, input_dim: int, hidden: int) -> tuple[Array, ...]:
+  """Declares one GRU direction's parameters on ``module`` (inside its compact method)."""
+  w_ih = module.param("w_ih", nn.initializers.lecun_normal(), (input_dim, 3 * hidden))
+  w_hh = module.param("w_hh", nn.initializers.orthogonal(), (hidden, 3 * hidden))
+  b_ih = module.param("b_ih", nn.initializers.zeros_init(), (3 * hidden,))
+  b_hh = module.param("b_hh", nn.initializers.zeros_init(), (3 * hidden,))
+  return w_ih, b_ih, w_hh, b_hh
+
+
+# ------------------------------------------------------------------ encoder
+
+
+class GRUParams(nn.Module):
+  """Holds one GRU direction's parameters (``w_ih, b_ih, w_hh, b_hh``, torch layout)."""
+  hidden: int
+
+  @nn.compact
+  def __call__(self, input_dim: int) -> tuple[Array, ...]:
+    return declare_gru(self, input_dim, self.hidden)
+
+
+def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array],
+                            bwd: Sequence[Array], dtype: Any) -> tuple[Array, Array, Array]:
+  """Both directions of one GRU layer in a single scan over padded sequences.
+
+  The backward direction reads each row reversed within its length, so both
+  start at a real step; on padded steps the state is held and the output is
+  zero. Returns fwd outputs [B, T, H], bwd outputs [B, T, H] (original order)
+  and final states [2, B, H]: fwd after the last real step, bwd after the
+  first step.
+  """
+  w_ih, b_ih, w_hh, b_hh = (jnp.stack(pair) for pair in zip(fwd, bwd))
+  batch, length = xs_BxTxI.shape[:2]
+  xs_2xBxTxI = jnp.stack([xs_BxTxI, reverse_within_length(xs_BxTxI, lengths_B)])
+  gx_2xBxTx3H = jnp.einsum("dbti,dig->dbtg", xs_2xBxTxI.astype(dtype), w_ih.astype(dtype),
+                           preferred_element_type=jnp.float32) + b_ih[:, None, None, :]
+  valid_TxB = prefix_mask(lengths_B, length).T
+
+  def step(h_2xBxH, inputs):
+    gx_2xBx3H, valid_B = inputs
+    gh_2xBx3H = jnp.einsum("dbh,dhg->dbg", h_2xBxH.astype(dtype), w_hh.astype(dtype),
+                           preferred_element_type=jnp.float32) + b_hh[:, None, :]
+    h_new = gru_gates(gx_2xBx3H, gh_2xBx3H, h_2xBxH)
+    h_2xBxH = jnp.where(valid_B[None, :, None], h_new, h_2xBxH)
+    return h_2xBxH, jnp.where(valid_B[None, :, None], h_2xBxH, 0.0)
+
+  h0_2xBxH = jnp.zeros((2, batch, w_hh.shape[1]), jnp.float32)
+  h_last_2xBxH, ys_Tx2xBxH = jax.lax.scan(step, h0_2xBxH,
+                                          (jnp.moveaxis(gx_2xBxTx3H, 2, 0), valid_TxB))
+  ys_2xBxTxH = jnp.moveaxis(ys_Tx2xBxH, 0, 2)
+  return ys_2xBxTxH[0], reverse_within_length(ys_2xBxTxH[1], lengths_B), h_last_2xBxH
+
+
+class BiGRU(nn.Module):
+  """Stacked bidirectional GRU with dropout between layers (as ``torch.nn.GRU``)."""
+  hidden: int
+  num_layers: int
+  dropout: float = 0.0
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, xs_BxTxI: Array, lengths_B: Array, *,
+               deterministic: bool) -> tuple[Array, Array]:
+    """Returns the top layer's outputs [B, T, 2H] and summary [B, 2H] (fwd last; bwd first)."""
+    x = xs_BxTxI
+    for layer in range(self.num_layers):
+      if layer > 0:
+        x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
+      fwd = GRUParams(self.hidden, name=f"l{layer}_fwd")(x.shape[-1])
+      bwd = GRUParams(self.hidden, name=f"l{layer}_bwd")(x.shape[-1])
+      out_fwd, out_bwd, h_last_2xBxH = bidirectional_gru_layer(x, lengths_B, fwd, bwd, self.dtype)
+      x = jnp.concatenate([out_fwd, out_bwd], axis=-1)
+    return x, jnp.concatenate([h_last_2xBxH[0], h_last_2xBxH[1]], axis=-1)
+
+
+class MaskedBatchNorm(nn.Module):
+  """Batch norm over the channel axis whose statistics use real frames only.
+
+  Running averages live in the 'batch_stats' collection and are updated only
+  when the caller makes it mutable (``apply(..., mutable=['batch_stats'])``);
+  in deterministic mode the running averages are used.
+  """
+  momentum: float = 0.99
+  epsilon: float = 1e-5
+
+  @nn.compact
+  def __call__(self, x_BxFx___xC: Array, mask_BxF: Array, *, use_running_average: bool) -> Array:
+    channels = x_BxFx___xC.shape[-1]
+    scale = self.param("scale", nn.initializers.ones_init(), (channels,))
+    bias = self.param("bias", nn.initializers.zeros_init(), (channels,))
+    ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((channels,), jnp.float32))
+    ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((channels,), jnp.float32))
+    if use_running_average:
+      mean, var = ra_mean.value, ra_var.value
+    else:
+      weight = mask_BxF.astype(jnp.float32).reshape(
+          mask_BxF.shape + (1,) * (x_BxFx___xC.ndim - 2))
+      axes = tuple(range(x_BxFx___xC.ndim - 1))
+      count = jnp.maximum(jnp.sum(weight) * np.prod(x_BxFx___xC.shape[2:-1]), 1.0)
+      mean = jnp.sum(x_BxFx___xC * weight, axis=axes) / count
+      var = jnp.sum(jnp.square(x_BxFx___xC - mean) * weight, axis=axes) / count
+      if self.is_mutable_collection("batch_stats") and not self.is_initializing():
+        ra_mean.value = self.momentum * ra_mean.value + (1.0 - self.momentum) * mean
+        ra_var.value = self.momentum * ra_var.value + (1.0 - self.momentum) * var
+    return (x_BxFx___xC - mean) * jax.lax.rsqrt(var + self.epsilon) * scale + bias
+
+
+class FrameConvStack(nn.Module):
+  """Per-frame 1x1 convs with ReLU (a Dense over channels is a 1x1 conv), then flatten.
+
+  Optional masked batch norm before each ReLU. Returns [B, F, H*W*C_last] in
+  float32 (padded frames are zeroed so they cannot carry large values onwards).
+  """
+  conv_channels: tuple[int, ...]
+  batch_norm: bool = False
+  bn_momentum: float = 0.99
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, feats_BxFxHxWxC: Array, mask_BxF: Array, *, deterministic: bool) -> Array:
+    x = feats_BxFxHxWxC.astype(jnp.float32)
+    for i, channels in enumerate(self.conv_channels):
+      x = nn.Dense(channels, dtype=self.dtype, name=f"conv{i + 1}")(x)
+      if self.batch_norm:
+        x = MaskedBatchNorm(self.bn_momentum, name=f"bn{i + 1}")(
+            x, mask_BxF, use_running_average=deterministic)
+      x = nn.relu(x)
+    x_BxFxD = x.reshape(x.shape[:2] + (-1,)).astype(jnp.float32)
+    return x_BxFxD * mask_BxF[..., None]
+
+
+class FrameEncoder(nn.Module):
+  """The image encoder: :class:`FrameConvStack`, dropout, BiGRU over the frames."""
+  config: RNNConfig
+
+  @nn.compact
+  def __call__(self, feats_BxFxHxWxC: Array, mask_BxF: Array, *,
+               deterministic: bool) -> tuple[Array, Array]:
+    """Returns outputs [B, F, 2H] (zeros at padded frames) and summary [B, 2H]."""
+    cfg = self.config
+    x_BxFxD = FrameConvStack(cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum, cfg.dtype,
+                             name="convs")(feats_BxFxHxWxC, mask_BxF, deterministic=deterministic)
+    x_BxFxD = nn.Dropout(cfg.dropout)(x_BxFxD, deterministic=deterministic)
+    return BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
+        x_BxFxD, lengths_from_mask(mask_BxF), deterministic=deterministic)
+
+
+class TextEncoder(nn.Module):
+  """Token embedding + BiGRU over the source tokens; lengths from ``tokens != PAD``."""
+  config: RNNConfig
+
+  @nn.compact
+  def __call__(self, tokens_BxL: Array, *, deterministic: bool) -> tuple[Array, ...]:
+    """Returns outputs [B, L, 2H], summary [B, 2H], embeddings [B, L, E], mask [B, L]."""
+    cfg = self.config
+    mask_BxL = tokens_BxL != PAD_ID
+    emb_BxLxE = nn.Embed(cfg.src_vocab_size, cfg.embed_dim, name="embed")(tokens_BxL)
+    emb_BxLxE = emb_BxLxE * mask_BxL[..., None]
+    x_BxLxE = nn.Dropout(cfg.dropout)(emb_BxLxE, deterministic=deterministic)
+    outputs, summary = BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
+        x_BxLxE, lengths_from_mask(mask_BxL), deterministic=deterministic)
+    return outputs, summary, emb_BxLxE, mask_BxL
+
+
+# ------------------------------------------------------------------ decoder
+
+
+def attend(query_BxH: Array, memory: Memory) -> Array:
+  """Masked dot-product attention of the query over projected keys; returns [B, C]."""
+  scores_BxM = jnp.einsum("bh,bmh->bm", query_BxH, memory["keys"])
+  scores_BxM = jnp.where(memory["mask"], scores_BxM, NEG_INF)
+  weights_BxM = jax.nn.softmax(scores_BxM, axis=-1)
+  return jnp.einsum("bm,bmc->bc", weights_BxM, memory["values"])
+
+
+class AttentionGRUDecoder(nn.Module):
+  """The recurrent part of the decoder: attention -> Linear(fuse) -> GRU, scanned over time.
+
+  Per step: ``x_t = tanh(W [e_t; ctx_1; ...; ctx_K; static] + b)``,
+  ``h_t = GRU(x_t, h_{t-1})``, where ``ctx_k`` attends with ``h_{t-1}`` over
+  memory k and ``static`` is a per-example vector fed at every step. Returns
+  the step features ``[h_t; x_t]`` for the output layer. The embedding and
+  static parts of the fuse layer do not depend on the recurrence, so they are
+  computed for all steps at once outside the scan. Decoding one token is the
+  same computation with T = 1, so cached steps equal teacher forcing exactly.
+  """
+  hidden: int
+  input_dim: int
+  dtype: Any = jnp.float32
+
+  @nn.compact
+  def __call__(self, emb_BxTxE: Array, memories: Sequence[Memory], static_BxS: Array | None,
+               h0_BxH: Array) -> tuple[Array, Array]:
+    """Returns the last state [B, H] and features [B, T, H + input_dim]."""
+    part_dims = [emb_BxTxE.shape[-1]] + [m["values"].shape[-1] for m in memories]
+    part_dims += [] if static_BxS is None else [static_BxS.shape[-1]]
+    w_fuse = self.param("fuse_kernel", nn.initializers.lecun_normal(),
+                        (sum(part_dims), self.input_dim))
+    b_fuse = self.param("fuse_bias", nn.initializers.zeros_init(), (self.input_dim,))
+    w_ih, b_ih, w_hh, b_hh = declare_gru(self, self.input_dim, self.hidden)
+    w_parts = jnp.split(w_fuse, np.cumsum(part_dims)[:-1], axis=0)
+    pre_BxTxD = _mm(emb_BxTxE, w_parts[0], self.dtype) + b_fuse
+    if static_BxS is not None:
+      pre_BxTxD = pre_BxTxD + _mm(static_BxS, w_parts[-1], self.dtype)[:, None, :]
+    w_ctx = w_parts[1:1 + len(memories)]
+
+    def step(h_BxH, pre_BxD):
+      for memory, w in zip(memories, w_ctx):
+        pre_BxD = pre_BxD + _mm(attend(h_BxH, memory), w, self.dtype)
+      x_BxD = jnp.tanh(pre_BxD)
+      gx_Bx3H = _mm(x_BxD, w_ih, self.dtype) + b_ih
+      h_BxH = gru_gates(gx_Bx3H, _mm(h_BxH, w_hh, self.dtype) + b_hh, h_BxH)
+      return h_BxH, jnp.concatenate([h_BxH, x_BxD], axis=-1)
+
+    h_last, feats_TxBxF = jax.lax.scan(step, h0_BxH.astype(jnp.float32),
+                                       jnp.swapaxes(pre_BxTxD, 0, 1))
+    return h_last, jnp.swapaxes(feats_TxBxF, 0, 1)
+
+
+# ------------------------------------------------------------------- models
+
+
+class AttentionSeq2Seq(nn.Module):
+  """Shared decoder side and interface methods; subclasses define :meth:`_encode`.
+
+  ``encoded`` = {'memories': tuple of Memory (fixed order), 'static': [B, S]
+  (optional), 'init_hidden': [B, H]}; the cache is {'hidden': [B, H]}.
+  """
+  config: RNNConfig
+
+  @property
+  def vocab_size(self) -> int:
+    return self.config.vocab_size
+
+  def setup(self):
+    cfg = self.config
+    self.decoder_embed = nn.Embed(cfg.vocab_size, cfg.embed_dim)
+    self.decoder = AttentionGRUDecoder(cfg.hidden, cfg.decoder_input_dim, cfg.dtype)
+    self.bridge = nn.Dense(cfg.hidden, dtype=cfg.dtype)
+    self.output = nn.Dense(cfg.vocab_size, dtype=jnp.float32)  # logits in float32 always
+    self.embed_dropout = nn.Dropout(cfg.dropout)
+    self.output_dropout = nn.Dropout(cfg.dropout)
+    # One key projection per memory, in memory_names() order (params keys_0, keys_1, ...).
+    self.keys = [nn.Dense(cfg.hidden, use_bias=False, dtype=cfg.dtype)
+                 for _ in self.memory_names()]
+
+  def memory_names(self) -> tuple[str, ...]:
+    raise NotImplementedError
+
+  def _encode(self, batch: dict, deterministic: bool) -> dict:
+    raise NotImplementedError
+
+  def _pack(self, values_masks: Sequence[tuple[Array, Array]], summary_BxS: Array,
+            static_BxS: Array | None = None) -> dict:
+    """Projects memory keys once and computes the initial decoder state."""
+    memories = tuple(
+        {"keys": proj(values).astype(jnp.float32), "values": values, "mask": mask.astype(bool)}
+        for proj, (values, mask) in zip(self.keys, values_masks))
+    encoded = {"memories": memories,
+               "init_hidden": jnp.tanh(self.bridge(summary_BxS).astype(jnp.float32))}
+    if static_BxS is not None:
+      encoded["static"] = static_BxS
+    return encoded
+
+  def _decode(self, encoded: dict, h0_BxH: Array, tokens_BxT: Array,
+              deterministic: bool) -> tuple[Array, Array]:
+    emb = self.embed_dropout(self.decoder_embed(tokens_BxT), deterministic=deterministic)
+    h_last, feats = self.decoder(emb, encoded["memories"], encoded.get("static"), h0_BxH)
+    feats = self.output_dropout(feats, deterministic=deterministic)
+    return h_last, self.output(feats).astype(jnp.float32)
+
+  def __call__(self, batch: dict, *, deterministic: bool) -> Array:
+    encoded = self._encode(batch, deterministic)
+    return self._decode(encoded, encoded["init_hidden"], batch["decoder_input_tokens"],
+                        deterministic)[1]
+
+  def encode(self, batch: dict) -> dict:
+    return self._encode(batch, True)
+
+  def init_cache(self, encoded: dict, max_decode_len: int) -> dict:
+    del max_decode_len  # an RNN's cache does not grow
+    return {"hidden": encoded["init_hidden"]}
+
+  def decode_step(self, encoded: dict, cache: dict, tokens_B: Array,
+                  step: Array) -> tuple[Array, dict]:
+    del step  # the recurrence carries the position
+    h_BxH, logits_Bx1xV = self._decode(encoded, cache["hidden"], tokens_B[:, None], True)
+    return logits_Bx1xV[:, 0], {"hidden": h_BxH}
+
+
+class FrameSeq2Seq(AttentionSeq2Seq):
+  """Frames -> text (Appendix A, 'Image to text CNN + RNN')."""
+
+  def memory_names(self):
+    return ("image",)
+
+  def setup(self):
+    super().setup()
+    self.frame_encoder = FrameEncoder(self.config)
+
+  def _encode(self, batch, deterministic):
+    mask_BxF = batch["encoder_feature_mask"].astype(bool)
+    outputs, summary = self.frame_encoder(batch["encoder_features"], mask_BxF,
+                                          deterministic=deterministic)
+    return self._pack([(outputs, mask_BxF)], summary)
+
+
+class TextSeq2Seq(AttentionSeq2Seq):
+  """Text -> text with the same seq2seq: a token BiGRU replaces the frame encoder."""
+
+  def memory_names(self):
+    return ("text",)
+
+  def setup(self):
+    super().setup()
+    self.text_encoder = TextEncoder(self.config)
+
+  def _encode(self, batch, deterministic):
+    outputs, summary, _, mask_BxL = self.text_encoder(batch["encoder_input_tokens"],
+                                                      deterministic=deterministic)
+    return self._pack([(outputs, mask_BxL)], summary)
+
+
+# --------------------------------------------------------- parameter counts
+
+
+def shape_batch(*, batch: int = 1, frames: int = 2, height: int = 7, width: int = 7,
+                channels: int = 512, source_len: int = 2, target_len: int = 2) -> dict:
+  """Abstract batch (``jax.ShapeDtypeStruct``s) for ``jax.eval_shape`` of ``init``."""
+  s = jax.ShapeDtypeStruct
+  return {
+      "encoder_input_tokens": s((batch, source_len), jnp.int32),
+      "encoder_features": s((batch, frames, height, width, channels), jnp.float32),
+      "encoder_feature_mask": s((batch, frames), jnp.int32),
+      "decoder_input_tokens": s((batch, target_len), jnp.int32),
+  }
+
+
+def param_count(model: nn.Module, batch: dict | None = None) -> int:
+  """Parameter count from shapes only (``jax.eval_shape``; nothing is allocated)."""
+  batch = shape_batch() if batch is None else batch
+  variables = jax.eval_shape(
+      lambda b: model.init(jax.random.PRNGKey(0), b, deterministic=True), batch)
+  return count_params(variables)
+
+
+def vocab_for_count(count_of_vocab: Callable[[int], int], target: int) -> tuple[float, int, int]:
+  """Solves ``count(V) = target`` for a count affine in V.
+
+  Returns (exact real V, nearest integer V, that V's count minus target).
+  """
+  base = count_of_vocab(1000)
+  slope = count_of_vocab(1001) - base
+  v_real = 1000 + (target - base) / slope
+  v_int = int(round(v_real))
+  return v_real, v_int, count_of_vocab(v_int) - target

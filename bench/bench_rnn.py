@@ -1,0 +1,145 @@
+r"""The conv + BiGRU seq2seq train step (Appendix A sizes) vs a PyTorch implementation.
+
+    python bench/bench_rnn.py --out_json bench/results/rnn.json
+
+The PyTorch peer is the same architecture written for this benchmark with the
+idiomatic PyTorch pieces: ``nn.Conv2d`` 1x1 convs, ``nn.GRU(bidirectional=True,
+num_layers=3)`` over ``pack_padded_sequence``, an attention GRU decoder
+stepped in Python (``nn.GRUCell``), Adam. Same sizes, same batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import jax
+import numpy as np
+import optax
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import common  # noqa: E402  pylint: disable=wrong-import-position
+
+from alfsum_jax import flops, steps  # noqa: E402
+from alfsum_jax.models import rnn  # noqa: E402
+
+
+def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> dict:
+  rng = np.random.default_rng(seed)
+  lengths = rng.integers(frames // 2, frames + 1, batch)
+  lengths[0] = frames
+  mask = np.arange(frames)[None] < lengths[:, None]
+  feats = np.maximum(rng.normal(size=(batch, frames, 7, 7, 512)), 0).astype(np.float16) * mask[..., None, None, None]
+  target = rng.integers(3, vocab, (batch, tgt)).astype(np.int32)
+  target[:, -1] = 1
+  return {"encoder_features": feats, "encoder_feature_mask": mask,
+          "decoder_target_tokens": target, "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
+          "decoder_loss_weights": np.ones((batch, tgt), np.float32)}
+
+
+def ours(batch: dict, vocab: int):
+  module = rnn.FrameSeq2Seq(rnn.RNNConfig(vocab_size=vocab, dropout=0.0))
+  tx = optax.adam(1e-4)
+  state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
+  step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
+  device_batch = jax.device_put(batch)
+  holder = {"state": state}
+  rng = jax.random.PRNGKey(1)
+
+  def run():
+    holder["state"], metrics = step(holder["state"], device_batch, rng)
+    return metrics["loss"]
+
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+  return module, run, n_params
+
+
+def theirs(batch: dict, vocab: int, threads: int):
+  import torch  # pylint: disable=import-outside-toplevel
+  from torch import nn  # pylint: disable=import-outside-toplevel
+  torch.set_num_threads(threads)
+  torch.manual_seed(0)
+
+  class Peer(nn.Module):
+    def __init__(self):
+      super().__init__()
+      self.convs = nn.Sequential(nn.Conv2d(512, 128, 1), nn.ReLU(), nn.Conv2d(128, 32, 1), nn.ReLU())
+      self.encoder = nn.GRU(1568, 512, num_layers=3, bidirectional=True, batch_first=True)
+      self.keys = nn.Linear(1024, 512, bias=False)
+      self.bridge = nn.Linear(1024, 512)
+      self.embed = nn.Embedding(vocab, 512)
+      self.fuse = nn.Linear(1536, 512)
+      self.cell = nn.GRUCell(512, 512)
+      self.out = nn.Linear(1024, vocab)
+
+    def forward(self, feats, mask, tokens):
+      b, f = mask.shape
+      x = self.convs(feats.reshape(b * f, 7, 7, 512).permute(0, 3, 1, 2)).reshape(b, f, -1)
+      lengths = mask.sum(1)
+      packed = nn.utils.rnn.pack_padded_sequence(x, lengths, batch_first=True, enforce_sorted=False)
+      memory, _ = self.encoder(packed)
+      memory, _ = nn.utils.rnn.pad_packed_sequence(memory, batch_first=True, total_length=f)
+      keys = self.keys(memory)
+      summary = (memory * mask[..., None]).sum(1) / lengths[:, None]
+      h = torch.tanh(self.bridge(summary))
+      emb = self.embed(tokens)
+      logits = []
+      for t in range(tokens.shape[1]):
+        scores = torch.einsum("bh,bmh->bm", h, keys).masked_fill(~mask, -1e9)
+        ctx = torch.einsum("bm,bmc->bc", scores.softmax(-1), memory)
+        x_t = torch.tanh(self.fuse(torch.cat([emb[:, t], ctx], -1)))
+        h = self.cell(x_t, h)
+        logits.append(self.out(torch.cat([h, x_t], -1)))
+      return torch.stack(logits, 1)
+
+  model = Peer().train()
+  opt = torch.optim.Adam(model.parameters(), lr=1e-4)
+  feats = torch.from_numpy(batch["encoder_features"].astype(np.float32))
+  mask = torch.from_numpy(batch["encoder_feature_mask"])
+  tokens = torch.from_numpy(batch["decoder_input_tokens"]).long()
+  targets = torch.from_numpy(batch["decoder_target_tokens"]).long()
+
+  def run():
+    logits = model(feats, mask, tokens)
+    loss = nn.functional.cross_entropy(logits.reshape(-1, vocab), targets.reshape(-1))
+    loss.backward()
+    opt.step()
+    opt.zero_grad(set_to_none=True)
+    return loss
+
+  n_params = sum(p.numel() for p in model.parameters())
+  return run, n_params
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--batch", type=int, default=8)
+  parser.add_argument("--frames", type=int, default=64)
+  parser.add_argument("--tgt", type=int, default=24)
+  parser.add_argument("--vocab", type=int, default=1383)   # the real summary word vocabulary
+  parser.add_argument("--rounds", type=int, default=5)
+  parser.add_argument("--threads", type=int, default=os.cpu_count())
+  parser.add_argument("--out_json", default="")
+  args = parser.parse_args()
+  batch = make_batch(args.batch, args.frames, args.tgt, args.vocab)
+  module, run_ours, n_ours = ours(batch, args.vocab)
+  run_theirs, n_theirs = theirs(batch, args.vocab, args.threads)
+  times = common.interleaved({"ours": run_ours, "theirs": run_theirs},
+                             {"ours": jax.block_until_ready, "theirs": lambda _: None},
+                             warmup=2, rounds=args.rounds)
+  shapes = {k: v.shape for k, v in batch.items()}
+  step_flops = flops.train_step_flops(module, shapes)
+  rows = [{"impl": "alfsum_jax" if k == "ours" else "PyTorch nn.GRU peer", "params": n,
+           "step_s": t["median_s"], "examples_per_s": args.batch / t["median_s"],
+           "GFLOP/s (analytic)": step_flops / t["median_s"] / 1e9}
+          for (k, t), n in zip(times.items(), (n_ours, n_theirs))]
+  rows.append({"impl": "ratio ours/theirs", "examples_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"]})
+  print(common.table(rows, ["impl", "params", "step_s", "examples_per_s", "GFLOP/s (analytic)"]))
+  payload = {"machine": common.machine(), "args": vars(args), "rows": rows}
+  print(payload["machine"])
+  common.write_json(args.out_json, payload)
+
+
+if __name__ == "__main__":
+  main()
