@@ -21,7 +21,7 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  pylint: disable=wrong-import-position
 
-from alfsum_jax import flops, steps  # noqa: E402
+from alfsum_jax import flops  # noqa: E402
 from alfsum_jax.models import rnn  # noqa: E402
 
 
@@ -40,18 +40,8 @@ def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> 
 
 def ours(batch: dict, vocab: int):
   module = rnn.FrameSeq2Seq(rnn.RNNConfig(vocab_size=vocab, dropout=0.0))
-  tx = optax.adam(1e-4)
-  state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
-  step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
-  device_batch = jax.device_put(batch)
-  holder = {"state": state}
-  rng = jax.random.PRNGKey(1)
-
-  def run():
-    holder["state"], metrics = step(holder["state"], device_batch, rng)
-    return metrics["loss"]
-
-  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+  run, holder = common.jax_train_runner(module, optax.adam(1e-4), batch)
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(holder["state"].params))
   return module, run, n_params
 
 

@@ -24,7 +24,7 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common  # noqa: E402  pylint: disable=wrong-import-position
 
-from alfsum_jax import flops, steps  # noqa: E402
+from alfsum_jax import flops  # noqa: E402
 from alfsum_jax.models import t5  # noqa: E402
 
 SHAPE = dict(vocab_size=32128, d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8)
@@ -61,18 +61,7 @@ def make_batch(batch: int, src: int, tgt: int, vocab: int, seed: int = 0) -> dic
 def ours(dtype: str, batch: dict, scan: bool, remat: bool):
   cfg = t5.T5Config(**SHAPE, dropout_rate=0.1, dtype=dtype, param_dtype="float32",
                     scan_layers=scan, remat=remat)
-  module = t5.T5(cfg)
-  tx = optax.adamw(1e-4)
-  state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
-  step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
-  device_batch = jax.device_put(batch)
-  holder = {"state": state}
-  rng = jax.random.PRNGKey(1)
-
-  def run():
-    holder["state"], metrics = step(holder["state"], device_batch, rng)
-    return metrics["loss"]
-
+  run, _ = common.jax_train_runner(t5.T5(cfg), optax.adamw(1e-4), batch)
   return cfg, run
 
 

@@ -76,3 +76,19 @@ def write_json(path: str | None, payload: dict) -> None:
   os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
   with open(path, "w") as f:
     json.dump(payload, f, indent=1)
+
+
+def jax_train_runner(module, tx, batch: dict, seed: int = 0):
+  """A zero-argument callable running one donated, jitted alfsum_jax train step; and the state."""
+  import jax  # pylint: disable=import-outside-toplevel
+  from alfsum_jax import steps  # pylint: disable=import-outside-toplevel
+  holder = {"state": steps.init_state(module, tx, batch, jax.random.PRNGKey(seed))}
+  step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
+  device_batch = jax.device_put(batch)
+  rng = jax.random.PRNGKey(seed + 1)
+
+  def run():
+    holder["state"], metrics = step(holder["state"], device_batch, rng)
+    return metrics["loss"]
+
+  return run, holder
