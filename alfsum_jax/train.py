@@ -21,7 +21,7 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from alfsum_jax import checkpointing, evaluation, flops, metric_writers, optim, sharding, steps
+from alfsum_jax import checkpointing, config_lib, evaluation, flops, metric_writers, optim, sharding, steps
 from alfsum_jax.data import pipeline
 from alfsum_jax.models import registry
 
@@ -59,6 +59,7 @@ def check_workdir(workdir: str, min_free_bytes: int = 50 * 2 ** 20) -> None:
 
 def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
   from alfsum_jax.data import tokenizers  # pylint: disable=import-outside-toplevel
+  config_lib.validate_config(config)   # impossible values fail here, named, not after compiling
   name = config.model.name
   data = config.data
   uses_text = name in registry.USES_TEXT_SOURCE
@@ -88,7 +89,9 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
 
 def _is_hf_checkpoint(path: str) -> bool:
   if os.path.isdir(path):
-    return os.path.exists(os.path.join(path, "config.json"))
+    # A run's workdir has a config.json too (the run's config): its checkpoints/ tells them apart.
+    return (os.path.exists(os.path.join(path, "config.json"))
+            and not os.path.isdir(os.path.join(path, "checkpoints")))
   return not os.path.exists(path) and "/" in path   # a hub id like google-t5/t5-base
 
 
@@ -137,6 +140,7 @@ def _restore_params_from_run(path: str, state, shardings):
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   """Trains ``config.num_train_steps`` steps; returns the final eval metrics."""
+  config_lib.validate_config(config)   # before the workdir is created or anything compiles
   check_workdir(workdir)
   exp = build_experiment(config)
   is_main = jax.process_index() == 0
@@ -232,10 +236,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
       if (config.eval_every and step % config.eval_every == 0) or is_last:
         final_metrics = evaluator.run_all(state.params, step, writer)
       if step % config.checkpoint_every == 0 or is_last:
-        if pending:
-          fetched = jax.device_get(pending)
-          pending = []
-          _check_finite(fetched, step - len(fetched) + 1, manager, last_good)
+        if pending:   # never save a non-finite state; the metrics stay pending for the next log line
+          _check_finite(jax.device_get(pending), step - len(pending) + 1, manager, last_good)
         checkpointing.save(manager, step, state, train_iter.get_state(), config_json, force=is_last)
         last_good["step"] = step
   finally:

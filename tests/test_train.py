@@ -1,0 +1,546 @@
+"""The training system end to end: resume, NaN stop, workdir checks, init_from, eval/predict, configs.
+
+Runs train a tiny T5 (``configs/t5.py:smoke``) on the session's small synthetic
+dataset; the trained workdirs are shared by module-scoped fixtures. One test
+(marked ``real_data``) runs the command line on a small sample of real ALFRED.
+
+Speed: every ``train_and_evaluate`` call jits fresh functions, so this module
+turns on JAX's persistent compilation cache (a temporary folder, restored at
+the end) and the runs that share a config compile once. Bitwise comparisons are
+unaffected: a cached executable is the same compiled program.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import glob
+import importlib.util
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+import tarfile
+import time
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from alfsum_jax import checkpointing, metric_writers, optim, runner, sharding, train
+from alfsum_jax.data import pipeline
+
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+N = 3   # steps before the restart; the uninterrupted run has 2N
+METRIC_FIELDS = [f"{protocol}/{name}" for protocol in ("single", "multi")
+                 for name in ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision", "bleu1",
+                              "sacrebleu")] + ["loss", "num_examples"]
+_GLOBAL_BATCH = sharding.global_batch
+
+
+def load_config(arg: str = "", path: str = "configs/t5.py") -> ml_collections.ConfigDict:
+  """``get_config(arg)`` of a config file, as ``--config path:arg`` gives it (unlocked)."""
+  spec = importlib.util.spec_from_file_location(f"config_{abs(hash(path))}", os.path.join(REPO_ROOT, path))
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg or None)
+
+
+def synthetic_config(data_dir: str, **overrides) -> ml_collections.ConfigDict:
+  """The smoke config, no periodic eval, a constant schedule (after warmup).
+
+  Constant, because a cosine schedule depends on ``num_train_steps``: N steps
+  then a restart with 2N would not be the same function as 2N steps. The
+  crash test below restarts with the same ``num_train_steps`` instead.
+  """
+  c = load_config(f"smoke,data_dir={data_dir}")
+  c.progress_bar = False
+  c.optimizer.schedule = "constant"
+  c.evals = ml_collections.ConfigDict()
+  c.log_every = 1
+  c.checkpoint_every = N
+  c.num_train_steps = 2 * N
+  for key, value in overrides.items():
+    node = c
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = value
+  return c
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compilation_cache(tmp_path_factory):
+  from jax.experimental.compilation_cache import compilation_cache as cc  # pylint: disable=import-outside-toplevel
+  path = str(tmp_path_factory.mktemp("jax_compilation_cache"))
+  settings = {"jax_compilation_cache_dir": path, "jax_persistent_cache_min_compile_time_secs": 0.0,
+              "jax_persistent_cache_min_entry_size_bytes": 0}
+  old = {name: getattr(jax.config, name) for name in settings}
+  for name, value in settings.items():
+    jax.config.update(name, value)
+  cc.reset_cache()
+  yield path
+  for name, value in old.items():
+    jax.config.update(name, value)
+  cc.reset_cache()
+
+
+class Preempted(Exception):
+  pass
+
+
+class BatchRecorder:
+  """Stands in for ``sharding.global_batch`` in the train loop: keeps a copy of every batch,
+  and can poison one batch's loss weights with NaN or stop the run (a preemption)."""
+
+  def __init__(self, poison_call: int | None = None, fail_call: int | None = None):
+    self.poison_call, self.fail_call = poison_call, fail_call
+    self.batches: list[dict[str, np.ndarray]] = []
+
+  def __call__(self, local_batch, mesh):
+    call = len(self.batches) + 1
+    if call == self.fail_call:
+      raise Preempted(f"simulated preemption before step {call}")
+    batch = {k: np.array(v) for k, v in local_batch.items()}
+    self.batches.append(batch)
+    if call == self.poison_call:
+      batch = dict(batch, decoder_loss_weights=np.full_like(batch["decoder_loss_weights"], np.nan))
+    return _GLOBAL_BATCH(batch, mesh)
+
+
+def run_train(config, workdir: str, recorder: BatchRecorder | None = None, **patches) -> tuple[dict, str]:
+  """``train.train_and_evaluate`` with its stdout captured (and echoed); returns (metrics, stdout)."""
+  out = io.StringIO()
+  try:
+    with pytest.MonkeyPatch.context() as mp:
+      if recorder is not None:
+        mp.setattr(train.sharding, "global_batch", recorder)
+      for name, value in patches.items():
+        mp.setattr(train, name, value)
+      with contextlib.redirect_stdout(out):
+        result = train.train_and_evaluate(config, workdir)
+  finally:
+    sys.stdout.write(out.getvalue())
+  return result, out.getvalue()
+
+
+def restore_state(config, workdir: str, step: int | None = None):
+  """``(step, state as numpy, data iterator state)`` of a checkpoint, restored as train.py does."""
+  exp = train.build_experiment(config)
+  tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
+  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))  # pylint: disable=protected-access
+  manager = checkpointing.make_manager(workdir, async_save=False)
+  step, state, data = checkpointing.restore(manager, checkpointing.abstract_like(abstract, shardings), step)
+  return step, jax.device_get(state), data
+
+
+def checkpoint_steps(workdir: str) -> list[int]:
+  return list(checkpointing.make_manager(workdir, async_save=False).all_steps())
+
+
+def assert_trees_equal(a, b, what: str):
+  leaves_a, tree_a = jax.tree.flatten(a)
+  leaves_b, tree_b = jax.tree.flatten(b)
+  assert tree_a == tree_b, f"{what}: different tree structures"
+  paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(a)]
+  unequal = [p for p, x, y in zip(paths, leaves_a, leaves_b) if not np.array_equal(np.asarray(x), np.asarray(y))]
+  assert not unequal, f"{what}: {len(unequal)} of {len(paths)} leaves differ, e.g. {unequal[:3]}"
+
+
+def train_losses(workdir: str) -> dict[int, float]:
+  return {r["step"]: r["train/loss"] for r in metric_writers.read_metrics(workdir) if "train/loss" in r}
+
+
+# ----------------------------------------------------------------------------- resume
+
+
+@pytest.fixture(scope="module")
+def resume_runs(synthetic_data, tmp_path_factory):
+  """2N uninterrupted steps; N steps then a restart with 2N; 2N steps killed after N+1, restarted."""
+  root = tmp_path_factory.mktemp("resume")
+  runs = {}
+  start = time.perf_counter()
+  config = synthetic_config(synthetic_data.data_dir)
+  runs["full"] = {"workdir": str(root / "full"), "recorder": BatchRecorder()}
+  runs["full"]["output"] = run_train(config, runs["full"]["workdir"], runs["full"]["recorder"])[1]
+
+  part = runs["part"] = {"workdir": str(root / "part"), "recorder": BatchRecorder(),
+                         "restart_recorder": BatchRecorder()}
+  run_train(synthetic_config(synthetic_data.data_dir, num_train_steps=N), part["workdir"], part["recorder"])
+  part["steps_before_restart"] = checkpoint_steps(part["workdir"])
+  part["output"] = run_train(config, part["workdir"], part["restart_recorder"])[1]
+
+  crash = runs["crash"] = {"workdir": str(root / "crash"), "recorder": BatchRecorder(fail_call=N + 2),
+                           "restart_recorder": BatchRecorder()}
+  with pytest.raises(Preempted):
+    run_train(config, crash["workdir"], crash["recorder"])
+  crash["steps_before_restart"] = checkpoint_steps(crash["workdir"])
+  crash["output"] = run_train(config, crash["workdir"], crash["restart_recorder"])[1]
+  runs["config"] = config
+  print(f"resume fixture: 5 train_and_evaluate calls in {time.perf_counter() - start:.1f} s")
+  return runs
+
+
+@pytest.mark.parametrize("name", ["part", "crash"])
+def test_resume_gives_bitwise_the_uninterrupted_state(resume_runs, name):
+  config, run, full = resume_runs["config"], resume_runs[name], resume_runs["full"]
+  assert run["steps_before_restart"] == [N], "the restart must begin from the step-N checkpoint"
+  assert f"resumed {run['workdir']} at step {N}" in run["output"]
+  step_a, state_a, data_a = restore_state(config, full["workdir"])
+  step_b, state_b, data_b = restore_state(config, run["workdir"])
+  assert step_a == step_b == 2 * N and int(state_b.step) == 2 * N
+  assert_trees_equal(state_b.params, state_a.params, f"{name}: params after 2N steps")
+  assert_trees_equal(state_b.opt_state, state_a.opt_state, f"{name}: optimizer state after 2N steps")
+  assert data_b == data_a, f"{name}: data iterator state after 2N steps"
+  losses_a, losses_b = train_losses(full["workdir"]), train_losses(run["workdir"])
+  assert set(losses_a) == set(range(1, 2 * N + 1))
+  assert all(losses_b[s] == losses_a[s] for s in range(N + 1, 2 * N + 1)), (losses_a, losses_b)
+  print(f"\n{name}: resumed at step {N}, all {len(jax.tree.leaves(state_a))} state leaves bitwise equal "
+        f"after {2 * N} steps")
+
+
+@pytest.mark.parametrize("name", ["part", "crash"])
+def test_resume_continues_the_data_iterator(resume_runs, name):
+  run, full = resume_runs[name], resume_runs["full"]
+  full_batches = full["recorder"].batches
+  assert len(full_batches) == 2 * N
+  before, after = run["recorder"].batches[:N], run["restart_recorder"].batches
+  assert len(after) == N
+  # The (N+1)-th batch of the uninterrupted run is the first one after the restart, and so on.
+  for i, batch in enumerate(before + after):
+    for key in full_batches[i]:
+      assert np.array_equal(batch[key], full_batches[i][key]), f"{name}: batch {i + 1}, {key}"
+  # ... and not simply the start of the data again.
+  assert not np.array_equal(after[0]["decoder_target_tokens"], full_batches[0]["decoder_target_tokens"])
+  _, _, data_full_n = restore_state(resume_runs["config"], full["workdir"], step=N)
+  _, _, data_run_n = restore_state(resume_runs["config"], run["workdir"], step=N)
+  assert data_run_n == data_full_n
+
+
+def test_training_writes_metrics_tensorboard_and_curves(resume_runs):
+  workdir = resume_runs["full"]["workdir"]
+  rows = metric_writers.read_metrics(workdir)
+  steps_logged = [r["step"] for r in rows if "train/loss" in r]
+  assert steps_logged == list(range(1, 2 * N + 1))
+  for key in ("train/loss", "train/accuracy", "train/grad_norm", "train/learning_rate", "train/steps_per_sec",
+              "train/tokens_per_sec", "train/tflops_per_sec"):
+    assert all(key in r and math.isfinite(r[key]) for r in rows if "train/loss" in r), key
+  assert all(r["train/tflops_per_sec"] > 0 for r in rows if "train/loss" in r)
+  events = glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*"))
+  assert events and all(os.path.getsize(e) > 0 for e in events)
+  from tensorboard.backend.event_processing import event_accumulator  # pylint: disable=import-outside-toplevel
+  acc = event_accumulator.EventAccumulator(os.path.join(workdir, "tensorboard"))
+  acc.Reload()
+  tags = acc.Tags()
+  scalar_tags = set(tags.get("scalars", [])) | set(tags.get("tensors", []))
+  assert "train/loss" in scalar_tags, tags
+  curves = os.path.join(workdir, "curves.png")
+  with open(curves, "rb") as f:
+    assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+  with open(os.path.join(workdir, "config.json")) as f:
+    assert json.load(f)["num_train_steps"] == 2 * N
+
+
+# ----------------------------------------------------------------------------- NaN stop
+
+
+def test_non_finite_loss_stops_with_the_last_good_checkpoint(synthetic_data, tmp_path):
+  # NaN at step 5; logged every 4 steps and checkpointed every 2: the NaN sits in the
+  # un-logged window (5, 6) and must be caught before the step-6 checkpoint is written.
+  config = synthetic_config(synthetic_data.data_dir, num_train_steps=8, log_every=4, checkpoint_every=2)
+  workdir = str(tmp_path / "nan")
+  with pytest.raises(train.NonFiniteLossError) as info:
+    run_train(config, workdir, BatchRecorder(poison_call=5))
+  message = str(info.value)
+  assert "non-finite loss" in message and "at step 5" in message, message
+  assert "last good checkpoint is step 4" in message, message
+  assert checkpoint_steps(workdir) == [2, 4]
+  step, state, _ = restore_state(config, workdir)
+  assert step == 4 and int(state.step) == 4
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
+  assert max(train_losses(workdir)) == 4   # nothing non-finite was logged
+
+
+# ----------------------------------------------------------------------------- workdir checks
+
+
+def _must_not_build(*args, **kwargs):
+  raise AssertionError("the workdir must be checked before the experiment is built / compiled")
+
+
+def test_workdir_under_a_file_fails_at_start(synthetic_data, tmp_path):
+  blocker = tmp_path / "a_file"
+  blocker.write_text("not a folder")
+  config = synthetic_config(synthetic_data.data_dir)
+  for workdir in (blocker / "run", blocker):   # a path under a file; a file as the workdir
+    with pytest.raises(OSError, match=r"workdir .* is not writable"):
+      run_train(config, str(workdir), build_experiment=_must_not_build)
+
+
+def test_full_disk_fails_at_start(synthetic_data, tmp_path, monkeypatch):
+  class Usage:
+    total, used, free = 10 * 2 ** 30, 10 * 2 ** 30, 2 ** 20
+  monkeypatch.setattr(train.shutil, "disk_usage", lambda path: Usage)
+  with pytest.raises(OSError, match=r"only 1\.0 MiB free"):
+    run_train(synthetic_config(synthetic_data.data_dir), str(tmp_path / "run"), build_experiment=_must_not_build)
+
+
+# ----------------------------------------------------------------------------- init_from vs resume
+
+
+def test_init_from_loads_params_only(resume_runs, synthetic_data, tmp_path):
+  source = resume_runs["full"]["workdir"]
+  _, source_state, _ = restore_state(resume_runs["config"], source)
+  config = synthetic_config(synthetic_data.data_dir, init_from=source, num_train_steps=1)
+  config.evals.valid_seen = ml_collections.ConfigDict(dict(split="valid_seen", dedup=True, max_examples=8))
+  captured = {}
+  train_restore = train._restore_params_from_run  # pylint: disable=protected-access
+
+  def capture(path, state, shardings):
+    state = train_restore(path, state, shardings)
+    captured["state"] = jax.device_get(state)   # before the first step donates it
+    return state
+
+  workdir = str(tmp_path / "init_from")
+  result, output = run_train(config, workdir, _restore_params_from_run=capture)
+  assert f"init_from {source} (params of another run)" in output
+  start = captured["state"]
+  assert int(start.step) == 0
+  assert_trees_equal(start.params, source_state.params, "init_from params")
+  tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
+  assert_trees_equal(start.opt_state, jax.device_get(tx.init(start.params)), "init_from optimizer state (fresh)")
+  assert checkpoint_steps(workdir) == [1]   # step 0 + 1, not the source's 2N + 1
+  # The final eval ran (periodic evaluator path): scalars and samples written.
+  assert result["valid_seen"]["num_examples"] == 8
+  assert any("eval/valid_seen/loss" in r for r in metric_writers.read_metrics(workdir))
+  with open(os.path.join(workdir, "samples_valid_seen.jsonl")) as f:
+    samples = [json.loads(line) for line in f]
+  assert samples and all({"step", "input", "reference", "prediction"} <= set(s) for s in samples)
+
+
+def test_resume_from_another_run_continues_its_step(resume_runs, synthetic_data, tmp_path):
+  source = resume_runs["full"]["workdir"]
+  config = synthetic_config(synthetic_data.data_dir, resume=source, num_train_steps=2 * N + 1)
+  workdir = str(tmp_path / "resume_other")
+  recorder = BatchRecorder()
+  _, output = run_train(config, workdir, recorder)
+  assert f"resumed from {source} at step {2 * N}" in output
+  assert checkpoint_steps(workdir) == [2 * N + 1]
+  assert checkpoint_steps(source) == [N, 2 * N], "the other run's workdir is only read"
+  assert len(recorder.batches) == 1
+
+
+# ----------------------------------------------------------------------------- eval and predict modes
+
+
+@pytest.fixture(scope="module")
+def evaluated(resume_runs):
+  config = resume_runs["config"]
+  out = io.StringIO()
+  with contextlib.redirect_stdout(out):
+    result = runner.run_eval(config, resume_runs["full"]["workdir"])
+  return config, result, out.getvalue()
+
+
+def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_runs):
+  config, result, output = evaluated
+  eval_dir = os.path.join(resume_runs["full"]["workdir"], "eval")
+  with open(os.path.join(eval_dir, "metrics_valid_seen_dedup.json")) as f:
+    written = json.load(f)
+  missing = [k for k in METRIC_FIELDS if k not in written]
+  assert not missing, f"metrics JSON lacks {missing}"
+  for key in METRIC_FIELDS:
+    assert isinstance(written[key], (int, float)) and math.isfinite(written[key]), key
+    if key.split("/")[-1] in ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision", "bleu1"):
+      assert 0.0 <= written[key] <= 1.0, (key, written[key])
+  assert 0.0 <= written["single/sacrebleu"] <= 100.0
+  assert written["loss"] > 0 and written["checkpoint_step"] == 2 * N and written["dedup"] is True
+  dedup_indices, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
+  expected = synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  assert written["num_examples"] == len(dedup_indices) == expected
+  assert expected < synthetic_data.manifest["splits"]["valid_seen"]["examples"], "the dedup removed nothing"
+  assert "wrote " in output and "| valid_seen_dedup | single reference |" in output
+  assert result["num_examples"] == expected
+
+
+def test_eval_mode_writes_one_prediction_row_per_example(evaluated, synthetic_data, resume_runs):
+  config = evaluated[0]
+  path = os.path.join(resume_runs["full"]["workdir"], "eval", "predictions_valid_seen_dedup.jsonl")
+  with open(path) as f:
+    rows = [json.loads(line) for line in f]
+  _, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
+  assert len(rows) == len(records) == synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  assert len({r["example_id"] for r in rows}) == len(rows)
+  for row, record in zip(rows, records):
+    assert all(isinstance(row[k], str) for k in ("input", "reference", "prediction"))
+    assert row["reference"] == record["summary"].decode() and row["input"] == record["pddl"].decode()
+
+
+def test_predict_mode_on_a_trajectory_file_and_on_typed_text(resume_runs, synthetic_data, capsys):
+  config = resume_runs["config"]
+  [traj_path] = glob.glob(os.path.join(synthetic_data.alfred_root, "valid_seen", "*", "*", "traj_data.json"))[:1]
+  for predict_input in (traj_path, "GotoLocation desk, PickupObject pen, GotoLocation shelf, PutObject pen shelf"):
+    config.predict_input = predict_input
+    try:
+      result = runner.run_predict(config, resume_runs["full"]["workdir"])
+    finally:
+      config.predict_input = ""
+    printed = capsys.readouterr().out
+    assert isinstance(result["summary"], str) and isinstance(result["input"], str)
+    assert result["input"].startswith("GotoLocation"), result["input"]
+    assert f"summary: {result['summary']}" in printed
+  assert "PickupObject pen" in result["input"]
+
+
+def test_predict_mode_without_input_says_what_to_set(resume_runs):
+  config = resume_runs["config"]
+  with pytest.raises(ValueError, match="predict_input"):
+    runner.run_predict(config, resume_runs["full"]["workdir"])
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+class _FakeExp:
+  """What ``train.dummy_batch`` reads of an experiment."""
+
+  def __init__(self, config):
+    self.config = config
+    self.spec = pipeline.PipelineSpec(config.data.source_view, config.data.target_view,
+                                      tuple(config.data.source_buckets), tuple(config.data.target_buckets))
+
+
+@pytest.mark.parametrize("source", ["pddl", "actions"])
+@pytest.mark.parametrize("target", ["summary", "instructions"])
+def test_t5_config_rows_build(source, target):
+  from alfsum_jax.models import registry  # pylint: disable=import-outside-toplevel
+  config = load_config(f"input={source},target={target}")
+  assert (config.data.source_view, config.data.target_view) == (source, target)
+  assert config.model.name == "t5" and config.model.t5.preset == "small"
+  assert max(config.data.source_buckets) == (768 if source == "actions" else 128)
+  assert max(config.data.target_buckets) == (192 if target == "instructions" else 48)
+  module = registry.build_model(config, 32128)
+  shapes = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), train.dummy_batch(_FakeExp(config), 1),
+                                              deterministic=True))
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
+  assert 60_000_000 < n_params < 61_000_000, n_params   # t5-small: 60.5M
+  smoke = load_config(f"input={source},target={target},smoke")
+  assert smoke.model.t5.preset == "tiny" and smoke.num_train_steps < 10
+
+
+def test_quickstart_config_builds():
+  config = load_config("", "configs/quickstart.py")
+  assert config.data.data_dir == "data/synthetic" and config.model.t5.preset == "tiny"
+
+
+def test_unknown_config_argument_raises():
+  with pytest.raises(KeyError, match="'inptu' unknown"):
+    load_config("inptu=pddl")
+  with pytest.raises(KeyError, match="unknown text view 'pdl'"):
+    load_config("input=pdl")
+
+
+def _main(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+  env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu")
+  return subprocess.run([sys.executable, "-m", "alfsum_jax.main", *args], cwd=REPO_ROOT, env=env,
+                        capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def test_a_typo_in_a_config_override_fails_clearly(tmp_path):
+  workdir = tmp_path / "never"
+  proc = _main("--config", "configs/t5.py:smoke", "--config.num_trian_steps=3", "--workdir", str(workdir))
+  assert proc.returncode != 0
+  assert "num_trian_steps" in proc.stderr and 'Did you mean "num_train_steps"' in proc.stderr, proc.stderr[-2000:]
+  assert not workdir.exists()
+  proc = _main("--config", "configs/t5.py:smok", "--workdir", str(workdir))
+  assert proc.returncode != 0 and "'smok' unknown" in proc.stderr, proc.stderr[-2000:]
+
+
+# ----------------------------------------------------------------------------- real data, command line
+
+
+def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("train", 40), ("valid_seen", 15))):
+  """Extracts the first trajectories of each split that the split file lists; writes a matching
+  split file with only their entries. Returns ``(alfred_root, split_file)``."""
+  with open(split_file) as f:
+    entries = json.load(f)
+  wanted = dict(counts)
+  listed = {s: {e["task"] for e in entries[s]} for s in wanted}
+  chosen: dict[str, list[str]] = {s: [] for s in wanted}
+  with tarfile.open(archive, "r|xz") as tar:
+    for member in tar:
+      parts = member.name.split("/")   # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
+      if len(parts) != 5 or parts[-1] != "traj_data.json" or not member.isfile():
+        continue
+      split, task = parts[1], "/".join(parts[2:4])
+      if split in wanted and len(chosen[split]) < wanted[split] and task in listed[split]:
+        tar.extract(member, out_dir, filter="data")
+        chosen[split].append(task)
+        if all(len(chosen[s]) == wanted[s] for s in wanted):
+          break
+  assert all(len(chosen[s]) == wanted[s] for s in wanted), {s: len(v) for s, v in chosen.items()}
+  reduced = {s: [e for e in entries[s] if e["task"] in set(chosen.get(s, ()))] for s in entries}
+  reduced_path = os.path.join(out_dir, "split_sample.json")
+  with open(reduced_path, "w") as f:
+    json.dump(reduced, f)
+  return os.path.join(out_dir, "json_2.1.0"), reduced_path
+
+
+@pytest.mark.real_data
+def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
+  """Real sample -> preprocess -> train -> resume -> eval, all through the command line."""
+  start = time.perf_counter()
+  times = {}
+  env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=compilation_cache,
+             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+  env.pop("XLA_FLAGS", None)
+
+  def cli(stage, *args):
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                          timeout=600, check=False)
+    times[stage] = round(time.perf_counter() - t, 1)
+    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
+    return proc.stdout
+
+  root, split_file = small_alfred_sample(alfred_shared.archive, alfred_shared.split_file, str(tmp_path / "alfred"))
+  times["extract"] = round(time.perf_counter() - start, 1)
+  data_dir, workdir = str(tmp_path / "data"), str(tmp_path / "run")
+  cli("preprocess", "alfsum_jax.data.preprocess", "--alfred_root", root, "--split_file", split_file, "--out", data_dir,
+      "--spm_vocab_size", "300")
+  with open(os.path.join(data_dir, "manifest.json")) as f:
+    manifest = json.load(f)
+  assert manifest["splits"]["train"]["trajectories"] == 40
+  assert manifest["splits"]["valid_seen"]["trajectories"] == 15
+  assert manifest["provenance"]["absent_splits"] == ["valid_unseen"]
+
+  common = ["--config", f"configs/t5.py:smoke,data_dir={data_dir}", "--workdir", workdir,
+            "--config.progress_bar=False", "--config.evals.valid_seen.max_examples=8"]
+  out = cli("train", "alfsum_jax.main", *common, "--config.num_train_steps=4", "--config.checkpoint_every=2",
+            "--mode=train")
+  assert "scratch" in out and "| valid_seen | single reference |" in out
+  assert checkpoint_steps(workdir) == [2, 4]
+  out = cli("resume", "alfsum_jax.main", *common, "--config.num_train_steps=6", "--config.checkpoint_every=2",
+            "--mode=train")
+  assert f"resumed {workdir} at step 4" in out, out[-2000:]
+  assert checkpoint_steps(workdir) == [2, 4, 6]
+  rows = metric_writers.read_metrics(workdir)
+  assert [r["step"] for r in rows if "train/loss" in r] == [2, 4, 6]   # smoke: log_every 2
+  assert all(math.isfinite(r["train/loss"]) for r in rows if "train/loss" in r)
+  assert glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*"))
+  assert os.path.exists(os.path.join(workdir, "curves.png"))
+
+  out = cli("eval", "alfsum_jax.main", *common, "--mode=eval")
+  with open(os.path.join(workdir, "eval", "metrics_valid_seen_dedup.json")) as f:
+    result = json.load(f)
+  missing = [k for k in METRIC_FIELDS if k not in result]
+  assert not missing, f"metrics JSON lacks {missing}"
+  assert result["num_examples"] == manifest["splits"]["valid_seen"]["dedup_examples"]
+  assert result["checkpoint_step"] == 6
+  with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
+    assert sum(1 for _ in f) == result["num_examples"]
+  duration = time.perf_counter() - start
+  print(f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
+        f"{result['num_examples']} dedup valid_seen examples): {duration:.1f} s; stages {times}")
