@@ -43,13 +43,16 @@ class Evaluator:
     if key not in self._decoders:
       fn = functools.partial(decoding.decode_batch, self.exp.module, max_len=max_len, beam_size=beam_size,
                              length_penalty=length_penalty)
-      self._decoders[key] = jax.jit(lambda params, batch: fn({"params": params}, batch))
+      self._decoders[key] = jax.jit(fn)
     return self._decoders[key]
 
-  def evaluate(self, params, split: str, *, dedup: bool = True, max_examples: int = 0,
+  def evaluate(self, variables, split: str, *, dedup: bool = True, max_examples: int = 0,
                beam_size: int | None = None, max_decode_len: int | None = None,
                length_penalty: float | None = None) -> tuple[dict, list[dict]]:
-    """``(metrics, rows)``: rows hold id, input, reference and prediction per example."""
+    """``(metrics, rows)``: rows hold id, input, reference and prediction per example.
+
+    ``variables``: ``{'params': ..., **model_state}`` (``TrainState.variables``).
+    """
     exp, cfg = self.exp, self.config
     dcfg = cfg.decode
     beam_size = dcfg.beam_size if beam_size is None else beam_size
@@ -67,10 +70,10 @@ class Evaluator:
     decoder = self._decoder(max_len, beam_size, length_penalty)
     for local in ds:
       gbatch = sharding.global_batch(steps.model_inputs(local), exp.mesh)
-      stats = jax.device_get(self._eval_step(params, gbatch))
+      stats = jax.device_get(self._eval_step(variables, gbatch))
       for k, v in stats.items():
         sums[k] = sums.get(k, 0.0) + float(v)
-      tokens = decoder(params, gbatch)
+      tokens = decoder(variables, gbatch)
       tokens = np.asarray(multihost_utils.process_allgather(tokens, tiled=True))
       example_index = np.asarray(multihost_utils.process_allgather(
           sharding.global_batch({"i": local["example_index"]}, exp.mesh)["i"], tiled=True))
@@ -97,10 +100,10 @@ class Evaluator:
                   split=split, dedup=bool(dedup), beam_size=beam_size, max_decode_len=max_len)
     return result, rows
 
-  def run_all(self, params, step: int, writer) -> dict:
+  def run_all(self, variables, step: int, writer) -> dict:
     out = {}
     for name, ecfg in self.config.evals.items():
-      result, rows = self.evaluate(params, ecfg.split, dedup=ecfg.dedup, max_examples=ecfg.max_examples,
+      result, rows = self.evaluate(variables, ecfg.split, dedup=ecfg.dedup, max_examples=ecfg.max_examples,
                                    beam_size=ecfg.get("beam_size"), max_decode_len=ecfg.get("max_decode_len"))
       writer.write_scalars(step, result, prefix=f"eval/{name}/")
       writer.write_samples(step, name, rows[:self.config.num_samples_logged])

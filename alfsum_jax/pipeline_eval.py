@@ -38,13 +38,13 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
     raise ValueError(f"pipeline: the frames model generates {frames_cfg.data.target_view!r} but the text "
                      f"model reads {text_cfg.data.source_view!r}")
 
-  exp1, params1, _ = train.load_for_inference(frames_cfg, pcfg.frames_workdir)
+  exp1, variables1, _ = train.load_for_inference(frames_cfg, pcfg.frames_workdir)
   ev1 = evaluation.Evaluator(exp1, frames_cfg, sharding.batch_sharding(exp1.mesh), sharding.replicated(exp1.mesh))
-  stage1, rows1 = ev1.evaluate(params1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples)
+  stage1, rows1 = ev1.evaluate(variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples)
 
-  exp2, params2, _ = train.load_for_inference(text_cfg, pcfg.text_workdir)
+  exp2, variables2, _ = train.load_for_inference(text_cfg, pcfg.text_workdir)
   generated = [r["prediction"] for r in rows1]
-  outputs = predict.predict_texts(exp2, params2, generated, max_len=text_cfg.decode.max_len or 64,
+  outputs = predict.predict_texts(exp2, variables2, generated, max_len=text_cfg.decode.max_len or 64,
                                   beam_size=text_cfg.decode.beam_size,
                                   length_penalty=text_cfg.decode.length_penalty)
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)

@@ -29,9 +29,12 @@ def _element(index: int, ids: list[int]) -> dict:
           "target": eos, "target_truncated": False}
 
 
-def predict_texts(exp, params, texts: list[str], *, max_len: int = 64, beam_size: int = 1,
+def predict_texts(exp, variables, texts: list[str], *, max_len: int = 64, beam_size: int = 1,
                   length_penalty: float = 0.6) -> list[str]:
-  """Decodes one output per input text, in batches of the config's batch size."""
+  """Decodes one output per input text, in batches of the config's batch size.
+
+  ``variables``: ``{'params': ..., **model_state}`` as :func:`train.load_for_inference` returns.
+  """
   spec = exp.spec
   fn = jax.jit(functools.partial(decoding.decode_batch, exp.module, max_len=max_len, beam_size=beam_size,
                                  length_penalty=length_penalty))
@@ -43,6 +46,6 @@ def predict_texts(exp, params, texts: list[str], *, max_len: int = 64, beam_size
                 for i, t in enumerate(chunk)]
     elements += [_element(-1, [])] * (rows - len(chunk))
     batch = steps.model_inputs(pipeline.PadBatch(spec)(elements))
-    tokens = np.asarray(fn({"params": params}, batch))
+    tokens = np.asarray(fn(variables, batch))
     outputs += [exp.target_tok.decode(row) for row in tokens[:len(chunk)]]
   return outputs

@@ -31,9 +31,9 @@ def run_eval(config: ml_collections.ConfigDict, workdir: str, split: str | None 
              dedup: bool | None = None) -> dict:
   split = split or config.eval_split
   dedup = config.eval_dedup if dedup is None else dedup
-  exp, params, step = train.load_for_inference(config, workdir)
+  exp, variables, step = train.load_for_inference(config, workdir)
   evaluator = evaluation.Evaluator(exp, config, sharding.batch_sharding(exp.mesh), sharding.replicated(exp.mesh))
-  result, rows = evaluator.evaluate(params, split, dedup=dedup)
+  result, rows = evaluator.evaluate(variables, split, dedup=dedup)
   result["checkpoint_step"] = step
   name = f"{split}{'_dedup' if dedup else ''}"
   if jax.process_index() == 0:
@@ -46,9 +46,9 @@ def run_eval(config: ml_collections.ConfigDict, workdir: str, split: str | None 
 def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
   if not config.predict_input:
     raise ValueError("set --config.predict_input to a traj_data.json, a text file or the text itself")
-  exp, params, _ = train.load_for_inference(config, workdir)
+  exp, variables, _ = train.load_for_inference(config, workdir)
   text = predict.source_text(config.predict_input, exp.spec.source_view)
-  [output] = predict.predict_texts(exp, params, [text], max_len=config.decode.max_len or 64,
+  [output] = predict.predict_texts(exp, variables, [text], max_len=config.decode.max_len or 64,
                                    beam_size=config.decode.beam_size, length_penalty=config.decode.length_penalty)
   print(f"input ({exp.spec.source_view}): {text}\n{exp.spec.target_view}: {output}")
   return {"input": text, exp.spec.target_view: output}

@@ -32,6 +32,12 @@ class TrainState(flax.struct.PyTreeNode):
   step: Array
   params: Any
   opt_state: Any
+  model_state: Any = flax.struct.field(default_factory=dict)   # e.g. {'batch_stats': ...}
+
+  @property
+  def variables(self) -> dict:
+    """What ``module.apply`` takes for inference: params plus any model state."""
+    return {"params": self.params, **self.model_state}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,9 +101,16 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation, *,
                     learning_rate_fn: Callable[[Array], Array] | None = None):
   """Builds the pure ``train_step(state, batch, rng) -> (state, metrics)``."""
 
-  def micro_loss(params, micro, rng, normalizer):
-    logits = module.apply({"params": params}, micro, deterministic=False, rngs={"dropout": rng})
-    return loss_and_stats(logits, micro, loss_cfg, normalizer)
+  def micro_loss(params, model_state, micro, rng, normalizer):
+    """Loss of one micro-batch; mutable collections (batch norm statistics) are updated."""
+    variables = {"params": params, **model_state}
+    if model_state:
+      logits, new_state = module.apply(variables, micro, deterministic=False, rngs={"dropout": rng},
+                                       mutable=list(model_state))
+    else:
+      logits, new_state = module.apply(variables, micro, deterministic=False, rngs={"dropout": rng}), {}
+    loss, stats = loss_and_stats(logits, micro, loss_cfg, normalizer)
+    return loss, (stats, dict(new_state))
 
   grad_fn = jax.value_and_grad(micro_loss, has_aux=True)
 
@@ -106,19 +119,22 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation, *,
     rng = jax.random.fold_in(rng, state.step)
     normalizer = _normalizer(batch, loss_cfg)
     if accum_steps == 1:
-      (_, stats), grads = grad_fn(state.params, batch, rng, normalizer)
+      (_, (stats, model_state)), grads = grad_fn(state.params, state.model_state, batch, rng, normalizer)
     else:
       micros = _split_micro(batch, accum_steps)
       zeros = jax.tree.map(jnp.zeros_like, state.params)
 
       def body(carry, xs):
-        grads_acc, stats_acc = carry
+        grads_acc, stats_acc, model_state = carry
         micro, i = xs
-        (_, stats), grads = grad_fn(state.params, micro, jax.random.fold_in(rng, i), normalizer)
-        return (jax.tree.map(jnp.add, grads_acc, grads), jax.tree.map(jnp.add, stats_acc, stats)), None
+        (_, (stats, model_state)), grads = grad_fn(state.params, model_state, micro,
+                                                   jax.random.fold_in(rng, i), normalizer)
+        return (jax.tree.map(jnp.add, grads_acc, grads), jax.tree.map(jnp.add, stats_acc, stats),
+                model_state), None
 
       stats0 = {k: jnp.float32(0) for k in ("loss_sum", "z_loss_sum", "correct_sum", "weight_sum")}
-      (grads, stats), _ = jax.lax.scan(body, (zeros, stats0), (micros, jnp.arange(accum_steps)))
+      (grads, stats, model_state), _ = jax.lax.scan(
+          body, (zeros, stats0, state.model_state), (micros, jnp.arange(accum_steps)))
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     weight = jnp.maximum(stats["weight_sum"], 1.0)
@@ -127,24 +143,28 @@ def make_train_step(module: nn.Module, tx: optax.GradientTransformation, *,
         "token_loss": stats["loss_sum"] / weight,
         "z_loss": stats["z_loss_sum"] / weight,
         "accuracy": stats["correct_sum"] / weight,
-        "grad_norm": optax.global_norm(grads),
-        "param_norm": optax.global_norm(params),
-        "update_norm": optax.global_norm(updates),
+        "grad_norm": optax.tree.norm(grads),
+        "param_norm": optax.tree.norm(params),
+        "update_norm": optax.tree.norm(updates),
         "target_tokens": stats["weight_sum"],
     }
     if learning_rate_fn is not None:
       metrics["learning_rate"] = learning_rate_fn(state.step)
-    return state.replace(step=state.step + 1, params=params, opt_state=opt_state), metrics
+    new_state = state.replace(step=state.step + 1, params=params, opt_state=opt_state, model_state=model_state)
+    return new_state, metrics
 
   return train_step
 
 
 def make_eval_step(module: nn.Module, loss_cfg: LossConfig = LossConfig()):
-  """``eval_step(params, batch) -> sums`` of loss, correct tokens and weights (padding rows weigh 0)."""
+  """``eval_step(variables, batch) -> sums`` of loss, correct tokens and weights (padding rows weigh 0).
 
-  def eval_step(params, batch):
+  ``variables`` is what ``module.apply`` takes: ``{'params': ..., **model_state}``.
+  """
+
+  def eval_step(variables, batch):
     batch = model_inputs(batch)
-    logits = module.apply({"params": params}, batch, deterministic=True)
+    logits = module.apply(variables, batch, deterministic=True)
     _, stats = loss_and_stats(logits, batch, loss_cfg, jnp.float32(1.0))
     stats["examples"] = jnp.sum(batch["example_valid"].astype(jnp.float32)) if "example_valid" in batch \
         else jnp.float32(batch["decoder_target_tokens"].shape[0])
@@ -155,8 +175,21 @@ def make_eval_step(module: nn.Module, loss_cfg: LossConfig = LossConfig()):
 
 def init_state(module: nn.Module, tx: optax.GradientTransformation, batch: Mapping[str, Array],
                rng: Array, params: Any | None = None) -> TrainState:
-  """A fresh state (``params`` given: e.g. pretrained weights, optimizer state new)."""
-  if params is None:
-    params = module.init({"params": rng, "dropout": rng}, model_inputs(batch), deterministic=True)["params"]
-  return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params))
+  """A fresh state; optimizer state new.
+
+  ``params`` (e.g. pretrained weights) replace the initialised ones: the whole
+  tree, or its ``'t5'`` subtree for a model that wraps a T5 (the multimodal
+  T5, whose frame projector stays freshly initialised).
+  """
+  variables = dict(module.init({"params": rng, "dropout": rng}, model_inputs(batch), deterministic=True))
+  init_params = variables.pop("params")
+  if params is not None:
+    if jax.tree.structure(params) == jax.tree.structure(init_params):
+      init_params = params
+    elif isinstance(init_params, Mapping) and "t5" in init_params:
+      init_params = {**init_params, "t5": params}
+    else:
+      raise ValueError("given params do not match the model's parameter tree")
+  return TrainState(step=jnp.zeros((), jnp.int32), params=init_params, opt_state=tx.init(init_params),
+                    model_state=variables)
 

@@ -233,13 +233,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         writer.write_scalars(step, scalars, prefix="train/")
         bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc=f"{scalars['accuracy']:.3f}")
         window_start, window_steps, window_tokens, window_examples, window_flops = time.perf_counter(), 0, 0.0, 0, 0.0
-      if (config.eval_every and step % config.eval_every == 0) or is_last:
-        final_metrics = evaluator.run_all(state.params, step, writer)
-      if step % config.checkpoint_every == 0 or is_last:
+      if step % config.checkpoint_every == 0 or is_last:   # saved before eval: a failed eval loses no steps
         if pending:   # never save a non-finite state; the metrics stay pending for the next log line
           _check_finite(jax.device_get(pending), step - len(pending) + 1, manager, last_good)
         checkpointing.save(manager, step, state, train_iter.get_state(), config_json, force=is_last)
         last_good["step"] = step
+      if (config.eval_every and step % config.eval_every == 0) or is_last:
+        final_metrics = evaluator.run_all(state.variables, step, writer)
   finally:
     bar.close()
     manager.wait_until_finished()
@@ -265,15 +265,18 @@ def loss_config(config: ml_collections.ConfigDict) -> steps.LossConfig:
 
 
 def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
-  """``(experiment, params, step)`` of a trained run (or a Hugging Face T5 via init_from)."""
+  """``(experiment, variables, step)`` of a trained run (or a Hugging Face T5 via init_from).
+
+  ``variables`` is ``{'params': ..., **model_state}``, what decoding and eval take.
+  """
   exp = build_experiment(config)
   manager = checkpointing.make_manager(workdir, async_save=False)
   if manager.latest_step() is None and exp.pretrained_params is not None:
-    return exp, exp.pretrained_params, 0
+    return exp, {"params": exp.pretrained_params}, 0
   tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
   _, abstract, shardings = _state_and_shardings(exp, tx, jax.random.PRNGKey(0))
   restored_step, state, _ = checkpointing.restore(manager, checkpointing.abstract_like(abstract, shardings), step)
-  return exp, state.params, restored_step
+  return exp, state.variables, restored_step
 
 
 def summarize_metrics_json(metrics: dict) -> str:

@@ -223,7 +223,7 @@ def test_padding_tokens_do_not_change_the_loss():
 def test_eval_step_sums_and_counts_only_valid_rows():
   batch = dict(_tiny_batch(), example_valid=np.array([True, False]))
   batch["decoder_loss_weights"] = WEIGHTS * batch["example_valid"][:, None]
-  stats = jax.jit(steps.make_eval_step(FixedLogits()))({"logits": jnp.asarray(LOGITS)}, batch)
+  stats = jax.jit(steps.make_eval_step(FixedLogits()))({"params": {"logits": jnp.asarray(LOGITS)}}, batch)
   want = hand_loss(LOGITS[:1], TARGETS[:1], WEIGHTS[:1])
   np.testing.assert_allclose(float(stats["loss_sum"]), want["loss"] * 3, rtol=1e-5)
   assert float(stats["weight_sum"]) == 3.0 and float(stats["examples"]) == 1.0
@@ -443,3 +443,33 @@ def _main(argv: list[str]) -> None:
 
 if __name__ == "__main__":
   _main(sys.argv[1:])
+
+
+# ---- model state (batch norm statistics) through the shared step
+
+
+def test_batch_norm_statistics_are_carried_by_the_shared_step():
+  from alfsum_jax.data import features  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.models import rnn  # pylint: disable=import-outside-toplevel
+  batch = features.make_learnable_batch(8, channels=16, seed=0)
+  cfg = rnn.RNNConfig(vocab_size=16, conv_channels=(8, 4), hidden=16, num_layers=1, embed_dim=16,
+                      decoder_input_dim=16, dropout=0.0, batch_norm=True)
+  module = rnn.FrameSeq2Seq(cfg)
+  tx = optax.adam(1e-2)
+  state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
+  assert "batch_stats" in state.model_state
+  before = jax.tree.map(np.asarray, state.model_state)
+  step = jax.jit(steps.make_train_step(module, tx))
+  losses = []
+  for _ in range(5):
+    state, metrics = step(state, batch, jax.random.PRNGKey(1))
+    losses.append(float(metrics["loss"]))
+  changed = jax.tree.map(lambda a, b: not np.allclose(a, np.asarray(b)), before, state.model_state)
+  assert any(jax.tree.leaves(changed)), "running statistics never updated"
+  assert losses[-1] < losses[0]
+  stats = jax.jit(steps.make_eval_step(module))(state.variables, batch)
+  assert np.isfinite(float(stats["loss_sum"]))
+  # accumulation carries the statistics through the micro-batches too
+  acc = jax.jit(steps.make_train_step(module, tx, accum_steps=2))
+  state2, _ = acc(steps.init_state(module, tx, batch, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1))
+  assert jax.tree.structure(state2.model_state) == jax.tree.structure(state.model_state)
