@@ -70,6 +70,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.accum_steps = 1
 
   c.num_train_steps = 2000
+  c.max_train_seconds = 0.0   # > 0: stop (checkpoint + final eval) once this wall time is spent
   c.log_every = 50
   c.eval_every = 500
   c.checkpoint_every = 500

@@ -197,6 +197,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
           f"{jax.device_count()} {jax.devices()[0].platform} device(s), {jax.process_count()} process(es)")
   peak = config.peak_flops_per_device * jax.device_count() if config.peak_flops_per_device else 0.0
 
+  run_start = time.time()
   last_good = {"step": start_step}
   final_metrics: dict = {}
   bar = tqdm.tqdm(total=num_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
@@ -218,7 +219,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
           * jax.process_count()
       window_flops += flops.train_step_flops(exp.module, {k: v.shape for k, v in gbatch.items()})
       pending.append(metrics)
-      is_last = step == num_steps
+      is_last = step == num_steps or (step % config.log_every == 0 and _out_of_time(config, run_start))
       if step % config.log_every == 0 or is_last:
         fetched = jax.device_get(pending)
         pending = []
@@ -240,6 +241,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         last_good["step"] = step
       if (config.eval_every and step % config.eval_every == 0) or is_last:
         final_metrics = evaluator.run_all(state.variables, step, writer)
+      if is_last:
+        break
   finally:
     bar.close()
     manager.wait_until_finished()
@@ -247,6 +250,17 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   if is_main:
     metric_writers.plot_curves(workdir)
   return final_metrics
+
+
+def _out_of_time(config: ml_collections.ConfigDict, run_start: float) -> bool:
+  """``max_train_seconds`` reached (decided by process 0 so that all processes stop together)."""
+  if not config.get("max_train_seconds"):
+    return False
+  over = np.asarray(time.time() - run_start >= config.max_train_seconds)
+  if jax.process_count() > 1:
+    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    over = multihost_utils.broadcast_one_to_all(over)
+  return bool(over)
 
 
 def _check_finite(fetched: list[dict], first_step: int, manager, last_good: dict) -> None:

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# One Table-1 text row trained from scratch on this CPU within a wall-time budget (issue 9).
+#   bash launch/quality_run.sh pddl summary 2700 [extra main flags]
+# Writes runs/<input>_<target>/ (checkpoints, metrics.jsonl, curves.png, eval/); re-running the
+# same command resumes from the last checkpoint.
+set -euo pipefail
+input=${1:?input view}; target=${2:?target view}; seconds=${3:-3600}; shift 3 || true
+workdir=runs/${input}_${target}
+export HF_HUB_OFFLINE=1
+python -m alfsum_jax.main --workdir "$workdir" \
+  --config "configs/t5.py:input=$input,target=$target,size=cpu_small,data_dir=${DATA_DIR:-data/alfred}" \
+  --config.max_train_seconds="$seconds" --config.num_train_steps="${STEPS:-12000}" \
+  --config.data.batch_size=64 --config.optimizer.learning_rate=1e-3 --config.optimizer.warmup_steps=400 \
+  --config.log_every=50 --config.eval_every=1000 --config.checkpoint_every=500 --config.progress_bar=False "$@"
+python -m alfsum_jax.main --workdir "$workdir" --mode=eval \
+  --config "configs/t5.py:input=$input,target=$target,size=cpu_small,data_dir=${DATA_DIR:-data/alfred}" \
+  --config.data.batch_size=64 "$@"
