@@ -1,0 +1,76 @@
+r"""A non-learned floor: the nearest train plan's first annotation.
+
+    python -m alfsum_jax.baselines --data_dir data/alfred --source pddl --target summary
+
+For every evaluation example, the train trajectory whose ``source`` text (PDDL
+or actions) is most similar (Jaccard overlap of the word multisets; ties to
+the first in record order) lends its first annotation's ``target`` text as
+the prediction. Scored like the models (both protocols), so a model's figures
+can be read against what retrieval alone achieves.
+"""
+
+from __future__ import annotations
+
+import collections
+
+from absl import app, flags
+
+from alfsum_jax import evaluation, metrics
+from alfsum_jax.data import pipeline, shards
+
+
+def _text(v) -> str:
+  return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _bag(text: str) -> collections.Counter:
+  return collections.Counter(text.replace(",", " ").split())
+
+
+def nearest_neighbour_rows(data_dir: str, source: str, target: str, split: str = "valid_seen",
+                           dedup: bool = True) -> tuple[list[dict], list[dict]]:
+  train = shards.open_split(data_dir, "train", ("task", "repeat_idx", source, target))
+  first: dict[str, tuple[collections.Counter, str]] = {}
+  for i in range(len(train)):
+    rec = train[i]
+    task = _text(rec["task"])
+    if task not in first or rec["repeat_idx"] < first[task][2]:
+      first[task] = (_bag(_text(rec[source])), _text(rec[target]), rec["repeat_idx"])
+  candidates = [(bag, text) for bag, text, _ in first.values()]
+  _, records = pipeline.eval_records(data_dir, split, dedup)
+  cache: dict[str, str] = {}
+  rows = []
+  for rec in records:
+    query = _text(rec[source])
+    if query not in cache:
+      q = _bag(query)
+      best, best_score = "", -1.0
+      for bag, text in candidates:
+        inter = sum((q & bag).values())
+        score = inter / max(sum((q | bag).values()), 1)
+        if score > best_score:
+          best, best_score = text, score
+      cache[query] = best
+    rows.append({"example_id": _text(rec["example_id"]), "task": _text(rec["task"]),
+                 "repeat_idx": int(rec["repeat_idx"]), "input": query,
+                 "reference": _text(rec[target]), "prediction": cache[query]})
+  return rows, records
+
+
+_DATA = flags.DEFINE_string("data_dir", "data/alfred", "Preprocessed data.")
+_SOURCE = flags.DEFINE_string("source", "pddl", "Source view.")
+_TARGET = flags.DEFINE_string("target", "summary", "Target view.")
+_SPLIT = flags.DEFINE_string("split", "valid_seen", "Split to score.")
+
+
+def main(argv):
+  del argv
+  rows, records = nearest_neighbour_rows(_DATA.value, _SOURCE.value, _TARGET.value, _SPLIT.value)
+  result = evaluation.score_rows(rows, records, _TARGET.value)
+  cols = lambda p: {k[len(p) + 1:]: v for k, v in result.items() if k.startswith(p + "/")}  # noqa: E731
+  print(metrics.paper_table(cols("single"), cols("multi"), name=f"nearest train {_SOURCE.value} -> {_TARGET.value}"))
+  print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
+
+
+if __name__ == "__main__":
+  app.run(main)
