@@ -108,14 +108,22 @@ def summarize(run: dict, warmup: int) -> dict:
   }
 
 
-def measured_table(results: list[dict], reference: dict) -> str:
+def max_loss_diff(a: dict, b: dict) -> float:
+  return max(abs(a["losses"][s] - b["losses"][s]) for s in a["losses"])
+
+
+def measured_table(results: list[dict]) -> str:
+  """One row per run; losses compared with the 1-device run and with the 1-process run of as many devices."""
+  one_process = {r["devices"]: r for r in results if r["processes"] == 1}
   lines = ["| run | devices | processes | steps/s | examples/s | tokens/s | first step (compile) s | "
-           "run wall s | max abs loss diff vs 1 device |", "|---|---|---|---|---|---|---|---|---|"]
+           "run wall s | max abs loss diff vs 1 device | vs 1 process, same devices |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
   for r in results:
-    diff = max(abs(r["losses"][s] - reference["losses"][s]) for s in reference["losses"])
+    same = one_process.get(r["devices"]) if r["processes"] > 1 else None
     lines.append(f"| {r['name']} | {r['devices']} | {r['processes']} | {r['steps_per_sec']:.2f} | "
                  f"{r['examples_per_sec']:.1f} | {r['tokens_per_sec']:.0f} | {r['first_step_s']:.1f} | "
-                 f"{r['wall_s']:.0f} | {diff:.2e} |")
+                 f"{r['wall_s']:.0f} | {max_loss_diff(r, results[0]):.2e} | "
+                 f"{f'{max_loss_diff(r, same):.2e}' if same else '-'} |")
   return "\n".join(lines)
 
 
@@ -254,7 +262,7 @@ def main() -> None:
       print(f"# {name}: {results[-1]['steps_per_sec']:.2f} steps/s, run {run['wall_s']:.0f} s", file=sys.stderr)
     print(f"## Measured: T5 smoke (configs/t5.py:smoke), global batch {args.batch}, {args.steps} steps, "
           f"rates over steps {args.warmup + 1}-{args.steps}, {os.cpu_count()} CPU core(s)\n")
-    print(measured_table(results, results[0]))
+    print(measured_table(results))
     print("\nTrain loss per step:\n")
     print(loss_table(results))
     print()
