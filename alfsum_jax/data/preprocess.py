@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from absl import app, flags
 import tqdm
 
-from alfsum_jax.data import alfred, shards, tokenizers
+from alfsum_jax.data import alfred, features, shards, tokenizers
 
 WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
 
@@ -59,8 +59,10 @@ def build_tokenizers(train: Sequence[alfred.Example], out_dir: str, spm_vocab_si
                                           spm_vocab_size)
     info["spm"] = {"path": os.path.relpath(path, out_dir),
                    "vocab_size": tokenizers.SentencePieceTokenizer(path).vocab_size}
-  for view in WORD_VIEWS:
-    vocab = tokenizers.WordTokenizer.build((getattr(e, view) for e in train), min_count=word_min_count)
+  texts_of = {view: (lambda v: (getattr(e, v) for e in train))(view) for view in WORD_VIEWS}
+  texts_of["all"] = (getattr(e, v) for e in train for v in WORD_VIEWS)   # one vocabulary for T5 (shared)
+  for view, texts in texts_of.items():
+    vocab = tokenizers.WordTokenizer.build(texts, min_count=word_min_count)
     path = os.path.join(tok_dir, f"words_{view}.json")
     vocab.save(path)
     info[f"words:{view}"] = {"path": os.path.relpath(path, out_dir), "vocab_size": vocab.vocab_size}
@@ -121,7 +123,7 @@ def main(argv):
     manifest = preprocess(_ROOT.value, _SPLIT_FILE.value, _OUT.value, _SPLITS.value,
                           on_error=_ON_ERROR.value, spm_vocab_size=_SPM_VOCAB.value,
                           word_min_count=_WORD_MIN_COUNT.value, features_root=_FEATURES.value)
-  except alfred.AlfredError as e:
+  except (alfred.AlfredError, features.FeatureError) as e:   # --on_error=fail: the path and field
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(summary_table(manifest))

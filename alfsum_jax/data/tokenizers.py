@@ -10,7 +10,8 @@ Specs accepted by :func:`load_tokenizer`:
                    the preprocessing (``<data_dir>/tokenizers/spm.model``)
 ``words:<view>``   the word vocabulary of one text view (``summary``,
                    ``instructions``, ``pddl``, ``actions``, ...), the RNN models'
-                   "task-dependent word vocabulary"
+                   "task-dependent word vocabulary"; ``words:all`` is the union
+                   of every view's words (a shared vocabulary for T5 from scratch)
 ``hf:<dir|hub id>`` a Hugging Face tokenizer (e.g. the ``t5-base`` one, or the
                    directory of a checkpoint); offline, a hub id fails clearly
 a path             a ``.model`` SentencePiece file or a words ``.json`` file
