@@ -489,11 +489,14 @@ def test_preprocess_writes_shards_manifest_and_tokenizers(synthetic_data, synthe
   for name in ("dataset_info.json", "features.json"):
     assert os.path.isfile(os.path.join(shards.shard_dir(out), name))
   tok = manifest["tokenizers"]
-  assert set(tok) == {"spm"} | {f"words:{v}" for v in preprocess.WORD_VIEWS}
+  assert set(tok) == {"spm", "words:all"} | {f"words:{v}" for v in preprocess.WORD_VIEWS}
   for spec, info in tok.items():
     assert os.path.isfile(os.path.join(out, info["path"]))
     assert tokenizers.load_tokenizer(spec, out).vocab_size == info["vocab_size"]
   assert 100 < tok["spm"]["vocab_size"] <= 300
+  shared = set(tokenizers.load_tokenizer("words:all", out).words)
+  for view in preprocess.WORD_VIEWS:   # the shared vocabulary is the union of the views'
+    assert set(tokenizers.load_tokenizer(f"words:{view}", out).words) <= shared
 
 
 def test_shards_hold_every_example_exactly(synthetic_data, synthetic_alfred):
