@@ -57,20 +57,24 @@ def nearest_neighbour_rows(data_dir: str, source: str, target: str, split: str =
   return rows, records
 
 
-_DATA = flags.DEFINE_string("data_dir", "data/alfred", "Preprocessed data.")
-_SOURCE = flags.DEFINE_string("source", "pddl", "Source view.")
-_TARGET = flags.DEFINE_string("target", "summary", "Target view.")
-_SPLIT = flags.DEFINE_string("split", "valid_seen", "Split to score.")
+def _define_flags() -> None:
+  """Flags exist only when run as a script, so importing this module never clashes."""
+  flags.DEFINE_string("data_dir", "data/alfred", "Preprocessed data.")
+  flags.DEFINE_string("source", "pddl", "Source view.")
+  flags.DEFINE_string("target", "summary", "Target view.")
+  flags.DEFINE_string("split", "valid_seen", "Split to score.")
 
 
 def main(argv):
   del argv
-  rows, records = nearest_neighbour_rows(_DATA.value, _SOURCE.value, _TARGET.value, _SPLIT.value)
-  result = evaluation.score_rows(rows, records, _TARGET.value)
+  f = flags.FLAGS
+  rows, records = nearest_neighbour_rows(f.data_dir, f.source, f.target, f.split)
+  result = evaluation.score_rows(rows, records, f.target)
   cols = lambda p: {k[len(p) + 1:]: v for k, v in result.items() if k.startswith(p + "/")}  # noqa: E731
-  print(metrics.paper_table(cols("single"), cols("multi"), name=f"nearest train {_SOURCE.value} -> {_TARGET.value}"))
+  print(metrics.paper_table(cols("single"), cols("multi"), name=f"nearest train {f.source} -> {f.target}"))
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

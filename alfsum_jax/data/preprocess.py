@@ -29,15 +29,17 @@ from alfsum_jax.data import alfred, features, shards, tokenizers
 
 WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
 
-_ROOT = flags.DEFINE_string("alfred_root", None, "json_2.1.0 folder or .tar.* archive.", required=True)
-_SPLIT_FILE = flags.DEFINE_string("split_file", None, "Official split file (oct21.json).", required=True)
-_OUT = flags.DEFINE_string("out", None, "Output folder.", required=True)
-_SPLITS = flags.DEFINE_list("splits", list(alfred.SPLITS), "Splits to write (when present).")
-_ON_ERROR = flags.DEFINE_enum("on_error", "skip", ["skip", "fail"], "Bad input: record and go on, or stop.")
-_SPM_VOCAB = flags.DEFINE_integer("spm_vocab_size", 4000, "SentencePiece vocabulary size (0: none).")
-_WORD_MIN_COUNT = flags.DEFINE_integer("word_min_count", 1, "Min train count of a word in a word vocabulary.")
-_FEATURES = flags.DEFINE_string(
-    "features", None, "Folder of ALFRED feat_conv.pt files (<split>/<task>/feat_conv.pt) to add frames.")
+def _define_flags() -> None:
+  """Flags exist only when run as a script, so importing this module never clashes."""
+  flags.DEFINE_string("alfred_root", None, "json_2.1.0 folder or .tar.* archive.", required=True)
+  flags.DEFINE_string("split_file", None, "Official split file (oct21.json).", required=True)
+  flags.DEFINE_string("out", None, "Output folder.", required=True)
+  flags.DEFINE_list("splits", list(alfred.SPLITS), "Splits to write (when present).")
+  flags.DEFINE_enum("on_error", "skip", ["skip", "fail"], "Bad input: record and go on, or stop.")
+  flags.DEFINE_integer("spm_vocab_size", 4000, "SentencePiece vocabulary size (0: none).")
+  flags.DEFINE_integer("word_min_count", 1, "Min train count of a word in a word vocabulary.")
+  flags.DEFINE_string("features", None,
+                      "Folder of ALFRED feat_conv.pt files (<split>/<task>/feat_conv.pt) to add frames.")
 
 
 def train_texts(examples: Sequence[alfred.Example]) -> list[str]:
@@ -119,10 +121,11 @@ def summary_table(manifest: dict) -> str:
 
 def main(argv):
   del argv
+  f = flags.FLAGS
   try:
-    manifest = preprocess(_ROOT.value, _SPLIT_FILE.value, _OUT.value, _SPLITS.value,
-                          on_error=_ON_ERROR.value, spm_vocab_size=_SPM_VOCAB.value,
-                          word_min_count=_WORD_MIN_COUNT.value, features_root=_FEATURES.value)
+    manifest = preprocess(f.alfred_root, f.split_file, f.out, f.splits, on_error=f.on_error,
+                          spm_vocab_size=f.spm_vocab_size, word_min_count=f.word_min_count,
+                          features_root=f.features)
   except (alfred.AlfredError, features.FeatureError) as e:   # --on_error=fail: the path and field
     print(f"error: {e}", file=sys.stderr)
     return 2
@@ -134,9 +137,10 @@ def main(argv):
       print(f"... {c['rejected_count'] - 20} more in manifest.json")
   if manifest["provenance"]["absent_splits"]:
     print("absent splits:", ", ".join(manifest["provenance"]["absent_splits"]))
-  print(f"wrote {_OUT.value} in {manifest['timing_s']['total']:.1f} s")
+  print(f"wrote {f.out} in {manifest['timing_s']['total']:.1f} s")
   return 0
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)

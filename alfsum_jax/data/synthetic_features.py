@@ -65,15 +65,19 @@ def write_feature_files(alfred_root: str, out_root: str, seed: int = 0) -> int:
   return count
 
 
-_ROOT = flags.DEFINE_string("alfred_root", None, "Synthetic json_2.1.0 folder.", required=True)
-_OUT = flags.DEFINE_string("out", None, "Output features root.", required=True)
+def _define_flags() -> None:
+  """Flags exist only when run as a script, so importing this module never clashes."""
+  flags.DEFINE_string("alfred_root", None, "Synthetic json_2.1.0 folder.", required=True)
+  flags.DEFINE_string("out", None, "Output features root.", required=True)
 
 
 def main(argv):
   del argv
-  n = write_feature_files(_ROOT.value, _OUT.value)
-  print(f"wrote {n} SYNTHETIC feat_conv.pt files under {_OUT.value}")
+  f = flags.FLAGS
+  n = write_feature_files(f.alfred_root, f.out)
+  print(f"wrote {n} SYNTHETIC feat_conv.pt files under {f.out}")
 
 
 if __name__ == "__main__":
+  _define_flags()
   app.run(main)
