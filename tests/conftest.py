@@ -20,11 +20,11 @@ import subprocess
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # One persistent XLA compilation cache for the whole session, subprocesses included: many tests
 # compile the same tiny models, and a cached executable is the same program (bitwise results).
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:   # .ci/run sets one for all pytest-xdist workers
   import tempfile  # pylint: disable=g-import-not-at-top
   os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="alfsum_xla_cache_")
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
-  os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest  # pylint: disable=wrong-import-position
 
