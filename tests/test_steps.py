@@ -16,6 +16,7 @@ for the different summation order of the cross-device reductions.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -86,7 +87,12 @@ def base_optimizer_config(**overrides):
 
 def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) -> dict:
   """``num_steps`` train steps of the tiny T5 on a (data, fsdp) mesh, jitted as train.py does."""
-  module = t5.T5(tiny_t5_config())
+  # Gated GELU, not ReLU: with a kinked activation a pre-activation within
+  # rounding of 0 can flip between reduction orders, and Adam turns that flip
+  # into a full-size update difference within a few steps (measured: 1e-4 in
+  # an MLP kernel after 3 steps, 4e-4 relative in the grad norm after 5), which
+  # would hide the rounding-level agreement this comparison is about.
+  module = t5.T5(dataclasses.replace(tiny_t5_config(), feed_forward_proj="gated-gelu"))
   tx, lr_fn = optim.make_optimizer(base_optimizer_config(warmup_steps=2, learning_rate=3e-3), 20)
   mesh = sharding.make_mesh(mesh_data, mesh_fsdp, devices=jax.devices()[:mesh_data * mesh_fsdp])
   batches = make_batches(num_steps)

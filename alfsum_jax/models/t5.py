@@ -34,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from alfsum_jax.models import fast_ops
 from alfsum_jax.models.interface import PAD_ID
 
 Array = jax.Array
@@ -70,6 +71,13 @@ class T5Config:
     multiplied by ``d_model**-0.5`` before the head. transformers 5.x treats
     these as independent facts (tying is decided by whether the checkpoint
     stores a distinct ``lm_head.weight``), so they are two fields here too.
+
+    ``fast_matmul`` routes the projections and the LM head through
+    ``fast_ops.dense`` (custom VJP: bf16 dots accumulate in f32 and the weight
+    gradient avoids XLA:CPU's slow transposed layouts; float32 forward
+    unchanged). ``fast_dropout`` draws dropout masks from ``fast_ops.dropout``'s
+    counter hash instead of threefry (same distribution, another random
+    stream). Both are pure speed switches; see docs/PERFORMANCE.md.
     """
 
     vocab_size: int = 32128
@@ -90,6 +98,8 @@ class T5Config:
     param_dtype: Any = jnp.float32
     scan_layers: bool = False
     remat: bool = False
+    fast_matmul: bool = True
+    fast_dropout: bool = True
 
     def __post_init__(self):
         if self.num_decoder_layers is None:
@@ -252,8 +262,66 @@ class RelativePositionBias(nn.Module):
         return jnp.transpose(bias_QxKxH, (2, 0, 1))[None]
 
 
-def _dense(cfg: T5Config, features: int, fan_in: float, name: str) -> nn.Dense:
+class Dense(nn.Module):
+    """Bias-free ``x @ kernel`` through ``fast_ops.dense``; parameters exactly as ``nn.Dense``'s.
+
+    The kernel is created in ``setup`` (its input size is given), so sibling
+    projections of one input can be run as one matmul (:func:`dense_group`).
+    """
+
+    features: int
+    in_features: int
+    config: T5Config
+    kernel_init: Any
+
+    def setup(self):
+        cfg = self.config
+        self.kernel = self.param("kernel", self.kernel_init, (self.in_features, self.features), cfg.param_dtype)
+
+    def __call__(self, x: Array) -> Array:
+        return fast_ops.dense(x, self.kernel, dtype=self.config.dtype)
+
+
+def dense_group(x: Array, projections: tuple[nn.Module, ...]) -> tuple[Array, ...]:
+    """``tuple(p(x) for p in projections)``; ``fast_ops`` projections as one matmul.
+
+    Q/K/V of self-attention (and K/V of cross-attention, wi_0/wi_1 of a gated
+    MLP) share their input: concatenating the kernels makes one larger dot
+    in each of forward, input gradient and weight gradient, and one transpose
+    of ``x`` instead of one per projection. The parameters stay separate.
+    """
+    if len(projections) == 1 or not all(isinstance(p, Dense) for p in projections):
+        return tuple(p(x) for p in projections)
+    cfg = projections[0].config
+    kernel = jnp.concatenate([p.kernel for p in projections], axis=1)
+    y = fast_ops.dense(x, kernel, dtype=cfg.dtype)
+    splits = np.cumsum([p.features for p in projections])[:-1]
+    return tuple(jnp.split(y, splits, axis=-1))
+
+
+class FastDropout(nn.Module):
+    """``nn.Dropout`` with ``fast_ops.dropout``'s hash-based mask (same call signature)."""
+
+    rate: float
+    deterministic: bool | None = None
+
+    @nn.compact
+    def __call__(self, x: Array, deterministic: bool | None = None) -> Array:
+        deterministic = nn.merge_param("deterministic", self.deterministic, deterministic)
+        if deterministic or self.rate == 0.0:
+            return x
+        return fast_ops.dropout(x, self.rate, self.make_rng("dropout"))
+
+
+def _dropout(cfg: T5Config, deterministic: bool | None = None) -> nn.Module:
+    cls = FastDropout if cfg.fast_dropout else nn.Dropout
+    return cls(cfg.dropout_rate, deterministic=deterministic)
+
+
+def _dense(cfg: T5Config, features: int, in_features: int, fan_in: float, name: str) -> nn.Module:
     """Bias-free projection initialised like Hugging Face's T5 (std = fan_in**-0.5)."""
+    if cfg.fast_matmul:
+        return Dense(features, in_features, cfg, nn.initializers.normal(fan_in**-0.5), name=name)
     return nn.Dense(
         features,
         use_bias=False,
@@ -276,11 +344,11 @@ class Attention(nn.Module):
     def setup(self):
         cfg = self.config
         inner = cfg.num_heads * cfg.d_kv
-        self.q = _dense(cfg, inner, cfg.d_model * cfg.d_kv, "q")
-        self.k = _dense(cfg, inner, cfg.d_model, "k")
-        self.v = _dense(cfg, inner, cfg.d_model, "v")
-        self.o = _dense(cfg, cfg.d_model, inner, "o")
-        self.dropout = nn.Dropout(cfg.dropout_rate, deterministic=self.deterministic)
+        self.q = _dense(cfg, inner, cfg.d_model, cfg.d_model * cfg.d_kv, "q")
+        self.k = _dense(cfg, inner, cfg.d_model, cfg.d_model, "k")
+        self.v = _dense(cfg, inner, cfg.d_model, cfg.d_model, "v")
+        self.o = _dense(cfg, cfg.d_model, inner, inner, "o")
+        self.dropout = _dropout(cfg, deterministic=self.deterministic)
 
     def _split_heads(self, x_BxTxI: Array) -> Array:
         cfg = self.config
@@ -290,10 +358,17 @@ class Attention(nn.Module):
         return self._split_heads(self.q(x_BxTxD))
 
     def project_kv(self, x_BxSxD: Array) -> tuple[Array, Array]:
-        return self._split_heads(self.k(x_BxSxD)), self._split_heads(self.v(x_BxSxD))
+        k, v = dense_group(x_BxSxD, (self.k, self.v))
+        return self._split_heads(k), self._split_heads(v)
+
+    def project_qkv(self, x_BxTxD: Array) -> tuple[Array, Array, Array]:
+        """Self-attention's q, k, v of one input (one matmul with ``fast_matmul``)."""
+        return tuple(self._split_heads(y) for y in dense_group(x_BxTxD, (self.q, self.k, self.v)))
 
     def attend(self, q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
         """Softmax(q.k + bias) @ v, masked where ``mask`` is False; returns BxTxD."""
+        if self.config.fast_matmul and q_BxTxHxK.shape[1] > 1:
+            return self._attend_head_major(q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, bias_1xHxTxS, mask_Bx1xTxS)
         logits_BxHxTxS = jnp.einsum(
             "bthk,bshk->bhts", q_BxTxHxK, k_BxSxHxK, preferred_element_type=_F32
         )
@@ -305,7 +380,39 @@ class Attention(nn.Module):
         out_BxTxHxK = jnp.einsum("bhts,bshk->bthk", probs_BxHxTxS, v_BxSxHxK)
         return self.o(out_BxTxHxK.reshape(*out_BxTxHxK.shape[:2], -1))
 
+    def _attend_head_major(self, q_BxTxHxK, k_BxSxHxK, v_BxSxHxK, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
+        """``attend`` on [B*H, T, K] copies with ``fast_ops.bmm`` (training / teacher forcing).
+
+        The same math; the two attention matmuls and their four gradients all
+        run as batch-leading, row-major dots (bf16 operands, f32 results in
+        bf16 mode). Cached single-position decoding keeps the einsum path,
+        which reads the [B, S, H, K] cache without copying it.
+        """
+        cfg = self.config
+        b, t, h, k = q_BxTxHxK.shape
+        s = k_BxSxHxK.shape[1]
+
+        def heads(x_BxLxHxK):
+            return jnp.transpose(x_BxLxHxK, (0, 2, 1, 3)).reshape(b * h, x_BxLxHxK.shape[1], k)
+
+        logits_BxHxTxS = fast_ops.bmm(
+            heads(q_BxTxHxK), heads(k_BxSxHxK), transpose_b=True, dtype=cfg.dtype, out_dtype=_F32
+        ).reshape(b, h, t, s)
+        if bias_1xHxTxS is not None:
+            if bias_1xHxTxS.shape == (1,) + logits_BxHxTxS.shape[1:]:
+                logits_BxHxTxS = fast_ops.add_broadcast(logits_BxHxTxS, bias_1xHxTxS)
+            else:
+                logits_BxHxTxS = logits_BxHxTxS + bias_1xHxTxS
+        logits_BxHxTxS = jnp.where(mask_Bx1xTxS, logits_BxHxTxS, _MASK_VALUE)
+        probs_BxHxTxS = jax.nn.softmax(logits_BxHxTxS, axis=-1)
+        probs_BxHxTxS = self.dropout(probs_BxHxTxS).astype(cfg.dtype)
+        out_BHxTxK = fast_ops.bmm(probs_BxHxTxS.reshape(b * h, t, s), heads(v_BxSxHxK), dtype=cfg.dtype)
+        out_BxTxI = jnp.transpose(out_BHxTxK.reshape(b, h, t, k), (0, 2, 1, 3)).reshape(b, t, h * k)
+        return self.o(out_BxTxI)
+
     def __call__(self, x_BxTxD, kv_BxSxD, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
+        if kv_BxSxD is x_BxTxD:
+            return self.attend(*self.project_qkv(x_BxTxD), bias_1xHxTxS, mask_Bx1xTxS)
         return self.attend(self.project_q(x_BxTxD), *self.project_kv(kv_BxSxD), bias_1xHxTxS, mask_Bx1xTxS)
 
 
@@ -319,12 +426,13 @@ class MLP(nn.Module):
     def __call__(self, x_BxTxD: Array) -> Array:
         cfg = self.config
         if cfg.is_gated:
-            h = cfg.activation(_dense(cfg, cfg.d_ff, cfg.d_model, "wi_0")(x_BxTxD))
-            h = h * _dense(cfg, cfg.d_ff, cfg.d_model, "wi_1")(x_BxTxD)
+            h0, h1 = dense_group(x_BxTxD, (_dense(cfg, cfg.d_ff, cfg.d_model, cfg.d_model, "wi_0"),
+                                           _dense(cfg, cfg.d_ff, cfg.d_model, cfg.d_model, "wi_1")))
+            h = cfg.activation(h0) * h1
         else:
-            h = cfg.activation(_dense(cfg, cfg.d_ff, cfg.d_model, "wi")(x_BxTxD))
-        h = nn.Dropout(cfg.dropout_rate)(h, deterministic=self.deterministic)
-        return _dense(cfg, cfg.d_model, cfg.d_ff, "wo")(h)
+            h = cfg.activation(_dense(cfg, cfg.d_ff, cfg.d_model, cfg.d_model, "wi")(x_BxTxD))
+        h = _dropout(cfg)(h, deterministic=self.deterministic)
+        return _dense(cfg, cfg.d_model, cfg.d_ff, cfg.d_ff, "wo")(h)
 
 
 class EncoderBlock(nn.Module):
@@ -336,7 +444,7 @@ class EncoderBlock(nn.Module):
     @nn.compact
     def __call__(self, x_BxLxD: Array, cache: None, ctx: Mapping[str, Array]):
         cfg, det = self.config, self.deterministic
-        drop = nn.Dropout(cfg.dropout_rate, deterministic=det)
+        drop = _dropout(cfg, deterministic=det)
         h = RMSNorm(cfg, name="pre_self_attention_norm")(x_BxLxD)
         h = Attention(cfg, det, name="self_attention")(h, h, ctx["bias"], ctx["mask"])
         x_BxLxD = x_BxLxD + drop(h)
@@ -368,10 +476,9 @@ class DecoderBlock(nn.Module):
             cross_k, cross_v = cross_attn.project_kv(ctx["encoder_outputs"])
             return x_BxTxD, {"cross_k": cross_k, "cross_v": cross_v}
 
-        drop = nn.Dropout(cfg.dropout_rate, deterministic=det)
+        drop = _dropout(cfg, deterministic=det)
         h = RMSNorm(cfg, name="pre_self_attention_norm")(x_BxTxD)
-        q = self_attn.project_q(h)
-        k, v = self_attn.project_kv(h)
+        q, k, v = self_attn.project_qkv(h)
         new_cache = None
         if self.mode == "step":
             step = ctx["step"]
@@ -437,10 +544,10 @@ class Encoder(nn.Module):
             ),
             "mask": mask_BxL.astype(bool)[:, None, None, :],
         }
-        x_BxLxD = nn.Dropout(cfg.dropout_rate)(x_BxLxD.astype(cfg.dtype), deterministic=deterministic)
+        x_BxLxD = _dropout(cfg)(x_BxLxD.astype(cfg.dtype), deterministic=deterministic)
         x_BxLxD, _ = run_layers(EncoderBlock, cfg, cfg.num_layers, x_BxLxD, None, ctx, deterministic=deterministic)
         x_BxLxD = RMSNorm(cfg, name="final_norm")(x_BxLxD)
-        return nn.Dropout(cfg.dropout_rate)(x_BxLxD, deterministic=deterministic)
+        return _dropout(cfg)(x_BxLxD, deterministic=deterministic)
 
 
 class Decoder(nn.Module):
@@ -481,13 +588,13 @@ class Decoder(nn.Module):
             ctx["self_mask"] = (key_pos_S <= step)[None, None, None, :]
         else:
             raise ValueError(f"unknown decoder mode {mode!r}")
-        x_BxTxD = nn.Dropout(cfg.dropout_rate)(x_BxTxD.astype(cfg.dtype), deterministic=deterministic)
+        x_BxTxD = _dropout(cfg)(x_BxTxD.astype(cfg.dtype), deterministic=deterministic)
         x_BxTxD, new_cache = run_layers(
             DecoderBlock, cfg, cfg.num_decoder_layers, x_BxTxD, cache, ctx,
             deterministic=deterministic, mode=mode,
         )
         x_BxTxD = RMSNorm(cfg, name="final_norm")(x_BxTxD)
-        return nn.Dropout(cfg.dropout_rate)(x_BxTxD, deterministic=deterministic), new_cache
+        return _dropout(cfg)(x_BxTxD, deterministic=deterministic), new_cache
 
 
 def _cache_max_len(cache: Cache) -> int:
@@ -507,6 +614,8 @@ class LMHead(nn.Module):
         kernel = self.param(
             "kernel", nn.initializers.normal(cfg.d_model**-0.5), (cfg.d_model, cfg.vocab_size), cfg.param_dtype
         )
+        if cfg.fast_matmul:
+            return fast_ops.dense(x_BxTxD, kernel, dtype=cfg.dtype, out_dtype=_F32)
         return jnp.einsum("btd,dv->btv", x_BxTxD, kernel.astype(cfg.dtype), preferred_element_type=_F32)
 
 
@@ -548,7 +657,17 @@ class T5(nn.Module):
     # -- pieces a multimodal wrapper reuses ------------------------------
 
     def embed_tokens(self, tokens_BxL: Array) -> Array:
-        """Shared token embedding (compute dtype), to concatenate with other features."""
+        """Shared token embedding (compute dtype), to concatenate with other features.
+
+        With ``fast_matmul`` the rows are gathered from the parameter-dtype table
+        and then cast (the same values as casting the table first), so the
+        backward scatter-adds into a float32 table instead of converting it.
+        """
+        cfg = self.config
+        if cfg.fast_matmul:
+            if not jnp.issubdtype(tokens_BxL.dtype, jnp.integer):
+                raise ValueError("Input type must be an integer or unsigned integer.")
+            return jnp.take(self.shared.embedding, tokens_BxL, axis=0).astype(cfg.dtype)
         return self.shared(tokens_BxL)
 
     def encode_embeds(self, embeds_BxLxD: Array, mask_BxL: Array, *, deterministic: bool = True) -> dict:
@@ -559,7 +678,7 @@ class T5(nn.Module):
     def decode(self, encoded: dict, decoder_input_tokens_BxT: Array, *, deterministic: bool = True) -> Array:
         """Teacher-forced float32 logits [B, T, V] given the encoder's output."""
         y_BxTxD, _ = self.decoder(
-            self.shared(decoder_input_tokens_BxT),
+            self.embed_tokens(decoder_input_tokens_BxT),
             encoded["encoder_mask"],
             mode="full",
             encoder_outputs_BxLxD=encoded["encoder_outputs"],
@@ -574,6 +693,9 @@ class T5(nn.Module):
             y_BxTxD = y_BxTxD * (cfg.d_model**-0.5)
         if not cfg.tie_word_embeddings:
             return self.lm_head(y_BxTxD)
+        if cfg.fast_matmul:
+            return fast_ops.dense(y_BxTxD, self.shared.embedding, dtype=cfg.dtype, out_dtype=_F32,
+                                  kernel_transposed=True)
         embedding_VxD = self.shared.embedding.astype(cfg.dtype)
         return jnp.einsum("btd,vd->btv", y_BxTxD, embedding_VxD, preferred_element_type=_F32)
 
@@ -582,13 +704,13 @@ class T5(nn.Module):
     def __call__(self, batch: Mapping[str, Array], *, deterministic: bool) -> Array:
         tokens_BxL = batch["encoder_input_tokens"]
         encoded = self.encode_embeds(
-            self.shared(tokens_BxL), tokens_BxL != PAD_ID, deterministic=deterministic
+            self.embed_tokens(tokens_BxL), tokens_BxL != PAD_ID, deterministic=deterministic
         )
         return self.decode(encoded, batch["decoder_input_tokens"], deterministic=deterministic)
 
     def encode(self, batch: Mapping[str, Array]) -> dict:
         tokens_BxL = batch["encoder_input_tokens"]
-        return self.encode_embeds(self.shared(tokens_BxL), tokens_BxL != PAD_ID, deterministic=True)
+        return self.encode_embeds(self.embed_tokens(tokens_BxL), tokens_BxL != PAD_ID, deterministic=True)
 
     def init_cache(self, encoded: dict, max_decode_len: int) -> dict:
         """Zero self-attention K/V for ``max_decode_len`` steps + cross K/V computed once."""
@@ -608,7 +730,7 @@ class T5(nn.Module):
     def decode_step(self, encoded: dict, cache: dict, tokens_B: Array, step: Array):
         """One cached decoder step at position ``step`` -> (float32 logits [B, V], cache)."""
         y_Bx1xD, layers = self.decoder(
-            self.shared(tokens_B[:, None]),
+            self.embed_tokens(tokens_B[:, None]),
             encoded["encoder_mask"],
             mode="step",
             cache=cache["layers"],
