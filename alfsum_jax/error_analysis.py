@@ -219,3 +219,47 @@ def analyze_rows(rows: Sequence[dict], records_by_id: dict[str, dict]) -> tuple[
     gold = Gold.from_record(text("task_type"), text("pddl_params"), text("pddl"))
     flagged.append({**row, "errors": flag(row["prediction"], gold)})
   return flagged, summarize([r["errors"] for r in flagged])
+
+
+def analyze_file(predictions_path: str, data_dir: str, split: str = "valid_seen", *,
+                 on_references: bool = False) -> dict:
+  """Table-2 percentages for a ``main --mode=eval`` predictions JSONL (or its references)."""
+  from alfsum_jax.data import shards  # pylint: disable=import-outside-toplevel
+  rows = []
+  with open(predictions_path, encoding="utf-8") as f:
+    for line_no, line in enumerate(f, 1):
+      if not line.strip():
+        continue
+      row = json.loads(line)
+      for key in ("example_id", "prediction", "reference"):
+        if key not in row:
+          raise ValueError(f"{predictions_path}:{line_no}: no {key!r} field (a main --mode=eval predictions file?)")
+      rows.append({**row, "prediction": row["reference"]} if on_references else row)
+  source = shards.open_split(data_dir, split, fields=("example_id", "task_type", "pddl_params", "pddl"))
+  wanted = {r["example_id"] for r in rows}
+  records = {}
+  for i in range(len(source)):
+    rec = source[i]
+    key = rec["example_id"].decode()
+    if key in wanted:
+      records[key] = rec
+  missing = sorted(wanted - set(records))
+  if missing:
+    raise KeyError(f"{predictions_path}: {len(missing)} example ids not in {data_dir} split {split} "
+                   f"(first: {missing[0]})")
+  return analyze_rows(rows, records)[1]
+
+
+if __name__ == "__main__":
+  import argparse  # pylint: disable=import-outside-toplevel
+
+  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+  parser.add_argument("predictions", help="predictions_<split>[_dedup].jsonl written by main --mode=eval")
+  parser.add_argument("--data_dir", default="data/alfred")
+  parser.add_argument("--split", default="valid_seen")
+  parser.add_argument("--references", action="store_true", help="flag the human references instead")
+  args = parser.parse_args()
+  summary = analyze_file(args.predictions, args.data_dir, args.split, on_references=args.references)
+  print("| no errors | action | object | place | extra | n |\n|---|---|---|---|---|---|")
+  print("| " + " | ".join(f"{summary[k]:.1f}" for k in ("no_errors",) + tuple(ERROR_KINDS))
+        + f" | {summary['num_examples']} |")

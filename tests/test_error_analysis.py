@@ -1,5 +1,7 @@
 """The automatic Table-2 flagger against hand-labelled summaries."""
 
+import json
+
 import pytest
 
 from alfsum_jax import error_analysis as ea
@@ -95,3 +97,24 @@ def test_analyze_rows_reads_records():
                                  {"example_id": "x", "prediction": "Put a phone on the bed."}], {"x": record})
   assert rows[0]["errors"] == {"action": False, "object": False, "place": True, "extra": True}
   assert table["no_errors"] == 50.0 and table["place"] == 50.0
+
+
+def test_analyze_file_on_a_predictions_file(synthetic_data, tmp_path):
+  from alfsum_jax.data import shards
+  source = shards.open_split(synthetic_data.data_dir, "valid_seen", fields=("example_id", "summary"))
+  rows = [{"example_id": source[i]["example_id"].decode(), "reference": source[i]["summary"].decode(),
+           "prediction": "Put the zebra in the volcano."} for i in range(3)]
+  path = tmp_path / "predictions_valid_seen.jsonl"
+  path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+  preds = ea.analyze_file(str(path), synthetic_data.data_dir)
+  refs = ea.analyze_file(str(path), synthetic_data.data_dir, on_references=True)
+  assert preds["num_examples"] == refs["num_examples"] == 3
+  assert preds["no_errors"] == 0.0 and preds["object"] == 100.0   # names no object of the plan
+  assert refs["no_errors"] > preds["no_errors"]
+  # An id the data does not have is an error naming the file, not a silent skip.
+  path.write_text(json.dumps({**rows[0], "example_id": "nope"}) + "\n")
+  with pytest.raises(KeyError, match="predictions_valid_seen.jsonl: 1 example ids"):
+    ea.analyze_file(str(path), synthetic_data.data_dir)
+  path.write_text(json.dumps({"example_id": "x"}) + "\n")
+  with pytest.raises(ValueError, match=r"predictions_valid_seen.jsonl:1: no 'prediction'"):
+    ea.analyze_file(str(path), synthetic_data.data_dir)
