@@ -96,12 +96,36 @@ def tile_beams(tree: Any, beam_size: int) -> Any:
     return jax.tree_util.tree_map(lambda x: jnp.repeat(x, beam_size, axis=0), tree)
 
 
-def gather_beams(tree: Any, beam_idx_BxK: jax.Array) -> Any:
-    """Reorder [B*K, ...] leaves so that beam k of example b is old beam beam_idx[b, k]."""
+def gather_beams(tree: Any, beam_idx_BxK: jax.Array,
+                 invariant: Callable[[tuple], bool] | None = None) -> Any:
+    """Reorder [B*K, ...] leaves so that beam k of example b is old beam beam_idx[b, k].
+
+    Leaves whose key path satisfies ``invariant`` are returned as they are:
+    for state that is the same for every beam of an example (the encoder
+    output, cross-attention keys and values) the gather, which only moves
+    rows within an example, would copy it to itself.
+    """
     batch_size, beam_size = beam_idx_BxK.shape
     offsets_Bx1 = jnp.arange(batch_size, dtype=jnp.int32)[:, None] * beam_size
     flat_idx = (offsets_Bx1 + beam_idx_BxK).reshape(-1)
-    return jax.tree_util.tree_map(lambda x: jnp.take(x, flat_idx, axis=0), tree)
+
+    def gather(path, x):
+        if invariant is not None and invariant(path):
+            return x
+        return jnp.take(x, flat_idx, axis=0)
+
+    return jax.tree_util.tree_map_with_path(gather, tree)
+
+
+# Cache entries with these names depend only on the encoder input (T5's
+# cross-attention keys/values): the same for all beams of an example.
+BEAM_INVARIANT_CACHE_KEYS = frozenset({"cross_k", "cross_v"})
+
+
+def encoder_state_is_beam_invariant(path: tuple) -> bool:
+    """``invariant`` for decode_batch's {'encoded', 'cache'} state (see gather_beams)."""
+    keys = [getattr(p, "key", None) for p in path]
+    return keys[:1] == ["encoded"] or any(k in BEAM_INVARIANT_CACHE_KEYS for k in keys)
 
 
 def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
@@ -140,12 +164,15 @@ def _top_k_merge(scores_BxN, seq_BxNxT, k):
 def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
                 max_len: int, eos_id: int = EOS_ID, start_id: int = DECODER_START_ID,
                 pad_id: int = PAD_ID, length_penalty: float = 0.6,
-                valid_B: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+                valid_B: jax.Array | None = None,
+                invariant: Callable[[tuple], bool] | None = None) -> tuple[jax.Array, jax.Array]:
     """Beam search; returns (tokens_BxKxT int32, scores_BxK float32), best first.
 
     ``state`` leaves are [B, ...]; they are tiled to [B*K, ...] and gathered by
     parent beam after every step. Scores are length-penalised log-probs (see
-    module doc) with alpha = ``length_penalty``; slots with no real hypothesis
+    module doc) with alpha = ``length_penalty``; ``invariant`` marks state leaves
+    that are the same for all beams of an example (not gathered, see
+    :func:`gather_beams`); slots with no real hypothesis
     (K larger than the number of possible sequences) get a score near NEG_INF.
     """
     K, T = beam_size, max_len
@@ -194,7 +221,7 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
         alive_cand_BxC = jnp.where(cand_tok_BxC == eos_id, NEG_INF, cand_logp_BxC)
         alive_logp_BxK, alive_seq_BxKxT, pick_BxK = _top_k_merge(
             alive_cand_BxC, cand_seq_BxCxT, K)
-        state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK))
+        state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK), invariant)
         prev_BK = _take_BxK(cand_tok_BxC, pick_BxK).reshape(-1)
         return (step + 1, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT,
                 prev_BK, state)
@@ -236,5 +263,5 @@ def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int
                              valid_B=valid_B)
     tokens_BxKxT, _ = beam_search(step_fn, state, batch_size=batch_size, beam_size=beam_size,
                                   max_len=max_len, length_penalty=length_penalty,
-                                  valid_B=valid_B)
+                                  valid_B=valid_B, invariant=encoder_state_is_beam_invariant)
     return tokens_BxKxT[:, 0]

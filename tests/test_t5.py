@@ -363,6 +363,39 @@ def test_greedy_decode_module_matches_generate(family):
         np.testing.assert_array_equal(np.asarray(decode(variables, batch)), want)
 
 
+@pytest.mark.parametrize("scan_layers", [False, True])
+def test_beam_search_without_gathering_encoder_state_is_exact(family, scan_layers):
+    """decode_batch leaves the encoder output and cross-attention K/V out of the beam gather.
+
+    Those are the same for all beams of an example, so beam search must give
+    exactly the same tokens and scores as when everything is gathered.
+    """
+    decoding = _decoding_module()
+    _, _, ckpt_dir = family
+    _, model, variables = load(ckpt_dir, scan_layers=scan_layers)
+    batch = random_batch(10, batch=4)
+    encoded = model.apply(variables, batch, method=T5.encode)
+    state = {"encoded": encoded, "cache": model.apply(variables, encoded, MAX_LEN, method=T5.init_cache)}
+
+    def step_fn(tokens_B, state, step):
+        logits, cache = model.apply(variables, state["encoded"], state["cache"], tokens_B, step,
+                                    method=T5.decode_step)
+        return logits, {"encoded": state["encoded"], "cache": cache}
+
+    skipped = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state)
+               if decoding.encoder_state_is_beam_invariant(p)]
+    assert any("cross_k" in p for p in skipped) and any("encoder_outputs" in p for p in skipped)
+    assert not any("self_k" in p or "self_v" in p for p in skipped)
+    out = {}
+    for name, invariant in (("all", None), ("skip", decoding.encoder_state_is_beam_invariant)):
+        fn = jax.jit(functools.partial(decoding.beam_search, step_fn, batch_size=4, beam_size=4,
+                                       max_len=MAX_LEN, invariant=invariant))
+        out[name] = [np.asarray(x) for x in fn(state)]
+    assert len(np.unique(out["all"][0])) > 4, "degenerate beams"
+    np.testing.assert_array_equal(out["skip"][0], out["all"][0])
+    np.testing.assert_array_equal(out["skip"][1], out["all"][1])
+
+
 # ------------------------------------------------------- dtype and dropout
 
 
