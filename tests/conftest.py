@@ -34,10 +34,19 @@ ALFRED_ARCHIVE = "json_2.1.0-train-valid_seen.tar.xz"
 ALFRED_SPLIT_FILE = "oct21.json"
 
 
+# The longest test files, longest first (as seen in CI runs). ``pytest -n 2 --dist loadfile`` hands whole
+# files to the two workers in collection order, so starting with these keeps one worker from
+# being left alone with a long file at the end (longest-first scheduling).
+LONG_FILES = ("test_visual_rows.py", "test_reliability_train.py", "test_t5.py", "test_data_real.py",
+              "test_train.py", "test_notebooks.py", "test_multiprocess.py", "test_steps.py")
+
+
 def pytest_collection_modifyitems(items):
   for item in items:
     if "alfred_shared" in getattr(item, "fixturenames", ()):
       item.add_marker(pytest.mark.real_data)
+  rank = {name: i for i, name in enumerate(LONG_FILES)}
+  items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))   # stable: order within a file kept
 
 
 # ----------------------------------------------------------------------------- real ALFRED data
