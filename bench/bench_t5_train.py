@@ -54,13 +54,6 @@ def matmul_fn(dtype: str, n: int = 2048, calls: int = 1):
   return run, calls * 2.0 * n ** 3
 
 
-def matmul_peak(dtype: str, n: int = 2048, repeats: int = 10) -> float:
-  """Best achieved GFLOP/s of an n^3 matmul in XLA, timed on its own (not interleaved)."""
-  run, flop = matmul_fn(dtype, n)
-  t = common.time_calls(run, warmup=2, repeats=repeats, sync=jax.block_until_ready)
-  return flop / t["min_s"] / 1e9
-
-
 def torch_matmul_peak(dtype: str, n: int = 2048, repeats: int = 10) -> float:
   import torch  # pylint: disable=import-outside-toplevel
   dt = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
