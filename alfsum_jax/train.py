@@ -69,7 +69,8 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
       source_view=data.source_view if uses_text else None, target_view=data.target_view,
       source_buckets=tuple(data.source_buckets), target_buckets=tuple(data.target_buckets),
       batch_size=data.batch_size, dedup_eval=data.dedup_eval,
-      frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else ())
+      frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else (),
+      length_grouping=data.get("length_grouping", 0))
   pretrained, t5_cfg = None, None
   init_from = config.init_from
   target_tok = tokenizers.load_tokenizer(data.target_tokenizer, data.data_dir)

@@ -4,7 +4,8 @@
 # Writes runs/<input>_<target>/ (checkpoints, metrics.jsonl, curves.png, eval/); re-running the
 # same command resumes from the last checkpoint. The T5 uses the word vocabulary shared by all
 # views (words:all, 2,646 words on ALFRED train): 2-3x fewer tokens than SentencePiece here.
-# Bucket lengths per row come from SRC_BUCKETS / TGT_BUCKETS (word tokens).
+# Bucket lengths per row come from SRC_BUCKETS / TGT_BUCKETS (word tokens); train batches are
+# length-grouped in windows of LENGTH_GROUPING batches (0: random batches).
 set -euo pipefail
 input=${1:?input view}; target=${2:?target view}; seconds=${3:-3600}; shift 3 || true
 workdir=runs/${input}_${target}
@@ -12,7 +13,7 @@ export HF_HUB_OFFLINE=1
 python -m alfsum_jax.main --workdir "$workdir" \
   --config "configs/t5.py:input=$input,target=$target,size=cpu_small,tokenizer=${TOKENIZER:-words:all},data_dir=${DATA_DIR:-data/alfred}" \
   --config.max_train_seconds="$seconds" --config.num_train_steps="${STEPS:-12000}" \
-  --config.data.batch_size=64 --config.optimizer.learning_rate=1e-3 --config.optimizer.warmup_steps=400 \
+  --config.data.batch_size=64 --config.data.length_grouping="${LENGTH_GROUPING:-16}" --config.optimizer.learning_rate=1e-3 --config.optimizer.warmup_steps=400 \
   --config.data.source_buckets="${SRC_BUCKETS:-(24,48,64)}" --config.data.target_buckets="${TGT_BUCKETS:-(16,24,40)}" \
   --config.log_every=50 --config.eval_every=1000 --config.checkpoint_every=500 --config.progress_bar=False "$@"
 python -m alfsum_jax.main --workdir "$workdir" --mode=eval \

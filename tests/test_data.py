@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -852,3 +853,56 @@ def test_check_tokenizer_accepts_a_plausible_vocabulary(tmp_path):
   assert ids == [8, 20, 1103]
   assert tok.encode_batch(["w5", "w6 w7"]) == [[8], [9, 10]]
   assert tok.decode(ids + [tokenizers.EOS_ID, 30]) == "w5 w17 w1100"
+
+
+# ----------------------------------------------------------------------------- length-grouped batches
+
+GROUPED = dataclasses.replace(SPEC, source_buckets=(16, 24, 32, 64, 128), target_buckets=(8, 12, 16, 24, 32),
+                              length_grouping=3, batch_size=7)   # 180 examples: 26 batches, 2 repeats
+
+
+def test_length_grouped_epochs_hold_every_example_and_differ(synthetic_data, spm):
+  ds = pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=5)
+  per_epoch = -(-TRAIN_SIZE // GROUPED.batch_size)
+  order = _order(_take(ds, 3 * per_epoch))
+  n = per_epoch * GROUPED.batch_size
+  epochs = [order[i * n:(i + 1) * n] for i in range(3)]
+  for epoch in epochs:
+    assert sorted(set(epoch)) == list(range(TRAIN_SIZE))   # nobody left out
+    assert len(epoch) - len(set(epoch)) == n - TRAIN_SIZE  # the last batch is filled with repeats
+  assert epochs[0] != epochs[1] != epochs[2]
+  same = _order(_take(pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=5), per_epoch))
+  assert same == epochs[0]
+
+
+def test_length_grouping_pads_less_than_random_batches(synthetic_data, spm):
+  def padded_tokens(spec):
+    batches = _take(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=1), 26)
+    return sum(b["decoder_target_tokens"].size for b in batches)
+  grouped, plain = padded_tokens(GROUPED), padded_tokens(dataclasses.replace(GROUPED, length_grouping=0))
+  assert grouped < 0.9 * plain, (grouped, plain)
+
+
+def test_length_grouped_order_sorts_within_windows():
+  rng = np.random.default_rng(0)
+  keys = np.stack([rng.integers(0, 50, 103), rng.integers(0, 4, 103)], axis=1)   # last column most significant
+  order = pipeline.LengthGroupedOrder(keys, batch_size=5, window_batches=4, seed=0)
+  assert order.epoch_len == 105 and len(set(order.epoch(0).tolist())) == 103
+  batches = order.epoch(0).reshape(-1, 5)
+  # every batch is a contiguous slice of one sorted window: its major keys span a small range
+  spans = [np.ptp(keys[b, 1]) for b in batches]
+  assert np.mean(spans) < 1.0
+  np.testing.assert_array_equal(order.epoch(1), pipeline.LengthGroupedOrder(keys, 5, 4, 0).epoch(1))
+  assert [order[i] for i in range(210, 215)] == order.epoch(2)[:5].tolist()
+
+
+def test_length_grouped_iterator_state_restores_identically(synthetic_data, spm):
+  make = lambda: iter(pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=7))
+  it = make()
+  for _ in range(30):   # past the first epoch boundary (26 batches)
+    next(it)
+  state = json.loads(json.dumps(it.get_state()))
+  continued = [next(it) for _ in range(5)]
+  restored = make()
+  restored.set_state(state)
+  _assert_batches_equal([next(restored) for _ in range(5)], continued)

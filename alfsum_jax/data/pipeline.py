@@ -6,6 +6,13 @@ Train::
       -> batch(global batch, pad to the smallest bucket that fits all of it,
                keep this process's contiguous chunk of rows)
 
+With ``length_grouping = k > 0`` the per-epoch order is instead: shuffle,
+then within each window of ``k`` batches sort by padded shape (target bucket,
+source bucket, lengths), cut into batches and shuffle the batches of the epoch
+(:class:`LengthGroupedOrder`). A batch's rows then have similar lengths, so it
+pads to a smaller bucket: ALFRED instructions (mean 83 words, 90th percentile
+134) otherwise pad nearly every batch of 64 to the largest bucket.
+
 The shuffle is per epoch (grain reseeds each epoch), the iterator state is
 grain's (``get_state``/``set_state``) so a restored iterator continues
 identically. Shapes are static under jit: every batch is padded to one of a
@@ -46,6 +53,7 @@ class PipelineSpec:
   batch_size: int = 32             # global batch; each process takes batch_size / process_count
   dedup_eval: bool = True          # evaluate on the paper's deduplicated validation subset
   frame_buckets: tuple[int, ...] = ()   # frame models: frame sequence lengths; () = no frames
+  length_grouping: int = 0         # > 0: batches of similar lengths, sorted in windows of this many batches
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -56,6 +64,8 @@ class PipelineSpec:
       buckets = getattr(self, name)
       if not buckets or list(buckets) != sorted(set(buckets)) or buckets[0] < 2:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
+    if self.length_grouping < 0:
+      raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
 
 
 def _text(record: dict, field: str) -> str:
@@ -192,6 +202,76 @@ def _in_memory(source) -> list[dict]:
   return [source[i] for i in range(len(source))]
 
 
+class LengthGroupedOrder:
+  """The infinite training order with length-grouped batches, by random access.
+
+  Epoch ``e`` (its own ``numpy`` generator seeded by ``(seed, e)``) holds every
+  example once, plus, when the count is not a multiple of ``batch_size``, the
+  first few of its own order again to fill the last batch, so no example is
+  ever left out of an epoch. Position ``i`` -> record index is a pure function
+  of ``(seed, i)``: grain's iterator state (the position) restores it exactly,
+  and every process computes the same global batches.
+  """
+
+  def __init__(self, keys: np.ndarray, batch_size: int, window_batches: int, seed: int):
+    self.keys = np.asarray(keys)          # [n, k] sort keys per example, most significant last
+    self.n = int(self.keys.shape[0])
+    if self.n == 0:
+      raise ValueError("length grouping: the split has no examples")
+    self.batch_size, self.window = batch_size, batch_size * window_batches
+    self.epoch_len = -(-self.n // batch_size) * batch_size
+    self.seed = seed
+    self._cache: dict[int, np.ndarray] = {}
+
+  def epoch(self, e: int) -> np.ndarray:
+    if e not in self._cache:
+      rng = np.random.default_rng([self.seed, e])
+      perm = rng.permutation(self.n)
+      perm = np.concatenate([perm, perm[:self.epoch_len - self.n]])
+      for start in range(0, self.epoch_len, self.window):
+        w = perm[start:start + self.window]
+        # lexsort is stable, so equal keys keep the random order
+        perm[start:start + self.window] = w[np.lexsort(self.keys[w].T)]
+      batches = perm.reshape(-1, self.batch_size)
+      order = batches[rng.permutation(len(batches))].reshape(-1)
+      if len(self._cache) > 2:
+        self._cache.pop(min(self._cache))
+      self._cache[e] = order
+    return self._cache[e]
+
+  def __len__(self) -> int:   # grain needs a length: a practically unbounded number of epochs
+    return self.epoch_len * 1_000_000
+
+  def __getitem__(self, i: int) -> int:
+    e, j = divmod(int(i), self.epoch_len)
+    return int(self.epoch(e)[j])
+
+
+class _Ordered:
+  """``(index, record)`` in the order of a :class:`LengthGroupedOrder`."""
+
+  def __init__(self, source, indices: Sequence[int], order: LengthGroupedOrder):
+    self._source, self._indices, self._order = source, np.asarray(indices, np.int64), order
+
+  def __len__(self) -> int:
+    return len(self._order)
+
+  def __getitem__(self, i: int):
+    index = int(self._indices[self._order[i]])
+    return index, self._source[index]
+
+
+def length_keys(spec: PipelineSpec, tokenize: Tokenize, source, indices: Sequence[int]) -> np.ndarray:
+  """Sort keys per example: (source length, target length, source bucket, target bucket)."""
+  rows = []
+  for index in indices:
+    t = tokenize.map((index, source[index]))
+    s_len = len(t["source"]) if "source" in t else (t["num_frames"] if "num_frames" in t else 0)
+    s_buckets = spec.source_buckets if spec.source_view is not None else (spec.frame_buckets or (2,))
+    rows.append((s_len, len(t["target"]), _bucket(s_len, s_buckets), _bucket(len(t["target"]), spec.target_buckets)))
+  return np.asarray(rows, np.int64).reshape(-1, 4)
+
+
 def per_process_batch(global_batch: int, process_count: int) -> int:
   if global_batch % process_count:
     raise ValueError(f"batch_size {global_batch} is not divisible by process_count {process_count}")
@@ -211,8 +291,14 @@ def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, 
   per_process_batch(spec.batch_size, process_count)
   source = _in_memory(shards.open_split(data_dir, split, _fields(spec)))
   indices = _with_frames(data_dir, split, spec, source, list(range(len(source))))
-  ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
-  ds = ds.shuffle(seed=seed).repeat().map(Tokenize(spec, source_tok, target_tok))
+  tokenize = Tokenize(spec, source_tok, target_tok)
+  if spec.length_grouping:
+    order = LengthGroupedOrder(length_keys(spec, tokenize, source, indices), spec.batch_size,
+                               spec.length_grouping, seed)
+    ds = grain.MapDataset.source(_Ordered(source, indices, order)).map(tokenize)
+  else:
+    ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
+    ds = ds.shuffle(seed=seed).repeat().map(tokenize)
   ds = ds.batch(spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count))
   for m in batch_maps:
     ds = ds.map(m)
