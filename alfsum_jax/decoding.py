@@ -117,15 +117,19 @@ def gather_beams(tree: Any, beam_idx_BxK: jax.Array,
     return jax.tree_util.tree_map_with_path(gather, tree)
 
 
-# Cache entries with these names depend only on the encoder input (T5's
-# cross-attention keys/values): the same for all beams of an example.
-BEAM_INVARIANT_CACHE_KEYS = frozenset({"cross_k", "cross_v"})
+def beam_invariant_state(module) -> Callable[[tuple], bool]:
+    """``invariant`` for decode_batch's {'encoded', 'cache'} state (see gather_beams).
 
+    ``encoded`` never changes while decoding; in ``cache``, the leaves under the
+    keys the model lists in ``beam_invariant_cache_keys`` (models.interface).
+    """
+    cache_keys = frozenset(getattr(module, "beam_invariant_cache_keys", ()))
 
-def encoder_state_is_beam_invariant(path: tuple) -> bool:
-    """``invariant`` for decode_batch's {'encoded', 'cache'} state (see gather_beams)."""
-    keys = [getattr(p, "key", None) for p in path]
-    return keys[:1] == ["encoded"] or any(k in BEAM_INVARIANT_CACHE_KEYS for k in keys)
+    def invariant(path: tuple) -> bool:
+        keys = [getattr(p, "key", None) for p in path]
+        return keys[:1] == ["encoded"] or (keys[:1] == ["cache"] and any(k in cache_keys for k in keys))
+
+    return invariant
 
 
 def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
@@ -263,5 +267,5 @@ def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int
                              valid_B=valid_B)
     tokens_BxKxT, _ = beam_search(step_fn, state, batch_size=batch_size, beam_size=beam_size,
                                   max_len=max_len, length_penalty=length_penalty,
-                                  valid_B=valid_B, invariant=encoder_state_is_beam_invariant)
+                                  valid_B=valid_B, invariant=beam_invariant_state(module))
     return tokens_BxKxT[:, 0]

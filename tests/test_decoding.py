@@ -158,10 +158,16 @@ def test_tile_and_gather_beams():
     gathered = D.gather_beams(tree, jnp.array([[2, 0, 0], [1, 1, 2]]))
     np.testing.assert_array_equal(gathered['x'], [20, 0, 0, 40, 40, 50])
     state = {'encoded': {'h': jnp.arange(6)}, 'cache': {'cross_k': jnp.arange(6), 'self_k': jnp.arange(6)}}
-    gathered = D.gather_beams(state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.encoder_state_is_beam_invariant)
+    class Declares:
+        beam_invariant_cache_keys = frozenset({'cross_k'})
+    gathered = D.gather_beams(state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(Declares()))
     np.testing.assert_array_equal(gathered['encoded']['h'], np.arange(6))      # left as it is
     np.testing.assert_array_equal(gathered['cache']['cross_k'], np.arange(6))
     np.testing.assert_array_equal(gathered['cache']['self_k'], [2, 0, 0, 4, 4, 5])
+    # a model that declares nothing (the RNN seq2seq): only ``encoded`` is left as it is
+    gathered = D.gather_beams(state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(object()))
+    np.testing.assert_array_equal(gathered['encoded']['h'], np.arange(6))
+    np.testing.assert_array_equal(gathered['cache']['cross_k'], [2, 0, 0, 4, 4, 5])
 
 
 def test_length_penalty_is_gnmt():

@@ -383,11 +383,11 @@ def test_beam_search_without_gathering_encoder_state_is_exact(family, scan_layer
         return logits, {"encoded": state["encoded"], "cache": cache}
 
     skipped = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(state)
-               if decoding.encoder_state_is_beam_invariant(p)]
+               if decoding.beam_invariant_state(model)(p)]
     assert any("cross_k" in p for p in skipped) and any("encoder_outputs" in p for p in skipped)
     assert not any("self_k" in p or "self_v" in p for p in skipped)
     out = {}
-    for name, invariant in (("all", None), ("skip", decoding.encoder_state_is_beam_invariant)):
+    for name, invariant in (("all", None), ("skip", decoding.beam_invariant_state(model))):
         fn = jax.jit(functools.partial(decoding.beam_search, step_fn, batch_size=4, beam_size=4,
                                        max_len=MAX_LEN, invariant=invariant))
         out[name] = [np.asarray(x) for x in fn(state)]

@@ -41,6 +41,12 @@ A model is a ``flax.linen.Module`` with these methods (called through
     token plus the updated cache. A step of cached decoding must equal the
     same position of the teacher-forced ``__call__``.
 
+Optional: ``beam_invariant_cache_keys`` (a class attribute, a set of cache
+dict keys). Cache leaves under one of these keys depend only on the encoder
+input, so every beam of an example holds the same values and beam search does
+not reorder them (T5: the cross-attention keys and values). Default: none.
+``encoded`` is never reordered: ``decode_step`` cannot change it.
+
 Every vocabulary's size is exposed as the module attribute or config value
 ``vocab_size`` so the loss knows the logits width.
 """

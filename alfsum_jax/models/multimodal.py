@@ -58,6 +58,7 @@ under ``params['t5']``.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import flax.linen as nn
 import jax
@@ -145,6 +146,7 @@ def pack_tokens_and_frames(text_BxLxD, text_mask_BxL, frames_BxFxD, frame_mask_B
 class T5Multimodal(nn.Module):
   """Frames (+ source text) -> text with a T5 whose encoder reads projected frame features."""
   config: T5MultimodalConfig
+  beam_invariant_cache_keys: ClassVar[frozenset] = t5.T5.beam_invariant_cache_keys   # its T5's cache
 
   @property
   def vocab_size(self) -> int:

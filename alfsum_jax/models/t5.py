@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping
+from typing import Any, ClassVar, Mapping
 
 import flax.linen as nn
 import jax
@@ -634,6 +634,8 @@ class T5(nn.Module):
     """
 
     config: T5Config
+    # Cache entries that depend only on the encoder input (see models.interface).
+    beam_invariant_cache_keys: ClassVar[frozenset] = frozenset({"cross_k", "cross_v"})
 
     def setup(self):
         cfg = self.config
