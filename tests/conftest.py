@@ -5,9 +5,8 @@ test that uses the ``alfred_shared`` fixture, directly or through another
 fixture, is marked ``real_data`` and is skipped, with the reason, only when that
 folder does not exist. A folder that exists but is incomplete is an error.
 
-Expensive things are done once per session: unpacking the archive (a few
-seconds, 1.3 GB in a temporary folder removed at the end), the full real
-preprocessing (~40 s) and a small synthetic dataset.
+Expensive things are done once per session: reading the whole archive (no
+unpacking), the real preprocessing of what it read, and a small synthetic dataset.
 """
 
 from __future__ import annotations
@@ -15,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import pathlib
-import subprocess
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # One persistent XLA compilation cache for the whole session, subprocesses included: many tests
@@ -24,6 +22,16 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:   # .ci/run sets one for all p
   import tempfile  # pylint: disable=g-import-not-at-top
   os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="alfsum_xla_cache_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+# The suite is bound by XLA:CPU compile time (a tiny T5 train step: 20-60 s here). LLVM's expensive
+# passes buy runtime speed that these tiny programs do not need; without them the same tests
+# took 30% less time (measured on tests/test_visual_rows.py::test_images_to_text: 269 s -> 191 s).
+# Dots and convolutions run in the same runtime libraries either way. ALFSUM_TEST_FULL_XLA_OPT=1
+# keeps XLA's defaults. Tests that give a subprocess its own XLA_FLAGS prepend ALFSUM_TEST_XLA_FLAGS.
+TEST_XLA_FLAGS = ("" if os.environ.get("ALFSUM_TEST_FULL_XLA_OPT") == "1" else
+                  "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+os.environ["ALFSUM_TEST_XLA_FLAGS"] = TEST_XLA_FLAGS
+if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest  # pylint: disable=wrong-import-position
@@ -76,21 +84,6 @@ def alfred_shared() -> AlfredShared:
   return shared
 
 
-@pytest.fixture(scope="session")
-def alfred_unpacked(alfred_shared, tmp_path_factory) -> str:
-  """The archive unpacked once (``tar -xJf``); returns the folder holding ``json_2.1.0``."""
-  out = tmp_path_factory.mktemp("alfred_unpacked")
-  subprocess.run(["tar", "-xJf", alfred_shared.archive, "-C", str(out)], check=True)
-  assert (out / "json_2.1.0" / "train").is_dir(), f"unexpected archive layout under {out}"
-  yield str(out)
-  # Deleting 1.3 GB can take half a minute on a busy overlay disk: let a detached
-  # `rm` do it after the session instead of making every run wait for it.
-  trash = out.with_name(out.name + ".trash")
-  out.rename(trash)
-  subprocess.Popen(["rm", "-rf", str(trash)], start_new_session=True,  # pylint: disable=consider-using-with
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-
-
 @dataclasses.dataclass(frozen=True)
 class Preprocessed:
   data_dir: str
@@ -100,12 +93,23 @@ class Preprocessed:
 
 
 @pytest.fixture(scope="session")
-def real_preprocessed(alfred_shared, alfred_unpacked, tmp_path_factory) -> Preprocessed:
-  """The full real preprocessing (train + valid_seen shards, tokenizers, manifest), once."""
+def real_loaded(alfred_shared):
+  """``load_alfred`` straight from the shared archive (no unpacking): ``(results, provenance)``."""
+  from alfsum_jax.data import alfred  # pylint: disable=import-outside-toplevel
+  return alfred.load_alfred(alfred_shared.archive, alfred_shared.split_file)
+
+
+@pytest.fixture(scope="session")
+def real_preprocessed(alfred_shared, real_loaded, tmp_path_factory) -> Preprocessed:
+  """The full real preprocessing (train + valid_seen shards, tokenizers, manifest) of ``real_loaded``.
+
+  ``preprocess.preprocess`` is ``load_alfred`` + ``write_dataset``; the session's one load is
+  reused here (the load through the command line is tested on a real sample in test_train.py).
+  """
   from alfsum_jax.data import preprocess  # pylint: disable=import-outside-toplevel
   out = str(tmp_path_factory.mktemp("alfred_real_data"))
-  manifest = preprocess.preprocess(alfred_unpacked, alfred_shared.split_file, out, show_progress=False)
-  return Preprocessed(out, manifest, alfred_unpacked, alfred_shared.split_file)
+  manifest = preprocess.write_dataset(*real_loaded, out, show_progress=False)
+  return Preprocessed(out, manifest, alfred_shared.archive, alfred_shared.split_file)
 
 
 # ----------------------------------------------------------------------------- synthetic data

@@ -7,6 +7,7 @@ their raw ``traj_data.json`` following the documented forms in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 
@@ -14,6 +15,7 @@ import grain
 import numpy as np
 import pytest
 
+from alfred_sample import pack, small_alfred_sample
 from alfsum_jax.data import alfred, pipeline, shards, tokenizers
 
 pytestmark = pytest.mark.real_data
@@ -23,10 +25,16 @@ TRAIN_TRAJECTORIES, VALID_SEEN_TRAJECTORIES = 6_574, 251
 DEDUP_EXAMPLES, DEDUP_TRAJECTORIES = 244, 70   # the paper's figure
 
 
+THREE_ANNS = "pick_two_obj_and_place-CellPhone-None-Sofa-224/trial_T20190907_194445_206988"
+
+
 @pytest.fixture(scope="module")
-def real_loaded(alfred_unpacked, alfred_shared):
-  """``load_alfred`` over the unpacked folder: (results, provenance)."""
-  return alfred.load_alfred(alfred_unpacked, alfred_shared.split_file)
+def real_sample(alfred_shared, tmp_path_factory):
+  """150 (+ THREE_ANNS) train + 60 valid_seen real trajectories as a folder and as a ``.tar.xz``: (folder, archive, split file)."""
+  out = tmp_path_factory.mktemp("alfred_sample")
+  root, split_file = small_alfred_sample(alfred_shared.archive, alfred_shared.split_file, str(out / "sample"),
+                                         counts=(("train", 150), ("valid_seen", 60)), extra=(("train", THREE_ANNS),))
+  return root, pack(root, str(out / "sample.tar.xz")), split_file
 
 
 def _example(results, split, task, repeat_idx):
@@ -61,21 +69,29 @@ def test_counts_dedup_and_absent_split(real_loaded):
     assert [(e.task, e.repeat_idx) for e in results[split].examples] == entries[split]
 
 
-def test_archive_reads_exactly_like_the_unpacked_folder(real_loaded, alfred_shared):
-  folder, folder_prov = real_loaded
-  packed, packed_prov = alfred.load_alfred(alfred_shared.archive, alfred_shared.split_file)
+def test_archive_reads_exactly_like_the_unpacked_folder(real_sample, real_loaded):
+  folder_root, archive, split_file = real_sample
+  folder, folder_prov = alfred.load_alfred(folder_root, split_file)
+  packed, packed_prov = alfred.load_alfred(archive, split_file)
   assert packed_prov["inputs_sha256"] == folder_prov["inputs_sha256"]
   assert packed_prov["absent_splits"] == folder_prov["absent_splits"] == ["valid_unseen"]
-  assert sorted(packed) == sorted(folder)
+  assert sorted(packed) == sorted(folder) == ["train", "valid_seen"]
   for split in folder:
     assert packed[split].counts() == folder[split].counts()
     assert packed[split].examples == folder[split].examples   # every field of every example, in order
+  assert [len({e.task for e in folder[s].examples}) for s in ("train", "valid_seen")] in ([150, 60], [151, 60])
+  # ... and the folder's examples are the full archive's (but for the dedup flag, which depends on all of train)
+  full, _ = real_loaded
+  for split in folder:
+    by_id = {(e.task, e.repeat_idx): e for e in full[split].examples}
+    for e in folder[split].examples:
+      assert dataclasses.replace(e, pddl_in_train=by_id[e.task, e.repeat_idx].pddl_in_train) == by_id[e.task, e.repeat_idx]
 
 
-def test_file_with_three_annotations_listed_once_gives_one_example(real_loaded, alfred_unpacked):
+def test_file_with_three_annotations_listed_once_gives_one_example(real_loaded, real_sample):
   results, _ = real_loaded
-  task = "pick_two_obj_and_place-CellPhone-None-Sofa-224/trial_T20190907_194445_206988"
-  with open(f"{alfred_unpacked}/json_2.1.0/train/{task}/traj_data.json") as f:
+  task = THREE_ANNS
+  with open(f"{real_sample[0]}/train/{task}/traj_data.json") as f:
     assert len(json.load(f)["turk_annotations"]["anns"]) == 3
   examples = [e for e in results["train"].examples if e.task == task]
   assert [e.repeat_idx for e in examples] == [0]

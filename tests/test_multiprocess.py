@@ -48,6 +48,9 @@ def main_args(data_dir: str, workdir: str) -> list[str]:
 
 def cpu_env(**extra: str) -> dict[str, str]:
   env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS", "PORT")}
+  flags = " ".join(filter(None, [os.environ.get("ALFSUM_TEST_XLA_FLAGS"), extra.pop("XLA_FLAGS", None)]))
+  if flags:
+    env["XLA_FLAGS"] = flags
   env.update(HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", PYTHON=sys.executable,
              PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""), **extra)
   return env

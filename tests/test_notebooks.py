@@ -62,7 +62,10 @@ def executed(tmp_path_factory):
              PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
   runs, seconds = {}, {}
   with pytest.MonkeyPatch.context() as mp:   # the kernel inherits this process's environment
-    mp.delenv("XLA_FLAGS", raising=False)
+    if os.environ.get("ALFSUM_TEST_XLA_FLAGS"):
+      mp.setenv("XLA_FLAGS", os.environ["ALFSUM_TEST_XLA_FLAGS"])
+    else:
+      mp.delenv("XLA_FLAGS", raising=False)
     for key, value in env.items():
       mp.setenv(key, value)
     for name in ORDER:

@@ -997,7 +997,8 @@ def test_impossible_sizes_on_the_command_line_fail_before_compiling(tmp_path):
   proc = _main("--config", "configs/t5.py:smoke", "--workdir", str(workdir), "--config.data.batch_size=3",
                "--config.model.t5.num_heads=-4", "--config.data.source_buckets=(64,32)",
                "--config.data.source_view=pdl", "--config.checkpoint_every=0",
-               env_extra={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+               env_extra={"XLA_FLAGS": f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} "
+                                       "--xla_force_host_platform_device_count=2"})
   assert proc.returncode != 0
   tail = proc.stderr[-3000:]
   assert "ConfigError: invalid config (5 problems)" in tail, tail

@@ -280,7 +280,7 @@ def test_accumulation_rejects_an_indivisible_batch(tiny_t5_no_dropout):
 
 def _start_helper(device_count: int, meshes: str) -> subprocess.Popen:
   env = dict(os.environ, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
-             XLA_FLAGS=f"--xla_force_host_platform_device_count={device_count}")
+             XLA_FLAGS=f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} --xla_force_host_platform_device_count={device_count}")
   env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
   return subprocess.Popen([sys.executable, os.path.abspath(__file__), "multidevice", "--meshes", meshes],
                           env=env, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -21,7 +21,6 @@ import math
 import os
 import subprocess
 import sys
-import tarfile
 import time
 
 import jax
@@ -31,6 +30,7 @@ import pytest
 
 from alfsum_jax import checkpointing, metric_writers, optim, runner, sharding, train
 from alfsum_jax.data import pipeline
+from alfred_sample import small_alfred_sample
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N = 3   # steps before the restart; the uninterrupted run has 2N
@@ -461,33 +461,6 @@ def test_a_typo_in_a_config_override_fails_clearly(tmp_path):
 # ----------------------------------------------------------------------------- real data, command line
 
 
-def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("train", 40), ("valid_seen", 15))):
-  """Extracts the first trajectories of each split that the split file lists; writes a matching
-  split file with only their entries. Returns ``(alfred_root, split_file)``."""
-  with open(split_file) as f:
-    entries = json.load(f)
-  wanted = dict(counts)
-  listed = {s: {e["task"] for e in entries[s]} for s in wanted}
-  chosen: dict[str, list[str]] = {s: [] for s in wanted}
-  with tarfile.open(archive, "r|xz") as tar:
-    for member in tar:
-      parts = member.name.split("/")   # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
-      if len(parts) != 5 or parts[-1] != "traj_data.json" or not member.isfile():
-        continue
-      split, task = parts[1], "/".join(parts[2:4])
-      if split in wanted and len(chosen[split]) < wanted[split] and task in listed[split]:
-        tar.extract(member, out_dir, filter="data")
-        chosen[split].append(task)
-        if all(len(chosen[s]) == wanted[s] for s in wanted):
-          break
-  assert all(len(chosen[s]) == wanted[s] for s in wanted), {s: len(v) for s, v in chosen.items()}
-  reduced = {s: [e for e in entries[s] if e["task"] in set(chosen.get(s, ()))] for s in entries}
-  reduced_path = os.path.join(out_dir, "split_sample.json")
-  with open(reduced_path, "w") as f:
-    json.dump(reduced, f)
-  return os.path.join(out_dir, "json_2.1.0"), reduced_path
-
-
 @pytest.mark.real_data
 def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   """Real sample -> preprocess -> train -> resume -> eval, all through the command line."""
@@ -496,6 +469,8 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=compilation_cache,
              JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
   env.pop("XLA_FLAGS", None)
+  if os.environ.get("ALFSUM_TEST_XLA_FLAGS"):
+    env["XLA_FLAGS"] = os.environ["ALFSUM_TEST_XLA_FLAGS"]
 
   def cli(stage, *args):
     t = time.perf_counter()

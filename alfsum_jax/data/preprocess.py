@@ -81,7 +81,16 @@ def preprocess(alfred_root: str, split_file: str, out_dir: str, splits: Sequence
                                            progress_factory=progress)
   if not results:
     raise alfred.AlfredError(alfred_root, "", f"none of the splits {list(splits)} is present")
-  load_s = time.perf_counter() - start
+  return write_dataset(results, provenance, out_dir, spm_vocab_size=spm_vocab_size,
+                       word_min_count=word_min_count, features_root=features_root, on_error=on_error,
+                       show_progress=show_progress, load_s=time.perf_counter() - start)
+
+
+def write_dataset(results: dict, provenance: dict, out_dir: str, *, spm_vocab_size: int = 4000,
+                  word_min_count: int = 1, features_root: str | None = None, on_error: str = "skip",
+                  show_progress: bool = True, load_s: float = 0.0) -> dict:
+  """Writes shards, tokenizers, frames and the manifest of already loaded splits (``load_alfred``'s output)."""
+  start = time.perf_counter() - load_s
   os.makedirs(out_dir, exist_ok=True)
   shutil.rmtree(os.path.join(out_dir, shards.BUILDER_NAME), ignore_errors=True)
   examples = {s: r.examples for s, r in results.items() if r.examples}

@@ -1,0 +1,49 @@
+"""A small sample of the real ALFRED archive for tests: a folder in the official layout + split file."""
+
+from __future__ import annotations
+
+import json
+import os
+import tarfile
+
+
+def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("train", 40), ("valid_seen", 15)),
+                        extra: tuple[tuple[str, str], ...] = ()):
+  """Extracts the first trajectories of each split that the split file lists, plus the ``extra``
+  ``(split, task)`` ones, in one pass over the archive; writes a matching split file with only
+  their entries. Returns ``(alfred_root, split_file)``."""
+  with open(split_file) as f:
+    entries = json.load(f)
+  wanted = dict(counts)
+  listed = {s: {e["task"] for e in entries[s]} for s in wanted}
+  chosen: dict[str, list[str]] = {s: [] for s in wanted}
+  missing_extra = set(extra)
+  with tarfile.open(archive, "r|xz") as tar:
+    for member in tar:
+      parts = member.name.split("/")   # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
+      if len(parts) != 5 or parts[-1] != "traj_data.json" or not member.isfile():
+        continue
+      split, task = parts[1], "/".join(parts[2:4])
+      if (split, task) in missing_extra:
+        missing_extra.discard((split, task))
+        tar.extract(member, out_dir, filter="data")
+        chosen.setdefault(split, []).append(task)
+      elif split in wanted and len(chosen[split]) < wanted[split] and task in listed[split]:
+        tar.extract(member, out_dir, filter="data")
+        chosen[split].append(task)
+      if not missing_extra and all(len(chosen[s]) >= wanted[s] for s in wanted):
+        break
+  assert not missing_extra, missing_extra
+  assert all(len(chosen[s]) >= wanted[s] for s in wanted), {s: len(v) for s, v in chosen.items()}
+  reduced = {s: [e for e in entries[s] if e["task"] in set(chosen.get(s, ()))] for s in entries}
+  reduced_path = os.path.join(out_dir, "split_sample.json")
+  with open(reduced_path, "w") as f:
+    json.dump(reduced, f)
+  return os.path.join(out_dir, "json_2.1.0"), reduced_path
+
+
+def pack(folder: str, out_path: str) -> str:
+  """``folder`` as a ``.tar.xz`` whose top-level entry is the folder's own name."""
+  with tarfile.open(out_path, "w:xz", preset=0) as tar:
+    tar.add(folder, arcname=os.path.basename(folder.rstrip("/")))
+  return out_path
