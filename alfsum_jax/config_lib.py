@@ -102,6 +102,7 @@ def apply_smoke(c: ml_collections.ConfigDict) -> None:
   c.data.source_buckets = (64, 256)
   c.data.target_buckets = (32, 128)
   c.data.frame_buckets = (32, 128)
+  c.data.length_grouping = 0
   c.num_train_steps = 6
   c.log_every = 2
   c.eval_every = 0

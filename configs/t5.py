@@ -28,6 +28,9 @@ def get_config(arg=None):
   instructions = c.data.target_view == "instructions"
   c.data.source_buckets = (128, 256, 512, 768) if long_input else (32, 64, 128)
   c.data.target_buckets = (64, 128, 192) if instructions else (16, 32, 48)
+  # Batches of similar lengths (sorted in windows of 16 batches): on ALFRED 0.70 of the padded
+  # tokens are real against 0.40 for random batches (instructions, actions inputs).
+  c.data.length_grouping = 16
   if a.init_from:   # fine-tuning a pretrained t5-base as the paper does
     c.optimizer.update(dict(name="adamw", learning_rate=3e-4, warmup_steps=100, weight_decay=0.0))
   if a.smoke:

@@ -71,20 +71,10 @@ def synthetic_config(data_dir: str, **overrides) -> ml_collections.ConfigDict:
   return c
 
 
-@pytest.fixture(scope="module", autouse=True)
-def compilation_cache(tmp_path_factory):
-  from jax.experimental.compilation_cache import compilation_cache as cc  # pylint: disable=import-outside-toplevel
-  path = str(tmp_path_factory.mktemp("jax_compilation_cache"))
-  settings = {"jax_compilation_cache_dir": path, "jax_persistent_cache_min_compile_time_secs": 0.0,
-              "jax_persistent_cache_min_entry_size_bytes": 0}
-  old = {name: getattr(jax.config, name) for name in settings}
-  for name, value in settings.items():
-    jax.config.update(name, value)
-  cc.reset_cache()
-  yield path
-  for name, value in old.items():
-    jax.config.update(name, value)
-  cc.reset_cache()
+@pytest.fixture(scope="module")
+def compilation_cache() -> str:
+  """The session's persistent XLA cache (conftest.py sets it up before JAX is imported)."""
+  return os.environ["JAX_COMPILATION_CACHE_DIR"]
 
 
 class Preempted(Exception):
