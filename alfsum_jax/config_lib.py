@@ -80,7 +80,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.progress_bar = True
   c.num_samples_logged = 8
 
-  c.decode = ml_collections.ConfigDict(dict(beam_size=1, length_penalty=0.6, max_len=0))
+  # no_repeat_ngram > 0: never repeat an n-gram of the output (transformers' no_repeat_ngram_size)
+  c.decode = ml_collections.ConfigDict(dict(beam_size=1, length_penalty=0.6, max_len=0, no_repeat_ngram=0))
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(dict(split="valid_seen", dedup=True, max_examples=0))
 
@@ -243,6 +244,7 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
   int_at_least("optimizer.warmup_steps", 0)
   number_in("optimizer.grad_clip", 0, math.inf)
   int_at_least("decode.beam_size", 1)
+  int_at_least("decode.no_repeat_ngram", 0)
 
   fsdp = int_at_least("mesh.fsdp", 1)
   data = _lookup(config, "mesh.data")

@@ -10,6 +10,11 @@ whose leaves are batch-leading (for models: the encoder output and the decoder
 cache, see :func:`decode_batch`). Being loops with a static output buffer, they
 jit once per (batch, max_len, beam) shape and stop as soon as every row is done.
 
+Repetition blocking (both): with ``no_repeat_ngram > 0`` a token that would
+complete an n-gram already present in the row's (hypothesis's) generated
+tokens gets log-prob -inf, as transformers' ``no_repeat_ngram_size``
+(whose n-grams also include the start token; here only generated tokens).
+
 Output convention (both): the generated tokens *excluding* the start token, EOS
 kept, ``pad_id`` after EOS; rows that never emit EOS are cut at ``max_len``.
 
@@ -55,12 +60,31 @@ def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:
     return jnp.asarray(valid_B).astype(bool)
 
 
+# ------------------------------------------------------------------------ repetition
+
+
+def repeated_ngram_mask(seq_NxT: jax.Array, step: jax.Array, n: int, vocab_size: int) -> jax.Array:
+    """bool [N, V]: tokens that would repeat an n-gram of ``seq_NxT[:, :step]`` if put at ``step``."""
+    rows, max_len = seq_NxT.shape
+    starts = max_len - n + 1
+    if n <= 0 or starts <= 0:
+        return jnp.zeros((rows, vocab_size), dtype=bool)
+    windows_NxJxn = jnp.stack([seq_NxT[:, i:i + starts] for i in range(n)], axis=-1)
+    # the n-1 newest tokens (clamped slice; the validity test below covers step < n - 1)
+    last_Nxm = jax.lax.dynamic_slice_in_dim(seq_NxT, jnp.maximum(step - (n - 1), 0), n - 1, axis=1)
+    complete_J = jnp.arange(starts) <= step - n   # n-grams that end before ``step``
+    match_NxJ = jnp.all(windows_NxJxn[..., :n - 1] == last_Nxm[:, None, :], axis=-1) & complete_J[None, :]
+    banned_NxJ = windows_NxJxn[..., n - 1]
+    return jnp.zeros((rows, vocab_size), dtype=bool).at[jnp.arange(rows)[:, None], banned_NxJ].max(match_NxJ)
+
+
 # ------------------------------------------------------------------------ greedy
 
 
 def greedy_decode(step_fn: StepFn, state: Any, *, batch_size: int, max_len: int,
                   eos_id: int = EOS_ID, start_id: int = DECODER_START_ID,
-                  pad_id: int = PAD_ID, valid_B: jax.Array | None = None) -> jax.Array:
+                  pad_id: int = PAD_ID, valid_B: jax.Array | None = None,
+                  no_repeat_ngram: int = 0) -> jax.Array:
     """Argmax decoding; returns tokens_BxT (int32, T = max_len)."""
     tokens_BxT = jnp.full((batch_size, max_len), pad_id, dtype=jnp.int32)
     prev_B = jnp.full((batch_size,), start_id, dtype=jnp.int32)
@@ -73,6 +97,9 @@ def greedy_decode(step_fn: StepFn, state: Any, *, batch_size: int, max_len: int,
     def body(carry):
         step, tokens_BxT, prev_B, finished_B, state = carry
         logits_BxV, state = step_fn(prev_B, state, step)
+        if no_repeat_ngram:
+            banned_BxV = repeated_ngram_mask(tokens_BxT, step, no_repeat_ngram, logits_BxV.shape[-1])
+            logits_BxV = jnp.where(banned_BxV, NEG_INF, logits_BxV)
         next_B = jnp.argmax(logits_BxV, axis=-1).astype(jnp.int32)
         next_B = jnp.where(finished_B, pad_id, next_B)
         tokens_BxT = tokens_BxT.at[:, step].set(next_B)
@@ -138,7 +165,7 @@ def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
     return jnp.take_along_axis(x_BxN, idx, axis=1)
 
 
-def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step):
+def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram=0):
     """All K*V one-token extensions, cut to the best 2K by log-prob.
 
     2K suffices: at most K of them (one per beam) end in EOS, so at least K
@@ -147,6 +174,10 @@ def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step):
     batch_size, beam_size, _ = alive_seq_BxKxT.shape
     logp_BKxV = jax.nn.log_softmax(logits_BKxV.astype(jnp.float32), axis=-1)
     vocab_size = logp_BKxV.shape[-1]
+    if no_repeat_ngram:
+        banned_BKxV = repeated_ngram_mask(alive_seq_BxKxT.reshape(batch_size * beam_size, -1), step,
+                                          no_repeat_ngram, vocab_size)
+        logp_BKxV = jnp.where(banned_BKxV, NEG_INF, logp_BKxV)
     cand_BxKV = (alive_logp_BxK[:, :, None]
                  + logp_BKxV.reshape(batch_size, beam_size, vocab_size)
                  ).reshape(batch_size, beam_size * vocab_size)
@@ -169,7 +200,8 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
                 max_len: int, eos_id: int = EOS_ID, start_id: int = DECODER_START_ID,
                 pad_id: int = PAD_ID, length_penalty: float = 0.6,
                 valid_B: jax.Array | None = None,
-                invariant: Callable[[tuple], bool] | None = None) -> tuple[jax.Array, jax.Array]:
+                invariant: Callable[[tuple], bool] | None = None,
+                no_repeat_ngram: int = 0) -> tuple[jax.Array, jax.Array]:
     """Beam search; returns (tokens_BxKxT int32, scores_BxK float32), best first.
 
     ``state`` leaves are [B, ...]; they are tiled to [B*K, ...] and gathered by
@@ -209,7 +241,7 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
         step, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT, prev_BK, state = carry
         logits_BKxV, state = step_fn(prev_BK, state, step)
         cand_logp_BxC, cand_beam_BxC, cand_tok_BxC, cand_seq_BxCxT = _expand(
-            alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step)
+            alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram)
 
         # Finished set: EOS candidates among the K best (or any candidate at the
         # last step), length-penalised, merged with the previous finished top-K.
@@ -242,7 +274,7 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
 
 
 def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int = 1,
-                 length_penalty: float = 0.6) -> jax.Array:
+                 length_penalty: float = 0.6, no_repeat_ngram: int = 0) -> jax.Array:
     """Decode a batch with a model implementing ``models.interface``.
 
     Encodes once, then drives ``decode_step`` with state = {'encoded', 'cache'}.
@@ -264,8 +296,9 @@ def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int
     state = {'encoded': encoded, 'cache': cache}
     if beam_size == 1:
         return greedy_decode(step_fn, state, batch_size=batch_size, max_len=max_len,
-                             valid_B=valid_B)
+                             valid_B=valid_B, no_repeat_ngram=no_repeat_ngram)
     tokens_BxKxT, _ = beam_search(step_fn, state, batch_size=batch_size, beam_size=beam_size,
                                   max_len=max_len, length_penalty=length_penalty,
-                                  valid_B=valid_B, invariant=beam_invariant_state(module))
+                                  valid_B=valid_B, invariant=beam_invariant_state(module),
+                                  no_repeat_ngram=no_repeat_ngram)
     return tokens_BxKxT[:, 0]

@@ -38,11 +38,11 @@ class Evaluator:
     self._eval_step = jax.jit(steps.make_eval_step(exp.module), out_shardings=repl)
     self._decoders = {}
 
-  def _decoder(self, max_len: int, beam_size: int, length_penalty: float):
-    key = (max_len, beam_size, length_penalty)
+  def _decoder(self, max_len: int, beam_size: int, length_penalty: float, no_repeat_ngram: int = 0):
+    key = (max_len, beam_size, length_penalty, no_repeat_ngram)
     if key not in self._decoders:
       fn = functools.partial(decoding.decode_batch, self.exp.module, max_len=max_len, beam_size=beam_size,
-                             length_penalty=length_penalty)
+                             length_penalty=length_penalty, no_repeat_ngram=no_repeat_ngram)
       self._decoders[key] = jax.jit(fn)
     return self._decoders[key]
 
@@ -58,6 +58,7 @@ class Evaluator:
     beam_size = dcfg.beam_size if beam_size is None else beam_size
     max_len = max_decode_len or dcfg.max_len or exp.spec.target_buckets[-1]
     length_penalty = dcfg.length_penalty if length_penalty is None else length_penalty
+    no_repeat_ngram = int(dcfg.get("no_repeat_ngram", 0))
     from alfsum_jax import train  # pylint: disable=import-outside-toplevel
     ds = pipeline.eval_dataset(cfg.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split=split,
                                dedup=dedup, max_examples=max_examples, process_index=jax.process_index(),
@@ -67,7 +68,7 @@ class Evaluator:
     limit = max_examples or len(indices)
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
-    decoder = self._decoder(max_len, beam_size, length_penalty)
+    decoder = self._decoder(max_len, beam_size, length_penalty, no_repeat_ngram)
     for local in ds:
       gbatch = sharding.global_batch(steps.model_inputs(local), exp.mesh)
       stats = jax.device_get(self._eval_step(variables, gbatch))
@@ -97,7 +98,8 @@ class Evaluator:
     result = score_rows(rows, records, exp.spec.target_view)
     weight = max(sums.get("weight_sum", 0.0), 1.0)
     result.update(loss=sums.get("loss_sum", 0.0) / weight, accuracy=sums.get("correct_sum", 0.0) / weight,
-                  split=split, dedup=bool(dedup), beam_size=beam_size, max_decode_len=max_len)
+                  split=split, dedup=bool(dedup), beam_size=beam_size, max_decode_len=max_len,
+                  length_penalty=length_penalty, no_repeat_ngram=no_repeat_ngram)
     return result, rows
 
   def run_all(self, variables, step: int, writer) -> dict:

@@ -46,7 +46,8 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
   generated = [r["prediction"] for r in rows1]
   outputs = predict.predict_texts(exp2, variables2, generated, max_len=text_cfg.decode.max_len or 64,
                                   beam_size=text_cfg.decode.beam_size,
-                                  length_penalty=text_cfg.decode.length_penalty)
+                                  length_penalty=text_cfg.decode.length_penalty,
+                                  no_repeat_ngram=text_cfg.decode.get("no_repeat_ngram", 0))
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
   by_id = {evaluation._text(r["example_id"]): r for r in records}  # pylint: disable=protected-access
   target = text_cfg.data.target_view

@@ -30,14 +30,14 @@ def _element(index: int, ids: list[int]) -> dict:
 
 
 def predict_texts(exp, variables, texts: list[str], *, max_len: int = 64, beam_size: int = 1,
-                  length_penalty: float = 0.6) -> list[str]:
+                  length_penalty: float = 0.6, no_repeat_ngram: int = 0) -> list[str]:
   """Decodes one output per input text, in batches of the config's batch size.
 
   ``variables``: ``{'params': ..., **model_state}`` as :func:`train.load_for_inference` returns.
   """
   spec = exp.spec
   fn = jax.jit(functools.partial(decoding.decode_batch, exp.module, max_len=max_len, beam_size=beam_size,
-                                 length_penalty=length_penalty))
+                                 length_penalty=length_penalty, no_repeat_ngram=no_repeat_ngram))
   rows = spec.batch_size
   outputs = []
   for start in range(0, len(texts), rows):

@@ -49,7 +49,8 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
   exp, variables, _ = train.load_for_inference(config, workdir)
   text = predict.source_text(config.predict_input, exp.spec.source_view)
   [output] = predict.predict_texts(exp, variables, [text], max_len=config.decode.max_len or 64,
-                                   beam_size=config.decode.beam_size, length_penalty=config.decode.length_penalty)
+                                   beam_size=config.decode.beam_size, length_penalty=config.decode.length_penalty,
+                                   no_repeat_ngram=config.decode.get("no_repeat_ngram", 0))
   print(f"input ({exp.spec.source_view}): {text}\n{exp.spec.target_view}: {output}")
   return {"input": text, exp.spec.target_view: output}
 

@@ -339,3 +339,46 @@ def test_decode_batch_beam_jits_and_beam_one_is_greedy(tiny_model):
     beam4 = np.asarray(beam4)
     assert beam4.shape == (6, 8) and beam4.dtype == np.int32
     assert (beam4[5] == 0).all()
+
+
+# ----------------------------------------------------------------- repeated n-grams
+
+
+def _ngrams(seq, n):
+    return [tuple(seq[i:i + n]) for i in range(len(seq) - n + 1)]
+
+
+def test_repeated_ngram_mask_matches_a_python_reference():
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3):
+        seq = rng.integers(3, 7, (5, 12)).astype(np.int32)
+        for step in range(12):
+            mask = np.asarray(D.repeated_ngram_mask(jnp.asarray(seq), jnp.int32(step), n, 9))
+            for r in range(5):
+                done = seq[r, :step].tolist()
+                expected = set()
+                if len(done) >= n - 1:
+                    prefix = tuple(done[len(done) - (n - 1):]) if n > 1 else ()
+                    expected = {g[-1] for g in _ngrams(done, n) if g[:-1] == prefix}
+                assert set(np.flatnonzero(mask[r]).tolist()) == expected, (n, step, r)
+
+
+def _looping_step_fn(vocab=8):
+    """A 'model' that always prefers 3, then 4, then 5, ...: greedy output would be 3 3 3 ..."""
+    prefs = jnp.concatenate([jnp.full((3,), -10.0), jnp.arange(vocab, 3, -1, dtype=jnp.float32)])  # PAD/EOS/UNK last
+
+    def step_fn(tokens_B, state, step):
+        return jnp.broadcast_to(prefs, (tokens_B.shape[0], vocab)), state
+    return step_fn
+
+
+@pytest.mark.parametrize("n", [1, 2, 3])
+def test_no_repeat_ngram_greedy_and_beam_never_repeat(n):
+    step_fn = _looping_step_fn()
+    plain = D.greedy_decode(step_fn, {}, batch_size=2, max_len=9)
+    assert np.all(np.asarray(plain) == 3)                  # the loop the option exists for
+    for out in (D.greedy_decode(step_fn, {}, batch_size=2, max_len=9, no_repeat_ngram=n),
+                D.beam_search(step_fn, {}, batch_size=2, beam_size=3, max_len=9, no_repeat_ngram=n)[0][:, 0]):
+        for row in np.asarray(out).tolist():
+            grams = _ngrams([t for t in row if t > 2], n)
+            assert len(grams) == len(set(grams)), (n, row)
