@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import shutil
+import socket
 import time
 from typing import Any
 
@@ -46,7 +47,8 @@ def check_workdir(workdir: str, min_free_bytes: int = 50 * 2 ** 20) -> None:
   """Fails at start, not at the first checkpoint, on an unwritable or full workdir."""
   try:
     os.makedirs(workdir, exist_ok=True)
-    probe = os.path.join(workdir, ".write_probe")
+    # one probe per process: the processes of a multi-process run share the workdir
+    probe = os.path.join(workdir, f".write_probe.{socket.gethostname()}.{os.getpid()}")
     with open(probe, "w") as f:
       f.write("ok")
     os.remove(probe)
