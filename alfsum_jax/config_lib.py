@@ -62,7 +62,8 @@ def base_config() -> ml_collections.ConfigDict:
       source_buckets=(32, 64, 128), target_buckets=(16, 32, 64),
       frame_buckets=(64, 128, 256), feature_channels=512,
       batch_size=32, dedup_eval=True,
-      length_grouping=0))   # > 0: length-grouped train batches, sorted in windows of this many batches
+      length_grouping=0,    # > 0: length-grouped train batches, sorted in windows of this many batches
+      read_threads=2, prefetch_batches=4))   # train batches made ahead in background threads
 
   c.optimizer = ml_collections.ConfigDict(dict(
       name="adamw", learning_rate=1e-3, warmup_steps=200, schedule="cosine", final_lr_fraction=0.05,
@@ -195,7 +196,7 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
 
   for key in ("num_train_steps", "log_every", "checkpoint_every", "keep_checkpoints", "accum_steps"):
     int_at_least(key, 1)
-  for key in ("eval_every", "seed", "data.length_grouping"):
+  for key in ("eval_every", "seed", "data.length_grouping", "data.read_threads", "data.prefetch_batches"):
     int_at_least(key, 0)
   accum = int_at_least("accum_steps", 1) or 1
   batch = int_at_least("data.batch_size", 1)

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import tarfile
+import time
 
 import numpy as np
 import pytest
@@ -733,6 +734,8 @@ def test_spec_validation():
     pipeline.PipelineSpec("pddl", "summary", source_buckets=(64, 32))
   with pytest.raises(ValueError, match="increasing"):
     pipeline.PipelineSpec("pddl", "summary", target_buckets=())
+  with pytest.raises(ValueError, match="prefetch_batches"):
+    pipeline.PipelineSpec("pddl", "summary", prefetch_batches=-1)
 
 
 def _assert_batches_equal(a, b):
@@ -759,6 +762,24 @@ def test_iterator_state_restores_identically(synthetic_data, spm, json_round_tri
   fresh = make()
   _assert_batches_equal(_take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 3),
                         [next(fresh) for _ in range(3)])
+
+
+@pytest.mark.parametrize("threads, ahead", [(0, 0), (2, 3)])
+def test_train_batches_made_ahead_are_bounded_and_in_order(synthetic_data, spm, threads, ahead):
+  """At most ``prefetch_batches`` batches are made ahead of the consumer (grain's default would be 500)."""
+  made = []
+
+  def count(batch):
+    made.append(int(batch["example_index"][0]))
+    return batch
+
+  spec = dataclasses.replace(SPEC, read_threads=threads, prefetch_batches=ahead)
+  it = iter(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=7, batch_maps=[count]))
+  first = next(it)
+  time.sleep(1.0)   # time for the background threads to fill their buffer
+  assert 1 + (ahead > 0) <= len(made) <= 1 + ahead, (len(made), ahead)
+  _assert_batches_equal([first] + [next(it) for _ in range(4)],
+                        _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 5))
 
 
 # ============================================================================= tokenizers

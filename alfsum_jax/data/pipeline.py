@@ -54,6 +54,11 @@ class PipelineSpec:
   dedup_eval: bool = True          # evaluate on the paper's deduplicated validation subset
   frame_buckets: tuple[int, ...] = ()   # frame models: frame sequence lengths; () = no frames
   length_grouping: int = 0         # > 0: batches of similar lengths, sorted in windows of this many batches
+  # Train batches made ahead in background threads (grain ReadOptions). grain's own default, 16
+  # threads and 500 elements, means 500 *batches* here: gigabytes of frame features, and threads
+  # that take the CPU and the GIL from tracing / compiling the first step. 0 threads: synchronous.
+  read_threads: int = 2
+  prefetch_batches: int = 4
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -66,6 +71,9 @@ class PipelineSpec:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
     if self.length_grouping < 0:
       raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
+    if self.read_threads < 0 or self.prefetch_batches < 0:
+      raise ValueError(f"read_threads / prefetch_batches: expected >= 0, got {self.read_threads} / "
+                       f"{self.prefetch_batches}")
 
 
 def _text(record: dict, field: str) -> str:
@@ -302,7 +310,8 @@ def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, 
   ds = ds.batch(spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count))
   for m in batch_maps:
     ds = ds.map(m)
-  return ds.to_iter_dataset()
+  threads = spec.read_threads if spec.prefetch_batches else 0
+  return ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=spec.prefetch_batches))
 
 
 def eval_indices(source, dedup: bool) -> list[int]:
