@@ -3,7 +3,8 @@
 images -> {summary, instructions, PDDL, actions}; images & {PDDL, actions} ->
 {summary, instructions}; generated {PDDL, actions} -> {summary, instructions}
 (the pipeline: a frames -> PDDL/actions run chained with a text run; the two
-cases cover both intermediates and both targets). Tiny sizes and two steps each: this proves the wiring (configs, frames in the
+cases cover both intermediates and both targets; each config is trained once per
+module and the pipeline tests chain the runs the row tests trained). Tiny sizes and two steps each: this proves the wiring (configs, frames in the
 shards, the shared steps, decoding, both metric protocols, the outputs), not
 quality.
 """
@@ -69,20 +70,38 @@ def _check(result: dict) -> None:
   assert result["num_examples"] > 0
 
 
+@pytest.fixture(scope="module")
+def trained(frames_data, tmp_path_factory):
+  """``trained(config_name, arg) -> (workdir, result)``: each row is trained once per module.
+
+  The pipeline tests chain workdirs that the row tests train anyway (frames -> PDDL / actions,
+  and the text rows), so they reuse them instead of training the same config again.
+  """
+  runs = {}
+
+  def get(name: str, arg: str):
+    if (name, arg) not in runs:
+      workdir = str(tmp_path_factory.mktemp(f"{name}_run"))
+      runs[name, arg] = (workdir, runner.run("train", _shrink(_load_config(name, arg), frames_data), workdir))
+    return runs[name, arg]
+
+  return get
+
+
 @pytest.mark.parametrize("target", ["summary", "instructions", "pddl", "actions"])
-def test_images_to_text(frames_data, tmp_path, target):
-  config = _shrink(_load_config("frames", f"smoke,target={target}"), frames_data)
-  assert config.model.name == "rnn_frames"
-  result = runner.run("train", config, str(tmp_path))
+def test_images_to_text(trained, target):
+  workdir, result = trained("frames", f"smoke,target={target}")
+  with open(os.path.join(workdir, "config.json")) as f:
+    assert json.load(f)["model"]["name"] == "rnn_frames"
   _check(result["valid_seen"])
 
 
 @pytest.mark.parametrize("source, target", [("pddl", "summary"), ("pddl", "instructions"),
                                             ("actions", "summary"), ("actions", "instructions")])
-def test_images_and_text_to_text(frames_data, tmp_path, source, target):
-  config = _shrink(_load_config("frames", f"smoke,input={source},target={target}"), frames_data)
-  assert config.model.name == "multimodal"
-  result = runner.run("train", config, str(tmp_path))
+def test_images_and_text_to_text(trained, source, target):
+  workdir, result = trained("frames", f"smoke,input={source},target={target}")
+  with open(os.path.join(workdir, "config.json")) as f:
+    assert json.load(f)["model"]["name"] == "multimodal"
   _check(result["valid_seen"])
 
 
@@ -94,10 +113,10 @@ def test_t5_multimodal_variant(frames_data, tmp_path):
 
 
 @pytest.mark.parametrize("middle, target", [("pddl", "summary"), ("actions", "instructions")])
-def test_generated_text_to_text_pipeline(frames_data, tmp_path, middle, target):
-  frames_dir, text_dir, pipe_dir = (str(tmp_path / d) for d in ("frames", "text", "pipe"))
-  runner.run("train", _shrink(_load_config("frames", f"smoke,target={middle}"), frames_data), frames_dir)
-  runner.run("train", _shrink(_load_config("t5", f"smoke,input={middle},target={target}"), frames_data), text_dir)
+def test_generated_text_to_text_pipeline(trained, tmp_path, middle, target):
+  frames_dir, _ = trained("frames", f"smoke,target={middle}")
+  text_dir, _ = trained("t5", f"smoke,input={middle},target={target}")
+  pipe_dir = str(tmp_path / "pipe")
   config = _load_config("pipeline", "max_examples=6")
   config.pipeline.frames_workdir, config.pipeline.text_workdir = frames_dir, text_dir
   result = runner.run("pipeline", config, pipe_dir)
@@ -109,13 +128,10 @@ def test_generated_text_to_text_pipeline(frames_data, tmp_path, middle, target):
   assert all(set(r) >= {"input", "gold_input", "reference", "prediction"} for r in rows)
 
 
-def test_pipeline_refuses_mismatched_stages(frames_data, tmp_path):
-  frames_dir, text_dir = str(tmp_path / "frames"), str(tmp_path / "text")
-  runner.run("train", _shrink(_load_config("frames", "smoke,target=actions"), frames_data), frames_dir)
-  runner.run("train", _shrink(_load_config("t5", "smoke,input=pddl,target=summary"), frames_data), text_dir)
+def test_pipeline_refuses_mismatched_stages(trained, tmp_path):
+  frames_dir, _ = trained("frames", "smoke,target=actions")
+  text_dir, _ = trained("t5", "smoke,input=pddl,target=summary")
   config = _load_config("pipeline", "")
   config.pipeline.frames_workdir, config.pipeline.text_workdir = frames_dir, text_dir
   with pytest.raises(ValueError, match="generates 'actions' but the text model reads 'pddl'"):
     runner.run("pipeline", config, str(tmp_path / "pipe"))
-
-
