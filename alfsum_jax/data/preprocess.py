@@ -14,6 +14,7 @@ each bad input in the manifest's ``rejected`` list and goes on;
 
 from __future__ import annotations
 
+import collections
 import datetime
 import json
 import os
@@ -61,10 +62,10 @@ def build_tokenizers(train: Sequence[alfred.Example], out_dir: str, spm_vocab_si
                                           spm_vocab_size)
     info["spm"] = {"path": os.path.relpath(path, out_dir),
                    "vocab_size": tokenizers.SentencePieceTokenizer(path).vocab_size}
-  texts_of = {view: (lambda v: (getattr(e, v) for e in train))(view) for view in WORD_VIEWS}
-  texts_of["all"] = (getattr(e, v) for e in train for v in WORD_VIEWS)   # one vocabulary for T5 (shared)
-  for view, texts in texts_of.items():
-    vocab = tokenizers.WordTokenizer.build(texts, min_count=word_min_count)
+  counts = {view: tokenizers.count_words(getattr(e, view) for e in train) for view in WORD_VIEWS}
+  counts["all"] = sum(counts.values(), collections.Counter())   # one vocabulary for T5 (shared)
+  for view, view_counts in counts.items():
+    vocab = tokenizers.WordTokenizer.from_counts(view_counts, min_count=word_min_count)
     path = os.path.join(tok_dir, f"words_{view}.json")
     vocab.save(path)
     info[f"words:{view}"] = {"path": os.path.relpath(path, out_dir), "vocab_size": vocab.vocab_size}

@@ -41,8 +41,11 @@ def _features() -> tfds.features.FeaturesDict:
       "num_images": np.int32,
       "num_low_actions": np.int32,
       "pddl_in_train": np.bool_,
-      "high_descs": tfds.features.Sequence(tfds.features.Text()),
-      "frame_indices": tfds.features.Sequence(np.int32),
+      # Variable-length 1-D tensors, not Sequence(...) features: TFDS encodes a Sequence element by
+      # element in Python (1.6M frame indices on ALFRED train); a Tensor is encoded as one array.
+      # Decoded, both are the same 1-D arrays (int32; text as bytes).
+      "high_descs": tfds.features.Tensor(shape=(None,), dtype=np.object_),
+      "frame_indices": tfds.features.Tensor(shape=(None,), dtype=np.int32),
   })
   return tfds.features.FeaturesDict(spec)
 
@@ -76,7 +79,10 @@ class AlfredText(tfds.core.GeneratorBasedBuilder):
 
   def _generate_examples(self, split: str = ""):
     for example in self._examples[split]:
-      yield example.example_id, example_record(example)
+      record = example_record(example)
+      record["high_descs"] = np.asarray([h.encode("utf-8") for h in record["high_descs"]], dtype=object)
+      record["frame_indices"] = np.asarray(record["frame_indices"], np.int32)
+      yield example.example_id, record
 
 
 def write_shards(examples: dict[str, Sequence[alfred.Example]], out_dir: str) -> str:

@@ -90,6 +90,12 @@ def split_words(text: str) -> list[str]:
   return _WORD_RE.findall(text)
 
 
+def count_words(texts: Iterable[str]) -> collections.Counter:
+  """``split_words`` counts over all ``texts`` (one regex pass over them joined by newlines:
+  no word spans a line break, so the counts are those of splitting text by text)."""
+  return collections.Counter(_WORD_RE.findall("\n".join(texts)))
+
+
 def join_words(words: Iterable[str]) -> str:
   out = ""
   for word in words:
@@ -112,7 +118,12 @@ class WordTokenizer:
 
   @classmethod
   def build(cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None) -> "WordTokenizer":
-    counts = collections.Counter(w for t in texts for w in split_words(t))
+    return cls.from_counts(count_words(texts), min_count, max_size)
+
+  @classmethod
+  def from_counts(cls, counts: collections.Counter, min_count: int = 1,
+                  max_size: int | None = None) -> "WordTokenizer":
+    """The vocabulary of ``count_words`` counts: by count, then alphabetically; rare words cut."""
     ranked = sorted((w for w, c in counts.items() if c >= min_count), key=lambda w: (-counts[w], w))
     if max_size is not None:
       ranked = ranked[:max_size - len(_SPECIALS)]
