@@ -63,7 +63,7 @@ def base_config() -> ml_collections.ConfigDict:
       frame_buckets=(64, 128, 256), feature_channels=512,
       batch_size=32, dedup_eval=True,
       length_grouping=0,    # > 0: length-grouped train batches, sorted in windows of this many batches
-      read_threads=2, prefetch_batches=4))   # train batches made ahead in background threads
+      read_threads=1, prefetch_batches=4))   # train batches made ahead in a background thread
 
   c.optimizer = ml_collections.ConfigDict(dict(
       name="adamw", learning_rate=1e-3, warmup_steps=200, schedule="cosine", final_lr_fraction=0.05,

@@ -72,7 +72,7 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
       source_buckets=tuple(data.source_buckets), target_buckets=tuple(data.target_buckets),
       batch_size=data.batch_size, dedup_eval=data.dedup_eval,
       frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else (),
-      length_grouping=data.get("length_grouping", 0), read_threads=data.get("read_threads", 2),
+      length_grouping=data.get("length_grouping", 0), read_threads=data.get("read_threads", 1),
       prefetch_batches=data.get("prefetch_batches", 4))
   pretrained, t5_cfg = None, None
   init_from = config.init_from

@@ -56,8 +56,10 @@ class PipelineSpec:
   length_grouping: int = 0         # > 0: batches of similar lengths, sorted in windows of this many batches
   # Train batches made ahead in background threads (grain ReadOptions). grain's own default, 16
   # threads and 500 elements, means 500 *batches* here: gigabytes of frame features, and threads
-  # that take the CPU and the GIL from tracing / compiling the first step. 0 threads: synchronous.
-  read_threads: int = 2
+  # that take the CPU and the GIL from tracing / compiling the first step. One thread overlaps the
+  # host work with the step; more only contend for the GIL (ALFRED train, batch 64, pddl:
+  # 0 threads 11.3k examples/s, 1 thread 9.3k, 2 threads 6.1k, 16 threads x 500 5.2k). 0: synchronous.
+  read_threads: int = 1
   prefetch_batches: int = 4
 
   def __post_init__(self):
