@@ -72,8 +72,9 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
       source_buckets=tuple(data.source_buckets), target_buckets=tuple(data.target_buckets),
       batch_size=data.batch_size, dedup_eval=data.dedup_eval,
       frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else (),
-      length_grouping=data.get("length_grouping", 0), read_threads=data.get("read_threads", 1),
-      prefetch_batches=data.get("prefetch_batches", 4))
+      length_grouping=data.get("length_grouping", 0),   # configs saved before these keys existed
+      read_threads=data.get("read_threads", pipeline.PipelineSpec.read_threads),
+      prefetch_batches=data.get("prefetch_batches", pipeline.PipelineSpec.prefetch_batches))
   pretrained, t5_cfg = None, None
   init_from = config.init_from
   target_tok = tokenizers.load_tokenizer(data.target_tokenizer, data.data_dir)
