@@ -776,8 +776,11 @@ def test_train_batches_made_ahead_are_bounded_and_in_order(synthetic_data, spm, 
   spec = dataclasses.replace(SPEC, read_threads=threads, prefetch_batches=ahead)
   it = iter(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=7, batch_maps=[count]))
   first = next(it)
-  time.sleep(1.0)   # time for the background threads to fill their buffer
-  assert 1 + (ahead > 0) <= len(made) <= 1 + ahead, (len(made), ahead)
+  deadline = time.monotonic() + 10.0   # time for the background threads to fill their buffer
+  while len(made) < 1 + ahead and time.monotonic() < deadline:
+    time.sleep(0.01)
+  time.sleep(0.3)   # and to overshoot it, were it unbounded
+  assert len(made) <= 1 + ahead and (len(made) > 1) == (ahead > 0), (len(made), ahead)
   _assert_batches_equal([first] + [next(it) for _ in range(4)],
                         _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 5))
 
