@@ -36,6 +36,19 @@ class NoEOS(t5.T5):
     return logits.at[:, 1].set(-1e9), cache
 
 
+def make_batch(batch_size: int, src_len: int, vocab_size: int) -> dict:
+  """Random source tokens (ids >= 3: no PAD/EOS/UNK) and the one-token decoder input."""
+  rng = np.random.default_rng(0)
+  source = rng.integers(3, vocab_size, (batch_size, src_len)).astype(np.int32)
+  return {"encoder_input_tokens": source, "example_valid": np.ones((batch_size,), bool),
+          "decoder_input_tokens": np.zeros((batch_size, 1), np.int32)}
+
+
+def init_params(module, batch: dict):
+  return module.init(jax.random.PRNGKey(0), {**batch, "decoder_target_tokens": batch["decoder_input_tokens"]},
+                     deterministic=True)["params"]
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--batch", type=int, default=32)
@@ -52,12 +65,9 @@ def main():
 
   cfg = t5.T5Config(**SHAPE, dropout_rate=0.0)
   module = NoEOS(cfg)
-  rng = np.random.default_rng(0)
-  source = rng.integers(3, SHAPE["vocab_size"], (args.batch, args.src)).astype(np.int32)
-  batch = {"encoder_input_tokens": source, "example_valid": np.ones((args.batch,), bool),
-           "decoder_input_tokens": np.zeros((args.batch, 1), np.int32)}
-  params = module.init(jax.random.PRNGKey(0), {**batch, "decoder_target_tokens": batch["decoder_input_tokens"]},
-                       deterministic=True)["params"]
+  batch = make_batch(args.batch, args.src, SHAPE["vocab_size"])
+  source = batch["encoder_input_tokens"]
+  params = init_params(module, batch)
   with tempfile.TemporaryDirectory() as tmp:
     t5_hf.save_pretrained(cfg, params, tmp)
     hf = transformers.T5ForConditionalGeneration.from_pretrained(tmp).eval()

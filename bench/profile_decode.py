@@ -1,0 +1,103 @@
+r"""Where a decode batch's time goes: per-HLO-op times of greedy / beam search.
+
+    python bench/profile_decode.py --beams 1 --top 30 --out_json bench/results/profile_decode_greedy.json
+
+The same model, batch and fixed length as bench_decode.py (T5-small shape,
+batch 32, source 64, 32 new tokens, EOS suppressed). Warms the jitted
+``decoding.decode_batch`` up, traces ``--runs`` batches with jax.profiler and
+sums the XLA:CPU thunk events by HLO op, classified as in profile_t5_step.py.
+The ops inside the while loop run once per step, so their sums are over all
+steps of the batch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import functools
+import os
+import re
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import bench_decode  # noqa: E402  pylint: disable=wrong-import-position
+import common  # noqa: E402  pylint: disable=wrong-import-position
+import profile_t5_step as prof  # noqa: E402  pylint: disable=wrong-import-position
+
+from alfsum_jax import decoding  # noqa: E402
+from alfsum_jax.models import t5  # noqa: E402
+
+
+def main():
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument("--beams", type=int, default=1)
+  parser.add_argument("--batch", type=int, default=32)
+  parser.add_argument("--src", type=int, default=64)
+  parser.add_argument("--new_tokens", type=int, default=32)
+  parser.add_argument("--runs", type=int, default=1)
+  parser.add_argument("--top", type=int, default=30)
+  parser.add_argument("--dump_hlo", default="")
+  parser.add_argument("--out_json", default="")
+  args = parser.parse_args()
+
+  cfg = t5.T5Config(**bench_decode.SHAPE, dropout_rate=0.0)
+  module = bench_decode.NoEOS(cfg)
+  batch = bench_decode.make_batch(args.batch, args.src, bench_decode.SHAPE["vocab_size"])
+  params = bench_decode.init_params(module, batch)
+  fn = jax.jit(functools.partial(decoding.decode_batch, module, max_len=args.new_tokens, beam_size=args.beams,
+                                 length_penalty=0.0))
+  variables = {"params": params}
+  hlo = fn.lower(variables, batch).compile().as_text()
+  if args.dump_hlo:
+    with open(args.dump_hlo, "w") as f:
+      f.write(hlo)
+  ops, comps = prof.parse_hlo(hlo)
+  for _ in range(2):
+    jax.block_until_ready(fn(variables, batch))
+
+  with tempfile.TemporaryDirectory() as tmp:
+    t0 = time.perf_counter()
+    with jax.profiler.trace(tmp):
+      for _ in range(args.runs):
+        jax.block_until_ready(fn(variables, batch))
+    wall = (time.perf_counter() - t0) / args.runs
+    paths = [os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")]
+    from jax._src.profiler import ProfileData  # pylint: disable=import-outside-toplevel
+    data = ProfileData.from_file(paths[0])
+
+  per_op, calls = collections.Counter(), collections.Counter()
+  for plane in data.planes:
+    for line in plane.lines:
+      for ev in line.events:
+        if ev.name in ops:
+          per_op[ev.name] += ev.duration_ns / args.runs
+          calls[ev.name] += 1
+  total = sum(per_op.values())
+  per_kind = collections.Counter()
+  for name, ns in per_op.items():
+    per_kind[prof.describe(ops[name], ops, comps)[0]] += ns
+  groups, counts = collections.Counter(), collections.Counter()
+  for name, ns in per_op.items():
+    kind, detail = prof.describe(ops[name], ops, comps)
+    key = (kind, re.sub(r"layers_\d+", "layers_*", re.sub(r"%[\w\-]+\.\d+", "%_", detail)))
+    groups[key] += ns
+    counts[key] += calls[name] / args.runs
+  grows = [{"kind": k, "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total, "hlo": d}
+           for (k, d), ns in groups.most_common(args.top)]
+  print(f"wall {wall:.3f} s/batch; sum of op events {total / 1e9:.3f} s (threads overlap, so may differ)")
+  print(common.table([{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()],
+                     ["kind", "ms", "share"]))
+  print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
+  payload = {"machine": common.machine(), "args": vars(args), "wall_s": wall,
+             "kinds_ms": {k: v / 1e6 for k, v in per_kind.items()}, "top_groups": grows}
+  print(payload["machine"])
+  common.write_json(args.out_json, payload)
+
+
+if __name__ == "__main__":
+  main()
