@@ -78,6 +78,51 @@ def repeated_ngram_mask(seq_NxT: jax.Array, step: jax.Array, n: int, vocab_size:
     return jnp.zeros((rows, vocab_size), dtype=bool).at[jnp.arange(rows)[:, None], banned_NxJ].max(match_NxJ)
 
 
+# --------------------------------------------------------------- exact selections
+
+
+def argmax_last(x_NxV: jax.Array) -> jax.Array:
+    """``jnp.argmax(x, -1)`` (int32, the first index of the maximum) as two plain reductions.
+
+    XLA:CPU runs argmax as one (value, index) variadic reduction, ~1.8x slower
+    here than a max followed by a min over the indices where it is reached.
+    A row with NaN (no index reaches the max) gives the last index.
+    """
+    vocab = x_NxV.shape[-1]
+    max_Nx1 = jnp.max(x_NxV, axis=-1, keepdims=True)
+    idx_NxV = jnp.where(x_NxV == max_Nx1, jnp.arange(vocab, dtype=jnp.int32), vocab - 1)
+    return jnp.min(idx_NxV, axis=-1)
+
+
+def top_k_last(x_NxM: jax.Array, k: int, chunk: int = 256) -> tuple[jax.Array, jax.Array]:
+    """``jax.lax.top_k(x, k)`` along the last axis, exactly, via chunk maxima.
+
+    The row is cut into chunks of ``chunk`` elements. Order the elements by
+    (value descending, index ascending), as top_k does; the best element of
+    a chunk is at least as good as every other element of the chunk, so the
+    chunks holding the k best elements are among the k chunks with the best
+    maxima (chunk order = order of their best elements, ties to the lower
+    chunk). top_k over those k chunks, kept in index order, then gives the
+    same values and indices as top_k over the row, ties included. On beam
+    search's [B, K*V] candidates (K=4, V=32128) this is ~7x faster than
+    XLA:CPU's TopK, which sorts every row in one thread.
+    """
+    rows, width = x_NxM.shape
+    num_chunks = -(-width // chunk)
+    if num_chunks <= 2 * k:
+        return jax.lax.top_k(x_NxM, k)
+    pad = num_chunks * chunk - width
+    if pad:   # -inf after the row: worse than any real element, ties go to the lower index
+        x_NxM = jnp.pad(x_NxM, ((0, 0), (0, pad)), constant_values=-jnp.inf)
+    x_NxCxS = x_NxM.reshape(rows, num_chunks, chunk)
+    _, chunk_idx_Nxk = jax.lax.top_k(jnp.max(x_NxCxS, axis=-1), k)
+    chunk_idx_Nxk = jnp.sort(chunk_idx_Nxk, axis=-1)
+    picked_NxkxS = jnp.take_along_axis(x_NxCxS, chunk_idx_Nxk[:, :, None], axis=1)
+    values_Nxk, pos_Nxk = jax.lax.top_k(picked_NxkxS.reshape(rows, k * chunk), k)
+    idx_Nxk = jnp.take_along_axis(chunk_idx_Nxk, pos_Nxk // chunk, axis=1) * chunk + pos_Nxk % chunk
+    return values_Nxk, idx_Nxk.astype(jnp.int32)
+
+
 # ------------------------------------------------------------------------ greedy
 
 
@@ -100,7 +145,7 @@ def greedy_decode(step_fn: StepFn, state: Any, *, batch_size: int, max_len: int,
         if no_repeat_ngram:
             banned_BxV = repeated_ngram_mask(tokens_BxT, step, no_repeat_ngram, logits_BxV.shape[-1])
             logits_BxV = jnp.where(banned_BxV, NEG_INF, logits_BxV)
-        next_B = jnp.argmax(logits_BxV, axis=-1).astype(jnp.int32)
+        next_B = argmax_last(logits_BxV)
         next_B = jnp.where(finished_B, pad_id, next_B)
         tokens_BxT = tokens_BxT.at[:, step].set(next_B)
         finished_B = finished_B | (next_B == eos_id)
@@ -118,9 +163,18 @@ def length_penalty_factor(length: jax.Array | int, alpha: float) -> jax.Array:
     return ((5.0 + jnp.asarray(length, jnp.float32)) / 6.0) ** alpha
 
 
-def tile_beams(tree: Any, beam_size: int) -> Any:
-    """[B, ...] leaves -> [B*K, ...], row b*K + k being beam k of example b."""
-    return jax.tree_util.tree_map(lambda x: jnp.repeat(x, beam_size, axis=0), tree)
+def tile_beams(tree: Any, beam_size: int, keep: Callable[[tuple], bool] | None = None) -> Any:
+    """[B, ...] leaves -> [B*K, ...], row b*K + k being beam k of example b.
+
+    Leaves whose key path satisfies ``keep`` stay [B, ...] (state the model
+    shares across an example's beams, see models.interface).
+    """
+    def tile(path, x):
+        if keep is not None and keep(path):
+            return x
+        return jnp.repeat(x, beam_size, axis=0)
+
+    return jax.tree_util.tree_map_with_path(tile, tree)
 
 
 def gather_beams(tree: Any, beam_idx_BxK: jax.Array,
@@ -139,9 +193,21 @@ def gather_beams(tree: Any, beam_idx_BxK: jax.Array,
     def gather(path, x):
         if invariant is not None and invariant(path):
             return x
-        return jnp.take(x, flat_idx, axis=0)
+        # In bounds by construction; the default mode='fill' adds a select over every element.
+        return x.at[flat_idx].get(mode="promise_in_bounds")
 
     return jax.tree_util.tree_map_with_path(gather, tree)
+
+
+def cache_keys_state(module, attribute: str) -> Callable[[tuple], bool]:
+    """A key-path predicate: cache leaves under the keys the model lists in ``attribute``."""
+    cache_keys = frozenset(getattr(module, attribute, ()))
+
+    def under(path: tuple) -> bool:
+        keys = [getattr(p, "key", None) for p in path]
+        return keys[:1] == ["cache"] and any(k in cache_keys for k in keys)
+
+    return under
 
 
 def beam_invariant_state(module) -> Callable[[tuple], bool]:
@@ -150,11 +216,10 @@ def beam_invariant_state(module) -> Callable[[tuple], bool]:
     ``encoded`` never changes while decoding; in ``cache``, the leaves under the
     keys the model lists in ``beam_invariant_cache_keys`` (models.interface).
     """
-    cache_keys = frozenset(getattr(module, "beam_invariant_cache_keys", ()))
+    in_cache = cache_keys_state(module, "beam_invariant_cache_keys")
 
     def invariant(path: tuple) -> bool:
-        keys = [getattr(p, "key", None) for p in path]
-        return keys[:1] == ["encoded"] or (keys[:1] == ["cache"] and any(k in cache_keys for k in keys))
+        return getattr(path[0], "key", None) == "encoded" or in_cache(path)
 
     return invariant
 
@@ -182,7 +247,7 @@ def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram=
                  + logp_BKxV.reshape(batch_size, beam_size, vocab_size)
                  ).reshape(batch_size, beam_size * vocab_size)
     num_cand = min(2 * beam_size, beam_size * vocab_size)
-    cand_logp_BxC, flat_idx_BxC = jax.lax.top_k(cand_BxKV, num_cand)
+    cand_logp_BxC, flat_idx_BxC = top_k_last(cand_BxKV, num_cand)
     cand_beam_BxC = (flat_idx_BxC // vocab_size).astype(jnp.int32)
     cand_tok_BxC = (flat_idx_BxC % vocab_size).astype(jnp.int32)
     cand_seq_BxCxT = _take_BxK(alive_seq_BxKxT, cand_beam_BxC)
@@ -201,6 +266,8 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
                 pad_id: int = PAD_ID, length_penalty: float = 0.6,
                 valid_B: jax.Array | None = None,
                 invariant: Callable[[tuple], bool] | None = None,
+                share_invariant: bool = False,
+                addressed: Callable[[tuple], bool] | None = None,
                 no_repeat_ngram: int = 0) -> tuple[jax.Array, jax.Array]:
     """Beam search; returns (tokens_BxKxT int32, scores_BxK float32), best first.
 
@@ -208,7 +275,11 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
     parent beam after every step. Scores are length-penalised log-probs (see
     module doc) with alpha = ``length_penalty``; ``invariant`` marks state leaves
     that are the same for all beams of an example (not gathered, see
-    :func:`gather_beams`); slots with no real hypothesis
+    :func:`gather_beams`), and with ``share_invariant`` those are not tiled
+    either (``step_fn`` gets them as [B, ...]); leaves that satisfy
+    ``addressed`` (only with sharing) are tiled but never reordered, the
+    model reading them through state it reorders itself (models.interface);
+    slots with no real hypothesis
     (K larger than the number of possible sequences) get a score near NEG_INF.
     """
     K, T = beam_size, max_len
@@ -227,7 +298,14 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
         jnp.where(valid_B[:, None], NEG_INF, 0.0), (batch_size, K)).astype(jnp.float32)
     fin_seq_BxKxT = jnp.full((batch_size, K, T), pad_id, dtype=jnp.int32)
     prev_BK = jnp.full((batch_size * K,), start_id, dtype=jnp.int32)
-    state = tile_beams(state, K)
+    if share_invariant and invariant is None:
+        raise ValueError("share_invariant needs `invariant` to say which state leaves are shared")
+    if addressed is not None and not share_invariant:
+        raise ValueError("`addressed` state is only read correctly with share_invariant=True")
+    state = tile_beams(state, K, invariant if share_invariant else None)
+    not_gathered = invariant
+    if addressed is not None:
+        not_gathered = lambda path: invariant(path) or addressed(path)   # noqa: E731
 
     def row_done(alive_logp_BxK, fin_score_BxK):
         best_reachable_B = jnp.max(alive_logp_BxK, axis=1) / lp_max
@@ -257,7 +335,7 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
         alive_cand_BxC = jnp.where(cand_tok_BxC == eos_id, NEG_INF, cand_logp_BxC)
         alive_logp_BxK, alive_seq_BxKxT, pick_BxK = _top_k_merge(
             alive_cand_BxC, cand_seq_BxCxT, K)
-        state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK), invariant)
+        state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK), not_gathered)
         prev_BK = _take_BxK(cand_tok_BxC, pick_BxK).reshape(-1)
         return (step + 1, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT,
                 prev_BK, state)
@@ -297,8 +375,11 @@ def decode_batch(module, variables, batch: dict, *, max_len: int, beam_size: int
     if beam_size == 1:
         return greedy_decode(step_fn, state, batch_size=batch_size, max_len=max_len,
                              valid_B=valid_B, no_repeat_ngram=no_repeat_ngram)
+    share = bool(getattr(module, "beam_shares_invariant_state", False))
     tokens_BxKxT, _ = beam_search(step_fn, state, batch_size=batch_size, beam_size=beam_size,
                                   max_len=max_len, length_penalty=length_penalty,
                                   valid_B=valid_B, invariant=beam_invariant_state(module),
+                                  share_invariant=share,
+                                  addressed=cache_keys_state(module, "beam_addressed_cache_keys") if share else None,
                                   no_repeat_ngram=no_repeat_ngram)
     return tokens_BxKxT[:, 0]

@@ -170,6 +170,44 @@ def test_tile_and_gather_beams():
     np.testing.assert_array_equal(gathered['cache']['cross_k'], [2, 0, 0, 4, 4, 5])
 
 
+def test_tile_beams_keeps_shared_leaves():
+    state = {'encoded': {'h': jnp.arange(2)}, 'cache': {'cross_k': jnp.arange(2), 'self_k': jnp.arange(2)}}
+    class Declares:
+        beam_invariant_cache_keys = frozenset({'cross_k'})
+    tiled = D.tile_beams(state, 3, D.beam_invariant_state(Declares()))
+    np.testing.assert_array_equal(tiled['encoded']['h'], [0, 1])
+    np.testing.assert_array_equal(tiled['cache']['cross_k'], [0, 1])
+    np.testing.assert_array_equal(tiled['cache']['self_k'], [0, 0, 0, 1, 1, 1])
+    with pytest.raises(ValueError, match='share_invariant needs'):
+        D.beam_search(lambda t, s, i: (None, s), state, batch_size=2, beam_size=3, max_len=2,
+                      share_invariant=True)
+
+
+@pytest.mark.parametrize('width', [9, 300, 2048, 32128, 4 * 32128 + 5])
+@pytest.mark.parametrize('k', [1, 2, 8])
+def test_top_k_last_equals_lax_top_k_ties_included(width, k):
+    rng = np.random.default_rng(width + k)
+    fn = jax.jit(functools.partial(D.top_k_last, k=k))
+    for x in (rng.normal(size=(3, width)),                 # distinct values
+              rng.integers(0, 4, size=(3, width)),         # many ties: the lower index must win
+              np.full((3, width), -1e9)):                  # all equal (NEG_INF rows of beam search)
+        x = jnp.asarray(x, jnp.float32)
+        want_v, want_i = jax.lax.top_k(x, k)
+        got_v, got_i = fn(x)
+        np.testing.assert_array_equal(got_v, want_v)
+        np.testing.assert_array_equal(got_i, want_i)
+
+
+@pytest.mark.parametrize('width', [5, 32128])
+def test_argmax_last_equals_argmax_first_index(width):
+    rng = np.random.default_rng(width)
+    for x in (rng.normal(size=(4, width)), rng.integers(0, 3, size=(4, width)), np.zeros((4, width))):
+        x = jnp.asarray(x, jnp.float32)
+        got = jax.jit(D.argmax_last)(x)
+        assert got.dtype == jnp.int32
+        np.testing.assert_array_equal(got, np.argmax(np.asarray(x), axis=-1))
+
+
 def test_length_penalty_is_gnmt():
     assert float(D.length_penalty_factor(3, 0.6)) == pytest.approx((8 / 6) ** 0.6)
     assert float(D.length_penalty_factor(7, 0.0)) == 1.0

@@ -279,12 +279,16 @@ def test_cache_is_batch_leading_and_shaped(family):
         encoded = model.apply(variables, batch, method=T5.encode)
         cache = model.apply(variables, encoded, 11, method=T5.init_cache)
         assert _cache_leaf_shapes(cache) == {3} and _cache_leaf_shapes(encoded) == {3}
-        layer_shape = (3, 11, cfg.num_heads, cfg.d_kv)
+        # head-major, keys transposed: k [B, H, K, positions], v [B, H, positions, K]
+        shapes = {"self_k": (3, cfg.num_heads, cfg.d_kv, 11), "self_v": (3, cfg.num_heads, 11, cfg.d_kv),
+                  "cross_k": (3, cfg.num_heads, cfg.d_kv, 13), "cross_v": (3, cfg.num_heads, 13, cfg.d_kv)}
         if scan:
-            assert cache["layers"]["self_k"].shape == (3, cfg.num_decoder_layers) + layer_shape[1:]
+            for key, shape in shapes.items():
+                assert cache["layers"][key].shape == shape[:1] + (cfg.num_decoder_layers,) + shape[1:]
         else:
             assert len(cache["layers"]) == cfg.num_decoder_layers
-            assert cache["layers"][0]["self_v"].shape == layer_shape
+            for key, shape in shapes.items():
+                assert cache["layers"][0][key].shape == shape
 
 
 def own_greedy(model, variables, batch, max_len):
@@ -387,13 +391,21 @@ def test_beam_search_without_gathering_encoder_state_is_exact(family, scan_layer
     assert any("cross_k" in p for p in skipped) and any("encoder_outputs" in p for p in skipped)
     assert not any("self_k" in p or "self_v" in p for p in skipped)
     out = {}
-    for name, invariant in (("all", None), ("skip", decoding.beam_invariant_state(model))):
+    invariant = decoding.beam_invariant_state(model)
+    shared = dict(invariant=invariant, share_invariant=True,
+                  addressed=decoding.cache_keys_state(model, "beam_addressed_cache_keys"))
+    for name, kwargs in (("all", {}), ("skip", dict(invariant=invariant)), ("shared", shared)):
         fn = jax.jit(functools.partial(decoding.beam_search, step_fn, batch_size=4, beam_size=4,
-                                       max_len=MAX_LEN, invariant=invariant))
+                                       max_len=MAX_LEN, **kwargs))
         out[name] = [np.asarray(x) for x in fn(state)]
     assert len(np.unique(out["all"][0])) > 4, "degenerate beams"
     np.testing.assert_array_equal(out["skip"][0], out["all"][0])
     np.testing.assert_array_equal(out["skip"][1], out["all"][1])
+    # Encoder state not tiled at all (the cross K/V broadcast over the beams inside attention)
+    # and the self-attention K/V never reordered (read through cache['origin']): the same
+    # tokens; the scores to float rounding, as the attention sums are grouped differently.
+    np.testing.assert_array_equal(out["shared"][0], out["all"][0])
+    np.testing.assert_allclose(out["shared"][1], out["all"][1], rtol=1e-5, atol=1e-5)
 
 
 # ------------------------------------------------------- dtype and dropout
@@ -474,7 +486,9 @@ def test_bfloat16_params_and_cache(family):
     batch = random_batch(11)
     encoded = model.apply(variables, batch, method=T5.encode)
     cache = model.apply(variables, encoded, 4, method=T5.init_cache)
-    assert {leaf.dtype for leaf in jax.tree.leaves(cache)} == {jnp.dtype(jnp.bfloat16)}
+    kv = {k: v for k, v in cache.items() if k != "origin"}   # origin: int32 row indices
+    assert {leaf.dtype for leaf in jax.tree.leaves(kv)} == {jnp.dtype(jnp.bfloat16)}
+    assert cache["origin"].dtype == jnp.int32
     logits, _ = model.apply(variables, encoded, cache, jnp.zeros((4,), jnp.int32), 0, method=T5.decode_step)
     assert logits.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(logits)))
 

@@ -47,6 +47,19 @@ input, so every beam of an example holds the same values and beam search does
 not reorder them (T5: the cross-attention keys and values). Default: none.
 ``encoded`` is never reordered: ``decode_step`` cannot change it.
 
+Optional: ``beam_shares_invariant_state = True`` (a class attribute). Beam
+search then does not tile ``encoded`` and the beam-invariant cache leaves K
+times either: ``decode_step`` gets them with one row per example ([B, ...])
+while ``tokens_B`` and the other cache leaves have one row per beam
+([B*K, ...], rows b*K .. b*K+K-1 being example b's beams), and broadcasts
+them itself. Default False (everything tiled to B*K rows).
+
+Optional, with sharing only: ``beam_addressed_cache_keys`` (a set of cache dict
+keys). Leaves under these keys have one row per beam but beam search never
+reorders them: the model keeps, in other (reordered) cache leaves, which row
+holds each position of a beam's history, and reads them through that (T5:
+the self-attention K/V, addressed by ``cache['origin']``). Default: none.
+
 Every vocabulary's size is exposed as the module attribute or config value
 ``vocab_size`` so the loss knows the logits width.
 """

@@ -147,6 +147,8 @@ class T5Multimodal(nn.Module):
   """Frames (+ source text) -> text with a T5 whose encoder reads projected frame features."""
   config: T5MultimodalConfig
   beam_invariant_cache_keys: ClassVar[frozenset] = t5.T5.beam_invariant_cache_keys   # its T5's cache
+  beam_shares_invariant_state: ClassVar[bool] = t5.T5.beam_shares_invariant_state
+  beam_addressed_cache_keys: ClassVar[frozenset] = t5.T5.beam_addressed_cache_keys
 
   @property
   def vocab_size(self) -> int:

@@ -385,8 +385,7 @@ class Attention(nn.Module):
 
         The same math; the two attention matmuls and their four gradients all
         run as batch-leading, row-major dots (bf16 operands, f32 results in
-        bf16 mode). Cached single-position decoding keeps the einsum path,
-        which reads the [B, S, H, K] cache without copying it.
+        bf16 mode). Cached single-position decoding uses ``attend_cached``.
         """
         cfg = self.config
         b, t, h, k = q_BxTxHxK.shape
@@ -409,6 +408,76 @@ class Attention(nn.Module):
         out_BHxTxK = fast_ops.bmm(probs_BxHxTxS.reshape(b * h, t, s), heads(v_BxSxHxK), dtype=cfg.dtype)
         out_BxTxI = jnp.transpose(out_BHxTxK.reshape(b, h, t, k), (0, 2, 1, 3)).reshape(b, t, h * k)
         return self.o(out_BxTxI)
+
+    def attend_cached(self, q_NxHx1xK, kT_BxHxKxS, v_BxHxSxK, bias_1xHx1xS, mask_Bx1x1xS) -> Array:
+        """``attend`` for one query position against a head-major cache.
+
+        Keys are stored transposed, [B, H, K, S], values as [B, H, S, K]: both
+        dots are then plain batched [M, K] x [K, N] products with the batch and
+        head axes leading, which XLA runs on the cache as it is stored. With the
+        [B, S, H, K] layout of the projections it copied the whole cache to
+        head-major order at every step and layer (a quarter of a T5-small
+        decode); with untransposed keys the grouped logits dot below ran 3x
+        slower. The query may have G = N / B rows per cache row (beam search's
+        G beams of one example sharing its cross-attention K/V, see ``T5``):
+        the G queries then attend as one [G, S] block per example and head.
+        """
+        cfg = self.config
+        n, h, _, d = q_NxHx1xK.shape
+        b = kT_BxHxKxS.shape[0]
+        if n % b:
+            raise ValueError(f"{n} query rows for a cache of {b} rows: not a multiple")
+        g = n // b
+        q_BxHxGxK = jnp.transpose(q_NxHx1xK.reshape(b, g, h, d), (0, 2, 1, 3))
+        logits_BxHxGxS = jnp.einsum("bhqk,bhks->bhqs", q_BxHxGxK, kT_BxHxKxS, preferred_element_type=_F32)
+        if bias_1xHx1xS is not None:
+            logits_BxHxGxS = logits_BxHxGxS + bias_1xHx1xS
+        logits_BxHxGxS = jnp.where(mask_Bx1x1xS, logits_BxHxGxS, _MASK_VALUE)
+        probs_BxHxGxS = jax.nn.softmax(logits_BxHxGxS, axis=-1)
+        probs_BxHxGxS = self.dropout(probs_BxHxGxS).astype(cfg.dtype)
+        out_BxHxGxK = jnp.einsum("bhqs,bhsk->bhqk", probs_BxHxGxS, v_BxHxSxK)
+        return self.o(jnp.transpose(out_BxHxGxK, (0, 2, 1, 3)).reshape(n, 1, h * d))
+
+    def attend_addressed(self, q_NxHx1xK, kT_NxHxKxT, v_NxHxTxK, origin_NxT, group: int,
+                         bias_1xHx1xT, mask_1x1x1xT) -> Array:
+        """Self-attention of beam search's rows over a cache that is never reordered.
+
+        The N = B * G rows are G beams per example; row (b, g) wrote the K/V of
+        position t into its own row, slot t, whatever beam it was then, and
+        ``origin[(b, g), t]`` (in [0, G)) says which row of example b holds
+        the t-th position of beam g's history now (the model writes it, beam
+        search reorders it with the beams: an int per position instead of the
+        whole K/V cache). Every cache row j of example b scores the G queries
+        of b in one batched dot per (row, head), [G, K] x [K, T], on the cache
+        as it is stored (no reshape of it, which made XLA copy it), and for
+        each query and position the row ``origin`` names is selected; the
+        values are summed the same way. The selection is exact (a choice, not
+        a product); only the order of the float sum over positions differs
+        from reading a gathered cache.
+        """
+        cfg = self.config
+        n, h, _, d = q_NxHx1xK.shape
+        b, t = n // group, kT_NxHxKxT.shape[-1]
+        # queries of row j's example, for every row j: [N, H, G, K] (small)
+        q_BxHxGxK = jnp.transpose(q_NxHx1xK.reshape(b, group, h, d), (0, 2, 1, 3))
+        q_NxHxGxK = jnp.repeat(q_BxHxGxK, group, axis=0)
+        scores_NxHxGxT = jnp.einsum("nhgk,nhkt->nhgt", q_NxHxGxK, kT_NxHxKxT, preferred_element_type=_F32)
+        # pick[(b, j), 0, g, t]: row j of example b holds position t of beam g
+        origin_Bx1xGxT = origin_NxT.reshape(b, 1, group, t)
+        rows_1xGx1x1 = jnp.arange(group, dtype=origin_NxT.dtype).reshape(1, group, 1, 1)
+        pick_Nx1xGxT = (origin_Bx1xGxT == rows_1xGx1x1).reshape(n, 1, group, t)
+        picked_BxJxHxGxT = jnp.where(pick_Nx1xGxT, scores_NxHxGxT, 0.0).reshape(b, group, h, group, t)
+        logits_BxHxGxT = jnp.sum(picked_BxJxHxGxT, axis=1)
+        if bias_1xHx1xT is not None:
+            logits_BxHxGxT = logits_BxHxGxT + bias_1xHx1xT
+        logits_BxHxGxT = jnp.where(mask_1x1x1xT, logits_BxHxGxT, _MASK_VALUE)
+        probs_BxHxGxT = jax.nn.softmax(logits_BxHxGxT, axis=-1)
+        probs_BxHxGxT = self.dropout(probs_BxHxGxT)
+        probs_NxHxGxT = jnp.where(pick_Nx1xGxT, jnp.repeat(probs_BxHxGxT, group, axis=0), 0.0)
+        out_NxHxGxK = jnp.einsum("nhgt,nhtk->nhgk", probs_NxHxGxT.astype(cfg.dtype), v_NxHxTxK,
+                                 preferred_element_type=_F32)
+        out_BxHxGxK = jnp.sum(out_NxHxGxK.reshape(b, group, h, group, d), axis=1).astype(cfg.dtype)
+        return self.o(jnp.transpose(out_BxHxGxK, (0, 2, 1, 3)).reshape(n, 1, h * d))
 
     def __call__(self, x_BxTxD, kv_BxSxD, bias_1xHxTxS, mask_Bx1xTxS) -> Array:
         if kv_BxSxD is x_BxTxD:
@@ -457,9 +526,11 @@ class DecoderBlock(nn.Module):
 
     ``mode='full'``: teacher forcing over all positions (no cache).
     ``mode='step'``: one position; writes this step's K/V into ``cache`` at
-    ``ctx['step']`` and reads cross-attention K/V from it.
+    ``ctx['step']`` and reads cross-attention K/V from it. Cache leaves are
+    head-major: keys [B, H, K, positions], values [B, H, positions, K] (see
+    ``Attention.attend_cached``).
     ``mode='cross_kv'``: only projects ``ctx['encoder_outputs']`` to this
-    layer's cross-attention K/V (the carry passes through untouched).
+    layer's head-major cross-attention K/V (the carry passes through untouched).
     One ``__call__`` keeps the block scan/remat-able in every mode.
     """
 
@@ -474,7 +545,7 @@ class DecoderBlock(nn.Module):
         cross_attn = Attention(cfg, det, name="cross_attention")
         if self.mode == "cross_kv":
             cross_k, cross_v = cross_attn.project_kv(ctx["encoder_outputs"])
-            return x_BxTxD, {"cross_k": cross_k, "cross_v": cross_v}
+            return x_BxTxD, {"cross_k": _keys_transposed(cross_k), "cross_v": _head_major(cross_v)}
 
         drop = _dropout(cfg, deterministic=det)
         h = RMSNorm(cfg, name="pre_self_attention_norm")(x_BxTxD)
@@ -482,18 +553,29 @@ class DecoderBlock(nn.Module):
         new_cache = None
         if self.mode == "step":
             step = ctx["step"]
-            k = jax.lax.dynamic_update_slice_in_dim(cache["self_k"], k.astype(cache["self_k"].dtype), step, 1)
-            v = jax.lax.dynamic_update_slice_in_dim(cache["self_v"], v.astype(cache["self_v"].dtype), step, 1)
+            # [N, 1, H, K] -> [N, H, K, 1] / [N, H, 1, K] moves a unit axis: no data movement.
+            k = jax.lax.dynamic_update_slice_in_dim(
+                cache["self_k"], _keys_transposed(k).astype(cache["self_k"].dtype), step, 3)
+            v = jax.lax.dynamic_update_slice_in_dim(
+                cache["self_v"], _head_major(v).astype(cache["self_v"].dtype), step, 2)
             new_cache = dict(cache, self_k=k, self_v=v)
-        h = self_attn.attend(q, k, v, ctx["self_bias"], ctx["self_mask"])
+            group = k.shape[0] // cache["cross_k"].shape[0]
+            if group > 1:   # beam search's rows, cross K/V shared per example: see attend_addressed
+                h = self_attn.attend_addressed(_head_major(q), k, v, ctx["origin"], group,
+                                               ctx["self_bias"], ctx["self_mask"])
+            else:
+                h = self_attn.attend_cached(_head_major(q), k, v, ctx["self_bias"], ctx["self_mask"])
+        else:
+            h = self_attn.attend(q, k, v, ctx["self_bias"], ctx["self_mask"])
         x_BxTxD = x_BxTxD + drop(h)
 
         h = RMSNorm(cfg, name="pre_cross_attention_norm")(x_BxTxD)
         if self.mode == "step":
-            cross_k, cross_v = cache["cross_k"], cache["cross_v"]
+            h = cross_attn.attend_cached(_head_major(cross_attn.project_q(h)), cache["cross_k"],
+                                         cache["cross_v"], None, ctx["cross_mask"])
         else:
             cross_k, cross_v = cross_attn.project_kv(ctx["encoder_outputs"])
-        h = cross_attn.attend(cross_attn.project_q(h), cross_k, cross_v, None, ctx["cross_mask"])
+            h = cross_attn.attend(cross_attn.project_q(h), cross_k, cross_v, None, ctx["cross_mask"])
         x_BxTxD = x_BxTxD + drop(h)
 
         h = MLP(cfg, det, name="mlp")(RMSNorm(cfg, name="pre_mlp_norm")(x_BxTxD))
@@ -565,6 +647,7 @@ class Decoder(nn.Module):
         encoder_outputs_BxLxD: Array | None = None,
         cache: Cache = None,
         step: Array | None = None,
+        origin: Array | None = None,
         deterministic: bool = True,
     ):
         cfg = self.config
@@ -584,6 +667,7 @@ class Decoder(nn.Module):
             max_len = _cache_max_len(cache)
             key_pos_S = jnp.arange(max_len)
             ctx["step"] = step
+            ctx["origin"] = origin
             ctx["self_bias"] = position_bias(jnp.reshape(step, (1,)), key_pos_S)
             ctx["self_mask"] = (key_pos_S <= step)[None, None, None, :]
         else:
@@ -597,10 +681,20 @@ class Decoder(nn.Module):
         return _dropout(cfg)(x_BxTxD, deterministic=deterministic), new_cache
 
 
+def _head_major(x_BxLxHxK: Array) -> Array:
+    """[B, L, H, K] -> [B, H, L, K], the decode cache layout."""
+    return jnp.swapaxes(x_BxLxHxK, 1, 2)
+
+
+def _keys_transposed(k_BxLxHxK: Array) -> Array:
+    """[B, L, H, K] -> [B, H, K, L], the decode cache layout of keys."""
+    return jnp.transpose(k_BxLxHxK, (0, 2, 3, 1))
+
+
 def _cache_max_len(cache: Cache) -> int:
-    """Decode length from a cache leaf: [B, max_len, H, K] or [B, n, max_len, H, K]."""
+    """Decode length from a cache leaf: values [B, H, max_len, K] or [B, n, H, max_len, K]."""
     layer = cache[0] if isinstance(cache, (list, tuple)) else cache
-    return layer["self_k"].shape[-3]
+    return layer["self_v"].shape[-2]
 
 
 class LMHead(nn.Module):
@@ -628,14 +722,24 @@ class T5(nn.Module):
     """T5 encoder-decoder implementing ``alfsum_jax.models.interface``.
 
     ``encoded`` = {'encoder_outputs': [B, L, D], 'encoder_mask': bool [B, L]}.
-    ``cache`` = {'layers': per-layer {'self_k', 'self_v': [B, max_len, H, d_kv],
-    'cross_k', 'cross_v': [B, L, H, d_kv]}} as a list (``scan_layers=False``)
+    ``cache`` = {'layers': per-layer {'self_k': [B, H, d_kv, max_len], 'self_v': [B, H, max_len, d_kv],
+    'cross_k': [B, H, d_kv, L], 'cross_v': [B, H, L, d_kv]}} (head-major, keys transposed)
+    as a list (``scan_layers=False``), and 'origin': int32 [B, max_len] (see ``decode_step``)
     or one dict of leaves stacked on axis 1 ([B, n_layers, ...]) when scanning.
+    In beam search ``encoded`` and the cross K/V may keep one row per example
+    while the tokens and the self-attention cache have one per beam
+    (``beam_shares_invariant_state``, models.interface).
     """
 
     config: T5Config
     # Cache entries that depend only on the encoder input (see models.interface).
     beam_invariant_cache_keys: ClassVar[frozenset] = frozenset({"cross_k", "cross_v"})
+    # decode_step takes ``encoded`` and the cross K/V untiled ([B, ...]) while
+    # the tokens and self-attention cache have one row per beam ([B*K, ...]).
+    beam_shares_invariant_state: ClassVar[bool] = True
+    # ... and then reads the self-attention K/V through cache['origin'], so beam
+    # search reorders only that, never the K/V themselves (see models.interface).
+    beam_addressed_cache_keys: ClassVar[frozenset] = frozenset({"self_k", "self_v"})
 
     def setup(self):
         cfg = self.config
@@ -721,24 +825,38 @@ class T5(nn.Module):
             None, encoded["encoder_mask"], mode="cross_kv", encoder_outputs_BxLxD=encoded["encoder_outputs"]
         )
         batch = encoded["encoder_outputs"].shape[0]
-        kv_shape = (batch, max_decode_len, cfg.num_heads, cfg.d_kv)
+        k_shape = (batch, cfg.num_heads, cfg.d_kv, max_decode_len)
+        v_shape = (batch, cfg.num_heads, max_decode_len, cfg.d_kv)
+        origin = jnp.zeros((batch, max_decode_len), jnp.int32)
         if cfg.scan_layers:
-            kv_shape = (batch, cfg.num_decoder_layers) + kv_shape[1:]
-            zeros = jnp.zeros(kv_shape, cfg.dtype)
-            return {"layers": dict(cross, self_k=zeros, self_v=zeros)}
-        zeros = jnp.zeros(kv_shape, cfg.dtype)
-        return {"layers": [dict(layer, self_k=zeros, self_v=zeros) for layer in cross]}
+            k_shape, v_shape = ((batch, cfg.num_decoder_layers) + shape[1:] for shape in (k_shape, v_shape))
+            return {"layers": dict(cross, self_k=jnp.zeros(k_shape, cfg.dtype),
+                                   self_v=jnp.zeros(v_shape, cfg.dtype)), "origin": origin}
+        zeros_k, zeros_v = jnp.zeros(k_shape, cfg.dtype), jnp.zeros(v_shape, cfg.dtype)
+        return {"layers": [dict(layer, self_k=zeros_k, self_v=zeros_v) for layer in cross],
+                "origin": origin}
 
     def decode_step(self, encoded: dict, cache: dict, tokens_B: Array, step: Array):
-        """One cached decoder step at position ``step`` -> (float32 logits [B, V], cache)."""
+        """One cached decoder step at position ``step`` -> (float32 logits [B, V], cache).
+
+        With G = rows / encoder rows > 1 (beam search sharing the encoder state)
+        row r writes this position's K/V into its own cache row and records
+        ``origin[r, step] = r mod G`` (see ``Attention.attend_addressed``).
+        """
+        step = jnp.asarray(step, jnp.int32)
+        rows = tokens_B.shape[0]
+        group = rows // encoded["encoder_mask"].shape[0]
+        own_N = (jnp.arange(rows, dtype=jnp.int32) % group)[:, None]
+        origin = jax.lax.dynamic_update_slice_in_dim(cache["origin"], own_N, step, 1)
         y_Bx1xD, layers = self.decoder(
             self.embed_tokens(tokens_B[:, None]),
             encoded["encoder_mask"],
             mode="step",
             cache=cache["layers"],
-            step=jnp.asarray(step, jnp.int32),
+            step=step,
+            origin=origin,
         )
-        return self.logits(y_Bx1xD)[:, 0], {"layers": layers}
+        return self.logits(y_Bx1xD)[:, 0], {"layers": layers, "origin": origin}
 
 
 # --------------------------------------------------------------------------
