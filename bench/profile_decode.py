@@ -13,16 +13,11 @@ steps of the batch.
 from __future__ import annotations
 
 import argparse
-import collections
 import functools
 import os
-import re
 import sys
-import tempfile
-import time
 
 import jax
-import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_decode  # noqa: E402  pylint: disable=wrong-import-position
@@ -60,41 +55,14 @@ def main():
   for _ in range(2):
     jax.block_until_ready(fn(variables, batch))
 
-  with tempfile.TemporaryDirectory() as tmp:
-    t0 = time.perf_counter()
-    with jax.profiler.trace(tmp):
-      for _ in range(args.runs):
-        jax.block_until_ready(fn(variables, batch))
-    wall = (time.perf_counter() - t0) / args.runs
-    paths = [os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")]
-    from jax._src.profiler import ProfileData  # pylint: disable=import-outside-toplevel
-    data = ProfileData.from_file(paths[0])
-
-  per_op, calls = collections.Counter(), collections.Counter()
-  for plane in data.planes:
-    for line in plane.lines:
-      for ev in line.events:
-        if ev.name in ops:
-          per_op[ev.name] += ev.duration_ns / args.runs
-          calls[ev.name] += 1
-  total = sum(per_op.values())
-  per_kind = collections.Counter()
-  for name, ns in per_op.items():
-    per_kind[prof.describe(ops[name], ops, comps)[0]] += ns
-  groups, counts = collections.Counter(), collections.Counter()
-  for name, ns in per_op.items():
-    kind, detail = prof.describe(ops[name], ops, comps)
-    key = (kind, re.sub(r"layers_\d+", "layers_*", re.sub(r"%[\w\-]+\.\d+", "%_", detail)))
-    groups[key] += ns
-    counts[key] += calls[name] / args.runs
-  grows = [{"kind": k, "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total, "hlo": d}
-           for (k, d), ns in groups.most_common(args.top)]
-  print(f"wall {wall:.3f} s/batch; sum of op events {total / 1e9:.3f} s (threads overlap, so may differ)")
-  print(common.table([{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()],
-                     ["kind", "ms", "share"]))
+  wall, per_op, calls = prof.op_times(lambda: jax.block_until_ready(fn(variables, batch)), ops, args.runs)
+  kinds, grows = prof.summarize(per_op, calls, ops, comps, args.top)
+  print(f"wall {wall:.3f} s/batch; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
+        "(threads overlap, so may differ)")
+  print(common.table(kinds, ["kind", "ms", "share"]))
   print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
   payload = {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-             "kinds_ms": {k: v / 1e6 for k, v in per_kind.items()}, "top_groups": grows}
+             "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_groups": grows}
   print(payload["machine"])
   common.write_json(args.out_json, payload)
 

@@ -88,6 +88,48 @@ def describe(line: str, ops: dict, comps: dict) -> tuple[str, str]:
   return kind, re.sub(r"\{[0-9,]*\}", "", short)[:110] + f"  [{tail}]"
 
 
+def op_times(call, ops: dict, runs: int):
+  """Traces ``runs`` calls of ``call()`` (which must block) with jax.profiler.
+
+  Returns (wall seconds per call, {op: ns per call}, {op: events per call})
+  for the XLA:CPU thunk events whose names are instructions in ``ops``.
+  """
+  import time  # pylint: disable=import-outside-toplevel
+  from jax._src.profiler import ProfileData  # pylint: disable=import-outside-toplevel
+  with tempfile.TemporaryDirectory() as tmp:
+    t0 = time.perf_counter()
+    with jax.profiler.trace(tmp):
+      for _ in range(runs):
+        call()
+    wall = (time.perf_counter() - t0) / runs
+    paths = [os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")]
+    data = ProfileData.from_file(paths[0])
+  per_op, calls = collections.Counter(), collections.Counter()
+  for plane in data.planes:
+    for line in plane.lines:
+      for ev in line.events:
+        if ev.name in ops:
+          per_op[ev.name] += ev.duration_ns / runs
+          calls[ev.name] += 1 / runs
+  return wall, per_op, calls
+
+
+def summarize(per_op, calls, ops: dict, comps: dict, top: int):
+  """(rows per kind, rows per op group): the same op of every layer summed, by share of the total."""
+  total = sum(per_op.values())
+  per_kind, groups, counts = collections.Counter(), collections.Counter(), collections.Counter()
+  for name, ns in per_op.items():
+    kind, detail = describe(ops[name], ops, comps)
+    per_kind[kind] += ns
+    key = (kind, re.sub(r"layers_\d+", "layers_*", re.sub(r"%[\w\-]+\.\d+", "%_", detail)))
+    groups[key] += ns
+    counts[key] += calls[name]
+  kinds = [{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()]
+  grows = [{"kind": k, "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total, "hlo": d}
+           for (k, d), ns in groups.most_common(top)]
+  return kinds, grows
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--dtype", default="float32")
@@ -117,24 +159,13 @@ def main():
     state, m = step(state, device_batch, rng)
     jax.block_until_ready(m)
 
-  with tempfile.TemporaryDirectory() as tmp:
-    import time  # pylint: disable=import-outside-toplevel
-    t0 = time.perf_counter()
-    with jax.profiler.trace(tmp):
-      for _ in range(args.steps):
-        state, m = step(state, device_batch, rng)
-        jax.block_until_ready(m)
-    wall = (time.perf_counter() - t0) / args.steps
-    paths = [os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")]
-    from jax._src.profiler import ProfileData  # pylint: disable=import-outside-toplevel
-    data = ProfileData.from_file(paths[0])
+  holder = {"state": state}
 
-  per_op = collections.Counter()
-  for plane in data.planes:
-    for line in plane.lines:
-      for ev in line.events:
-        if ev.name in ops:
-          per_op[ev.name] += ev.duration_ns / args.steps
+  def call():
+    holder["state"], metrics = step(holder["state"], device_batch, rng)
+    jax.block_until_ready(metrics)
+
+  wall, per_op, _ = op_times(call, ops, args.steps)
   total = sum(per_op.values())
   per_kind = collections.Counter()
   for name, ns in per_op.items():
