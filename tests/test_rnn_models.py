@@ -365,3 +365,29 @@ def test_real_size_forward_backward(model_cls):
   assert np.isfinite(float(loss))
   assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree_util.tree_leaves(grads))
   assert elapsed < 60, f"real-size forward + backward (with compilation) took {elapsed:.1f}s"
+
+
+def test_gru_recurrence_custom_vjp_equals_autodiff_of_the_scan():
+  """The written-out backward (state gradient scan + one weight-gradient dot) is the scan's autodiff."""
+  rng = np.random.default_rng(3)
+  steps, batch, hidden = 9, 4, 6
+  gx = jnp.asarray(rng.normal(size=(steps, 2, batch, 3 * hidden)), jnp.float32)
+  w_hh = jnp.asarray(rng.normal(size=(2, hidden, 3 * hidden)) * 0.5, jnp.float32)
+  b_hh = jnp.asarray(rng.normal(size=(2, 3 * hidden)), jnp.float32)
+  lengths = np.array([9, 5, 1, 7])   # padded steps hold the state and output zeros
+  valid = jnp.asarray(np.arange(steps)[:, None] < lengths[None, :])
+  ct_h = jnp.asarray(rng.normal(size=(2, batch, hidden)), jnp.float32)
+  ct_ys = jnp.asarray(rng.normal(size=(steps, 2, batch, hidden)), jnp.float32)
+
+  def loss(fn):
+    def value(gx, w_hh, b_hh):
+      h_last, ys = fn(gx, w_hh, b_hh, valid)
+      return jnp.sum(h_last * ct_h) + jnp.sum(ys * ct_ys)
+    return jax.jit(jax.value_and_grad(value, argnums=(0, 1, 2)))
+
+  got_v, got_g = loss(rnn.gru_recurrence)(gx, w_hh, b_hh)
+  want_v, want_g = loss(rnn.gru_recurrence_reference)(gx, w_hh, b_hh)
+  assert float(got_v) == float(want_v)   # the same forward scan
+  for got, want in zip(got_g, want_g):
+    assert float(jnp.max(jnp.abs(want))) > 1e-2
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)

@@ -195,6 +195,89 @@ class GRUParams(nn.Module):
     return declare_gru(self, input_dim, self.hidden)
 
 
+def _gru_cell(gx_2xBx3H: Array, gh_2xBx3H: Array, h_2xBxH: Array, valid_B: Array) -> Array:
+  """One step of both directions; padded rows (``valid_B`` False) keep their state."""
+  return jnp.where(valid_B[None, :, None], gru_gates(gx_2xBx3H, gh_2xBx3H, h_2xBxH), h_2xBxH)
+
+
+def _gru_scan(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_TxB: Array, dtype: Any):
+  """The recurrence of bidirectional_gru_layer -> (h_last, outputs, (h_prev, gh) of every step)."""
+
+  def step(h_2xBxH, inputs):
+    gx_2xBx3H, valid_B = inputs
+    gh_2xBx3H = jnp.einsum("dbh,dhg->dbg", h_2xBxH.astype(dtype), w_hh_2xHx3H.astype(dtype),
+                           preferred_element_type=jnp.float32) + b_hh_2x3H[:, None, :]
+    h_new_2xBxH = _gru_cell(gx_2xBx3H, gh_2xBx3H, h_2xBxH, valid_B)
+    y_2xBxH = jnp.where(valid_B[None, :, None], h_new_2xBxH, 0.0)
+    return h_new_2xBxH, (y_2xBxH, h_2xBxH, gh_2xBx3H)
+
+  batch, hidden = gx_Tx2xBx3H.shape[2], w_hh_2xHx3H.shape[1]
+  h0_2xBxH = jnp.zeros((2, batch, hidden), jnp.float32)
+  h_last_2xBxH, (ys_Tx2xBxH, h_prev_Tx2xBxH, gh_Tx2xBx3H) = jax.lax.scan(
+      step, h0_2xBxH, (gx_Tx2xBx3H, valid_TxB))
+  return h_last_2xBxH, ys_Tx2xBxH, (h_prev_Tx2xBxH, gh_Tx2xBx3H)
+
+
+def gru_recurrence_reference(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype=jnp.float32):
+  """``gru_recurrence`` differentiated by plain autodiff of the scan (for tests)."""
+  h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype)
+  return h_last, ys
+
+
+@jax.custom_vjp
+def _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker):
+  h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker.dtype)
+  return h_last, ys
+
+
+def _gru_recurrence_fwd(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker):
+  h_last, ys, (h_prev, gh) = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker.dtype)
+  return (h_last, ys), (gx_Tx2xBx3H, h_prev, gh, w_hh_2xHx3H, valid_TxB, dtype_marker)
+
+
+def _gru_recurrence_bwd(residuals, cotangents):
+  gx_Tx2xBx3H, h_prev_Tx2xBxH, gh_Tx2xBx3H, w_hh_2xHx3H, valid_TxB, dtype_marker = residuals
+  dh_last_2xBxH, dys_Tx2xBxH = cotangents
+  dtype = dtype_marker.dtype
+  w_hhT_2x3HxH = jnp.swapaxes(w_hh_2xHx3H, 1, 2).astype(dtype)   # once, not at every step
+
+  def step(dh_2xBxH, inputs):
+    gx_2xBx3H, gh_2xBx3H, h_2xBxH, valid_B, dy_2xBxH = inputs
+    dh_new_2xBxH = dh_2xBxH + jnp.where(valid_B[None, :, None], dy_2xBxH, 0.0)
+    _, cell_vjp = jax.vjp(lambda a, b, c: _gru_cell(a, b, c, valid_B), gx_2xBx3H, gh_2xBx3H, h_2xBxH)
+    dgx_2xBx3H, dgh_2xBx3H, dh_prev_2xBxH = cell_vjp(dh_new_2xBxH)
+    dh_prev_2xBxH = dh_prev_2xBxH + jnp.einsum(
+        "dbg,dgh->dbh", dgh_2xBx3H.astype(dtype), w_hhT_2x3HxH, preferred_element_type=jnp.float32)
+    return dh_prev_2xBxH, (dgx_2xBx3H, dgh_2xBx3H)
+
+  _, (dgx_Tx2xBx3H, dgh_Tx2xBx3H) = jax.lax.scan(
+      step, dh_last_2xBxH, (gx_Tx2xBx3H, gh_Tx2xBx3H, h_prev_Tx2xBxH, valid_TxB, dys_Tx2xBxH), reverse=True)
+  # The weight gradient of all steps as one dot (contracting time and batch), not 2T rank-B updates.
+  dw_hh_2xHx3H = jnp.einsum("tdbh,tdbg->dhg", h_prev_Tx2xBxH.astype(dtype), dgh_Tx2xBx3H.astype(dtype),
+                            preferred_element_type=jnp.float32)
+  db_hh_2x3H = jnp.sum(dgh_Tx2xBx3H, axis=(0, 2))
+  return (dgx_Tx2xBx3H.astype(gx_Tx2xBx3H.dtype), dw_hh_2xHx3H.astype(w_hh_2xHx3H.dtype),
+          db_hh_2x3H.astype(w_hh_2xHx3H.dtype), None, None)
+
+
+_gru_recurrence.defvjp(_gru_recurrence_fwd, _gru_recurrence_bwd)
+
+
+def gru_recurrence(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_TxB: Array,
+                   dtype: Any = jnp.float32) -> tuple[Array, Array]:
+  """Both directions' recurrence over precomputed input projections -> (h_last [2, B, H], ys [T, 2, B, H]).
+
+  The forward pass is a ``lax.scan``. Its VJP is written out: plain autodiff
+  of the scan accumulates the recurrent weight gradient step by step (a
+  rank-B update of the whole [H, 3H] gradient per step, plus a transposed-
+  operand dot for the state gradient: together two thirds of the BiGRU train
+  step on CPU). The custom backward scan only carries the state gradient,
+  using the transposed weight made once, and the weight gradient is one
+  dot over all steps afterwards.
+  """
+  return _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.zeros((0,), dtype))
+
+
 def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array],
                             bwd: Sequence[Array], dtype: Any) -> tuple[Array, Array, Array]:
   """Both directions of one GRU layer in a single scan over padded sequences.
@@ -206,23 +289,12 @@ def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Arr
   first step.
   """
   w_ih, b_ih, w_hh, b_hh = (jnp.stack(pair) for pair in zip(fwd, bwd))
-  batch, length = xs_BxTxI.shape[:2]
+  length = xs_BxTxI.shape[1]
   xs_2xBxTxI = jnp.stack([xs_BxTxI, reverse_within_length(xs_BxTxI, lengths_B)])
   gx_2xBxTx3H = jnp.einsum("dbti,dig->dbtg", xs_2xBxTxI.astype(dtype), w_ih.astype(dtype),
                            preferred_element_type=jnp.float32) + b_ih[:, None, None, :]
   valid_TxB = prefix_mask(lengths_B, length).T
-
-  def step(h_2xBxH, inputs):
-    gx_2xBx3H, valid_B = inputs
-    gh_2xBx3H = jnp.einsum("dbh,dhg->dbg", h_2xBxH.astype(dtype), w_hh.astype(dtype),
-                           preferred_element_type=jnp.float32) + b_hh[:, None, :]
-    h_new = gru_gates(gx_2xBx3H, gh_2xBx3H, h_2xBxH)
-    h_2xBxH = jnp.where(valid_B[None, :, None], h_new, h_2xBxH)
-    return h_2xBxH, jnp.where(valid_B[None, :, None], h_2xBxH, 0.0)
-
-  h0_2xBxH = jnp.zeros((2, batch, w_hh.shape[1]), jnp.float32)
-  h_last_2xBxH, ys_Tx2xBxH = jax.lax.scan(step, h0_2xBxH,
-                                          (jnp.moveaxis(gx_2xBxTx3H, 2, 0), valid_TxB))
+  h_last_2xBxH, ys_Tx2xBxH = gru_recurrence(jnp.moveaxis(gx_2xBxTx3H, 2, 0), w_hh, b_hh, valid_TxB, dtype)
   ys_2xBxTxH = jnp.moveaxis(ys_Tx2xBxH, 0, 2)
   return ys_2xBxTxH[0], reverse_within_length(ys_2xBxTxH[1], lengths_B), h_last_2xBxH
 
