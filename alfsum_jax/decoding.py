@@ -104,8 +104,8 @@ def top_k_last(x_NxM: jax.Array, k: int, chunk: int = 256) -> tuple[jax.Array, j
     maxima (chunk order = order of their best elements, ties to the lower
     chunk). top_k over those k chunks, kept in index order, then gives the
     same values and indices as top_k over the row, ties included. On beam
-    search's [B, K*V] candidates (K=4, V=32128) this is ~7x faster than
-    XLA:CPU's TopK, which sorts every row in one thread.
+    search's [B, K*V] candidates (B=32, K=4, V=32128) this took 1.6 ms
+    against 11 ms for XLA:CPU's TopK over the whole rows.
     """
     rows, width = x_NxM.shape
     num_chunks = -(-width // chunk)
@@ -278,7 +278,10 @@ def beam_search(step_fn: StepFn, state: Any, *, batch_size: int, beam_size: int,
     :func:`gather_beams`), and with ``share_invariant`` those are not tiled
     either (``step_fn`` gets them as [B, ...]); leaves that satisfy
     ``addressed`` (only with sharing) are tiled but never reordered, the
-    model reading them through state it reorders itself (models.interface);
+    model reading them through state it reorders itself (models.interface;
+    a model that declares such leaves reads them that way whenever its
+    state is shared, so sharing without passing them here is wrong for it:
+    ``decode_batch`` passes both from the model's declarations);
     slots with no real hypothesis
     (K larger than the number of possible sequences) get a score near NEG_INF.
     """
