@@ -80,6 +80,7 @@ outside its scan.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -224,21 +225,20 @@ def gru_recurrence_reference(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dty
   return h_last, ys
 
 
-@jax.custom_vjp
-def _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker):
-  h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker.dtype)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
+def _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype):
+  h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype)
   return h_last, ys
 
 
-def _gru_recurrence_fwd(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker):
-  h_last, ys, (h_prev, gh) = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype_marker.dtype)
-  return (h_last, ys), (gx_Tx2xBx3H, h_prev, gh, w_hh_2xHx3H, valid_TxB, dtype_marker)
+def _gru_recurrence_fwd(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype):
+  h_last, ys, (h_prev, gh) = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype)
+  return (h_last, ys), (gx_Tx2xBx3H, h_prev, gh, w_hh_2xHx3H, valid_TxB)
 
 
-def _gru_recurrence_bwd(residuals, cotangents):
-  gx_Tx2xBx3H, h_prev_Tx2xBxH, gh_Tx2xBx3H, w_hh_2xHx3H, valid_TxB, dtype_marker = residuals
+def _gru_recurrence_bwd(dtype, residuals, cotangents):
+  gx_Tx2xBx3H, h_prev_Tx2xBxH, gh_Tx2xBx3H, w_hh_2xHx3H, valid_TxB = residuals
   dh_last_2xBxH, dys_Tx2xBxH = cotangents
-  dtype = dtype_marker.dtype
   w_hhT_2x3HxH = jnp.swapaxes(w_hh_2xHx3H, 1, 2).astype(dtype)   # once, not at every step
 
   def step(dh_2xBxH, inputs):
@@ -257,7 +257,7 @@ def _gru_recurrence_bwd(residuals, cotangents):
                             preferred_element_type=jnp.float32)
   db_hh_2x3H = jnp.sum(dgh_Tx2xBx3H, axis=(0, 2))
   return (dgx_Tx2xBx3H.astype(gx_Tx2xBx3H.dtype), dw_hh_2xHx3H.astype(w_hh_2xHx3H.dtype),
-          db_hh_2x3H.astype(w_hh_2xHx3H.dtype), None, None)
+          db_hh_2x3H.astype(w_hh_2xHx3H.dtype), None)
 
 
 _gru_recurrence.defvjp(_gru_recurrence_fwd, _gru_recurrence_bwd)
@@ -275,7 +275,7 @@ def gru_recurrence(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, val
   using the transposed weight made once, and the weight gradient is one
   dot over all steps afterwards.
   """
-  return _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.zeros((0,), dtype))
+  return _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.dtype(dtype))
 
 
 def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array],
