@@ -21,7 +21,6 @@ import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_decode  # noqa: E402  pylint: disable=wrong-import-position
-import common  # noqa: E402  pylint: disable=wrong-import-position
 import profile_t5_step as prof  # noqa: E402  pylint: disable=wrong-import-position
 
 from alfsum_jax import decoding  # noqa: E402
@@ -56,15 +55,7 @@ def main():
     jax.block_until_ready(fn(variables, batch))
 
   wall, per_op, calls = prof.op_times(lambda: jax.block_until_ready(fn(variables, batch)), ops, args.runs)
-  kinds, grows = prof.summarize(per_op, calls, ops, comps, args.top)
-  print(f"wall {wall:.3f} s/batch; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
-        "(threads overlap, so may differ)")
-  print(common.table(kinds, ["kind", "ms", "share"]))
-  print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
-  payload = {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-             "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_groups": grows}
-  print(payload["machine"])
-  common.write_json(args.out_json, payload)
+  prof.report(args, wall, per_op, calls, ops, comps, "batch")
 
 
 if __name__ == "__main__":

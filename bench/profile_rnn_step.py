@@ -20,7 +20,6 @@ import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_rnn  # noqa: E402  pylint: disable=wrong-import-position
-import common  # noqa: E402  pylint: disable=wrong-import-position
 import profile_t5_step as prof  # noqa: E402  pylint: disable=wrong-import-position
 
 from alfsum_jax import steps  # noqa: E402
@@ -52,13 +51,7 @@ def main():
   for _ in range(2):
     call()
   wall, per_op, calls = prof.op_times(call, ops, args.steps)
-  kinds, grows = prof.summarize(per_op, calls, ops, comps, args.top)
-  print(f"wall {wall:.3f} s/step; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
-        "(threads overlap, so may differ)")
-  print(common.table(kinds, ["kind", "ms", "share"]))
-  print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
-  common.write_json(args.out_json, {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-                                    "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_groups": grows})
+  prof.report(args, wall, per_op, calls, ops, comps, "step")
 
 
 if __name__ == "__main__":

@@ -130,6 +130,18 @@ def summarize(per_op, calls, ops: dict, comps: dict, top: int):
   return kinds, grows
 
 
+def report(args, wall: float, per_op, calls, ops: dict, comps: dict, unit: str) -> None:
+  """Prints the per-kind and per-op-group tables of one profile and writes them to ``args.out_json``."""
+  kinds, grows = summarize(per_op, calls, ops, comps, args.top)
+  print(f"wall {wall:.3f} s/{unit}; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
+        "(threads overlap, so may differ)")
+  print(common.table(kinds, ["kind", "ms", "share"]))
+  print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
+  print(common.machine())
+  common.write_json(args.out_json, {"machine": common.machine(), "args": vars(args), "wall_s": wall,
+                                    "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_groups": grows})
+
+
 def main():
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument("--dtype", default="float32")
