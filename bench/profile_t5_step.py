@@ -117,16 +117,18 @@ def op_times(call, ops: dict, runs: int):
 def summarize(per_op, calls, ops: dict, comps: dict, top: int):
   """(rows per kind, rows per op group): the same op of every layer summed, by share of the total."""
   total = sum(per_op.values())
-  per_kind, groups, counts = collections.Counter(), collections.Counter(), collections.Counter()
+  per_kind, groups = collections.Counter(), collections.Counter()
+  counts, members = collections.Counter(), collections.Counter()
   for name, ns in per_op.items():
     kind, detail = describe(ops[name], ops, comps)
     per_kind[kind] += ns
     key = (kind, re.sub(r"layers_\d+", "layers_*", re.sub(r"%[\w\-]+\.\d+", "%_", detail)))
     groups[key] += ns
     counts[key] += calls[name]
+    members[key] += 1
   kinds = [{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()]
-  grows = [{"kind": k, "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total, "hlo": d}
-           for (k, d), ns in groups.most_common(top)]
+  grows = [{"kind": k, "n": members[(k, d)], "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total,
+            "hlo": d} for (k, d), ns in groups.most_common(top)]
   return kinds, grows
 
 
@@ -177,35 +179,22 @@ def main():
     holder["state"], metrics = step(holder["state"], device_batch, rng)
     jax.block_until_ready(metrics)
 
-  wall, per_op, _ = op_times(call, ops, args.steps)
+  wall, per_op, calls = op_times(call, ops, args.steps)
   total = sum(per_op.values())
-  per_kind = collections.Counter()
-  for name, ns in per_op.items():
-    per_kind[describe(ops[name], ops, comps)[0]] += ns
+  kinds, grows = summarize(per_op, calls, ops, comps, args.top)
   rows = []
   for name, ns in per_op.most_common(args.top):
     kind, detail = describe(ops[name], ops, comps)
     rows.append({"op": name, "ms": ns / 1e6, "share": ns / total, "kind": kind, "hlo": detail})
   print(f"wall {wall:.2f} s/step; sum of op events {total / 1e9:.2f} s (threads overlap, so may differ)")
-  print(common.table([{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()],
-                     ["kind", "ms", "share"]))
+  print(common.table(kinds, ["kind", "ms", "share"]))
   print(common.table(rows, ["op", "ms", "share", "kind", "hlo"]))
   # The same op in every layer, summed: layer indices and fusion numbers stripped.
-  groups, counts = collections.Counter(), collections.Counter()
-  for name, ns in per_op.items():
-    kind, detail = describe(ops[name], ops, comps)
-    key = (kind, re.sub(r"layers_\d+", "layers_*", re.sub(r"%[\w\-]+\.\d+", "%_", detail)))
-    groups[key] += ns
-    counts[key] += 1
-  grows = [{"kind": k, "n": counts[(k, d)], "ms": ns / 1e6, "share": ns / total, "hlo": d}
-           for (k, d), ns in groups.most_common(args.top)]
   print(common.table(grows, ["kind", "n", "ms", "share", "hlo"]))
   payload = {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-             "kinds_ms": {k: v / 1e6 for k, v in per_kind.items()}, "top_ops": rows,
-             "top_groups": grows}
+             "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_ops": rows, "top_groups": grows}
   print(payload["machine"])
   common.write_json(args.out_json, payload)
-
 
 if __name__ == "__main__":
   main()
