@@ -27,8 +27,9 @@ def _bag(text: str) -> collections.Counter:
   return collections.Counter(text.replace(",", " ").split())
 
 
-def nearest_neighbour_rows(data_dir: str, source: str, target: str, split: str = "valid_seen",
-                           dedup: bool = True) -> tuple[list[dict], list[dict]]:
+def nearest_neighbour_rows(
+  data_dir: str, source: str, target: str, split: str = "valid_seen", dedup: bool = True
+) -> tuple[list[dict], list[dict]]:
   train = shards.open_split(data_dir, "train", ("task", "repeat_idx", source, target))
   first: dict[str, tuple[collections.Counter, str]] = {}
   for i in range(len(train)):
@@ -51,9 +52,16 @@ def nearest_neighbour_rows(data_dir: str, source: str, target: str, split: str =
         if score > best_score:
           best, best_score = text, score
       cache[query] = best
-    rows.append({"example_id": _text(rec["example_id"]), "task": _text(rec["task"]),
-                 "repeat_idx": int(rec["repeat_idx"]), "input": query,
-                 "reference": _text(rec[target]), "prediction": cache[query]})
+    rows.append(
+      {
+        "example_id": _text(rec["example_id"]),
+        "task": _text(rec["task"]),
+        "repeat_idx": int(rec["repeat_idx"]),
+        "input": query,
+        "reference": _text(rec[target]),
+        "prediction": cache[query],
+      }
+    )
   return rows, records
 
 
@@ -70,8 +78,12 @@ def main(argv):
   f = flags.FLAGS
   rows, records = nearest_neighbour_rows(f.data_dir, f.source, f.target, f.split)
   result = evaluation.score_rows(rows, records, f.target)
-  cols = lambda p: {k[len(p) + 1:]: v for k, v in result.items() if k.startswith(p + "/")}  # noqa: E731
-  print(metrics.paper_table(cols("single"), cols("multi"), name=f"nearest train {f.source} -> {f.target}"))
+  cols = lambda p: {k[len(p) + 1 :]: v for k, v in result.items() if k.startswith(p + "/")}
+  print(
+    metrics.paper_table(
+      cols("single"), cols("multi"), name=f"nearest train {f.source} -> {f.target}"
+    )
+  )
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 
 

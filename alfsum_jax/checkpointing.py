@@ -24,31 +24,47 @@ class CheckpointError(RuntimeError):
   pass
 
 
-def make_manager(workdir: str, *, keep: int = 3, async_save: bool = True,
-                 save_interval_steps: int = 1) -> ocp.CheckpointManager:
+def make_manager(
+  workdir: str, *, keep: int = 3, async_save: bool = True, save_interval_steps: int = 1
+) -> ocp.CheckpointManager:
   directory = os.path.abspath(os.path.join(workdir, "checkpoints"))
   options = ocp.CheckpointManagerOptions(
-      max_to_keep=keep, save_interval_steps=save_interval_steps,
-      enable_async_checkpointing=async_save, create=True, cleanup_tmp_directories=True)
+    max_to_keep=keep,
+    save_interval_steps=save_interval_steps,
+    enable_async_checkpointing=async_save,
+    create=True,
+    cleanup_tmp_directories=True,
+  )
   return ocp.CheckpointManager(directory, options=options, item_names=("state", "data", "config"))
 
 
-def save(manager: ocp.CheckpointManager, step: int, state: Any, data_state: dict | None,
-         config_json: dict, *, force: bool = False) -> bool:
+def save(
+  manager: ocp.CheckpointManager,
+  step: int,
+  state: Any,
+  data_state: dict | None,
+  config_json: dict,
+  *,
+  force: bool = False,
+) -> bool:
   args = ocp.args.Composite(
-      state=ocp.args.StandardSave(state),
-      data=ocp.args.JsonSave(data_state or {}),
-      config=ocp.args.JsonSave(config_json))
+    state=ocp.args.StandardSave(state),
+    data=ocp.args.JsonSave(data_state or {}),
+    config=ocp.args.JsonSave(config_json),
+  )
   return manager.save(step, args=args, force=force)
 
 
-def restore(manager: ocp.CheckpointManager, abstract_state: Any, step: int | None = None
-            ) -> tuple[int, Any, dict]:
+def restore(
+  manager: ocp.CheckpointManager, abstract_state: Any, step: int | None = None
+) -> tuple[int, Any, dict]:
   """Restores ``(step, state, data_state)``; ``abstract_state`` carries the target shardings."""
   step = manager.latest_step() if step is None else step
   if step is None:
     raise CheckpointError(f"{manager.directory}: no checkpoint to restore")
-  args = ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore())
+  args = ocp.args.Composite(
+    state=ocp.args.StandardRestore(abstract_state), data=ocp.args.JsonRestore()
+  )
   try:
     restored = manager.restore(step, args=args)
   except (FileNotFoundError, ValueError, KeyError) as e:
@@ -57,26 +73,40 @@ def restore(manager: ocp.CheckpointManager, abstract_state: Any, step: int | Non
 
 
 def abstract_like(tree: Any, shardings: Any) -> Any:
-  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+  return jax.tree.map(
+    lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings
+  )
 
 
 def restore_params(checkpoint_dir: str, abstract_params: Any, step: int | None = None) -> Any:
   """Params only from another run's workdir (``init_from``), optimizer state ignored."""
-  manager = ocp.CheckpointManager(os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
-                                  item_names=("state", "data", "config"))
+  manager = ocp.CheckpointManager(
+    os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
+    item_names=("state", "data", "config"),
+  )
   step = manager.latest_step() if step is None else step
   if step is None:
     raise CheckpointError(f"{checkpoint_dir}: no checkpoint found under checkpoints/")
-  restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(
-      item={"params": abstract_params},
-      restore_args=jax.tree.map(lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), {"params": abstract_params}),
-      partial_restore=True)))
+  restored = manager.restore(
+    step,
+    args=ocp.args.Composite(
+      state=ocp.args.PyTreeRestore(
+        item={"params": abstract_params},
+        restore_args=jax.tree.map(
+          lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), {"params": abstract_params}
+        ),
+        partial_restore=True,
+      )
+    ),
+  )
   return restored.state["params"]
 
 
 def read_config(checkpoint_dir: str) -> dict:
-  manager = ocp.CheckpointManager(os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
-                                  item_names=("state", "data", "config"))
+  manager = ocp.CheckpointManager(
+    os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
+    item_names=("state", "data", "config"),
+  )
   step = manager.latest_step()
   if step is None:
     raise CheckpointError(f"{checkpoint_dir}: no checkpoint found")

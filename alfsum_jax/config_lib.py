@@ -8,9 +8,17 @@ from __future__ import annotations
 
 import ml_collections
 
-VIEW_ALIASES = {"pddl": "pddl", "actions": "actions", "actions_compact": "actions_compact",
-                "summary": "summary", "sum": "summary", "instructions": "instructions", "inst": "instructions",
-                "images": None, "frames": None}
+VIEW_ALIASES = {
+  "pddl": "pddl",
+  "actions": "actions",
+  "actions_compact": "actions_compact",
+  "summary": "summary",
+  "sum": "summary",
+  "instructions": "instructions",
+  "inst": "instructions",
+  "images": None,
+  "frames": None,
+}
 
 
 def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
@@ -43,36 +51,81 @@ def view(name: str) -> str | None:
 def base_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 0
-  c.init_from = ""     # Hugging Face T5 dir / hub id, or another run's workdir (params only)
-  c.resume = ""        # another run's workdir: continue its state and data iterator
+  c.init_from = ""  # Hugging Face T5 dir / hub id, or another run's workdir (params only)
+  c.resume = ""  # another run's workdir: continue its state and data iterator
 
   c.model = ml_collections.ConfigDict()
   c.model.name = "t5"
-  c.model.t5 = ml_collections.ConfigDict(dict(
-      preset="small", d_model=0, d_kv=0, d_ff=0, num_layers=0, num_decoder_layers=0, num_heads=0,
-      dropout_rate=0.1, feed_forward_proj="relu", tie_word_embeddings=True, dtype="float32",
-      param_dtype="float32", scan_layers=False, remat=False))
-  c.model.rnn = ml_collections.ConfigDict(dict(
-      conv_channels=(128, 32), hidden=512, num_layers=3, embed_dim=512, decoder_input_dim=512,
-      dropout=0.1, batch_norm=False, attention="image", dtype="float32"))
+  c.model.t5 = ml_collections.ConfigDict(
+    dict(
+      preset="small",
+      d_model=0,
+      d_kv=0,
+      d_ff=0,
+      num_layers=0,
+      num_decoder_layers=0,
+      num_heads=0,
+      dropout_rate=0.1,
+      feed_forward_proj="relu",
+      tie_word_embeddings=True,
+      dtype="float32",
+      param_dtype="float32",
+      scan_layers=False,
+      remat=False,
+    )
+  )
+  c.model.rnn = ml_collections.ConfigDict(
+    dict(
+      conv_channels=(128, 32),
+      hidden=512,
+      num_layers=3,
+      embed_dim=512,
+      decoder_input_dim=512,
+      dropout=0.1,
+      batch_norm=False,
+      attention="image",
+      dtype="float32",
+    )
+  )
 
-  c.data = ml_collections.ConfigDict(dict(
-      data_dir="data/alfred", source_view="pddl", target_view="summary",
-      source_tokenizer="spm", target_tokenizer="spm",
-      source_buckets=(32, 64, 128), target_buckets=(16, 32, 64),
-      frame_buckets=(64, 128, 256), feature_channels=512,
-      batch_size=32, dedup_eval=True,
-      length_grouping=0,    # > 0: length-grouped train batches, sorted in windows of this many batches
-      read_threads=1, prefetch_batches=4))   # train batches made ahead in a background thread
+  c.data = ml_collections.ConfigDict(
+    dict(
+      data_dir="data/alfred",
+      source_view="pddl",
+      target_view="summary",
+      source_tokenizer="spm",
+      target_tokenizer="spm",
+      source_buckets=(32, 64, 128),
+      target_buckets=(16, 32, 64),
+      frame_buckets=(64, 128, 256),
+      feature_channels=512,
+      batch_size=32,
+      dedup_eval=True,
+      length_grouping=0,  # > 0: length-grouped train batches, sorted in windows of this many batches
+      read_threads=1,
+      prefetch_batches=4,
+    )
+  )  # train batches made ahead in a background thread
 
-  c.optimizer = ml_collections.ConfigDict(dict(
-      name="adamw", learning_rate=1e-3, warmup_steps=200, schedule="cosine", final_lr_fraction=0.05,
-      b1=0.9, b2=0.98, eps=1e-9, weight_decay=0.01, grad_clip=1.0))
+  c.optimizer = ml_collections.ConfigDict(
+    dict(
+      name="adamw",
+      learning_rate=1e-3,
+      warmup_steps=200,
+      schedule="cosine",
+      final_lr_fraction=0.05,
+      b1=0.9,
+      b2=0.98,
+      eps=1e-9,
+      weight_decay=0.01,
+      grad_clip=1.0,
+    )
+  )
   c.loss = ml_collections.ConfigDict(dict(label_smoothing=0.0, z_loss=0.0, normalizing_factor=0.0))
   c.accum_steps = 1
 
   c.num_train_steps = 2000
-  c.max_train_seconds = 0.0   # > 0: stop (checkpoint + final eval) once this wall time is spent
+  c.max_train_seconds = 0.0  # > 0: stop (checkpoint + final eval) once this wall time is spent
   c.log_every = 50
   c.eval_every = 500
   c.checkpoint_every = 500
@@ -82,12 +135,16 @@ def base_config() -> ml_collections.ConfigDict:
   c.num_samples_logged = 8
 
   # no_repeat_ngram > 0: never repeat an n-gram of the output (transformers' no_repeat_ngram_size)
-  c.decode = ml_collections.ConfigDict(dict(beam_size=1, length_penalty=0.6, max_len=0, no_repeat_ngram=0))
+  c.decode = ml_collections.ConfigDict(
+    dict(beam_size=1, length_penalty=0.6, max_len=0, no_repeat_ngram=0)
+  )
   c.evals = ml_collections.ConfigDict()
-  c.evals.valid_seen = ml_collections.ConfigDict(dict(split="valid_seen", dedup=True, max_examples=0))
+  c.evals.valid_seen = ml_collections.ConfigDict(
+    dict(split="valid_seen", dedup=True, max_examples=0)
+  )
 
   c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))
-  c.peak_flops_per_device = 0.0   # e.g. 197e12 (v5e bf16), 989e12 (H100 bf16); 0: no MFU
+  c.peak_flops_per_device = 0.0  # e.g. 197e12 (v5e bf16), 989e12 (H100 bf16); 0: no MFU
 
   # main --mode=eval / predict
   c.eval_split = "valid_seen"
@@ -99,7 +156,9 @@ def base_config() -> ml_collections.ConfigDict:
 def apply_smoke(c: ml_collections.ConfigDict) -> None:
   """Shrinks a config so that it runs in seconds on one CPU."""
   c.model.t5.preset = "tiny"
-  c.model.rnn.update(dict(conv_channels=(8, 4), hidden=32, num_layers=1, embed_dim=32, decoder_input_dim=32))
+  c.model.rnn.update(
+    dict(conv_channels=(8, 4), hidden=32, num_layers=1, embed_dim=32, decoder_input_dim=32)
+  )
   c.data.batch_size = 8
   c.data.source_buckets = (64, 256)
   c.data.target_buckets = (32, 128)
@@ -134,8 +193,12 @@ def _lookup(config, dotted: str):
   return node
 
 
-def validate_config(config: ml_collections.ConfigDict, *, device_count: int | None = None,
-                    process_count: int | None = None) -> None:
+def validate_config(
+  config: ml_collections.ConfigDict,
+  *,
+  device_count: int | None = None,
+  process_count: int | None = None,
+) -> None:
   """Checks a config before anything is built or compiled; raises :class:`ConfigError`.
 
   Catches what would otherwise fail late (at the first step, after compiling, or
@@ -146,14 +209,17 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
   preset's value" (``model.t5.num_heads=0`` with ``preset=tiny`` is 4 heads).
   Every problem is listed in one error. Keys a config does not have are skipped.
   """
-  import math  # pylint: disable=import-outside-toplevel
+  import math
+
   if device_count is None or process_count is None:
-    import jax  # pylint: disable=import-outside-toplevel
+    import jax
+
     device_count = jax.device_count() if device_count is None else device_count
     process_count = jax.process_count() if process_count is None else process_count
-  from alfsum_jax import optim  # pylint: disable=import-outside-toplevel
-  from alfsum_jax.data import pipeline  # pylint: disable=import-outside-toplevel
-  from alfsum_jax.models import registry  # pylint: disable=import-outside-toplevel
+  from alfsum_jax import optim
+  from alfsum_jax.data import pipeline
+  from alfsum_jax.models import registry
+
   problems: list[str] = []
 
   def bad(key, value, message):
@@ -173,7 +239,11 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
     if value is _MISSING:
       return
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = ok and (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    ok = (
+      ok
+      and (value > low if low_open else value >= low)
+      and (value < high if high_open else value <= high)
+    )
     if not ok:
       lo, hi = "(" if low_open else "[", ")" if high_open else "]"
       bad(key, value, f"expected a finite number in {lo}{low}, {high}{hi}")
@@ -190,19 +260,39 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
     if value is _MISSING:
       return
     items = list(value) if isinstance(value, (list, tuple)) else None
-    if (not items or not all(isinstance(b, int) and not isinstance(b, bool) for b in items)
-        or items != sorted(set(items)) or items[0] < 2):
+    if (
+      not items
+      or not all(isinstance(b, int) and not isinstance(b, bool) for b in items)
+      or items != sorted(set(items))
+      or items[0] < 2
+    ):
       bad(key, value, "expected strictly increasing integer lengths >= 2, e.g. (32, 64, 128)")
 
-  for key in ("num_train_steps", "log_every", "checkpoint_every", "keep_checkpoints", "accum_steps"):
+  for key in (
+    "num_train_steps",
+    "log_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "accum_steps",
+  ):
     int_at_least(key, 1)
-  for key in ("eval_every", "seed", "data.length_grouping", "data.read_threads", "data.prefetch_batches"):
+  for key in (
+    "eval_every",
+    "seed",
+    "data.length_grouping",
+    "data.read_threads",
+    "data.prefetch_batches",
+  ):
     int_at_least(key, 0)
   accum = int_at_least("accum_steps", 1) or 1
   batch = int_at_least("data.batch_size", 1)
   if batch is not None:
     if batch % device_count:
-      bad("data.batch_size", batch, f"not divisible by the {device_count} devices (each holds an equal slice)")
+      bad(
+        "data.batch_size",
+        batch,
+        f"not divisible by the {device_count} devices (each holds an equal slice)",
+      )
     if batch % process_count:
       bad("data.batch_size", batch, f"not divisible by the {process_count} processes")
     if batch % accum:
@@ -222,10 +312,10 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
     int_at_least("data.feature_channels", 1)
 
   if isinstance(name, str) and name.startswith("t5"):
-    if not _lookup(config, "init_from"):   # a Hugging Face init_from brings its own shapes
+    if not _lookup(config, "init_from"):  # a Hugging Face init_from brings its own shapes
       one_of("model.t5.preset", registry.T5_PRESETS)
     for key in ("d_model", "d_kv", "d_ff", "num_layers", "num_decoder_layers", "num_heads"):
-      int_at_least(f"model.t5.{key}", 0)   # 0: the preset's value
+      int_at_least(f"model.t5.{key}", 0)  # 0: the preset's value
     number_in("model.t5.dropout_rate", 0, 1)
     for key in ("dtype", "param_dtype"):
       one_of(f"model.t5.{key}", ("float32", "bfloat16", "float16"))
@@ -234,8 +324,11 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
       if name != "t5_multimodal":
         int_at_least(f"model.rnn.{key}", 1)
     channels = _lookup(config, "model.rnn.conv_channels")
-    if channels is not _MISSING and not (isinstance(channels, (list, tuple)) and channels and all(
-        isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in channels)):
+    if channels is not _MISSING and not (
+      isinstance(channels, (list, tuple))
+      and channels
+      and all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in channels)
+    ):
       bad("model.rnn.conv_channels", channels, "expected a non-empty tuple of integers >= 1")
     number_in("model.rnn.dropout", 0, 1)
 
@@ -251,9 +344,17 @@ def validate_config(config: ml_collections.ConfigDict, *, device_count: int | No
   data = _lookup(config, "mesh.data")
   if fsdp is not None and device_count % fsdp:
     bad("mesh.fsdp", fsdp, f"does not divide the {device_count} devices")
-  elif fsdp is not None and data is not _MISSING and data != -1 and (
-      not isinstance(data, int) or isinstance(data, bool) or data * fsdp != device_count):
-    bad("mesh.data", data, f"mesh.data x mesh.fsdp must equal the {device_count} devices (or data=-1)")
+  elif (
+    fsdp is not None
+    and data is not _MISSING
+    and data != -1
+    and (not isinstance(data, int) or isinstance(data, bool) or data * fsdp != device_count)
+  ):
+    bad(
+      "mesh.data", data, f"mesh.data x mesh.fsdp must equal the {device_count} devices (or data=-1)"
+    )
   if problems:
-    raise ConfigError(f"invalid config ({len(problems)} problem{'s' * (len(problems) > 1)}):\n  "
-                      + "\n  ".join(problems))
+    raise ConfigError(
+      f"invalid config ({len(problems)} problem{'s' * (len(problems) > 1)}):\n  "
+      + "\n  ".join(problems)
+    )

@@ -24,67 +24,135 @@ is checked against hand-labelled examples in ``tests/test_error_analysis.py``.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 import dataclasses
 import json
 import re
-from collections.abc import Iterable, Sequence
 
 # ALFRED type -> the words annotators use for it (each type's own name is added automatically).
 SYNONYMS: dict[str, tuple[str, ...]] = {
-    "AlarmClock": ("alarm clock", "clock", "alarm"),
-    "Apple": ("apple",), "AppleSliced": ("apple slice", "slice of apple", "sliced apple", "apple piece"),
-    "ArmChair": ("armchair", "arm chair", "chair"),
-    "BaseballBat": ("baseball bat", "bat"), "BasketBall": ("basketball", "basket ball", "ball"),
-    "BathtubBasin": ("bathtub", "tub", "bath"), "Bed": ("bed",), "Book": ("book",),
-    "Bowl": ("bowl",), "Box": ("box", "cardboard box"), "Bread": ("bread", "loaf"),
-    "BreadSliced": ("bread slice", "slice of bread", "sliced bread", "toast"),
-    "ButterKnife": ("butter knife", "knife"), "Cabinet": ("cabinet", "cupboard", "cabinets"),
-    "Candle": ("candle",), "Cart": ("cart",), "CD": ("cd", "disc", "compact disc"),
-    "CellPhone": ("cell phone", "cellphone", "phone", "mobile phone", "smartphone"),
-    "Cloth": ("cloth", "rag", "washcloth"), "CoffeeMachine": ("coffee machine", "coffee maker"),
-    "CoffeeTable": ("coffee table", "table"), "CounterTop": ("counter", "countertop", "counter top", "kitchen counter"),
-    "CreditCard": ("credit card", "card"), "Cup": ("cup", "glass"), "Desk": ("desk", "table"),
-    "DeskLamp": ("desk lamp", "lamp", "light"), "DiningTable": ("dining table", "table", "kitchen table"),
-    "DishSponge": ("sponge", "dish sponge"), "Drawer": ("drawer", "drawers"),
-    "Dresser": ("dresser", "chest of drawers", "dresser top"), "Egg": ("egg",),
-    "FloorLamp": ("floor lamp", "lamp", "light"), "Fork": ("fork",),
-    "Fridge": ("fridge", "refrigerator", "freezer"), "GarbageCan": ("garbage can", "trash can", "trash", "garbage",
-                                                                   "bin", "trash bin", "waste basket", "wastebasket"),
-    "Glassbottle": ("glass bottle", "bottle"), "HandTowel": ("hand towel", "towel"),
-    "HandTowelHolder": ("towel holder", "towel rack"), "Kettle": ("kettle", "tea kettle", "teapot"),
-    "KeyChain": ("keys", "key", "key chain", "keychain"), "Knife": ("knife",), "Ladle": ("ladle",),
-    "Laptop": ("laptop", "computer"), "Lettuce": ("lettuce",),
-    "LettuceSliced": ("lettuce slice", "slice of lettuce", "sliced lettuce"), "Microwave": ("microwave",),
-    "Mug": ("mug", "cup", "coffee mug"), "Newspaper": ("newspaper", "paper"), "Ottoman": ("ottoman", "footstool"),
-    "Pan": ("pan", "frying pan", "skillet"), "Pen": ("pen",), "Pencil": ("pencil",),
-    "PepperShaker": ("pepper shaker", "pepper"), "Pillow": ("pillow",), "Plate": ("plate", "dish"),
-    "Plunger": ("plunger",), "Pot": ("pot",), "Potato": ("potato",),
-    "PotatoSliced": ("potato slice", "slice of potato", "sliced potato"),
-    "RemoteControl": ("remote", "remote control", "controller"), "Safe": ("safe",),
-    "SaltShaker": ("salt shaker", "salt"), "Shelf": ("shelf", "shelves", "shelving"),
-    "SideTable": ("side table", "end table", "nightstand", "night stand", "table"),
-    "Sink": ("sink",), "SinkBasin": ("sink", "basin", "sink basin"), "SoapBar": ("soap", "bar of soap", "soap bar"),
-    "SoapBottle": ("soap bottle", "soap", "bottle", "lotion", "dispenser"), "Sofa": ("sofa", "couch"),
-    "Spatula": ("spatula",), "Spoon": ("spoon",), "SprayBottle": ("spray bottle", "spray", "bottle"),
-    "Statue": ("statue", "figurine", "sculpture"), "StoveBurner": ("stove", "burner", "stove top"),
-    "TennisRacket": ("tennis racket", "racket", "racquet"), "TissueBox": ("tissue box", "tissues", "tissue"),
-    "Toilet": ("toilet",), "ToiletPaper": ("toilet paper", "roll", "toilet roll"),
-    "ToiletPaperHanger": ("toilet paper holder", "toilet paper hanger"), "Tomato": ("tomato",),
-    "TomatoSliced": ("tomato slice", "slice of tomato", "sliced tomato"), "Towel": ("towel",),
-    "TowelHolder": ("towel holder", "towel rack", "towel bar"), "TVStand": ("tv stand", "television stand", "tv table"),
-    "Vase": ("vase",), "Watch": ("watch",), "WateringCan": ("watering can",), "WineBottle": ("wine bottle", "wine", "bottle"),
+  "AlarmClock": ("alarm clock", "clock", "alarm"),
+  "Apple": ("apple",),
+  "AppleSliced": ("apple slice", "slice of apple", "sliced apple", "apple piece"),
+  "ArmChair": ("armchair", "arm chair", "chair"),
+  "BaseballBat": ("baseball bat", "bat"),
+  "BasketBall": ("basketball", "basket ball", "ball"),
+  "BathtubBasin": ("bathtub", "tub", "bath"),
+  "Bed": ("bed",),
+  "Book": ("book",),
+  "Bowl": ("bowl",),
+  "Box": ("box", "cardboard box"),
+  "Bread": ("bread", "loaf"),
+  "BreadSliced": ("bread slice", "slice of bread", "sliced bread", "toast"),
+  "ButterKnife": ("butter knife", "knife"),
+  "Cabinet": ("cabinet", "cupboard", "cabinets"),
+  "Candle": ("candle",),
+  "Cart": ("cart",),
+  "CD": ("cd", "disc", "compact disc"),
+  "CellPhone": ("cell phone", "cellphone", "phone", "mobile phone", "smartphone"),
+  "Cloth": ("cloth", "rag", "washcloth"),
+  "CoffeeMachine": ("coffee machine", "coffee maker"),
+  "CoffeeTable": ("coffee table", "table"),
+  "CounterTop": ("counter", "countertop", "counter top", "kitchen counter"),
+  "CreditCard": ("credit card", "card"),
+  "Cup": ("cup", "glass"),
+  "Desk": ("desk", "table"),
+  "DeskLamp": ("desk lamp", "lamp", "light"),
+  "DiningTable": ("dining table", "table", "kitchen table"),
+  "DishSponge": ("sponge", "dish sponge"),
+  "Drawer": ("drawer", "drawers"),
+  "Dresser": ("dresser", "chest of drawers", "dresser top"),
+  "Egg": ("egg",),
+  "FloorLamp": ("floor lamp", "lamp", "light"),
+  "Fork": ("fork",),
+  "Fridge": ("fridge", "refrigerator", "freezer"),
+  "GarbageCan": (
+    "garbage can",
+    "trash can",
+    "trash",
+    "garbage",
+    "bin",
+    "trash bin",
+    "waste basket",
+    "wastebasket",
+  ),
+  "Glassbottle": ("glass bottle", "bottle"),
+  "HandTowel": ("hand towel", "towel"),
+  "HandTowelHolder": ("towel holder", "towel rack"),
+  "Kettle": ("kettle", "tea kettle", "teapot"),
+  "KeyChain": ("keys", "key", "key chain", "keychain"),
+  "Knife": ("knife",),
+  "Ladle": ("ladle",),
+  "Laptop": ("laptop", "computer"),
+  "Lettuce": ("lettuce",),
+  "LettuceSliced": ("lettuce slice", "slice of lettuce", "sliced lettuce"),
+  "Microwave": ("microwave",),
+  "Mug": ("mug", "cup", "coffee mug"),
+  "Newspaper": ("newspaper", "paper"),
+  "Ottoman": ("ottoman", "footstool"),
+  "Pan": ("pan", "frying pan", "skillet"),
+  "Pen": ("pen",),
+  "Pencil": ("pencil",),
+  "PepperShaker": ("pepper shaker", "pepper"),
+  "Pillow": ("pillow",),
+  "Plate": ("plate", "dish"),
+  "Plunger": ("plunger",),
+  "Pot": ("pot",),
+  "Potato": ("potato",),
+  "PotatoSliced": ("potato slice", "slice of potato", "sliced potato"),
+  "RemoteControl": ("remote", "remote control", "controller"),
+  "Safe": ("safe",),
+  "SaltShaker": ("salt shaker", "salt"),
+  "Shelf": ("shelf", "shelves", "shelving"),
+  "SideTable": ("side table", "end table", "nightstand", "night stand", "table"),
+  "Sink": ("sink",),
+  "SinkBasin": ("sink", "basin", "sink basin"),
+  "SoapBar": ("soap", "bar of soap", "soap bar"),
+  "SoapBottle": ("soap bottle", "soap", "bottle", "lotion", "dispenser"),
+  "Sofa": ("sofa", "couch"),
+  "Spatula": ("spatula",),
+  "Spoon": ("spoon",),
+  "SprayBottle": ("spray bottle", "spray", "bottle"),
+  "Statue": ("statue", "figurine", "sculpture"),
+  "StoveBurner": ("stove", "burner", "stove top"),
+  "TennisRacket": ("tennis racket", "racket", "racquet"),
+  "TissueBox": ("tissue box", "tissues", "tissue"),
+  "Toilet": ("toilet",),
+  "ToiletPaper": ("toilet paper", "roll", "toilet roll"),
+  "ToiletPaperHanger": ("toilet paper holder", "toilet paper hanger"),
+  "Tomato": ("tomato",),
+  "TomatoSliced": ("tomato slice", "slice of tomato", "sliced tomato"),
+  "Towel": ("towel",),
+  "TowelHolder": ("towel holder", "towel rack", "towel bar"),
+  "TVStand": ("tv stand", "television stand", "tv table"),
+  "Vase": ("vase",),
+  "Watch": ("watch",),
+  "WateringCan": ("watering can",),
+  "WineBottle": ("wine bottle", "wine", "bottle"),
 }
 
 TREATMENTS = {
-    "heat": ("heat", "heated", "heats", "warm", "warmed", "cook", "cooked", "hot", "microwaved"),
-    "cool": ("cool", "cooled", "chill", "chilled", "cold", "refrigerate", "refrigerated", "freeze", "frozen"),
-    "clean": ("clean", "cleaned", "rinse", "rinsed", "wash", "washed"),
-    "light": ("lamp", "light", "examine", "inspect", "look at", "turn on", "switch on", "lit"),
-    "slice": ("slice", "sliced", "slices", "cut", "piece", "pieces", "chop", "chopped"),
+  "heat": ("heat", "heated", "heats", "warm", "warmed", "cook", "cooked", "hot", "microwaved"),
+  "cool": (
+    "cool",
+    "cooled",
+    "chill",
+    "chilled",
+    "cold",
+    "refrigerate",
+    "refrigerated",
+    "freeze",
+    "frozen",
+  ),
+  "clean": ("clean", "cleaned", "rinse", "rinsed", "wash", "washed"),
+  "light": ("lamp", "light", "examine", "inspect", "look at", "turn on", "switch on", "lit"),
+  "slice": ("slice", "sliced", "slices", "cut", "piece", "pieces", "chop", "chopped"),
 }
 TASK_TREATMENT = {
-    "pick_heat_then_place_in_recep": "heat", "pick_cool_then_place_in_recep": "cool",
-    "pick_clean_then_place_in_recep": "clean", "look_at_obj_in_light": "light",
+  "pick_heat_then_place_in_recep": "heat",
+  "pick_cool_then_place_in_recep": "cool",
+  "pick_clean_then_place_in_recep": "clean",
+  "look_at_obj_in_light": "light",
 }
 TWO_WORDS = ("two", "both", "2", "pair", "second", "another", "other")
 ERROR_KINDS = ("action", "object", "place", "extra")
@@ -115,8 +183,8 @@ def mentions(text: str) -> list[frozenset[str]]:
   for phrase, kinds in _PHRASES:
     n = len(phrase)
     for i in range(len(toks) - n + 1):
-      if not any(used[i:i + n]) and tuple(toks[i:i + n]) == phrase:
-        used[i:i + n] = [True] * n
+      if not any(used[i : i + n]) and tuple(toks[i : i + n]) == phrase:
+        used[i : i + n] = [True] * n
         found.append(kinds)
   return found
 
@@ -135,7 +203,7 @@ def treatments(text: str) -> set[str]:
 
 
 def _base(kind: str) -> str:
-  return kind[:-len("Sliced")] if kind.endswith("Sliced") else kind
+  return kind[: -len("Sliced")] if kind.endswith("Sliced") else kind
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,18 +214,31 @@ class Gold:
   toggle_target: str
   mrecep_target: str
   sliced: bool
-  plan_types: frozenset[str]    # every type named anywhere in the plan (lower-cased)
+  plan_types: frozenset[str]  # every type named anywhere in the plan (lower-cased)
 
   @classmethod
-  def from_record(cls, task_type: str, pddl_params: dict | str, pddl: str) -> "Gold":
+  def from_record(cls, task_type: str, pddl_params: dict | str, pddl: str) -> Gold:
     params = json.loads(pddl_params) if isinstance(pddl_params, str) else pddl_params
     plan_words = {w for step in pddl.split(",") for w in step.split()[1:]}
-    names = {p.lower() for p in (params.get("object_target"), params.get("parent_target"),
-                                 params.get("toggle_target"), params.get("mrecep_target")) if p}
-    return cls(task_type=task_type, object_target=params.get("object_target") or "",
-               parent_target=params.get("parent_target") or "", toggle_target=params.get("toggle_target") or "",
-               mrecep_target=params.get("mrecep_target") or "", sliced=bool(params.get("object_sliced")),
-               plan_types=frozenset(plan_words | names))
+    names = {
+      p.lower()
+      for p in (
+        params.get("object_target"),
+        params.get("parent_target"),
+        params.get("toggle_target"),
+        params.get("mrecep_target"),
+      )
+      if p
+    }
+    return cls(
+      task_type=task_type,
+      object_target=params.get("object_target") or "",
+      parent_target=params.get("parent_target") or "",
+      toggle_target=params.get("toggle_target") or "",
+      mrecep_target=params.get("mrecep_target") or "",
+      sliced=bool(params.get("object_sliced")),
+      plan_types=frozenset(plan_words | names),
+    )
 
 
 def _in_plan(kinds: frozenset[str], gold: Gold) -> bool:
@@ -183,8 +264,12 @@ def flag(prediction: str, gold: Gold) -> dict[str, bool]:
   obj = not named_target or miscounted
 
   places = {gold.parent_target, gold.toggle_target, gold.mrecep_target} - {""}
-  other_mentions = [kinds for kinds in found if not any(k in target or _base(k) in target for k in kinds)]
-  place = bool(places) and bool(other_mentions) and not any(kinds & places for kinds in other_mentions)
+  other_mentions = [
+    kinds for kinds in found if not any(k in target or _base(k) in target for k in kinds)
+  ]
+  place = (
+    bool(places) and bool(other_mentions) and not any(kinds & places for kinds in other_mentions)
+  )
 
   extra = any(not _in_plan(kinds, gold) for kinds in found)
   return {"action": action, "object": obj, "place": place, "extra": extra}
@@ -196,8 +281,10 @@ def _kinds(found: list[frozenset[str]]) -> set[str]:
 
 def _plural(text: str, kind: str) -> bool:
   toks = words(text)
-  return any(t.endswith("s") and t[:-1] in {w for s in SYNONYMS.get(_base(kind), ()) for w in s.split()}
-             for t in toks)
+  return any(
+    t.endswith("s") and t[:-1] in {w for s in SYNONYMS.get(_base(kind), ()) for w in s.split()}
+    for t in toks
+  )
 
 
 def summarize(flags: Sequence[dict[str, bool]]) -> dict[str, float]:
@@ -215,16 +302,18 @@ def analyze_rows(rows: Sequence[dict], records_by_id: dict[str, dict]) -> tuple[
   flagged = []
   for row in rows:
     rec = records_by_id[row["example_id"]]
-    text = lambda k: rec[k].decode() if isinstance(rec[k], bytes) else rec[k]  # noqa: E731
+    text = lambda k: rec[k].decode() if isinstance(rec[k], bytes) else rec[k]
     gold = Gold.from_record(text("task_type"), text("pddl_params"), text("pddl"))
     flagged.append({**row, "errors": flag(row["prediction"], gold)})
   return flagged, summarize([r["errors"] for r in flagged])
 
 
-def analyze_file(predictions_path: str, data_dir: str, split: str = "valid_seen", *,
-                 on_references: bool = False) -> dict:
+def analyze_file(
+  predictions_path: str, data_dir: str, split: str = "valid_seen", *, on_references: bool = False
+) -> dict:
   """Table-2 percentages for a ``main --mode=eval`` predictions JSONL (or its references)."""
-  from alfsum_jax.data import shards  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import shards
+
   rows = []
   with open(predictions_path, encoding="utf-8") as f:
     for line_no, line in enumerate(f, 1):
@@ -233,9 +322,13 @@ def analyze_file(predictions_path: str, data_dir: str, split: str = "valid_seen"
       row = json.loads(line)
       for key in ("example_id", "prediction", "reference"):
         if key not in row:
-          raise ValueError(f"{predictions_path}:{line_no}: no {key!r} field (a main --mode=eval predictions file?)")
+          raise ValueError(
+            f"{predictions_path}:{line_no}: no {key!r} field (a main --mode=eval predictions file?)"
+          )
       rows.append({**row, "prediction": row["reference"]} if on_references else row)
-  source = shards.open_split(data_dir, split, fields=("example_id", "task_type", "pddl_params", "pddl"))
+  source = shards.open_split(
+    data_dir, split, fields=("example_id", "task_type", "pddl_params", "pddl")
+  )
   wanted = {r["example_id"] for r in rows}
   records = {}
   for i in range(len(source)):
@@ -245,21 +338,28 @@ def analyze_file(predictions_path: str, data_dir: str, split: str = "valid_seen"
       records[key] = rec
   missing = sorted(wanted - set(records))
   if missing:
-    raise KeyError(f"{predictions_path}: {len(missing)} example ids not in {data_dir} split {split} "
-                   f"(first: {missing[0]})")
+    raise KeyError(
+      f"{predictions_path}: {len(missing)} example ids not in {data_dir} split {split} "
+      f"(first: {missing[0]})"
+    )
   return analyze_rows(rows, records)[1]
 
 
 if __name__ == "__main__":
-  import argparse  # pylint: disable=import-outside-toplevel
+  import argparse
 
   parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument("predictions", help="predictions_<split>[_dedup].jsonl written by main --mode=eval")
+  parser.add_argument(
+    "predictions", help="predictions_<split>[_dedup].jsonl written by main --mode=eval"
+  )
   parser.add_argument("--data_dir", default="data/alfred")
   parser.add_argument("--split", default="valid_seen")
   parser.add_argument("--references", action="store_true", help="flag the human references instead")
   args = parser.parse_args()
   summary = analyze_file(args.predictions, args.data_dir, args.split, on_references=args.references)
   print("| no errors | action | object | place | extra | n |\n|---|---|---|---|---|---|")
-  print("| " + " | ".join(f"{summary[k]:.1f}" for k in ("no_errors",) + tuple(ERROR_KINDS))
-        + f" | {summary['num_examples']} |")
+  print(
+    "| "
+    + " | ".join(f"{summary[k]:.1f}" for k in ("no_errors",) + tuple(ERROR_KINDS))
+    + f" | {summary['num_examples']} |"
+  )

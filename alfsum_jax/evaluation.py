@@ -17,9 +17,9 @@ import json
 import os
 
 import jax
+from jax.experimental import multihost_utils
 import ml_collections
 import numpy as np
-from jax.experimental import multihost_utils
 
 from alfsum_jax import decoding, metrics, sharding, steps
 from alfsum_jax.data import pipeline
@@ -41,14 +41,28 @@ class Evaluator:
   def _decoder(self, max_len: int, beam_size: int, length_penalty: float, no_repeat_ngram: int = 0):
     key = (max_len, beam_size, length_penalty, no_repeat_ngram)
     if key not in self._decoders:
-      fn = functools.partial(decoding.decode_batch, self.exp.module, max_len=max_len, beam_size=beam_size,
-                             length_penalty=length_penalty, no_repeat_ngram=no_repeat_ngram)
+      fn = functools.partial(
+        decoding.decode_batch,
+        self.exp.module,
+        max_len=max_len,
+        beam_size=beam_size,
+        length_penalty=length_penalty,
+        no_repeat_ngram=no_repeat_ngram,
+      )
       self._decoders[key] = jax.jit(fn)
     return self._decoders[key]
 
-  def evaluate(self, variables, split: str, *, dedup: bool = True, max_examples: int = 0,
-               beam_size: int | None = None, max_decode_len: int | None = None,
-               length_penalty: float | None = None) -> tuple[dict, list[dict]]:
+  def evaluate(
+    self,
+    variables,
+    split: str,
+    *,
+    dedup: bool = True,
+    max_examples: int = 0,
+    beam_size: int | None = None,
+    max_decode_len: int | None = None,
+    length_penalty: float | None = None,
+  ) -> tuple[dict, list[dict]]:
     """``(metrics, rows)``: rows hold id, input, reference and prediction per example.
 
     ``variables``: ``{'params': ..., **model_state}`` (``TrainState.variables``).
@@ -59,10 +73,20 @@ class Evaluator:
     max_len = max_decode_len or dcfg.max_len or exp.spec.target_buckets[-1]
     length_penalty = dcfg.length_penalty if length_penalty is None else length_penalty
     no_repeat_ngram = int(dcfg.get("no_repeat_ngram", 0))
-    from alfsum_jax import train  # pylint: disable=import-outside-toplevel
-    ds = pipeline.eval_dataset(cfg.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split=split,
-                               dedup=dedup, max_examples=max_examples, process_index=jax.process_index(),
-                               process_count=jax.process_count(), batch_maps=train.batch_maps(exp, split))
+    from alfsum_jax import train
+
+    ds = pipeline.eval_dataset(
+      cfg.data.data_dir,
+      exp.spec,
+      exp.source_tok,
+      exp.target_tok,
+      split=split,
+      dedup=dedup,
+      max_examples=max_examples,
+      process_index=jax.process_index(),
+      process_count=jax.process_count(),
+      batch_maps=train.batch_maps(exp, split),
+    )
     indices, records = pipeline.eval_records(cfg.data.data_dir, split, dedup)
     position = {index: i for i, index in enumerate(indices)}
     limit = max_examples or len(indices)
@@ -76,39 +100,60 @@ class Evaluator:
         sums[k] = sums.get(k, 0.0) + float(v)
       tokens = decoder(variables, gbatch)
       tokens = np.asarray(multihost_utils.process_allgather(tokens, tiled=True))
-      example_index = np.asarray(multihost_utils.process_allgather(
-          sharding.global_batch({"i": local["example_index"]}, exp.mesh)["i"], tiled=True))
+      example_index = np.asarray(
+        multihost_utils.process_allgather(
+          sharding.global_batch({"i": local["example_index"]}, exp.mesh)["i"], tiled=True
+        )
+      )
       for row, index in zip(tokens, example_index):
         if index >= 0:
           predicted[int(index)] = row
     missing = [i for i in indices[:limit] if i not in predicted]
     if missing:
-      raise RuntimeError(f"eval {split}: {len(missing)} example(s) were not decoded (first: {missing[0]})")
+      raise RuntimeError(
+        f"eval {split}: {len(missing)} example(s) were not decoded (first: {missing[0]})"
+      )
     chosen = indices[:limit]
     rows = []
     for index in chosen:
       record = records[position[index]]
-      rows.append({
-          "example_id": _text(record["example_id"]), "task": _text(record["task"]),
+      rows.append(
+        {
+          "example_id": _text(record["example_id"]),
+          "task": _text(record["task"]),
           "repeat_idx": int(record["repeat_idx"]),
           "input": _text(record[exp.spec.source_view]) if exp.spec.source_view else "(frames)",
           "reference": _text(record[exp.spec.target_view]),
           "prediction": exp.target_tok.decode(predicted[index]),
-      })
+        }
+      )
     result = score_rows(rows, records, exp.spec.target_view)
     weight = max(sums.get("weight_sum", 0.0), 1.0)
-    result.update(loss=sums.get("loss_sum", 0.0) / weight, accuracy=sums.get("correct_sum", 0.0) / weight,
-                  split=split, dedup=bool(dedup), beam_size=beam_size, max_decode_len=max_len,
-                  length_penalty=length_penalty, no_repeat_ngram=no_repeat_ngram)
+    result.update(
+      loss=sums.get("loss_sum", 0.0) / weight,
+      accuracy=sums.get("correct_sum", 0.0) / weight,
+      split=split,
+      dedup=bool(dedup),
+      beam_size=beam_size,
+      max_decode_len=max_len,
+      length_penalty=length_penalty,
+      no_repeat_ngram=no_repeat_ngram,
+    )
     return result, rows
 
   def run_all(self, variables, step: int, writer) -> dict:
     out = {}
     for name, ecfg in self.config.evals.items():
-      result, rows = self.evaluate(variables, ecfg.split, dedup=ecfg.dedup, max_examples=ecfg.max_examples,
-                                   beam_size=ecfg.get("beam_size"), max_decode_len=ecfg.get("max_decode_len"))
+      result, rows = self.evaluate(
+        variables,
+        ecfg.split,
+        dedup=ecfg.dedup,
+        max_examples=ecfg.max_examples,
+        beam_size=ecfg.get("beam_size"),
+        max_decode_len=ecfg.get("max_decode_len"),
+      )
       writer.write_scalars(step, result, prefix=f"eval/{name}/")
-      writer.write_samples(step, name, rows[:self.config.num_samples_logged])
+      writer.write_samples(step, name, rows[: self.config.num_samples_logged])
       out[name] = result
       if jax.process_index() == 0 and self.config.progress_bar:
         print(f"\n[step {step}] eval {name}: " + format_brief(result))
@@ -147,6 +192,16 @@ def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) 
 
 
 def format_brief(result: dict) -> str:
-  keys = ("loss", "single/rouge1_recall", "single/rouge2_recall", "single/rougeL_f1", "single/bleu",
-          "multi/bleu", "multi/bleu1_precision")
-  return " ".join(f"{k}={result[k]:.3f}" for k in keys if k in result) + f" n={result.get('num_examples', 0)}"
+  keys = (
+    "loss",
+    "single/rouge1_recall",
+    "single/rouge2_recall",
+    "single/rougeL_f1",
+    "single/bleu",
+    "multi/bleu",
+    "multi/bleu1_precision",
+  )
+  return (
+    " ".join(f"{k}={result[k]:.3f}" for k in keys if k in result)
+    + f" n={result.get('num_examples', 0)}"
+  )

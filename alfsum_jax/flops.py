@@ -8,8 +8,8 @@ convention do, so MFU is a matmul-utilisation figure.
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Mapping
+import functools
 
 TRAIN_MULTIPLIER = 3
 
@@ -18,9 +18,13 @@ def t5_forward_flops(cfg, batch: int, src: int, tgt: int) -> float:
   d, h, k, f = cfg.d_model, cfg.num_heads, cfg.d_kv, cfg.d_ff
   inner = h * k
   ffn = (3 if cfg.is_gated else 2) * d * f
-  enc_layer = src * (4 * d * inner + ffn) + 2 * src * src * inner          # q,k,v,o + mlp; QK^T and AV
-  dec_layer = (tgt * (4 * d * inner + 2 * d * inner + ffn) + 2 * src * d * inner   # self + cross q,o + mlp; cross k,v
-               + 2 * tgt * tgt * inner + 2 * tgt * src * inner)
+  enc_layer = src * (4 * d * inner + ffn) + 2 * src * src * inner  # q,k,v,o + mlp; QK^T and AV
+  dec_layer = (
+    tgt * (4 * d * inner + 2 * d * inner + ffn)
+    + 2 * src * d * inner  # self + cross q,o + mlp; cross k,v
+    + 2 * tgt * tgt * inner
+    + 2 * tgt * src * inner
+  )
   head = tgt * d * cfg.vocab_size
   return 2.0 * batch * (cfg.num_layers * enc_layer + cfg.num_decoder_layers * dec_layer + head)
 
@@ -33,7 +37,9 @@ def _gru_stack(steps: int, input_dim: int, hidden: int, layers: int, directions:
   return total
 
 
-def rnn_forward_flops(cfg, batch: int, src: int, tgt: int, frames: int, text: bool, image: bool) -> float:
+def rnn_forward_flops(
+  cfg, batch: int, src: int, tgt: int, frames: int, text: bool, image: bool
+) -> float:
   h = cfg.hidden
   total = 0.0
   if image:
@@ -46,9 +52,13 @@ def rnn_forward_flops(cfg, batch: int, src: int, tgt: int, frames: int, text: bo
     total += _gru_stack(src, cfg.embed_dim, h, cfg.num_layers)
   memory = frames if image else src
   fuse_in = cfg.embed_dim + 2 * h * (2 if text and image else 1)
-  per_step = fuse_in * cfg.decoder_input_dim + 3 * h * (cfg.decoder_input_dim + h) + 2 * memory * 2 * h \
-      + (h + cfg.decoder_input_dim) * cfg.vocab_size
-  total += memory * 2 * h * h + tgt * per_step   # attention keys once, then each decoder step
+  per_step = (
+    fuse_in * cfg.decoder_input_dim
+    + 3 * h * (cfg.decoder_input_dim + h)
+    + 2 * memory * 2 * h
+    + (h + cfg.decoder_input_dim) * cfg.vocab_size
+  )
+  total += memory * 2 * h * h + tgt * per_step  # attention keys once, then each decoder step
   return 2.0 * batch * total
 
 

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 import json
 import math
 import os
 import time
-from collections.abc import Mapping
 
 import numpy as np
 
@@ -20,7 +20,8 @@ class MetricWriter:
     self._tb = None
     if enabled:
       os.makedirs(workdir, exist_ok=True)
-      from tensorboard.summary import Writer  # pylint: disable=import-outside-toplevel
+      from tensorboard.summary import Writer
+
       self._tb = Writer(os.path.join(workdir, "tensorboard"))
 
   def write_scalars(self, step: int, scalars: Mapping[str, float], prefix: str = "") -> None:
@@ -28,7 +29,9 @@ class MetricWriter:
       return
     clean = {}
     for key, value in scalars.items():
-      if isinstance(value, (int, float, np.floating, np.integer)) or (hasattr(value, "shape") and value.shape == ()):
+      if isinstance(value, (int, float, np.floating, np.integer)) or (
+        hasattr(value, "shape") and value.shape == ()
+      ):
         value = float(value)
         clean[prefix + key] = value
         if math.isfinite(value):
@@ -58,18 +61,26 @@ def read_metrics(workdir: str) -> list[dict]:
     return [json.loads(line) for line in f if line.strip()]
 
 
-def plot_curves(workdir: str, keys: tuple[str, ...] = ("train/loss", "eval/valid_seen/loss",
-                                                          "eval/valid_seen/single/rougeL_f1",
-                                                          "eval/valid_seen/single/bleu")) -> str | None:
+def plot_curves(
+  workdir: str,
+  keys: tuple[str, ...] = (
+    "train/loss",
+    "eval/valid_seen/loss",
+    "eval/valid_seen/single/rougeL_f1",
+    "eval/valid_seen/single/bleu",
+  ),
+) -> str | None:
   """Learning curves as ``<workdir>/curves.png``; returns the path (None if nothing to plot)."""
   rows = read_metrics(workdir)
   series = {k: [(r["step"], r[k]) for r in rows if k in r and math.isfinite(r[k])] for k in keys}
   series = {k: v for k, v in series.items() if v}
   if not series:
     return None
-  import matplotlib  # pylint: disable=import-outside-toplevel
+  import matplotlib
+
   matplotlib.use("Agg")
-  import matplotlib.pyplot as plt  # pylint: disable=import-outside-toplevel
+  import matplotlib.pyplot as plt
+
   fig, axes = plt.subplots(1, len(series), figsize=(4.2 * len(series), 3.2), squeeze=False)
   for ax, (key, points) in zip(axes[0], series.items()):
     steps, values = zip(*points)

@@ -66,22 +66,23 @@ Multiple references
 from __future__ import annotations
 
 import collections
+from collections.abc import Iterator, Sequence
 import contextlib
 import math
-from typing import Any, Iterator, NamedTuple, Sequence
+from typing import Any, NamedTuple
 
-import numpy as np
-import sacrebleu
 from nltk.tokenize import PunktSentenceTokenizer, TreebankWordTokenizer
+import numpy as np
 from rouge_score import rouge_scorer, scoring
+import sacrebleu
 
-ROUGE_TYPES = ('rouge1', 'rouge2', 'rougeL')
+ROUGE_TYPES = ("rouge1", "rouge2", "rougeL")
 PAPER_COLUMNS = (
-    ('R-1 R', 'rouge1_recall'),
-    ('R-2 R', 'rouge2_recall'),
-    ('R-L F1', 'rougeL_f1'),
-    ('BLEU', 'bleu'),
-    ('BLEU-1', 'bleu1_precision'),
+  ("R-1 R", "rouge1_recall"),
+  ("R-2 R", "rouge2_recall"),
+  ("R-L F1", "rougeL_f1"),
+  ("BLEU", "bleu"),
+  ("BLEU-1", "bleu1_precision"),
 )
 
 _SENTENCE_SPLITTER = PunktSentenceTokenizer()
@@ -92,113 +93,124 @@ _WORD_TOKENIZER = TreebankWordTokenizer()
 
 
 def bleu_tokenize(text: str) -> list[str]:
-    """NLTK Treebank word tokens of ``text`` (case kept), sentence by sentence."""
-    return [
-        token
-        for sentence in _SENTENCE_SPLITTER.tokenize(text)
-        for token in _WORD_TOKENIZER.tokenize(sentence)
-    ]
+  """NLTK Treebank word tokens of ``text`` (case kept), sentence by sentence."""
+  return [
+    token
+    for sentence in _SENTENCE_SPLITTER.tokenize(text)
+    for token in _WORD_TOKENIZER.tokenize(sentence)
+  ]
 
 
 def ngram_counts(tokens: Sequence[str], max_order: int) -> collections.Counter:
-    """Counts of every n-gram (as a tuple) of order 1..max_order in ``tokens``."""
-    counts = collections.Counter()
-    for order in range(1, max_order + 1):
-        for start in range(len(tokens) - order + 1):
-            counts[tuple(tokens[start:start + order])] += 1
-    return counts
+  """Counts of every n-gram (as a tuple) of order 1..max_order in ``tokens``."""
+  counts = collections.Counter()
+  for order in range(1, max_order + 1):
+    for start in range(len(tokens) - order + 1):
+      counts[tuple(tokens[start : start + order])] += 1
+  return counts
 
 
 class BleuResult(NamedTuple):
-    """Same fields, in the same order, as nmt's compute_bleu return tuple."""
-    bleu: float
-    precisions: list[float]
-    brevity_penalty: float
-    ratio: float
-    translation_length: int
-    reference_length: int
+  """Same fields, in the same order, as nmt's compute_bleu return tuple."""
+
+  bleu: float
+  precisions: list[float]
+  brevity_penalty: float
+  ratio: float
+  translation_length: int
+  reference_length: int
 
 
-def compute_bleu(reference_corpus: Sequence[Sequence[Sequence[str]]],
-                 translation_corpus: Sequence[Sequence[str]],
-                 max_order: int = 4,
-                 smooth: bool = False) -> BleuResult:
-    """Corpus BLEU over pre-tokenised text, following tensorflow/nmt's compute_bleu.
+def compute_bleu(
+  reference_corpus: Sequence[Sequence[Sequence[str]]],
+  translation_corpus: Sequence[Sequence[str]],
+  max_order: int = 4,
+  smooth: bool = False,
+) -> BleuResult:
+  """Corpus BLEU over pre-tokenised text, following tensorflow/nmt's compute_bleu.
 
-    Args:
-      reference_corpus: per example, a list of references, each a token list.
-      translation_corpus: per example, the predicted token list.
-      max_order: highest n-gram order.
-      smooth: nmt's add-one smoothing of every order's precision.
+  Args:
+    reference_corpus: per example, a list of references, each a token list.
+    translation_corpus: per example, the predicted token list.
+    max_order: highest n-gram order.
+    smooth: nmt's add-one smoothing of every order's precision.
 
-    The only departures from nmt are guards for degenerate corpora where nmt
-    divides by zero: an all-empty translation corpus gets BP = 0 (BLEU 0), an
-    all-empty reference corpus gets ratio = inf and BP = 1.
-    """
-    if len(reference_corpus) != len(translation_corpus):
-        raise ValueError('reference and translation corpora differ in length')
-    matches_by_order = [0] * max_order
-    possible_by_order = [0] * max_order
-    reference_length = 0
-    translation_length = 0
-    for references, translation in zip(reference_corpus, translation_corpus):
-        if not references:
-            raise ValueError('every translation needs at least one reference')
-        reference_length += min(len(r) for r in references)
-        translation_length += len(translation)
-        max_ref_counts = collections.Counter()
-        for reference in references:
-            max_ref_counts |= ngram_counts(reference, max_order)
-        clipped = ngram_counts(translation, max_order) & max_ref_counts
-        for ngram, count in clipped.items():
-            matches_by_order[len(ngram) - 1] += count
-        for order in range(1, max_order + 1):
-            possible_by_order[order - 1] += max(len(translation) - order + 1, 0)
+  The only departures from nmt are guards for degenerate corpora where nmt
+  divides by zero: an all-empty translation corpus gets BP = 0 (BLEU 0), an
+  all-empty reference corpus gets ratio = inf and BP = 1.
+  """
+  if len(reference_corpus) != len(translation_corpus):
+    raise ValueError("reference and translation corpora differ in length")
+  matches_by_order = [0] * max_order
+  possible_by_order = [0] * max_order
+  reference_length = 0
+  translation_length = 0
+  for references, translation in zip(reference_corpus, translation_corpus):
+    if not references:
+      raise ValueError("every translation needs at least one reference")
+    reference_length += min(len(r) for r in references)
+    translation_length += len(translation)
+    max_ref_counts = collections.Counter()
+    for reference in references:
+      max_ref_counts |= ngram_counts(reference, max_order)
+    clipped = ngram_counts(translation, max_order) & max_ref_counts
+    for ngram, count in clipped.items():
+      matches_by_order[len(ngram) - 1] += count
+    for order in range(1, max_order + 1):
+      possible_by_order[order - 1] += max(len(translation) - order + 1, 0)
 
-    precisions = [
-        _precision(matches, possible, smooth)
-        for matches, possible in zip(matches_by_order, possible_by_order)
-    ]
-    if min(precisions) > 0:
-        geo_mean = math.exp(sum(math.log(p) for p in precisions) / max_order)
-    else:
-        geo_mean = 0.0
-    ratio, brevity_penalty = _brevity_penalty(translation_length, reference_length)
-    return BleuResult(geo_mean * brevity_penalty, precisions, brevity_penalty,
-                      ratio, translation_length, reference_length)
+  precisions = [
+    _precision(matches, possible, smooth)
+    for matches, possible in zip(matches_by_order, possible_by_order)
+  ]
+  if min(precisions) > 0:
+    geo_mean = math.exp(sum(math.log(p) for p in precisions) / max_order)
+  else:
+    geo_mean = 0.0
+  ratio, brevity_penalty = _brevity_penalty(translation_length, reference_length)
+  return BleuResult(
+    geo_mean * brevity_penalty,
+    precisions,
+    brevity_penalty,
+    ratio,
+    translation_length,
+    reference_length,
+  )
 
 
 def _precision(matches: int, possible: int, smooth: bool) -> float:
-    if smooth:
-        return (matches + 1.0) / (possible + 1.0)
-    return matches / possible if possible > 0 else 0.0
+  if smooth:
+    return (matches + 1.0) / (possible + 1.0)
+  return matches / possible if possible > 0 else 0.0
 
 
 def _brevity_penalty(translation_length: int, reference_length: int) -> tuple[float, float]:
-    """(ratio, BP) as nmt, guarded against empty corpora."""
-    if reference_length == 0:
-        return math.inf, 1.0
-    ratio = translation_length / reference_length
-    if ratio > 1.0:
-        return ratio, 1.0
-    if ratio == 0.0:
-        return ratio, 0.0
-    return ratio, math.exp(1.0 - 1.0 / ratio)
+  """(ratio, BP) as nmt, guarded against empty corpora."""
+  if reference_length == 0:
+    return math.inf, 1.0
+  ratio = translation_length / reference_length
+  if ratio > 1.0:
+    return ratio, 1.0
+  if ratio == 0.0:
+    return ratio, 0.0
+  return ratio, math.exp(1.0 - 1.0 / ratio)
 
 
-def sacrebleu_corpus(predictions: Sequence[str],
-                     references: Sequence[Sequence[str]]) -> tuple[float, str]:
-    """sacreBLEU (13a, defaults) in [0, 1] and its signature string.
+def sacrebleu_corpus(
+  predictions: Sequence[str], references: Sequence[Sequence[str]]
+) -> tuple[float, str]:
+  """sacreBLEU (13a, defaults) in [0, 1] and its signature string.
 
-    A variable number of references per prediction is passed as reference
-    streams padded with ``None`` (sacreBLEU ignores those).
-    """
-    num_streams = max(len(refs) for refs in references)
-    streams = [[refs[j] if j < len(refs) else None for refs in references]
-               for j in range(num_streams)]
-    metric = sacrebleu.metrics.BLEU()
-    score = metric.corpus_score(list(predictions), streams)
-    return score.score / 100.0, str(metric.get_signature())
+  A variable number of references per prediction is passed as reference
+  streams padded with ``None`` (sacreBLEU ignores those).
+  """
+  num_streams = max(len(refs) for refs in references)
+  streams = [
+    [refs[j] if j < len(refs) else None for refs in references] for j in range(num_streams)
+  ]
+  metric = sacrebleu.metrics.BLEU()
+  score = metric.corpus_score(list(predictions), streams)
+  return score.score / 100.0, str(metric.get_signature())
 
 
 # -------------------------------------------------------------------------- ROUGE
@@ -206,166 +218,177 @@ def sacrebleu_corpus(predictions: Sequence[str],
 _ROUGE_SCORER = rouge_scorer.RougeScorer(list(ROUGE_TYPES), use_stemmer=True)
 
 
-def rouge_multi_score(references: Sequence[str], prediction: str,
-                      rouge_multi: str = 'best_f') -> dict[str, scoring.Score]:
-    """ROUGE of one prediction against one or more references (see module doc)."""
-    if rouge_multi == 'best_f':
-        if len(references) == 1:
-            return _ROUGE_SCORER.score(references[0], prediction)
-        return _ROUGE_SCORER.score_multi(list(references), prediction)
-    if rouge_multi == 'best_each':
-        per_ref = [_ROUGE_SCORER.score(r, prediction) for r in references]
-        return {
-            rouge_type: scoring.Score(*np.max([s[rouge_type] for s in per_ref], axis=0))
-            for rouge_type in ROUGE_TYPES
-        }
-    raise ValueError(f'unknown rouge_multi {rouge_multi!r}')
+def rouge_multi_score(
+  references: Sequence[str], prediction: str, rouge_multi: str = "best_f"
+) -> dict[str, scoring.Score]:
+  """ROUGE of one prediction against one or more references (see module doc)."""
+  if rouge_multi == "best_f":
+    if len(references) == 1:
+      return _ROUGE_SCORER.score(references[0], prediction)
+    return _ROUGE_SCORER.score_multi(list(references), prediction)
+  if rouge_multi == "best_each":
+    per_ref = [_ROUGE_SCORER.score(r, prediction) for r in references]
+    return {
+      rouge_type: scoring.Score(*np.max([s[rouge_type] for s in per_ref], axis=0))
+      for rouge_type in ROUGE_TYPES
+    }
+  raise ValueError(f"unknown rouge_multi {rouge_multi!r}")
 
 
-_ROUGE_FIELDS = (('precision', 'precision'), ('recall', 'recall'), ('fmeasure', 'f1'))
+_ROUGE_FIELDS = (("precision", "precision"), ("recall", "recall"), ("fmeasure", "f1"))
 
 
 def _rouge_means(per_example: list[dict[str, scoring.Score]]) -> dict[str, float]:
-    out = {}
-    for rouge_type in ROUGE_TYPES:
-        for attr, suffix in _ROUGE_FIELDS:
-            values = [getattr(s[rouge_type], attr) for s in per_example]
-            out[f'{rouge_type}_{suffix}'] = float(np.mean(values)) if values else 0.0
-    return out
+  out = {}
+  for rouge_type in ROUGE_TYPES:
+    for attr, suffix in _ROUGE_FIELDS:
+      values = [getattr(s[rouge_type], attr) for s in per_example]
+      out[f"{rouge_type}_{suffix}"] = float(np.mean(values)) if values else 0.0
+  return out
 
 
 @contextlib.contextmanager
 def _seeded_numpy_global_rng(seed: int) -> Iterator[None]:
-    """rouge_score bootstraps with np.random's global RNG: seed, then restore."""
-    saved = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(saved)
+  """rouge_score bootstraps with np.random's global RNG: seed, then restore."""
+  saved = np.random.get_state()
+  np.random.seed(seed)
+  try:
+    yield
+  finally:
+    np.random.set_state(saved)
 
 
 def _rouge_bootstrap(per_example: list[dict[str, scoring.Score]], seed: int) -> dict[str, float]:
-    aggregator = scoring.BootstrapAggregator()
-    for scores in per_example:
-        aggregator.add_scores(scores)
-    with _seeded_numpy_global_rng(seed):
-        aggregate = aggregator.aggregate()
-    out = {}
-    for rouge_type in ROUGE_TYPES:
-        for bound in ('low', 'mid', 'high'):
-            score = getattr(aggregate[rouge_type], bound)
-            for attr, suffix in _ROUGE_FIELDS:
-                out[f'{rouge_type}_{suffix}_{bound}'] = float(getattr(score, attr))
-    return out
+  aggregator = scoring.BootstrapAggregator()
+  for scores in per_example:
+    aggregator.add_scores(scores)
+  with _seeded_numpy_global_rng(seed):
+    aggregate = aggregator.aggregate()
+  out = {}
+  for rouge_type in ROUGE_TYPES:
+    for bound in ("low", "mid", "high"):
+      score = getattr(aggregate[rouge_type], bound)
+      for attr, suffix in _ROUGE_FIELDS:
+        out[f"{rouge_type}_{suffix}_{bound}"] = float(getattr(score, attr))
+  return out
 
 
 # ------------------------------------------------------------------ entry points
 
 
 def _as_reference_lists(references: Sequence[str] | Sequence[Sequence[str]]) -> list[list[str]]:
-    """Accept one reference string per prediction or a list of them."""
-    out = []
-    for refs in references:
-        refs = [refs] if isinstance(refs, str) else list(refs)
-        if not refs:
-            raise ValueError('every prediction needs at least one reference')
-        out.append(refs)
-    return out
+  """Accept one reference string per prediction or a list of them."""
+  out = []
+  for refs in references:
+    refs = [refs] if isinstance(refs, str) else list(refs)
+    if not refs:
+      raise ValueError("every prediction needs at least one reference")
+    out.append(refs)
+  return out
 
 
-def compute_metrics(predictions: Sequence[str],
-                    references: Sequence[str] | Sequence[Sequence[str]],
-                    *,
-                    bootstrap: bool = False,
-                    seed: int = 0,
-                    rouge_multi: str = 'best_f',
-                    bleu_smooth: bool = False) -> dict[str, Any]:
-    """All metrics of the protocol in the module docstring, as a flat dict.
+def compute_metrics(
+  predictions: Sequence[str],
+  references: Sequence[str] | Sequence[Sequence[str]],
+  *,
+  bootstrap: bool = False,
+  seed: int = 0,
+  rouge_multi: str = "best_f",
+  bleu_smooth: bool = False,
+) -> dict[str, Any]:
+  """All metrics of the protocol in the module docstring, as a flat dict.
 
-    Fields: rouge{1,2,L}_{precision,recall,f1} (means over examples), bleu
-    (nmt corpus BLEU-4), bleu1_precision, bleu1 (max order 1, with BP),
-    bleu_brevity_penalty, bleu_ratio, bleu_precision_{1..4}, sacrebleu,
-    sacrebleu_signature, num_examples, num_references (total reference
-    strings); with ``bootstrap`` also rouge*_{low,mid,high}.
-    """
-    reference_lists = _as_reference_lists(references)
-    if len(reference_lists) != len(predictions):
-        raise ValueError(f'{len(predictions)} predictions but {len(reference_lists)} references')
-    if not predictions:
-        raise ValueError('no predictions to score')
+  Fields: rouge{1,2,L}_{precision,recall,f1} (means over examples), bleu
+  (nmt corpus BLEU-4), bleu1_precision, bleu1 (max order 1, with BP),
+  bleu_brevity_penalty, bleu_ratio, bleu_precision_{1..4}, sacrebleu,
+  sacrebleu_signature, num_examples, num_references (total reference
+  strings); with ``bootstrap`` also rouge*_{low,mid,high}.
+  """
+  reference_lists = _as_reference_lists(references)
+  if len(reference_lists) != len(predictions):
+    raise ValueError(f"{len(predictions)} predictions but {len(reference_lists)} references")
+  if not predictions:
+    raise ValueError("no predictions to score")
 
-    per_example = [rouge_multi_score(refs, pred, rouge_multi)
-                   for refs, pred in zip(reference_lists, predictions)]
-    metrics: dict[str, Any] = _rouge_means(per_example)
-    if bootstrap:
-        metrics.update(_rouge_bootstrap(per_example, seed))
+  per_example = [
+    rouge_multi_score(refs, pred, rouge_multi) for refs, pred in zip(reference_lists, predictions)
+  ]
+  metrics: dict[str, Any] = _rouge_means(per_example)
+  if bootstrap:
+    metrics.update(_rouge_bootstrap(per_example, seed))
 
-    tokenized_refs = [[bleu_tokenize(r) for r in refs] for refs in reference_lists]
-    tokenized_preds = [bleu_tokenize(p) for p in predictions]
-    bleu4 = compute_bleu(tokenized_refs, tokenized_preds, max_order=4, smooth=bleu_smooth)
-    bleu1 = compute_bleu(tokenized_refs, tokenized_preds, max_order=1, smooth=bleu_smooth)
-    metrics.update(
-        bleu=bleu4.bleu,
-        bleu1_precision=bleu4.precisions[0],
-        bleu1=bleu1.bleu,
-        bleu_brevity_penalty=bleu4.brevity_penalty,
-        bleu_ratio=bleu4.ratio,
-        **{f'bleu_precision_{n + 1}': p for n, p in enumerate(bleu4.precisions)},
-    )
-    metrics['sacrebleu'], metrics['sacrebleu_signature'] = sacrebleu_corpus(
-        predictions, reference_lists)
-    metrics['num_examples'] = len(predictions)
-    metrics['num_references'] = sum(len(refs) for refs in reference_lists)
-    return metrics
+  tokenized_refs = [[bleu_tokenize(r) for r in refs] for refs in reference_lists]
+  tokenized_preds = [bleu_tokenize(p) for p in predictions]
+  bleu4 = compute_bleu(tokenized_refs, tokenized_preds, max_order=4, smooth=bleu_smooth)
+  bleu1 = compute_bleu(tokenized_refs, tokenized_preds, max_order=1, smooth=bleu_smooth)
+  metrics.update(
+    bleu=bleu4.bleu,
+    bleu1_precision=bleu4.precisions[0],
+    bleu1=bleu1.bleu,
+    bleu_brevity_penalty=bleu4.brevity_penalty,
+    bleu_ratio=bleu4.ratio,
+    **{f"bleu_precision_{n + 1}": p for n, p in enumerate(bleu4.precisions)},
+  )
+  metrics["sacrebleu"], metrics["sacrebleu_signature"] = sacrebleu_corpus(
+    predictions, reference_lists
+  )
+  metrics["num_examples"] = len(predictions)
+  metrics["num_references"] = sum(len(refs) for refs in reference_lists)
+  return metrics
 
 
-def group_by_trajectory(ids: Sequence[Any],
-                        predictions: Sequence[str],
-                        references: Sequence[str]) -> tuple[list[Any], list[str], list[list[str]]]:
-    """Per-annotation rows -> (trajectory ids, one prediction each, all its references).
+def group_by_trajectory(
+  ids: Sequence[Any], predictions: Sequence[str], references: Sequence[str]
+) -> tuple[list[Any], list[str], list[list[str]]]:
+  """Per-annotation rows -> (trajectory ids, one prediction each, all its references).
 
-    Trajectories appear in order of first occurrence; the prediction kept is
-    the one of the trajectory's first row; references keep row order.
-    """
-    if not len(ids) == len(predictions) == len(references):
-        raise ValueError('ids, predictions and references differ in length')
-    first_prediction: dict[Any, str] = {}
-    grouped_refs: dict[Any, list[str]] = {}
-    for traj_id, prediction, reference in zip(ids, predictions, references):
-        if traj_id not in first_prediction:
-            first_prediction[traj_id] = prediction
-            grouped_refs[traj_id] = []
-        grouped_refs[traj_id].append(reference)
-    traj_ids = list(first_prediction)
-    return (traj_ids, [first_prediction[t] for t in traj_ids],
-            [grouped_refs[t] for t in traj_ids])
+  Trajectories appear in order of first occurrence; the prediction kept is
+  the one of the trajectory's first row; references keep row order.
+  """
+  if not len(ids) == len(predictions) == len(references):
+    raise ValueError("ids, predictions and references differ in length")
+  first_prediction: dict[Any, str] = {}
+  grouped_refs: dict[Any, list[str]] = {}
+  for traj_id, prediction, reference in zip(ids, predictions, references):
+    if traj_id not in first_prediction:
+      first_prediction[traj_id] = prediction
+      grouped_refs[traj_id] = []
+    grouped_refs[traj_id].append(reference)
+  traj_ids = list(first_prediction)
+  return (traj_ids, [first_prediction[t] for t in traj_ids], [grouped_refs[t] for t in traj_ids])
 
 
 def paper_columns(metrics: dict[str, Any]) -> dict[str, float]:
-    """The paper's five columns (R-1 R, R-2 R, R-L F1, BLEU, BLEU-1 = unigram precision)."""
-    return {name: float(metrics[key]) for name, key in PAPER_COLUMNS}
+  """The paper's five columns (R-1 R, R-2 R, R-L F1, BLEU, BLEU-1 = unigram precision)."""
+  return {name: float(metrics[key]) for name, key in PAPER_COLUMNS}
 
 
-def paper_table(metrics_single: dict[str, Any] | None = None,
-                metrics_multi: dict[str, Any] | None = None,
-                *,
-                name: str = '',
-                digits: int = 3) -> str:
-    """Markdown table of the paper's columns, one row per protocol given.
+def paper_table(
+  metrics_single: dict[str, Any] | None = None,
+  metrics_multi: dict[str, Any] | None = None,
+  *,
+  name: str = "",
+  digits: int = 3,
+) -> str:
+  """Markdown table of the paper's columns, one row per protocol given.
 
-    Rows: "single reference" (one prediction per annotation, that annotation
-    as reference) and "multi-reference" (one prediction per trajectory, all its
-    annotations as references; the protocol the paper's BLEU most likely used).
-    """
-    rows = [(label, m) for label, m in (
-        ('single reference', metrics_single),
-        ('multi-reference (per trajectory)', metrics_multi)) if m is not None]
-    if not rows:
-        raise ValueError('give at least one metrics dict')
-    header = ['model', 'protocol'] + [col for col, _ in PAPER_COLUMNS]
-    lines = ['| ' + ' | '.join(header) + ' |', '|' + '---|' * len(header)]
-    for label, metrics in rows:
-        cells = [name, label] + [f'{v:.{digits}f}' for v in paper_columns(metrics).values()]
-        lines.append('| ' + ' | '.join(cells) + ' |')
-    return '\n'.join(lines)
+  Rows: "single reference" (one prediction per annotation, that annotation
+  as reference) and "multi-reference" (one prediction per trajectory, all its
+  annotations as references; the protocol the paper's BLEU most likely used).
+  """
+  rows = [
+    (label, m)
+    for label, m in (
+      ("single reference", metrics_single),
+      ("multi-reference (per trajectory)", metrics_multi),
+    )
+    if m is not None
+  ]
+  if not rows:
+    raise ValueError("give at least one metrics dict")
+  header = ["model", "protocol"] + [col for col, _ in PAPER_COLUMNS]
+  lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+  for label, metrics in rows:
+    cells = [name, label] + [f"{v:.{digits}f}" for v in paper_columns(metrics).values()]
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)

@@ -24,7 +24,7 @@ def make_schedule(cfg: ml_collections.ConfigDict, num_train_steps: int) -> Calla
     decay = optax.cosine_decay_schedule(peak, decay_steps, alpha=cfg.final_lr_fraction)
   elif cfg.schedule == "rsqrt":
     offset = max(warmup, 1)
-    decay = lambda step: peak * jnp.sqrt(offset / (step + offset))  # noqa: E731
+    decay = lambda step: peak * jnp.sqrt(offset / (step + offset))
   else:
     raise ValueError(f"optimizer.schedule: expected one of {SCHEDULES}, got {cfg.schedule!r}")
   if not warmup:
@@ -32,8 +32,9 @@ def make_schedule(cfg: ml_collections.ConfigDict, num_train_steps: int) -> Calla
   return optax.join_schedules([optax.linear_schedule(0.0, peak, warmup), decay], [warmup])
 
 
-def make_optimizer(cfg: ml_collections.ConfigDict, num_train_steps: int
-                   ) -> tuple[optax.GradientTransformation, Callable]:
+def make_optimizer(
+  cfg: ml_collections.ConfigDict, num_train_steps: int
+) -> tuple[optax.GradientTransformation, Callable]:
   lr = make_schedule(cfg, num_train_steps)
   if cfg.name == "adam":
     opt = optax.adam(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps)

@@ -35,26 +35,45 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
   text_cfg = load_run_config(pcfg.text_workdir)
   split, dedup = config.eval_split, config.eval_dedup
   if text_cfg.data.source_view != frames_cfg.data.target_view:
-    raise ValueError(f"pipeline: the frames model generates {frames_cfg.data.target_view!r} but the text "
-                     f"model reads {text_cfg.data.source_view!r}")
+    raise ValueError(
+      f"pipeline: the frames model generates {frames_cfg.data.target_view!r} but the text "
+      f"model reads {text_cfg.data.source_view!r}"
+    )
 
   exp1, variables1, _ = train.load_for_inference(frames_cfg, pcfg.frames_workdir)
-  ev1 = evaluation.Evaluator(exp1, frames_cfg, sharding.batch_sharding(exp1.mesh), sharding.replicated(exp1.mesh))
-  stage1, rows1 = ev1.evaluate(variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples)
+  ev1 = evaluation.Evaluator(
+    exp1, frames_cfg, sharding.batch_sharding(exp1.mesh), sharding.replicated(exp1.mesh)
+  )
+  stage1, rows1 = ev1.evaluate(
+    variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples
+  )
 
   exp2, variables2, _ = train.load_for_inference(text_cfg, pcfg.text_workdir)
   generated = [r["prediction"] for r in rows1]
-  outputs = predict.predict_texts(exp2, variables2, generated, max_len=text_cfg.decode.max_len or 64,
-                                  beam_size=text_cfg.decode.beam_size,
-                                  length_penalty=text_cfg.decode.length_penalty,
-                                  no_repeat_ngram=text_cfg.decode.get("no_repeat_ngram", 0))
+  outputs = predict.predict_texts(
+    exp2,
+    variables2,
+    generated,
+    max_len=text_cfg.decode.max_len or 64,
+    beam_size=text_cfg.decode.beam_size,
+    length_penalty=text_cfg.decode.length_penalty,
+    no_repeat_ngram=text_cfg.decode.get("no_repeat_ngram", 0),
+  )
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
-  by_id = {evaluation._text(r["example_id"]): r for r in records}  # pylint: disable=protected-access
+  by_id = {evaluation._text(r["example_id"]): r for r in records}
   target = text_cfg.data.target_view
-  rows2 = [{"example_id": r["example_id"], "task": r["task"], "repeat_idx": r["repeat_idx"],
-            "input": r["prediction"], "gold_input": r["reference"],
-            "reference": evaluation._text(by_id[r["example_id"]][target]), "prediction": out}  # pylint: disable=protected-access
-           for r, out in zip(rows1, outputs)]
+  rows2 = [
+    {
+      "example_id": r["example_id"],
+      "task": r["task"],
+      "repeat_idx": r["repeat_idx"],
+      "input": r["prediction"],
+      "gold_input": r["reference"],
+      "reference": evaluation._text(by_id[r["example_id"]][target]),
+      "prediction": out,
+    }
+    for r, out in zip(rows1, outputs)
+  ]
   final = evaluation.score_rows(rows2, records, target)
   result = {"intermediate": stage1, "final": final, "split": split, "dedup": dedup}
   if jax.process_index() == 0:
@@ -62,7 +81,19 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
     name = f"pipeline_{split}{'_dedup' if dedup else ''}"
     evaluation.write_eval_outputs(out_dir, name + "_intermediate", stage1, rows1)
     evaluation.write_eval_outputs(out_dir, name, final, rows2)
-    cols = lambda res, p: {k[len(p) + 1:]: v for k, v in res.items() if k.startswith(p + "/")}  # noqa: E731
-    print(metrics.paper_table(cols(stage1, "single"), cols(stage1, "multi"), name=f"frames -> {frames_cfg.data.target_view}"))
-    print(metrics.paper_table(cols(final, "single"), cols(final, "multi"), name=f"generated {frames_cfg.data.target_view} -> {target}"))
+    cols = lambda res, p: {k[len(p) + 1 :]: v for k, v in res.items() if k.startswith(p + "/")}
+    print(
+      metrics.paper_table(
+        cols(stage1, "single"),
+        cols(stage1, "multi"),
+        name=f"frames -> {frames_cfg.data.target_view}",
+      )
+    )
+    print(
+      metrics.paper_table(
+        cols(final, "single"),
+        cols(final, "multi"),
+        name=f"generated {frames_cfg.data.target_view} -> {target}",
+      )
+    )
   return result

@@ -12,8 +12,9 @@ from __future__ import annotations
 from typing import Any
 
 import jax
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 BATCH_AXES = ("data", "fsdp")
 
@@ -38,7 +39,7 @@ def replicated(mesh: Mesh) -> NamedSharding:
   return NamedSharding(mesh, P())
 
 
-def param_spec(shape: tuple[int, ...], fsdp_size: int, min_size: int = 2 ** 14) -> P:
+def param_spec(shape: tuple[int, ...], fsdp_size: int, min_size: int = 2**14) -> P:
   """Shards the largest axis divisible by ``fsdp_size``; small arrays stay replicated."""
   if fsdp_size == 1 or int(np.prod(shape, dtype=np.int64)) < min_size:
     return P()
@@ -52,10 +53,15 @@ def param_spec(shape: tuple[int, ...], fsdp_size: int, min_size: int = 2 ** 14) 
 
 def state_shardings(abstract_state: Any, mesh: Mesh) -> Any:
   fsdp = mesh.shape["fsdp"]
-  return jax.tree.map(lambda x: NamedSharding(mesh, param_spec(tuple(x.shape), fsdp)), abstract_state)
+  return jax.tree.map(
+    lambda x: NamedSharding(mesh, param_spec(tuple(x.shape), fsdp)), abstract_state
+  )
 
 
 def global_batch(local_batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:
   """Assembles each process's slice of the batch into global arrays."""
   sharding = batch_sharding(mesh)
-  return {k: jax.make_array_from_process_local_data(sharding, np.asarray(v)) for k, v in local_batch.items()}
+  return {
+    k: jax.make_array_from_process_local_data(sharding, np.asarray(v))
+    for k, v in local_batch.items()
+  }

@@ -22,7 +22,16 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from alfsum_jax import checkpointing, config_lib, evaluation, flops, metric_writers, optim, sharding, steps
+from alfsum_jax import (
+  checkpointing,
+  config_lib,
+  evaluation,
+  flops,
+  metric_writers,
+  optim,
+  sharding,
+  steps,
+)
 from alfsum_jax.data import pipeline
 from alfsum_jax.models import registry
 
@@ -34,6 +43,7 @@ class NonFiniteLossError(FloatingPointError):
 @dataclasses.dataclass
 class Experiment:
   """Everything built from a config before the first step."""
+
   config: ml_collections.ConfigDict
   module: Any
   spec: pipeline.PipelineSpec
@@ -43,7 +53,7 @@ class Experiment:
   pretrained_params: Any = None
 
 
-def check_workdir(workdir: str, min_free_bytes: int = 50 * 2 ** 20) -> None:
+def check_workdir(workdir: str, min_free_bytes: int = 50 * 2**20) -> None:
   """Fails at start, not at the first checkpoint, on an unwritable or full workdir."""
   try:
     os.makedirs(workdir, exist_ok=True)
@@ -56,38 +66,59 @@ def check_workdir(workdir: str, min_free_bytes: int = 50 * 2 ** 20) -> None:
     raise OSError(f"workdir {workdir!r} is not writable: {e.strerror or e}") from None
   free = shutil.disk_usage(workdir).free
   if free < min_free_bytes:
-    raise OSError(f"workdir {workdir!r} has only {free / 2**20:.1f} MiB free; need >= {min_free_bytes / 2**20:.0f} MiB")
+    raise OSError(
+      f"workdir {workdir!r} has only {free / 2**20:.1f} MiB free; need >= {min_free_bytes / 2**20:.0f} MiB"
+    )
 
 
 def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
-  from alfsum_jax.data import tokenizers  # pylint: disable=import-outside-toplevel
-  config_lib.validate_config(config)   # impossible values fail here, named, not after compiling
+  from alfsum_jax.data import tokenizers
+
+  config_lib.validate_config(config)  # impossible values fail here, named, not after compiling
   name = config.model.name
   data = config.data
   uses_text = name in registry.USES_TEXT_SOURCE
   if uses_text and not data.source_view:
     raise ValueError(f"model {name!r} reads text: set data.source_view")
   spec = pipeline.PipelineSpec(
-      source_view=data.source_view if uses_text else None, target_view=data.target_view,
-      source_buckets=tuple(data.source_buckets), target_buckets=tuple(data.target_buckets),
-      batch_size=data.batch_size, dedup_eval=data.dedup_eval,
-      frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else (),
-      length_grouping=data.get("length_grouping", 0),   # configs saved before these keys existed
-      read_threads=data.get("read_threads", pipeline.PipelineSpec.read_threads),
-      prefetch_batches=data.get("prefetch_batches", pipeline.PipelineSpec.prefetch_batches))
+    source_view=data.source_view if uses_text else None,
+    target_view=data.target_view,
+    source_buckets=tuple(data.source_buckets),
+    target_buckets=tuple(data.target_buckets),
+    batch_size=data.batch_size,
+    dedup_eval=data.dedup_eval,
+    frame_buckets=tuple(data.frame_buckets) if name in registry.USES_FRAMES else (),
+    length_grouping=data.get("length_grouping", 0),  # configs saved before these keys existed
+    read_threads=data.get("read_threads", pipeline.PipelineSpec.read_threads),
+    prefetch_batches=data.get("prefetch_batches", pipeline.PipelineSpec.prefetch_batches),
+  )
   pretrained, t5_cfg = None, None
   init_from = config.init_from
   target_tok = tokenizers.load_tokenizer(data.target_tokenizer, data.data_dir)
-  source_tok = tokenizers.load_tokenizer(data.source_tokenizer, data.data_dir) if uses_text else None
+  source_tok = (
+    tokenizers.load_tokenizer(data.source_tokenizer, data.data_dir) if uses_text else None
+  )
   if name.startswith("t5") and init_from and _is_hf_checkpoint(init_from):
-    from alfsum_jax.models import t5_hf  # pylint: disable=import-outside-toplevel
-    t5_cfg, pretrained = t5_hf.from_pretrained(init_from, **registry.t5_runtime_overrides(config.model.t5))
-  if name.startswith("t5") and source_tok is not None and source_tok.vocab_size != target_tok.vocab_size:
-    raise ValueError("T5 shares one vocabulary: data.source_tokenizer and data.target_tokenizer must match")
-  module = registry.build_model(config, target_tok.vocab_size,
-                                source_tok.vocab_size if source_tok is not None else None, t5_cfg)
+    from alfsum_jax.models import t5_hf
+
+    t5_cfg, pretrained = t5_hf.from_pretrained(
+      init_from, **registry.t5_runtime_overrides(config.model.t5)
+    )
+  if (
+    name.startswith("t5")
+    and source_tok is not None
+    and source_tok.vocab_size != target_tok.vocab_size
+  ):
+    raise ValueError(
+      "T5 shares one vocabulary: data.source_tokenizer and data.target_tokenizer must match"
+    )
+  module = registry.build_model(
+    config, target_tok.vocab_size, source_tok.vocab_size if source_tok is not None else None, t5_cfg
+  )
   if t5_cfg is not None and t5_cfg.vocab_size < target_tok.vocab_size:
-    raise ValueError(f"{init_from}: model vocabulary {t5_cfg.vocab_size} < tokenizer's {target_tok.vocab_size}")
+    raise ValueError(
+      f"{init_from}: model vocabulary {t5_cfg.vocab_size} < tokenizer's {target_tok.vocab_size}"
+    )
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp)
   return Experiment(config, module, spec, source_tok, target_tok, mesh, pretrained)
 
@@ -95,25 +126,28 @@ def build_experiment(config: ml_collections.ConfigDict) -> Experiment:
 def _is_hf_checkpoint(path: str) -> bool:
   if os.path.isdir(path):
     # A run's workdir has a config.json too (the run's config): its checkpoints/ tells them apart.
-    return (os.path.exists(os.path.join(path, "config.json"))
-            and not os.path.isdir(os.path.join(path, "checkpoints")))
-  return not os.path.exists(path) and "/" in path   # a hub id like google-t5/t5-base
+    return os.path.exists(os.path.join(path, "config.json")) and not os.path.isdir(
+      os.path.join(path, "checkpoints")
+    )
+  return not os.path.exists(path) and "/" in path  # a hub id like google-t5/t5-base
 
 
 def dummy_batch(exp: Experiment, rows: int) -> dict[str, np.ndarray]:
   """A batch of the model's keys with the smallest bucket shapes (init / compile)."""
   s, t = exp.spec.source_buckets[0], exp.spec.target_buckets[0]
   batch = {
-      "decoder_input_tokens": np.zeros((rows, t), np.int32),
-      "decoder_target_tokens": np.ones((rows, t), np.int32),
-      "decoder_loss_weights": np.ones((rows, t), np.float32),
-      "example_valid": np.ones((rows,), bool),
+    "decoder_input_tokens": np.zeros((rows, t), np.int32),
+    "decoder_target_tokens": np.ones((rows, t), np.int32),
+    "decoder_loss_weights": np.ones((rows, t), np.float32),
+    "example_valid": np.ones((rows,), bool),
   }
   if exp.spec.source_view is not None:
     batch["encoder_input_tokens"] = np.ones((rows, s), np.int32)
   if exp.config.model.name in registry.USES_FRAMES:
     f = exp.config.data.frame_buckets[0]
-    batch["encoder_features"] = np.zeros((rows, f, 7, 7, exp.config.data.feature_channels), np.float16)
+    batch["encoder_features"] = np.zeros(
+      (rows, f, 7, 7, exp.config.data.feature_channels), np.float16
+    )
     batch["encoder_feature_mask"] = np.ones((rows, f), bool)
   return batch
 
@@ -122,7 +156,8 @@ def batch_maps(exp: Experiment, split: str) -> list:
   """Per-process batch transforms: frame features for the models that read them."""
   if not exp.spec.frame_buckets:
     return []
-  from alfsum_jax.data import frames  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import frames
+
   return [frames.AddFrames(exp.config.data.data_dir, split)]
 
 
@@ -145,7 +180,7 @@ def _restore_params_from_run(path: str, state, shardings):
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   """Trains ``config.num_train_steps`` steps; returns the final eval metrics."""
-  config_lib.validate_config(config)   # before the workdir is created or anything compiles
+  config_lib.validate_config(config)  # before the workdir is created or anything compiles
   check_workdir(workdir)
   exp = build_experiment(config)
   is_main = jax.process_index() == 0
@@ -157,11 +192,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   repl = sharding.replicated(exp.mesh)
 
   train_ds = pipeline.train_dataset(
-      config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, seed=config.seed,
-      process_index=jax.process_index(), process_count=jax.process_count(), batch_maps=batch_maps(exp, "train"))
+    config.data.data_dir,
+    exp.spec,
+    exp.source_tok,
+    exp.target_tok,
+    seed=config.seed,
+    process_index=jax.process_index(),
+    process_count=jax.process_count(),
+    batch_maps=batch_maps(exp, "train"),
+  )
   train_iter = iter(train_ds)
 
-  manager = checkpointing.make_manager(workdir, keep=config.keep_checkpoints, async_save=config.async_checkpoints)
+  manager = checkpointing.make_manager(
+    workdir, keep=config.keep_checkpoints, async_save=config.async_checkpoints
+  )
   abstract_with_sharding = checkpointing.abstract_like(abstract_state, state_shardings)
   origin = "scratch"
   if manager.latest_step() is not None:
@@ -188,26 +232,47 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   config_json = checkpointing.config_to_json(config)
 
   train_step = jax.jit(
-      steps.make_train_step(exp.module, tx, loss_cfg=loss_config(config), accum_steps=config.accum_steps,
-                            learning_rate_fn=lr_fn),
-      in_shardings=(state_shardings, batch_sharding, repl), out_shardings=(state_shardings, repl),
-      donate_argnums=0)
+    steps.make_train_step(
+      exp.module,
+      tx,
+      loss_cfg=loss_config(config),
+      accum_steps=config.accum_steps,
+      learning_rate_fn=lr_fn,
+    ),
+    in_shardings=(state_shardings, batch_sharding, repl),
+    out_shardings=(state_shardings, repl),
+    donate_argnums=0,
+  )
   evaluator = evaluation.Evaluator(exp, config, batch_sharding, repl)
 
   start_step = int(state.step)
   num_steps = config.num_train_steps
   n_params = int(sum(np.prod(x.shape) for x in jax.tree.leaves(abstract_state.params)))
   if is_main:
-    print(f"model {config.model.name}: {n_params:,} params; {origin}; mesh {dict(exp.mesh.shape)}; "
-          f"{jax.device_count()} {jax.devices()[0].platform} device(s), {jax.process_count()} process(es)")
+    print(
+      f"model {config.model.name}: {n_params:,} params; {origin}; mesh {dict(exp.mesh.shape)}; "
+      f"{jax.device_count()} {jax.devices()[0].platform} device(s), {jax.process_count()} process(es)"
+    )
   peak = config.peak_flops_per_device * jax.device_count() if config.peak_flops_per_device else 0.0
 
   run_start = time.time()
   last_good = {"step": start_step}
   final_metrics: dict = {}
-  bar = tqdm.tqdm(total=num_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
-                  disable=not is_main or not config.progress_bar)
-  window_start, window_steps, window_tokens, window_examples, window_flops = time.perf_counter(), 0, 0.0, 0, 0.0
+  bar = tqdm.tqdm(
+    total=num_steps,
+    initial=start_step,
+    desc="train",
+    unit="step",
+    dynamic_ncols=True,
+    disable=not is_main or not config.progress_bar,
+  )
+  window_start, window_steps, window_tokens, window_examples, window_flops = (
+    time.perf_counter(),
+    0,
+    0.0,
+    0,
+    0.0,
+  )
   pending = []
   step = start_step
   try:
@@ -219,28 +284,48 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
       bar.update(1)
       window_steps += 1
       window_examples += int(local["example_valid"].sum()) * jax.process_count()
-      window_tokens += float(local["decoder_loss_weights"].sum() + (local["encoder_input_tokens"] != 0).sum()
-                             if "encoder_input_tokens" in local else local["decoder_loss_weights"].sum()) \
-          * jax.process_count()
+      window_tokens += (
+        float(
+          local["decoder_loss_weights"].sum() + (local["encoder_input_tokens"] != 0).sum()
+          if "encoder_input_tokens" in local
+          else local["decoder_loss_weights"].sum()
+        )
+        * jax.process_count()
+      )
       window_flops += flops.train_step_flops(exp.module, {k: v.shape for k, v in gbatch.items()})
       pending.append(metrics)
-      is_last = step == num_steps or (step % config.log_every == 0 and _out_of_time(config, run_start))
+      is_last = step == num_steps or (
+        step % config.log_every == 0 and _out_of_time(config, run_start)
+      )
       if step % config.log_every == 0 or is_last:
         fetched = jax.device_get(pending)
         pending = []
         _check_finite(fetched, step - len(fetched) + 1, manager, last_good)
         elapsed = time.perf_counter() - window_start
         scalars = {k: float(np.mean([m[k] for m in fetched])) for k in fetched[-1]}
-        scalars.update({
-            "steps_per_sec": window_steps / elapsed, "examples_per_sec": window_examples / elapsed,
-            "tokens_per_sec": window_tokens / elapsed, "tflops_per_sec": window_flops / elapsed / 1e12})
+        scalars.update(
+          {
+            "steps_per_sec": window_steps / elapsed,
+            "examples_per_sec": window_examples / elapsed,
+            "tokens_per_sec": window_tokens / elapsed,
+            "tflops_per_sec": window_flops / elapsed / 1e12,
+          }
+        )
         if peak:
           scalars["mfu"] = window_flops / elapsed / peak
         writer.write_scalars(step, scalars, prefix="train/")
         bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc=f"{scalars['accuracy']:.3f}")
-        window_start, window_steps, window_tokens, window_examples, window_flops = time.perf_counter(), 0, 0.0, 0, 0.0
-      if step % config.checkpoint_every == 0 or is_last:   # saved before eval: a failed eval loses no steps
-        if pending:   # never save a non-finite state; the metrics stay pending for the next log line
+        window_start, window_steps, window_tokens, window_examples, window_flops = (
+          time.perf_counter(),
+          0,
+          0.0,
+          0,
+          0.0,
+        )
+      if (
+        step % config.checkpoint_every == 0 or is_last
+      ):  # saved before eval: a failed eval loses no steps
+        if pending:  # never save a non-finite state; the metrics stay pending for the next log line
           _check_finite(jax.device_get(pending), step - len(pending) + 1, manager, last_good)
         checkpointing.save(manager, step, state, train_iter.get_state(), config_json, force=is_last)
         last_good["step"] = step
@@ -263,7 +348,8 @@ def _out_of_time(config: ml_collections.ConfigDict, run_start: float) -> bool:
     return False
   over = np.asarray(time.time() - run_start >= config.max_train_seconds)
   if jax.process_count() > 1:
-    from jax.experimental import multihost_utils  # pylint: disable=import-outside-toplevel
+    from jax.experimental import multihost_utils
+
     over = multihost_utils.broadcast_one_to_all(over)
   return bool(over)
 
@@ -273,14 +359,18 @@ def _check_finite(fetched: list[dict], first_step: int, manager, last_good: dict
     if not np.isfinite(m["loss"]) or not np.isfinite(m["grad_norm"]):
       manager.wait_until_finished()
       raise NonFiniteLossError(
-          f"non-finite loss {m['loss']} / grad norm {m['grad_norm']} at step {first_step + i}; "
-          f"training stopped. The last good checkpoint is step {last_good['step']} "
-          f"(in {manager.directory}); lower the learning rate or enable grad clipping.")
+        f"non-finite loss {m['loss']} / grad norm {m['grad_norm']} at step {first_step + i}; "
+        f"training stopped. The last good checkpoint is step {last_good['step']} "
+        f"(in {manager.directory}); lower the learning rate or enable grad clipping."
+      )
 
 
 def loss_config(config: ml_collections.ConfigDict) -> steps.LossConfig:
-  return steps.LossConfig(label_smoothing=config.loss.label_smoothing, z_loss=config.loss.z_loss,
-                          loss_normalizing_factor=config.loss.normalizing_factor or None)
+  return steps.LossConfig(
+    label_smoothing=config.loss.label_smoothing,
+    z_loss=config.loss.z_loss,
+    loss_normalizing_factor=config.loss.normalizing_factor or None,
+  )
 
 
 def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
@@ -294,10 +384,13 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
     return exp, {"params": exp.pretrained_params}, 0
   tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
   _, abstract, shardings = _state_and_shardings(exp, tx, jax.random.PRNGKey(0))
-  restored_step, state, _ = checkpointing.restore(manager, checkpointing.abstract_like(abstract, shardings), step)
+  restored_step, state, _ = checkpointing.restore(
+    manager, checkpointing.abstract_like(abstract, shardings), step
+  )
   return exp, state.variables, restored_step
 
 
 def summarize_metrics_json(metrics: dict) -> str:
-  return json.dumps({k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}, indent=1)
-
+  return json.dumps(
+    {k: v for k, v in metrics.items() if isinstance(v, (int, float, str))}, indent=1
+  )

@@ -30,12 +30,12 @@ sys.path.insert(0, REPO)
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from alfsum_jax.data import pipeline, preprocess, shards, tokenizers  # pylint: disable=wrong-import-position
+from alfsum_jax.data import pipeline, preprocess, shards, tokenizers
 
 BATCH = 64
 VIEWS = ("pddl", "actions", "actions_compact")
-PIPELINE_TARGET = 5_000      # examples/s
-PREPROCESS_TARGET = 120.0    # seconds
+PIPELINE_TARGET = 5_000  # examples/s
+PREPROCESS_TARGET = 120.0  # seconds
 
 
 def _median_rate(fn, items_per_run: int, runs: int) -> tuple[float, list[float]]:
@@ -64,14 +64,19 @@ def bench_pipeline(data_dir: str, tok, view: str, *, batches: int, runs: int, wa
       stats["width"].append(b["encoder_input_tokens"].shape[1])
 
   median, rates = _median_rate(run, batches * BATCH, runs)
-  return {"ex_per_s": median, "runs": rates, "setup_s": setup_s, "source_truncated_frac": stats["truncated"] / stats["rows"],
-          "mean_source_width": statistics.mean(stats["width"])}
+  return {
+    "ex_per_s": median,
+    "runs": rates,
+    "setup_s": setup_s,
+    "source_truncated_frac": stats["truncated"] / stats["rows"],
+    "mean_source_width": statistics.mean(stats["width"]),
+  }
 
 
 def bench_reads(data_dir: str, tok, view: str, *, n: int, runs: int) -> dict:
-  fields = pipeline._fields(pipeline.PipelineSpec(view, "summary"))  # pylint: disable=protected-access
+  fields = pipeline._fields(pipeline.PipelineSpec(view, "summary"))
   fast = shards.open_split(data_dir, "train", fields)
-  order = [(i * 7919) % len(fast) for i in range(n)]   # scattered like a shuffle
+  order = [(i * 7919) % len(fast) for i in range(n)]  # scattered like a shuffle
   field_rate, _ = _median_rate(lambda: [fast[i] for i in order], n, runs)
   texts = [fast[i][view].decode() for i in order]
   encode_rate, _ = _median_rate(lambda: [tok.encode(t) for t in texts], n, runs)
@@ -86,34 +91,54 @@ def bench_tfds_decode(data_dir: str, *, n: int, runs: int) -> float:
 
 
 def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--alfred_root", default=os.path.join(SHARED, "json_2.1.0-train-valid_seen.tar.xz"),
-                      help="json_2.1.0 folder or .tar.* archive (default: the shared archive)")
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
+  parser.add_argument(
+    "--alfred_root",
+    default=os.path.join(SHARED, "json_2.1.0-train-valid_seen.tar.xz"),
+    help="json_2.1.0 folder or .tar.* archive (default: the shared archive)",
+  )
   parser.add_argument("--split_file", default=os.path.join(SHARED, "oct21.json"))
-  parser.add_argument("--data_dir", default=None,
-                      help="existing preprocessing output to reuse (skips the preprocessing benchmark)")
+  parser.add_argument(
+    "--data_dir",
+    default=None,
+    help="existing preprocessing output to reuse (skips the preprocessing benchmark)",
+  )
   parser.add_argument("--out_json", default=None, help="also write the results here")
   parser.add_argument("--batches", type=int, default=40, help="batches per timed pipeline run")
   parser.add_argument("--runs", type=int, default=5, help="timed runs (the median is reported)")
   parser.add_argument("--warmup", type=int, default=10, help="warm-up batches")
   args = parser.parse_args(argv)
 
-  results: dict = {"batch_size": BATCH, "cpu_count": os.cpu_count(), "load_avg_start": os.getloadavg()}
+  results: dict = {
+    "batch_size": BATCH,
+    "cpu_count": os.cpu_count(),
+    "load_avg_start": os.getloadavg(),
+  }
   tmp = None
   if args.data_dir:
     data_dir = args.data_dir
-    shards.read_manifest(data_dir)   # fails clearly when it is not a preprocessing output
+    shards.read_manifest(data_dir)  # fails clearly when it is not a preprocessing output
     results["preprocess"] = None
   else:
     tmp = tempfile.TemporaryDirectory(prefix="bench_data_")
     data_dir = tmp.name
     start, cpu_start = time.perf_counter(), time.process_time()
-    manifest = preprocess.preprocess(args.alfred_root, args.split_file, data_dir, splits=("train", "valid_seen"),
-                                     show_progress=False)
-    results["preprocess"] = {"seconds": time.perf_counter() - start, "cpu_seconds": time.process_time() - cpu_start,
-                             "source": args.alfred_root,
-                             "timing_s": manifest["timing_s"],
-                             "examples": {s: c["examples"] for s, c in manifest["splits"].items()}}
+    manifest = preprocess.preprocess(
+      args.alfred_root,
+      args.split_file,
+      data_dir,
+      splits=("train", "valid_seen"),
+      show_progress=False,
+    )
+    results["preprocess"] = {
+      "seconds": time.perf_counter() - start,
+      "cpu_seconds": time.process_time() - cpu_start,
+      "source": args.alfred_root,
+      "timing_s": manifest["timing_s"],
+      "examples": {s: c["examples"] for s, c in manifest["splits"].items()},
+    }
   results["data_dir"] = data_dir
 
   tok = tokenizers.load_tokenizer("spm", data_dir)
@@ -121,7 +146,9 @@ def main(argv=None) -> int:
   results["tfds_full_decode_ex_per_s"] = bench_tfds_decode(data_dir, n=n_reads, runs=args.runs)
   results["views"] = {}
   for view in VIEWS:
-    row = bench_pipeline(data_dir, tok, view, batches=args.batches, runs=args.runs, warmup=args.warmup)
+    row = bench_pipeline(
+      data_dir, tok, view, batches=args.batches, runs=args.runs, warmup=args.warmup
+    )
     row.update(bench_reads(data_dir, tok, view, n=n_reads, runs=args.runs))
     results["views"][view] = row
   results["load_avg_end"] = os.getloadavg()
@@ -139,18 +166,19 @@ def table(results: dict) -> str:
   ok = lambda good: "yes" if good else "**no**"
   tfds_rate = results["tfds_full_decode_ex_per_s"]
   lines = [
-      f"Pipeline: tokenize + batch (SentencePiece, batch {results['batch_size']}, one process, median of runs)",
-      "",
-      "| source -> summary | pipeline ex/s | >= 5,000 | FieldSource read ex/s | SPM encode (source) ex/s "
-      "| TFDS full decode ex/s (peer) | dataset setup s | source truncated | mean source width |",
-      "|---|---|---|---|---|---|---|---|---|",
+    f"Pipeline: tokenize + batch (SentencePiece, batch {results['batch_size']}, one process, median of runs)",
+    "",
+    "| source -> summary | pipeline ex/s | >= 5,000 | FieldSource read ex/s | SPM encode (source) ex/s "
+    "| TFDS full decode ex/s (peer) | dataset setup s | source truncated | mean source width |",
+    "|---|---|---|---|---|---|---|---|---|",
   ]
   for view, r in results["views"].items():
     lines.append(
-        f"| {view} | {r['ex_per_s']:,.0f} | {ok(r['ex_per_s'] >= PIPELINE_TARGET)} | "
-        f"{r['field_source_ex_per_s']:,.0f} | {r['spm_encode_ex_per_s']:,.0f} | {tfds_rate:,.0f} | "
-        f"{r['setup_s']:.1f} | "
-        f"{100 * r['source_truncated_frac']:.1f}% | {r['mean_source_width']:.0f} |")
+      f"| {view} | {r['ex_per_s']:,.0f} | {ok(r['ex_per_s'] >= PIPELINE_TARGET)} | "
+      f"{r['field_source_ex_per_s']:,.0f} | {r['spm_encode_ex_per_s']:,.0f} | {tfds_rate:,.0f} | "
+      f"{r['setup_s']:.1f} | "
+      f"{100 * r['source_truncated_frac']:.1f}% | {r['mean_source_width']:.0f} |"
+    )
   pre = results["preprocess"]
   lines.append("")
   if pre is None:
@@ -158,17 +186,19 @@ def table(results: dict) -> str:
   else:
     t = pre["timing_s"]
     lines += [
-        "| preprocessing (train + valid_seen) | seconds | <= 120 s |",
-        "|---|---|---|",
-        f"| total, from `{os.path.basename(pre['source'])}` | {pre['seconds']:.1f} | {ok(pre['seconds'] <= PREPROCESS_TARGET)} |",
-        f"| (CPU time of this process, all threads) | {pre['cpu_seconds']:.1f} | |",
-        f"| of which: read + parse | {t['load']:.1f} | |",
-        f"| of which: write ArrayRecord shards | {t['write_shards']:.1f} | |",
-        f"| of which: tokenizers (SentencePiece + word vocabularies) | {t['total'] - t['load'] - t['write_shards']:.1f} | |",
+      "| preprocessing (train + valid_seen) | seconds | <= 120 s |",
+      "|---|---|---|",
+      f"| total, from `{os.path.basename(pre['source'])}` | {pre['seconds']:.1f} | {ok(pre['seconds'] <= PREPROCESS_TARGET)} |",
+      f"| (CPU time of this process, all threads) | {pre['cpu_seconds']:.1f} | |",
+      f"| of which: read + parse | {t['load']:.1f} | |",
+      f"| of which: write ArrayRecord shards | {t['write_shards']:.1f} | |",
+      f"| of which: tokenizers (SentencePiece + word vocabularies) | {t['total'] - t['load'] - t['write_shards']:.1f} | |",
     ]
   lines.append("")
-  lines.append(f"{results['cpu_count']} CPUs; load average {results['load_avg_start'][0]:.1f} at start, "
-               f"{results['load_avg_end'][0]:.1f} at end (the machine is shared).")
+  lines.append(
+    f"{results['cpu_count']} CPUs; load average {results['load_avg_start'][0]:.1f} at start, "
+    f"{results['load_avg_end'][0]:.1f} at end (the machine is shared)."
+  )
   return "\n".join(lines)
 
 

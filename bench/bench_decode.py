@@ -20,10 +20,10 @@ import jax
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402  pylint: disable=wrong-import-position
+import common
 
-from alfsum_jax import decoding  # noqa: E402
-from alfsum_jax.models import t5, t5_hf  # noqa: E402
+from alfsum_jax import decoding
+from alfsum_jax.models import t5, t5_hf
 
 SHAPE = dict(vocab_size=32128, d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8)
 
@@ -40,17 +40,25 @@ def make_batch(batch_size: int, src_len: int, vocab_size: int) -> dict:
   """Random source tokens (ids >= 3: no PAD/EOS/UNK) and the one-token decoder input."""
   rng = np.random.default_rng(0)
   source = rng.integers(3, vocab_size, (batch_size, src_len)).astype(np.int32)
-  return {"encoder_input_tokens": source, "example_valid": np.ones((batch_size,), bool),
-          "decoder_input_tokens": np.zeros((batch_size, 1), np.int32)}
+  return {
+    "encoder_input_tokens": source,
+    "example_valid": np.ones((batch_size,), bool),
+    "decoder_input_tokens": np.zeros((batch_size, 1), np.int32),
+  }
 
 
 def init_params(module, batch: dict):
-  return module.init(jax.random.PRNGKey(0), {**batch, "decoder_target_tokens": batch["decoder_input_tokens"]},
-                     deterministic=True)["params"]
+  return module.init(
+    jax.random.PRNGKey(0),
+    {**batch, "decoder_target_tokens": batch["decoder_input_tokens"]},
+    deterministic=True,
+  )["params"]
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--batch", type=int, default=32)
   parser.add_argument("--src", type=int, default=64)
   parser.add_argument("--new_tokens", type=int, default=32)
@@ -59,8 +67,9 @@ def main():
   parser.add_argument("--out_json", default="")
   args = parser.parse_args()
 
-  import torch  # pylint: disable=import-outside-toplevel
-  import transformers  # pylint: disable=import-outside-toplevel
+  import torch
+  import transformers
+
   torch.set_num_threads(args.threads)
 
   cfg = t5.T5Config(**SHAPE, dropout_rate=0.0)
@@ -75,8 +84,11 @@ def main():
 
   rows = []
   for beams in (1, 4):
-    fn = jax.jit(functools.partial(decoding.decode_batch, module, max_len=args.new_tokens, beam_size=beams,
-                                   length_penalty=0.0))
+    fn = jax.jit(
+      functools.partial(
+        decoding.decode_batch, module, max_len=args.new_tokens, beam_size=beams, length_penalty=0.0
+      )
+    )
     variables = {"params": params}
 
     def run_ours():
@@ -84,20 +96,41 @@ def main():
 
     def run_theirs():
       with torch.inference_mode():
-        return hf.generate(input_ids, attention_mask=torch.ones_like(input_ids), num_beams=beams,
-                           do_sample=False, max_new_tokens=args.new_tokens, min_new_tokens=args.new_tokens,
-                           length_penalty=0.0, early_stopping=False)
+        return hf.generate(
+          input_ids,
+          attention_mask=torch.ones_like(input_ids),
+          num_beams=beams,
+          do_sample=False,
+          max_new_tokens=args.new_tokens,
+          min_new_tokens=args.new_tokens,
+          length_penalty=0.0,
+          early_stopping=False,
+        )
 
-    times = common.interleaved({"ours": run_ours, "theirs": run_theirs},
-                               {"ours": jax.block_until_ready, "theirs": lambda _: None},
-                               warmup=1, rounds=args.rounds)
+    times = common.interleaved(
+      {"ours": run_ours, "theirs": run_theirs},
+      {"ours": jax.block_until_ready, "theirs": lambda _: None},
+      warmup=1,
+      rounds=args.rounds,
+    )
     name = "greedy" if beams == 1 else f"beam-{beams}"
     for impl, t in times.items():
-      rows.append({"decode": name, "impl": "alfsum_jax" if impl == "ours" else "transformers generate()",
-                   "seconds": t["median_s"], "sequences_per_s": args.batch / t["median_s"]})
-    rows.append({"decode": name, "impl": "ratio ours/theirs",
-                 "sequences_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"]})
-    if beams == 1:   # the same tokens, as a sanity check of the comparison
+      rows.append(
+        {
+          "decode": name,
+          "impl": "alfsum_jax" if impl == "ours" else "transformers generate()",
+          "seconds": t["median_s"],
+          "sequences_per_s": args.batch / t["median_s"],
+        }
+      )
+    rows.append(
+      {
+        "decode": name,
+        "impl": "ratio ours/theirs",
+        "sequences_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"],
+      }
+    )
+    if beams == 1:  # the same tokens, as a sanity check of the comparison
       ours_tokens = np.asarray(run_ours())
       theirs_tokens = run_theirs().numpy()[:, 1:]
       rows[-1]["same_tokens"] = float(np.mean(ours_tokens == theirs_tokens))

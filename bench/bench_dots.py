@@ -26,15 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402  pylint: disable=wrong-import-position
+import common
 
 # (name, N, I, O) of the T5-small step at batch 16, source 128, target 32.
 SHAPES = [
-    ("enc qkvo 2048x512x512", 2048, 512, 512),
-    ("enc wi 2048x512x2048", 2048, 512, 2048),
-    ("enc wo 2048x2048x512", 2048, 2048, 512),
-    ("dec wi 512x512x2048", 512, 512, 2048),
-    ("head 512x512x32128", 512, 512, 32128),
+  ("enc qkvo 2048x512x512", 2048, 512, 512),
+  ("enc wi 2048x512x2048", 2048, 512, 2048),
+  ("enc wo 2048x2048x512", 2048, 2048, 512),
+  ("dec wi 512x512x2048", 512, 512, 2048),
+  ("head 512x512x32128", 512, 512, 32128),
 ]
 
 
@@ -47,23 +47,31 @@ def variants(n, i, o, dtype, out):
   kw = {"preferred_element_type": out}
   dg = jax.lax.dot_general
   fns = {
-      "fwd NN": (jax.jit(lambda a, b: dg(a, b, (((1,), (0,)), ((), ())), **kw)), (x, w)),
-      "dx NT": (jax.jit(lambda a, b: dg(a, b, (((1,), (1,)), ((), ())), **kw)), (dy, w)),
-      "dW TN": (jax.jit(lambda a, b: dg(a, b, (((0,), (0,)), ((), ())), **kw)), (x, dy)),
-      "dW^T NN (dy^T given)": (jax.jit(lambda a, b: dg(a, b, (((1,), (0,)), ((), ())), **kw)), (dyT, x)),
+    "fwd NN": (jax.jit(lambda a, b: dg(a, b, (((1,), (0,)), ((), ())), **kw)), (x, w)),
+    "dx NT": (jax.jit(lambda a, b: dg(a, b, (((1,), (1,)), ((), ())), **kw)), (dy, w)),
+    "dW TN": (jax.jit(lambda a, b: dg(a, b, (((0,), (0,)), ((), ())), **kw)), (x, dy)),
+    "dW^T NN (dy^T given)": (
+      jax.jit(lambda a, b: dg(a, b, (((1,), (0,)), ((), ())), **kw)),
+      (dyT, x),
+    ),
   }
   return fns
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--rounds", type=int, default=5)
   parser.add_argument("--shapes", default="all")
   parser.add_argument("--out_json", default="")
   args = parser.parse_args()
   rows = []
-  combos = [("float32", jnp.float32, jnp.float32), ("bf16->bf16", jnp.bfloat16, jnp.bfloat16),
-            ("bf16->f32", jnp.bfloat16, jnp.float32)]
+  combos = [
+    ("float32", jnp.float32, jnp.float32),
+    ("bf16->bf16", jnp.bfloat16, jnp.bfloat16),
+    ("bf16->f32", jnp.bfloat16, jnp.float32),
+  ]
   for name, n, i, o in SHAPES:
     if args.shapes != "all" and not any(s in name for s in args.shapes.split(",")):
       continue
@@ -71,16 +79,28 @@ def main():
     for cname, dtype, out in combos:
       for vname, (f, operands) in variants(n, i, o, dtype, out).items():
         key = f"{cname} {vname}"
-        fns[key] = (lambda f=f, operands=operands: f(*operands))
+        fns[key] = lambda f=f, operands=operands: f(*operands)
         syncs[key] = jax.block_until_ready
         labels[key] = (cname, vname)
     times = common.interleaved(fns, syncs, warmup=1, rounds=args.rounds)
     for key, t in times.items():
-      rows.append({"shape": name, "dtypes": labels[key][0], "dot": labels[key][1],
-                   "ms": 1e3 * t["median_s"], "GFLOP/s": 2 * n * i * o / t["median_s"] / 1e9})
+      rows.append(
+        {
+          "shape": name,
+          "dtypes": labels[key][0],
+          "dot": labels[key][1],
+          "ms": 1e3 * t["median_s"],
+          "GFLOP/s": 2 * n * i * o / t["median_s"] / 1e9,
+        }
+      )
   print(common.table(rows, ["shape", "dtypes", "dot", "ms", "GFLOP/s"]))
-  payload = {"machine": common.machine(), "args": vars(args), "rows": rows, "jax": jax.__version__,
-             "xla_flags": os.environ.get("XLA_FLAGS", "")}
+  payload = {
+    "machine": common.machine(),
+    "args": vars(args),
+    "rows": rows,
+    "jax": jax.__version__,
+    "xla_flags": os.environ.get("XLA_FLAGS", ""),
+  }
   print(payload["machine"])
   common.write_json(args.out_json, payload)
 

@@ -19,10 +19,10 @@ import numpy as np
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402  pylint: disable=wrong-import-position
+import common
 
-from alfsum_jax import flops  # noqa: E402
-from alfsum_jax.models import rnn  # noqa: E402
+from alfsum_jax import flops
+from alfsum_jax.models import rnn
 
 
 def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> dict:
@@ -30,12 +30,19 @@ def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> 
   lengths = rng.integers(frames // 2, frames + 1, batch)
   lengths[0] = frames
   mask = np.arange(frames)[None] < lengths[:, None]
-  feats = np.maximum(rng.normal(size=(batch, frames, 7, 7, 512)), 0).astype(np.float16) * mask[..., None, None, None]
+  feats = (
+    np.maximum(rng.normal(size=(batch, frames, 7, 7, 512)), 0).astype(np.float16)
+    * mask[..., None, None, None]
+  )
   target = rng.integers(3, vocab, (batch, tgt)).astype(np.int32)
   target[:, -1] = 1
-  return {"encoder_features": feats, "encoder_feature_mask": mask,
-          "decoder_target_tokens": target, "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
-          "decoder_loss_weights": np.ones((batch, tgt), np.float32)}
+  return {
+    "encoder_features": feats,
+    "encoder_feature_mask": mask,
+    "decoder_target_tokens": target,
+    "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
+    "decoder_loss_weights": np.ones((batch, tgt), np.float32),
+  }
 
 
 def ours(batch: dict, vocab: int):
@@ -46,15 +53,18 @@ def ours(batch: dict, vocab: int):
 
 
 def theirs(batch: dict, vocab: int, threads: int):
-  import torch  # pylint: disable=import-outside-toplevel
-  from torch import nn  # pylint: disable=import-outside-toplevel
+  import torch
+  from torch import nn
+
   torch.set_num_threads(threads)
   torch.manual_seed(0)
 
   class Peer(nn.Module):
     def __init__(self):
       super().__init__()
-      self.convs = nn.Sequential(nn.Conv2d(512, 128, 1), nn.ReLU(), nn.Conv2d(128, 32, 1), nn.ReLU())
+      self.convs = nn.Sequential(
+        nn.Conv2d(512, 128, 1), nn.ReLU(), nn.Conv2d(128, 32, 1), nn.ReLU()
+      )
       self.encoder = nn.GRU(1568, 512, num_layers=3, bidirectional=True, batch_first=True)
       self.keys = nn.Linear(1024, 512, bias=False)
       self.bridge = nn.Linear(1024, 512)
@@ -103,11 +113,13 @@ def theirs(batch: dict, vocab: int, threads: int):
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--frames", type=int, default=64)
   parser.add_argument("--tgt", type=int, default=24)
-  parser.add_argument("--vocab", type=int, default=1383)   # the real summary word vocabulary
+  parser.add_argument("--vocab", type=int, default=1383)  # the real summary word vocabulary
   parser.add_argument("--rounds", type=int, default=5)
   parser.add_argument("--threads", type=int, default=os.cpu_count())
   parser.add_argument("--out_json", default="")
@@ -115,16 +127,30 @@ def main():
   batch = make_batch(args.batch, args.frames, args.tgt, args.vocab)
   module, run_ours, n_ours = ours(batch, args.vocab)
   run_theirs, n_theirs = theirs(batch, args.vocab, args.threads)
-  times = common.interleaved({"ours": run_ours, "theirs": run_theirs},
-                             {"ours": jax.block_until_ready, "theirs": lambda _: None},
-                             warmup=2, rounds=args.rounds)
+  times = common.interleaved(
+    {"ours": run_ours, "theirs": run_theirs},
+    {"ours": jax.block_until_ready, "theirs": lambda _: None},
+    warmup=2,
+    rounds=args.rounds,
+  )
   shapes = {k: v.shape for k, v in batch.items()}
   step_flops = flops.train_step_flops(module, shapes)
-  rows = [{"impl": "alfsum_jax" if k == "ours" else "PyTorch nn.GRU peer", "params": n,
-           "step_s": t["median_s"], "examples_per_s": args.batch / t["median_s"],
-           "GFLOP/s (analytic)": step_flops / t["median_s"] / 1e9}
-          for (k, t), n in zip(times.items(), (n_ours, n_theirs))]
-  rows.append({"impl": "ratio ours/theirs", "examples_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"]})
+  rows = [
+    {
+      "impl": "alfsum_jax" if k == "ours" else "PyTorch nn.GRU peer",
+      "params": n,
+      "step_s": t["median_s"],
+      "examples_per_s": args.batch / t["median_s"],
+      "GFLOP/s (analytic)": step_flops / t["median_s"] / 1e9,
+    }
+    for (k, t), n in zip(times.items(), (n_ours, n_theirs))
+  ]
+  rows.append(
+    {
+      "impl": "ratio ours/theirs",
+      "examples_per_s": times["theirs"]["median_s"] / times["ours"]["median_s"],
+    }
+  )
   print(common.table(rows, ["impl", "params", "step_s", "examples_per_s", "GFLOP/s (analytic)"]))
   payload = {"machine": common.machine(), "args": vars(args), "rows": rows}
   print(payload["machine"])

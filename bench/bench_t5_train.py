@@ -29,10 +29,10 @@ import numpy as np
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import common  # noqa: E402  pylint: disable=wrong-import-position
+import common
 
-from alfsum_jax import flops  # noqa: E402
-from alfsum_jax.models import t5  # noqa: E402
+from alfsum_jax import flops
+from alfsum_jax.models import t5
 
 SHAPE = dict(vocab_size=32128, d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8)
 
@@ -51,15 +51,16 @@ def matmul_fn(dtype: str, n: int = 2048, calls: int = 1):
       out.block_until_ready()
     return out
 
-  return run, calls * 2.0 * n ** 3
+  return run, calls * 2.0 * n**3
 
 
 def torch_matmul_peak(dtype: str, n: int = 2048, repeats: int = 10) -> float:
-  import torch  # pylint: disable=import-outside-toplevel
+  import torch
+
   dt = {"float32": torch.float32, "bfloat16": torch.bfloat16}[dtype]
   a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
   t = common.time_calls(lambda: a @ b, warmup=2, repeats=repeats, sync=lambda _: None)
-  return 2 * n ** 3 / t["min_s"] / 1e9
+  return 2 * n**3 / t["min_s"] / 1e9
 
 
 def make_batch(batch: int, src: int, tgt: int, vocab: int, seed: int = 0) -> dict:
@@ -67,9 +68,12 @@ def make_batch(batch: int, src: int, tgt: int, vocab: int, seed: int = 0) -> dic
   source = rng.integers(3, vocab, (batch, src)).astype(np.int32)
   target = rng.integers(3, vocab, (batch, tgt)).astype(np.int32)
   target[:, -1] = 1
-  return {"encoder_input_tokens": source, "decoder_target_tokens": target,
-          "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
-          "decoder_loss_weights": np.ones((batch, tgt), np.float32)}
+  return {
+    "encoder_input_tokens": source,
+    "decoder_target_tokens": target,
+    "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
+    "decoder_loss_weights": np.ones((batch, tgt), np.float32),
+  }
 
 
 def parse_variants(spec: str) -> dict[str, dict]:
@@ -80,25 +84,41 @@ def parse_variants(spec: str) -> dict[str, dict]:
     kv = {}
     for pair in filter(None, fields.split(",")):
       key, _, value = pair.partition("=")
-      kv[key.strip()] = {"0": False, "1": True, "false": False, "true": True}.get(value.strip().lower(), value.strip())
+      kv[key.strip()] = {"0": False, "1": True, "false": False, "true": True}.get(
+        value.strip().lower(), value.strip()
+      )
     out[name.strip()] = kv
   return out
 
 
 def ours(dtype: str, batch: dict, scan: bool, remat: bool, **overrides):
-  cfg = t5.T5Config(**SHAPE, dropout_rate=0.1, dtype=dtype, param_dtype="float32",
-                    scan_layers=scan, remat=remat, **overrides)
+  cfg = t5.T5Config(
+    **SHAPE,
+    dropout_rate=0.1,
+    dtype=dtype,
+    param_dtype="float32",
+    scan_layers=scan,
+    remat=remat,
+    **overrides,
+  )
   run, _ = common.jax_train_runner(t5.T5(cfg), optax.adamw(1e-4), batch)
   return cfg, run
 
 
 def theirs(dtype: str, batch: dict, threads: int):
-  import torch  # pylint: disable=import-outside-toplevel
-  import transformers  # pylint: disable=import-outside-toplevel
+  import torch
+  import transformers
+
   torch.set_num_threads(threads)
   torch.manual_seed(0)
-  config = transformers.T5Config(**SHAPE, dropout_rate=0.1, feed_forward_proj="relu",
-                                 decoder_start_token_id=0, pad_token_id=0, eos_token_id=1)
+  config = transformers.T5Config(
+    **SHAPE,
+    dropout_rate=0.1,
+    feed_forward_proj="relu",
+    decoder_start_token_id=0,
+    pad_token_id=0,
+    eos_token_id=1,
+  )
   model = transformers.T5ForConditionalGeneration(config).train()
   opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
   input_ids = torch.from_numpy(batch["encoder_input_tokens"]).long()
@@ -117,7 +137,9 @@ def theirs(dtype: str, batch: dict, threads: int):
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--batch", type=int, default=16)
   parser.add_argument("--src", type=int, default=128)
   parser.add_argument("--tgt", type=int, default=32)
@@ -129,7 +151,9 @@ def main():
   parser.add_argument("--threads", type=int, default=os.cpu_count())
   parser.add_argument("--variants", default="", help="extra configs of ours, see the module doc")
   parser.add_argument("--no_torch", action="store_true", help="time only ours (and its variants)")
-  parser.add_argument("--peak_calls", type=int, default=4, help="n^3 matmuls per round for the peak")
+  parser.add_argument(
+    "--peak_calls", type=int, default=4, help="n^3 matmuls per round for the peak"
+  )
   parser.add_argument("--out_json", default="")
   args = parser.parse_args()
 
@@ -156,22 +180,53 @@ def main():
     torch_peak = torch_matmul_peak(dtype) if not args.no_torch else float("nan")
     for name, t in times.items():
       gflops = step_flops / t["median_s"] / 1e9
-      impl = "transformers+torch" if name == "theirs" else ("alfsum_jax" if name == "ours" else f"alfsum_jax [{name}]")
-      rows.append({"impl": impl, "dtype": dtype, "config": variants.get(name, {}),
-                   "step_s": t["median_s"], "tokens_per_s": tokens / t["median_s"],
-                   "GFLOP/s": gflops, "peak_GFLOP/s (XLA, interleaved)": peak,
-                   "peak_GFLOP/s (torch, after)": torch_peak, "MFU vs XLA peak": gflops / peak})
+      impl = (
+        "transformers+torch"
+        if name == "theirs"
+        else ("alfsum_jax" if name == "ours" else f"alfsum_jax [{name}]")
+      )
+      rows.append(
+        {
+          "impl": impl,
+          "dtype": dtype,
+          "config": variants.get(name, {}),
+          "step_s": t["median_s"],
+          "tokens_per_s": tokens / t["median_s"],
+          "GFLOP/s": gflops,
+          "peak_GFLOP/s (XLA, interleaved)": peak,
+          "peak_GFLOP/s (torch, after)": torch_peak,
+          "MFU vs XLA peak": gflops / peak,
+        }
+      )
     if "theirs" in times:
       for name in variants:
         label = "ours" if name == "ours" else name
-        rows.append({"impl": f"ratio {label}/theirs (tokens/s)", "dtype": dtype,
-                     "tokens_per_s": times["theirs"]["median_s"] / times[name]["median_s"]})
-  cols = ["impl", "dtype", "step_s", "tokens_per_s", "GFLOP/s", "peak_GFLOP/s (XLA, interleaved)",
-          "peak_GFLOP/s (torch, after)", "MFU vs XLA peak"]
+        rows.append(
+          {
+            "impl": f"ratio {label}/theirs (tokens/s)",
+            "dtype": dtype,
+            "tokens_per_s": times["theirs"]["median_s"] / times[name]["median_s"],
+          }
+        )
+  cols = [
+    "impl",
+    "dtype",
+    "step_s",
+    "tokens_per_s",
+    "GFLOP/s",
+    "peak_GFLOP/s (XLA, interleaved)",
+    "peak_GFLOP/s (torch, after)",
+    "MFU vs XLA peak",
+  ]
   print(common.table(rows, cols))
   print("load average (1 min) around each precision's rounds:", load)
-  payload = {"machine": common.machine(), "args": vars(args), "rows": rows, "jax": jax.__version__,
-             "load_avg_1m": load}
+  payload = {
+    "machine": common.machine(),
+    "args": vars(args),
+    "rows": rows,
+    "jax": jax.__version__,
+    "load_avg_1m": load,
+  }
   print(payload["machine"])
   common.write_json(args.out_json, payload)
 

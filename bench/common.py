@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 import json
 import os
 import platform
 import statistics
 import time
-from collections.abc import Callable
 
 
 def machine() -> dict:
-  info = {"python": platform.python_version(), "cpu_count": os.cpu_count(), "machine": platform.machine()}
+  info = {
+    "python": platform.python_version(),
+    "cpu_count": os.cpu_count(),
+    "machine": platform.machine(),
+  }
   try:
     with open("/proc/cpuinfo") as f:
       for line in f:
@@ -31,7 +35,9 @@ def machine() -> dict:
   return info
 
 
-def time_calls(fn: Callable[[], object], *, warmup: int, repeats: int, sync: Callable[[object], None]) -> dict:
+def time_calls(
+  fn: Callable[[], object], *, warmup: int, repeats: int, sync: Callable[[object], None]
+) -> dict:
   """Median / min seconds of ``fn()`` after ``warmup`` calls; ``sync`` waits for the result."""
   for _ in range(warmup):
     sync(fn())
@@ -43,8 +49,14 @@ def time_calls(fn: Callable[[], object], *, warmup: int, repeats: int, sync: Cal
   return {"median_s": statistics.median(times), "min_s": min(times), "repeats": repeats}
 
 
-def interleaved(fns: dict[str, Callable[[], object]], syncs: dict[str, Callable], *, warmup: int,
-                rounds: int, per_round: int = 1) -> dict[str, dict]:
+def interleaved(
+  fns: dict[str, Callable[[], object]],
+  syncs: dict[str, Callable],
+  *,
+  warmup: int,
+  rounds: int,
+  per_round: int = 1,
+) -> dict[str, dict]:
   """Times several implementations alternately (a round of each in turn) so drift hits all alike."""
   for name, fn in fns.items():
     for _ in range(warmup):
@@ -56,7 +68,10 @@ def interleaved(fns: dict[str, Callable[[], object]], syncs: dict[str, Callable]
         start = time.perf_counter()
         syncs[name](fn())
         times[name].append(time.perf_counter() - start)
-  return {name: {"median_s": statistics.median(t), "min_s": min(t), "n": len(t)} for name, t in times.items()}
+  return {
+    name: {"median_s": statistics.median(t), "min_s": min(t), "n": len(t)}
+    for name, t in times.items()
+  }
 
 
 def table(rows: list[dict], columns: list[str]) -> str:
@@ -80,8 +95,10 @@ def write_json(path: str | None, payload: dict) -> None:
 
 def jax_train_runner(module, tx, batch: dict, seed: int = 0):
   """A zero-argument callable running one donated, jitted alfsum_jax train step; and the state."""
-  import jax  # pylint: disable=import-outside-toplevel
-  from alfsum_jax import steps  # pylint: disable=import-outside-toplevel
+  import jax
+
+  from alfsum_jax import steps
+
   holder = {"state": steps.init_state(module, tx, batch, jax.random.PRNGKey(seed))}
   step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
   device_batch = jax.device_put(batch)

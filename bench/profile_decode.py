@@ -20,15 +20,17 @@ import sys
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import bench_decode  # noqa: E402  pylint: disable=wrong-import-position
-import profile_t5_step as prof  # noqa: E402  pylint: disable=wrong-import-position
+import bench_decode
+import profile_t5_step as prof
 
-from alfsum_jax import decoding  # noqa: E402
-from alfsum_jax.models import t5  # noqa: E402
+from alfsum_jax import decoding
+from alfsum_jax.models import t5
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--beams", type=int, default=1)
   parser.add_argument("--batch", type=int, default=32)
   parser.add_argument("--src", type=int, default=64)
@@ -43,8 +45,15 @@ def main():
   module = bench_decode.NoEOS(cfg)
   batch = bench_decode.make_batch(args.batch, args.src, bench_decode.SHAPE["vocab_size"])
   params = bench_decode.init_params(module, batch)
-  fn = jax.jit(functools.partial(decoding.decode_batch, module, max_len=args.new_tokens, beam_size=args.beams,
-                                 length_penalty=0.0))
+  fn = jax.jit(
+    functools.partial(
+      decoding.decode_batch,
+      module,
+      max_len=args.new_tokens,
+      beam_size=args.beams,
+      length_penalty=0.0,
+    )
+  )
   variables = {"params": params}
   hlo = fn.lower(variables, batch).compile().as_text()
   if args.dump_hlo:
@@ -54,7 +63,9 @@ def main():
   for _ in range(2):
     jax.block_until_ready(fn(variables, batch))
 
-  wall, per_op, calls = prof.op_times(lambda: jax.block_until_ready(fn(variables, batch)), ops, args.runs)
+  wall, per_op, calls = prof.op_times(
+    lambda: jax.block_until_ready(fn(variables, batch)), ops, args.runs
+  )
   prof.report(args, wall, per_op, calls, ops, comps, "batch")
 
 

@@ -19,15 +19,17 @@ import jax
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import bench_rnn  # noqa: E402  pylint: disable=wrong-import-position
-import profile_t5_step as prof  # noqa: E402  pylint: disable=wrong-import-position
+import bench_rnn
+import profile_t5_step as prof
 
-from alfsum_jax import steps  # noqa: E402
-from alfsum_jax.models import rnn  # noqa: E402
+from alfsum_jax import steps
+from alfsum_jax.models import rnn
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--batch", type=int, default=8)
   parser.add_argument("--frames", type=int, default=64)
   parser.add_argument("--tgt", type=int, default=24)

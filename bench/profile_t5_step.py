@@ -19,15 +19,14 @@ import sys
 import tempfile
 
 import jax
-import numpy as np
 import optax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import bench_t5_train  # noqa: E402  pylint: disable=wrong-import-position
-import common  # noqa: E402  pylint: disable=wrong-import-position
+import bench_t5_train
+import common
 
-from alfsum_jax import steps  # noqa: E402
-from alfsum_jax.models import t5  # noqa: E402
+from alfsum_jax import steps
+from alfsum_jax.models import t5
 
 
 def parse_hlo(hlo_text: str):
@@ -58,9 +57,14 @@ def _dot_detail(dot_line: str, ops: dict) -> str:
   rhs_c = re.search(r"rhs_contracting_dims=\{([0-9,]*)\}", dot_line)
   batch = re.search(r"lhs_batch_dims=\{([0-9,]*)\}", dot_line)
   operands = re.search(r"dot\(([^)]*)\)", dot_line).group(1)
-  types = [re.sub(r"\{[0-9,]*\}", "", ops.get(n, "?").split(" ")[0]) for n in re.findall(r"%([\w.\-]+)", operands)]
-  return (f"{out} = dot({' x '.join(types)}) contract lhs{{{lhs_c.group(1) if lhs_c else ''}}} rhs{{{rhs_c.group(1) if rhs_c else ''}}}"
-          + (f" batch{{{batch.group(1)}}}" if batch else ""))
+  types = [
+    re.sub(r"\{[0-9,]*\}", "", ops.get(n, "?").split(" ")[0])
+    for n in re.findall(r"%([\w.\-]+)", operands)
+  ]
+  return (
+    f"{out} = dot({' x '.join(types)}) contract lhs{{{lhs_c.group(1) if lhs_c else ''}}} rhs{{{rhs_c.group(1) if rhs_c else ''}}}"
+    + (f" batch{{{batch.group(1)}}}" if batch else "")
+  )
 
 
 def describe(line: str, ops: dict, comps: dict) -> tuple[str, str]:
@@ -76,8 +80,11 @@ def describe(line: str, ops: dict, comps: dict) -> tuple[str, str]:
   kind = re.search(r"\b([a-z][a-z\-]*)\(", line)
   kind = kind.group(1) if kind else "other"
   if kind == "fusion":
-    inner = collections.Counter(re.search(r"\b([a-z][a-z\-]*)\(", b).group(1) for b in body
-                                if re.search(r"\b([a-z][a-z\-]*)\(", b))
+    inner = collections.Counter(
+      re.search(r"\b([a-z][a-z\-]*)\(", b).group(1)
+      for b in body
+      if re.search(r"\b([a-z][a-z\-]*)\(", b)
+    )
     for k in ("rng-bit-generator", "scatter", "gather", "reduce", "transpose", "exponential"):
       if inner.get(k):
         kind = f"fusion({k})"
@@ -94,15 +101,19 @@ def op_times(call, ops: dict, runs: int):
   Returns (wall seconds per call, {op: ns per call}, {op: events per call})
   for the XLA:CPU thunk events whose names are instructions in ``ops``.
   """
-  import time  # pylint: disable=import-outside-toplevel
-  from jax._src.profiler import ProfileData  # pylint: disable=import-outside-toplevel
+  import time
+
+  from jax._src.profiler import ProfileData
+
   with tempfile.TemporaryDirectory() as tmp:
     t0 = time.perf_counter()
     with jax.profiler.trace(tmp):
       for _ in range(runs):
         call()
     wall = (time.perf_counter() - t0) / runs
-    paths = [os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")]
+    paths = [
+      os.path.join(r, f) for r, _, fs in os.walk(tmp) for f in fs if f.endswith(".xplane.pb")
+    ]
     data = ProfileData.from_file(paths[0])
   per_op, calls = collections.Counter(), collections.Counter()
   for plane in data.planes:
@@ -127,25 +138,46 @@ def summarize(per_op, calls, ops: dict, comps: dict, top: int):
     counts[key] += calls[name]
     members[key] += 1
   kinds = [{"kind": k, "ms": v / 1e6, "share": v / total} for k, v in per_kind.most_common()]
-  grows = [{"kind": k, "n": members[(k, d)], "calls": counts[(k, d)], "ms": ns / 1e6, "share": ns / total,
-            "hlo": d} for (k, d), ns in groups.most_common(top)]
+  grows = [
+    {
+      "kind": k,
+      "n": members[(k, d)],
+      "calls": counts[(k, d)],
+      "ms": ns / 1e6,
+      "share": ns / total,
+      "hlo": d,
+    }
+    for (k, d), ns in groups.most_common(top)
+  ]
   return kinds, grows
 
 
 def report(args, wall: float, per_op, calls, ops: dict, comps: dict, unit: str) -> None:
   """Prints the per-kind and per-op-group tables of one profile and writes them to ``args.out_json``."""
   kinds, grows = summarize(per_op, calls, ops, comps, args.top)
-  print(f"wall {wall:.3f} s/{unit}; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
-        "(threads overlap, so may differ)")
+  print(
+    f"wall {wall:.3f} s/{unit}; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
+    "(threads overlap, so may differ)"
+  )
   print(common.table(kinds, ["kind", "ms", "share"]))
   print(common.table(grows, ["kind", "calls", "ms", "share", "hlo"]))
   print(common.machine())
-  common.write_json(args.out_json, {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-                                    "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_groups": grows})
+  common.write_json(
+    args.out_json,
+    {
+      "machine": common.machine(),
+      "args": vars(args),
+      "wall_s": wall,
+      "kinds_ms": {r["kind"]: r["ms"] for r in kinds},
+      "top_groups": grows,
+    },
+  )
 
 
 def main():
-  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser = argparse.ArgumentParser(
+    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+  )
   parser.add_argument("--dtype", default="float32")
   parser.add_argument("--batch", type=int, default=16)
   parser.add_argument("--src", type=int, default=128)
@@ -156,8 +188,12 @@ def main():
   parser.add_argument("--out_json", default="")
   args = parser.parse_args()
 
-  batch = bench_t5_train.make_batch(args.batch, args.src, args.tgt, bench_t5_train.SHAPE["vocab_size"])
-  cfg = t5.T5Config(**bench_t5_train.SHAPE, dropout_rate=0.1, dtype=args.dtype, param_dtype="float32")
+  batch = bench_t5_train.make_batch(
+    args.batch, args.src, args.tgt, bench_t5_train.SHAPE["vocab_size"]
+  )
+  cfg = t5.T5Config(
+    **bench_t5_train.SHAPE, dropout_rate=0.1, dtype=args.dtype, param_dtype="float32"
+  )
   module, tx = t5.T5(cfg), optax.adamw(1e-4)
   state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
   step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
@@ -186,15 +222,24 @@ def main():
   for name, ns in per_op.most_common(args.top):
     kind, detail = describe(ops[name], ops, comps)
     rows.append({"op": name, "ms": ns / 1e6, "share": ns / total, "kind": kind, "hlo": detail})
-  print(f"wall {wall:.2f} s/step; sum of op events {total / 1e9:.2f} s (threads overlap, so may differ)")
+  print(
+    f"wall {wall:.2f} s/step; sum of op events {total / 1e9:.2f} s (threads overlap, so may differ)"
+  )
   print(common.table(kinds, ["kind", "ms", "share"]))
   print(common.table(rows, ["op", "ms", "share", "kind", "hlo"]))
   # The same op in every layer, summed: layer indices and fusion numbers stripped.
   print(common.table(grows, ["kind", "n", "ms", "share", "hlo"]))
-  payload = {"machine": common.machine(), "args": vars(args), "wall_s": wall,
-             "kinds_ms": {r["kind"]: r["ms"] for r in kinds}, "top_ops": rows, "top_groups": grows}
+  payload = {
+    "machine": common.machine(),
+    "args": vars(args),
+    "wall_s": wall,
+    "kinds_ms": {r["kind"]: r["ms"] for r in kinds},
+    "top_ops": rows,
+    "top_groups": grows,
+  }
   print(payload["machine"])
   common.write_json(args.out_json, payload)
+
 
 if __name__ == "__main__":
   main()

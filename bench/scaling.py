@@ -33,25 +33,29 @@ import tempfile
 import time
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-EPOCH_EXAMPLES = 21_023   # ALFRED train annotations (the official split file)
-GiB = 2 ** 30
+EPOCH_EXAMPLES = 21_023  # ALFRED train annotations (the official split file)
+GiB = 2**30
 
 
 # ----------------------------------------------------------------------------- the runs' config
 
 
 def get_config(arg=None):
-  import ml_collections  # pylint: disable=import-outside-toplevel
-  from alfsum_jax import config_lib  # pylint: disable=import-outside-toplevel
+  import ml_collections
+
+  from alfsum_jax import config_lib
+
   a = config_lib.parse_arg(arg, data_dir="data/synthetic", steps=12, batch=16)
-  spec = importlib.util.spec_from_file_location("configs_t5", os.path.join(REPO_ROOT, "configs", "t5.py"))
+  spec = importlib.util.spec_from_file_location(
+    "configs_t5", os.path.join(REPO_ROOT, "configs", "t5.py")
+  )
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   c = module.get_config(f"smoke,data_dir={a.data_dir}")
   c.data.batch_size = a.batch
   c.num_train_steps = a.steps
   c.log_every = 1
-  c.checkpoint_every = 10 ** 6   # only the final one
+  c.checkpoint_every = 10**6  # only the final one
   c.evals = ml_collections.ConfigDict()
   c.progress_bar = False
   return c
@@ -61,7 +65,8 @@ def get_config(arg=None):
 
 
 def make_synthetic_data(out: str) -> str:
-  from alfsum_jax.data import preprocess, synthetic  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import preprocess, synthetic
+
   root, split_file = synthetic.write_synthetic_alfred(os.path.join(out, "raw"), num_train=300)
   data_dir = os.path.join(out, "data")
   preprocess.preprocess(root, split_file, data_dir, spm_vocab_size=300, show_progress=False)
@@ -70,13 +75,23 @@ def make_synthetic_data(out: str) -> str:
 
 def _env(**extra) -> dict:
   env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "PORT")}
-  env.update(HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", PYTHON=sys.executable,
-             PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""), **extra)
+  env.update(
+    HF_HUB_OFFLINE="1",
+    JAX_PLATFORMS="cpu",
+    PYTHON=sys.executable,
+    PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""),
+    **extra,
+  )
   return env
 
 
 def run_one(name: str, devices: int, processes: int, config_arg: str, workdir: str) -> dict:
-  args = ["--config", f"{os.path.join(REPO_ROOT, 'bench', 'scaling.py')}:{config_arg}", "--workdir", workdir]
+  args = [
+    "--config",
+    f"{os.path.join(REPO_ROOT, 'bench', 'scaling.py')}:{config_arg}",
+    "--workdir",
+    workdir,
+  ]
   if processes == 1:
     cmd = [sys.executable, "-m", "alfsum_jax.main", *args]
     env = _env(XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
@@ -87,7 +102,9 @@ def run_one(name: str, devices: int, processes: int, config_arg: str, workdir: s
   proc = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=1800)
   wall = time.perf_counter() - start
   if proc.returncode:
-    raise RuntimeError(f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    raise RuntimeError(
+      f"{name} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    )
   with open(os.path.join(workdir, "metrics.jsonl")) as f:
     rows = [r for r in map(json.loads, f) if "train/loss" in r]
   return {"name": name, "devices": devices, "processes": processes, "wall_s": wall, "rows": rows}
@@ -99,12 +116,14 @@ def summarize(run: dict, warmup: int) -> dict:
   seconds = sum(1.0 / r["train/steps_per_sec"] for r in rows)
   first = run["rows"][0]
   return {
-      **{k: run[k] for k in ("name", "devices", "processes", "wall_s")},
-      "steps_per_sec": len(rows) / seconds,
-      "examples_per_sec": sum(r["train/examples_per_sec"] / r["train/steps_per_sec"] for r in rows) / seconds,
-      "tokens_per_sec": sum(r["train/tokens_per_sec"] / r["train/steps_per_sec"] for r in rows) / seconds,
-      "first_step_s": 1.0 / first["train/steps_per_sec"],
-      "losses": {r["step"]: r["train/loss"] for r in run["rows"]},
+    **{k: run[k] for k in ("name", "devices", "processes", "wall_s")},
+    "steps_per_sec": len(rows) / seconds,
+    "examples_per_sec": sum(r["train/examples_per_sec"] / r["train/steps_per_sec"] for r in rows)
+    / seconds,
+    "tokens_per_sec": sum(r["train/tokens_per_sec"] / r["train/steps_per_sec"] for r in rows)
+    / seconds,
+    "first_step_s": 1.0 / first["train/steps_per_sec"],
+    "losses": {r["step"]: r["train/loss"] for r in run["rows"]},
   }
 
 
@@ -115,21 +134,28 @@ def max_loss_diff(a: dict, b: dict) -> float:
 def measured_table(results: list[dict]) -> str:
   """One row per run; losses compared with the 1-device run and with the 1-process run of as many devices."""
   one_process = {r["devices"]: r for r in results if r["processes"] == 1}
-  lines = ["| run | devices | processes | steps/s | examples/s | tokens/s | first step (compile) s | "
-           "run wall s | max abs loss diff vs 1 device | vs 1 process, same devices |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+  lines = [
+    "| run | devices | processes | steps/s | examples/s | tokens/s | first step (compile) s | "
+    "run wall s | max abs loss diff vs 1 device | vs 1 process, same devices |",
+    "|---|---|---|---|---|---|---|---|---|---|",
+  ]
   for r in results:
     same = one_process.get(r["devices"]) if r["processes"] > 1 else None
-    lines.append(f"| {r['name']} | {r['devices']} | {r['processes']} | {r['steps_per_sec']:.2f} | "
-                 f"{r['examples_per_sec']:.1f} | {r['tokens_per_sec']:.0f} | {r['first_step_s']:.1f} | "
-                 f"{r['wall_s']:.0f} | {max_loss_diff(r, results[0]):.2e} | "
-                 f"{f'{max_loss_diff(r, same):.2e}' if same else '-'} |")
+    lines.append(
+      f"| {r['name']} | {r['devices']} | {r['processes']} | {r['steps_per_sec']:.2f} | "
+      f"{r['examples_per_sec']:.1f} | {r['tokens_per_sec']:.0f} | {r['first_step_s']:.1f} | "
+      f"{r['wall_s']:.0f} | {max_loss_diff(r, results[0]):.2e} | "
+      f"{f'{max_loss_diff(r, same):.2e}' if same else '-'} |"
+    )
   return "\n".join(lines)
 
 
 def loss_table(results: list[dict]) -> str:
   steps = sorted(results[0]["losses"])
-  lines = ["| step | " + " | ".join(r["name"] for r in results) + " |", "|---" * (len(results) + 1) + "|"]
+  lines = [
+    "| step | " + " | ".join(r["name"] for r in results) + " |",
+    "|---" * (len(results) + 1) + "|",
+  ]
   for s in steps:
     lines.append(f"| {s} | " + " | ".join(f"{r['losses'][s]:.7f}" for r in results) + " |")
   return "\n".join(lines)
@@ -140,29 +166,33 @@ def loss_table(results: list[dict]) -> str:
 
 # bf16 dense peak FLOP/s per device (a TPU chip is one JAX device from v4 on) and memory per device.
 HARDWARE = {
-    "TPU v4 chip": {"peak": 275e12, "hbm": 32 * GiB},
-    "TPU v5e chip": {"peak": 197e12, "hbm": 16 * GiB},
-    "H100 SXM": {"peak": 989e12, "hbm": 80 * GiB},
+  "TPU v4 chip": {"peak": 275e12, "hbm": 32 * GiB},
+  "TPU v5e chip": {"peak": 197e12, "hbm": 16 * GiB},
+  "H100 SXM": {"peak": 989e12, "hbm": 80 * GiB},
 }
 SETUPS = [("TPU v4-8", "TPU v4 chip", 4), ("TPU v5e-8", "TPU v5e chip", 8)] + [
-    (f"{n}x H100", "H100 SXM", n) for n in (1, 2, 4, 8)]
+  (f"{n}x H100", "H100 SXM", n) for n in (1, 2, 4, 8)
+]
 SHAPES = [("PDDL -> summary", 64, 32), ("actions -> summary", 512, 32)]
-ADAMW_BYTES = 4 + 8 + 4    # f32 param + two f32 moments + f32 gradient
-USABLE = 0.9               # of device memory for XLA's buffers
-WORKSPACE = 1 * GiB        # compiler scratch, collectives' buffers, fragmentation
+ADAMW_BYTES = 4 + 8 + 4  # f32 param + two f32 moments + f32 gradient
+USABLE = 0.9  # of device memory for XLA's buffers
+WORKSPACE = 1 * GiB  # compiler scratch, collectives' buffers, fragmentation
 
 
 def t5_base_config():
-  from alfsum_jax.models import registry, t5  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.models import registry, t5
+
   return t5.T5Config(vocab_size=32128, **registry.T5_PRESETS["base"])
 
 
 def param_bytes_per_device(cfg, fsdp: int) -> tuple[int, float]:
   """(parameter count, AdamW state bytes per device) with the parameters sharded over ``fsdp`` devices."""
-  import jax  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  from alfsum_jax import sharding  # pylint: disable=import-outside-toplevel
-  from alfsum_jax.models import t5  # pylint: disable=import-outside-toplevel
+  import jax
+  import numpy as np
+
+  from alfsum_jax import sharding
+  from alfsum_jax.models import t5
+
   count, per_device = 0, 0.0
   for leaf in jax.tree.leaves(t5.param_shapes(cfg)):
     n = int(np.prod(leaf.shape))
@@ -189,45 +219,64 @@ def activation_bytes(cfg, src: int, tgt: int, remat: bool = False) -> float:
   s, t = src, tgt
   enc = 10 * s * d + 8 * s * i + 5 * s * f + 7 * a * s * s
   dec = 15 * t * d + 12 * t * i + 4 * s * i + 5 * t * f + 7 * a * t * t + 7 * a * t * s
-  head = 8 * t * v + 2 * s * d   # logits; the encoder output for cross attention
+  head = 8 * t * v + 2 * s * d  # logits; the encoder output for cross attention
   if remat:
     return cfg.num_layers * 2 * s * d + cfg.num_decoder_layers * 2 * t * d + max(enc, dec) + head
   return cfg.num_layers * enc + cfg.num_decoder_layers * dec + head
 
 
 def analytic_tables(mfu: float, global_batch: int) -> str:
-  from alfsum_jax import flops  # pylint: disable=import-outside-toplevel
+  from alfsum_jax import flops
+
   cfg = t5_base_config()
   count, replicated = param_bytes_per_device(cfg, 1)
-  out = [f"t5-base: {count:,} parameters (d_model {cfg.d_model}, {cfg.num_layers}+{cfg.num_decoder_layers} "
-         f"layers, d_ff {cfg.d_ff}, {cfg.num_heads} heads, vocabulary {cfg.vocab_size}, tied head). "
-         f"AdamW state {ADAMW_BYTES} B/param = {replicated / GiB:.2f} GiB replicated.", ""]
-  out += ["| shape | source | target | train GFLOP / example | activations MiB / example | with remat MiB |",
-          "|---|---|---|---|---|---|"]
+  out = [
+    f"t5-base: {count:,} parameters (d_model {cfg.d_model}, {cfg.num_layers}+{cfg.num_decoder_layers} "
+    f"layers, d_ff {cfg.d_ff}, {cfg.num_heads} heads, vocabulary {cfg.vocab_size}, tied head). "
+    f"AdamW state {ADAMW_BYTES} B/param = {replicated / GiB:.2f} GiB replicated.",
+    "",
+  ]
+  out += [
+    "| shape | source | target | train GFLOP / example | activations MiB / example | with remat MiB |",
+    "|---|---|---|---|---|---|",
+  ]
   per_shape = {}
   for name, s, t in SHAPES:
     fl = flops.TRAIN_MULTIPLIER * flops.t5_forward_flops(cfg, 1, s, t)
     act, act_remat = activation_bytes(cfg, s, t), activation_bytes(cfg, s, t, remat=True)
     per_shape[name] = (fl, act, act_remat)
-    out.append(f"| {name} | {s} | {t} | {fl / 1e9:.1f} | {act / 2**20:.1f} | {act_remat / 2**20:.1f} |")
-  out += ["", f"Per device, bf16 compute with f32 parameters; usable memory {USABLE:.0%} of HBM minus "
-          f"{WORKSPACE / GiB:.0f} GiB workspace; time per epoch of {EPOCH_EXAMPLES:,} examples at "
-          f"{mfu:.0%} MFU (FLOPs counted on the padded shapes above); steps per epoch at a global batch of "
-          f"{global_batch}.", ""]
-  out += ["| setup | devices | shape | params+opt GiB/device (replicated / FSDP) | max batch/device "
-          "(replicated / FSDP / FSDP+remat) | epoch s at MFU | examples/s | steps/epoch |",
-          "|---|---|---|---|---|---|---|---|"]
+    out.append(
+      f"| {name} | {s} | {t} | {fl / 1e9:.1f} | {act / 2**20:.1f} | {act_remat / 2**20:.1f} |"
+    )
+  out += [
+    "",
+    f"Per device, bf16 compute with f32 parameters; usable memory {USABLE:.0%} of HBM minus "
+    f"{WORKSPACE / GiB:.0f} GiB workspace; time per epoch of {EPOCH_EXAMPLES:,} examples at "
+    f"{mfu:.0%} MFU (FLOPs counted on the padded shapes above); steps per epoch at a global batch of "
+    f"{global_batch}.",
+    "",
+  ]
+  out += [
+    "| setup | devices | shape | params+opt GiB/device (replicated / FSDP) | max batch/device "
+    "(replicated / FSDP / FSDP+remat) | epoch s at MFU | examples/s | steps/epoch |",
+    "|---|---|---|---|---|---|---|---|",
+  ]
   for setup, hw_name, n in SETUPS:
     hw = HARDWARE[hw_name]
     _, sharded = param_bytes_per_device(cfg, n)
     budget = hw["hbm"] * USABLE - WORKSPACE
     for name, _, _ in SHAPES:
       fl, act, act_remat = per_shape[name]
-      fits = [max(int((budget - p) // x), 0) for p, x in ((replicated, act), (sharded, act), (sharded, act_remat))]
+      fits = [
+        max(int((budget - p) // x), 0)
+        for p, x in ((replicated, act), (sharded, act), (sharded, act_remat))
+      ]
       rate = n * hw["peak"] * mfu / fl
-      out.append(f"| {setup} | {n} | {name} | {replicated / GiB:.2f} / {sharded / GiB:.2f} | "
-                 f"{fits[0]} / {fits[1]} / {fits[2]} | {EPOCH_EXAMPLES / rate:.1f} | {rate:,.0f} | "
-                 f"{-(-EPOCH_EXAMPLES // global_batch)} |")
+      out.append(
+        f"| {setup} | {n} | {name} | {replicated / GiB:.2f} / {sharded / GiB:.2f} | "
+        f"{fits[0]} / {fits[1]} / {fits[2]} | {EPOCH_EXAMPLES / rate:.1f} | {rate:,.0f} | "
+        f"{-(-EPOCH_EXAMPLES // global_batch)} |"
+      )
   return "\n".join(out)
 
 
@@ -236,16 +285,22 @@ def analytic_tables(mfu: float, global_batch: int) -> str:
 
 def main() -> None:
   parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--data_dir", default="", help="preprocessed data; default: a synthetic set made in --out")
+  parser.add_argument(
+    "--data_dir", default="", help="preprocessed data; default: a synthetic set made in --out"
+  )
   parser.add_argument("--devices", default="1,2,4,8", help="fake CPU device counts, one run each")
-  parser.add_argument("--processes", type=int, default=2, help="also N processes x 1 device (0: skip)")
+  parser.add_argument(
+    "--processes", type=int, default=2, help="also N processes x 1 device (0: skip)"
+  )
   parser.add_argument("--steps", type=int, default=12)
   parser.add_argument("--warmup", type=int, default=2, help="first steps left out of the rates")
   parser.add_argument("--batch", type=int, default=16, help="global batch, the same in every run")
   parser.add_argument("--out", default="", help="workdirs (default: a temporary folder)")
   parser.add_argument("--analytic_only", action="store_true")
   parser.add_argument("--mfu", type=float, default=0.35, help="assumed model FLOPs utilisation")
-  parser.add_argument("--global_batch", type=int, default=128, help="for steps per epoch in the plan")
+  parser.add_argument(
+    "--global_batch", type=int, default=128, help="for steps per epoch in the plan"
+  )
   args = parser.parse_args()
   sys.path.insert(0, REPO_ROOT)
   if not args.analytic_only:
@@ -259,9 +314,14 @@ def main() -> None:
     for name, devices, processes in plan:
       run = run_one(name, devices, processes, config_arg, os.path.join(out, name.replace(" ", "_")))
       results.append(summarize(run, args.warmup))
-      print(f"# {name}: {results[-1]['steps_per_sec']:.2f} steps/s, run {run['wall_s']:.0f} s", file=sys.stderr)
-    print(f"## Measured: T5 smoke (configs/t5.py:smoke), global batch {args.batch}, {args.steps} steps, "
-          f"rates over steps {args.warmup + 1}-{args.steps}, {os.cpu_count()} CPU core(s)\n")
+      print(
+        f"# {name}: {results[-1]['steps_per_sec']:.2f} steps/s, run {run['wall_s']:.0f} s",
+        file=sys.stderr,
+      )
+    print(
+      f"## Measured: T5 smoke (configs/t5.py:smoke), global batch {args.batch}, {args.steps} steps, "
+      f"rates over steps {args.warmup + 1}-{args.steps}, {os.cpu_count()} CPU core(s)\n"
+    )
     print(measured_table(results))
     print("\nTrain loss per step:\n")
     print(loss_table(results))

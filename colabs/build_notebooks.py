@@ -58,8 +58,8 @@ def load_config(path, arg=""):
 print(f"python: {sys.executable}\nalfsum_jax: {alfsum_jax.__file__}\n"
       f"jax {jax.__version__}: {jax.device_count()} {jax.devices()[0].platform} device(s); Colab: {IN_COLAB}")'''
 
-COMMON_PARAMETERS = r'''REPO_URL = os.environ.get("ALFSUM_REPO_URL", "https://github.com/YOUR_ORG/alfsum_jax.git")   # Colab only
-CACHE_DIR = os.environ.get("ALFSUM_CACHE_DIR", "jax_cache")   # persistent compilation cache'''
+COMMON_PARAMETERS = r"""REPO_URL = os.environ.get("ALFSUM_REPO_URL", "https://github.com/YOUR_ORG/alfsum_jax.git")   # Colab only
+CACHE_DIR = os.environ.get("ALFSUM_CACHE_DIR", "jax_cache")   # persistent compilation cache"""
 
 MARKDOWN_TABLE = r'''from IPython.display import Markdown, display
 
@@ -73,14 +73,18 @@ def markdown_table(header, rows):
 
 
 def _parameters(body: str) -> str:
-  return ("# Parameters: edit here, or set the ALFSUM_* environment variables (the tests make the run tiny).\n"
-          "import os\n\n" + body.strip() + "\n" + COMMON_PARAMETERS)
+  return (
+    "# Parameters: edit here, or set the ALFSUM_* environment variables (the tests make the run tiny).\n"
+    "import os\n\n" + body.strip() + "\n" + COMMON_PARAMETERS
+  )
 
 
 # ----------------------------------------------------------------------------- quickstart
 
 QUICKSTART = [
-    ("markdown", r'''# alfsum_jax quickstart: train a small T5 to summarize robot trajectories
+  (
+    "markdown",
+    r"""# alfsum_jax quickstart: train a small T5 to summarize robot trajectories
 
 This notebook runs the project's offline quickstart step by step with library calls:
 
@@ -94,8 +98,11 @@ This notebook runs the project's offline quickstart step by step with library ca
 The synthetic data only checks that everything works; for the paper's experiments preprocess the real
 ALFRED `json_2.1.0` (see README.md) and use `configs/t5.py`. The defaults take a few CPU minutes; any
 accelerator runtime is faster. To train again from step 0, delete `WORKDIR` first (a run resumes from its
-last checkpoint).'''),
-    ("parameters", _parameters(r'''
+last checkpoint).""",
+  ),
+  (
+    "parameters",
+    _parameters(r"""
 NUM_TRAIN = int(os.environ.get("ALFSUM_NUM_TRAIN", 600))      # synthetic train trajectories (3 annotations each)
 NUM_VALID = int(os.environ.get("ALFSUM_NUM_VALID", 40))       # valid_seen and valid_unseen trajectories each
 SPM_VOCAB = int(os.environ.get("ALFSUM_SPM_VOCAB", 600))      # SentencePiece vocabulary size
@@ -103,10 +110,13 @@ STEPS = int(os.environ.get("ALFSUM_STEPS", 600))              # train steps (glo
 EVAL_EXAMPLES = int(os.environ.get("ALFSUM_EVAL_EXAMPLES", 0))  # periodic eval on this many (0: all)
 DATA_ROOT = os.environ.get("ALFSUM_DATA_ROOT", "colab_data")
 WORKDIR = os.environ.get("ALFSUM_WORKDIR", "runs/colab_quickstart")
-''')),
-    ("code", SETUP),
-    ("markdown", "## 1. Data: synthetic trajectories -> shards + tokenizer"),
-    ("code", r'''import tensorflow_datasets as tfds
+"""),
+  ),
+  ("code", SETUP),
+  ("markdown", "## 1. Data: synthetic trajectories -> shards + tokenizer"),
+  (
+    "code",
+    r"""import tensorflow_datasets as tfds
 from alfsum_jax.data import preprocess, synthetic
 
 tfds.disable_progress_bar()   # the shard writer's bars; the summary table below says what was written
@@ -116,14 +126,20 @@ alfred_root, split_file = synthetic.write_synthetic_alfred(
     num_valid_unseen=NUM_VALID)
 manifest = preprocess.preprocess(alfred_root, split_file, DATA_DIR, spm_vocab_size=SPM_VOCAB, show_progress=False)
 print(preprocess.summary_table(manifest))
-print("tokenizers:", {name: info["vocab_size"] for name, info in manifest["tokenizers"].items()})'''),
-    ("markdown", r'''## 2. Train
+print("tokenizers:", {name: info["vocab_size"] for name, info in manifest["tokenizers"].items()})""",
+  ),
+  (
+    "markdown",
+    r"""## 2. Train
 
 `configs/quickstart.py` is the README's main command (`python -m alfsum_jax.main --config
 configs/quickstart.py`); here the same config is built in Python and a few fields are changed.
 `train_and_evaluate` writes checkpoints, `metrics.jsonl`, TensorBoard events and `curves.png` under
-`WORKDIR` and returns the last evaluation.'''),
-    ("code", r'''from alfsum_jax import runner, train
+`WORKDIR` and returns the last evaluation.""",
+  ),
+  (
+    "code",
+    r"""from alfsum_jax import runner, train
 
 config = load_config("configs/quickstart.py", f"data_dir={DATA_DIR},steps={STEPS}")
 config.log_every = max(1, min(config.log_every, STEPS // 10))
@@ -131,9 +147,12 @@ config.evals.valid_seen.max_examples = EVAL_EXAMPLES
 print(f"model {config.model.name} {dict(config.model.t5)}\nbatch {config.data.batch_size}, "
       f"{config.num_train_steps} steps, {config.data.source_view} -> {config.data.target_view}")
 result = train.train_and_evaluate(config, WORKDIR)
-runner.print_tables(result)'''),
-    ("markdown", "## 3. Learning curves"),
-    ("code", r'''from IPython.display import Image
+runner.print_tables(result)""",
+  ),
+  ("markdown", "## 3. Learning curves"),
+  (
+    "code",
+    r"""from IPython.display import Image
 from alfsum_jax import metric_writers
 
 png = metric_writers.plot_curves(WORKDIR)
@@ -141,14 +160,21 @@ display(Image(filename=png))
 train_rows = [r for r in metric_writers.read_metrics(WORKDIR) if "train/loss" in r]
 print("step  train/loss  tokens/s")
 for r in train_rows[-5:]:
-  print(f"{r['step']:4d}  {r['train/loss']:10.4f}  {r['train/tokens_per_sec']:8.0f}")'''),
-    ("markdown", r'''## 4. Evaluate
+  print(f"{r['step']:4d}  {r['train/loss']:10.4f}  {r['train/tokens_per_sec']:8.0f}")""",
+  ),
+  (
+    "markdown",
+    r"""## 4. Evaluate
 
 `run_eval` is `main --mode=eval`: the last checkpoint on `config.eval_split` (valid_seen, the paper's
 dedup subset), both metric protocols, `eval/metrics_*.json` and one prediction per example in
-`eval/predictions_*.jsonl`.'''),
-    ("code", r'''eval_result = runner.run_eval(config, WORKDIR)'''),
-    ("code", MARKDOWN_TABLE + r'''
+`eval/predictions_*.jsonl`.""",
+  ),
+  ("code", r"""eval_result = runner.run_eval(config, WORKDIR)"""),
+  (
+    "code",
+    MARKDOWN_TABLE
+    + r"""
 
 
 import json
@@ -157,29 +183,38 @@ with open(os.path.join(WORKDIR, "eval", "predictions_valid_seen_dedup.jsonl")) a
   predictions = [json.loads(line) for line in f]
 print(f"{len(predictions)} predictions; the first 10:")
 markdown_table(["input (PDDL)", "reference", "prediction"],
-               [(p["input"][:90], p["reference"], p["prediction"]) for p in predictions[:10]])'''),
+               [(p["input"][:90], p["reference"], p["prediction"]) for p in predictions[:10]])""",
+  ),
 ]
 
 # ----------------------------------------------------------------------------- explore ALFRED
 
 EXPLORE = [
-    ("markdown", r'''# Exploring ALFRED's text views
+  (
+    "markdown",
+    r"""# Exploring ALFRED's text views
 
 What the models read and write, measured: the text views of one episode (`alfsum_jax.data.views`), the
 lengths of summaries, instructions, PDDL plans and low-level actions in words and in SentencePiece
 tokens, how many inputs the configs' largest buckets truncate, and the paper's validation dedup.
 
 It reads the real ALFRED data in `../shared/alfred` (next to the checkout) when it is there, or any
-`json_2.1.0` folder / `.tar.*` archive given as `ALFRED_ROOT`; otherwise it makes **synthetic** data.'''),
-    ("parameters", _parameters(r'''
+`json_2.1.0` folder / `.tar.*` archive given as `ALFRED_ROOT`; otherwise it makes **synthetic** data.""",
+  ),
+  (
+    "parameters",
+    _parameters(r"""
 DATA = os.environ.get("ALFSUM_EXPLORE_DATA", "auto")           # auto | real | synthetic
 ALFRED_ROOT = os.environ.get("ALFSUM_ALFRED_ROOT", "")          # json_2.1.0 folder or .tar.* archive
 SPLIT_FILE = os.environ.get("ALFSUM_SPLIT_FILE", "")            # oct21.json
 NUM_SYNTHETIC = int(os.environ.get("ALFSUM_NUM_TRAIN", 300))    # synthetic train trajectories
 SPM_VOCAB = int(os.environ.get("ALFSUM_SPM_VOCAB", 4000))       # as the preprocessing's default
-''')),
-    ("code", SETUP),
-    ("code", r'''import time
+"""),
+  ),
+  ("code", SETUP),
+  (
+    "code",
+    r"""import time
 from alfsum_jax.data import alfred, synthetic
 
 shared = REPO.parent / "shared" / "alfred"
@@ -198,9 +233,12 @@ print(f"{SOURCE} data from {provenance['source']} in {time.perf_counter() - star
       f"absent splits: {provenance['absent_splits'] or 'none'}")
 for split, result in results.items():
   print(f"{split}: {len(result.examples)} examples of {result.trajectories} trajectories, "
-        f"{len(result.rejected)} rejected")'''),
-    ("markdown", "## One episode, every text view"),
-    ("code", r'''train_examples = results["train"].examples
+        f"{len(result.rejected)} rejected")""",
+  ),
+  ("markdown", "## One episode, every text view"),
+  (
+    "code",
+    r"""train_examples = results["train"].examples
 example = train_examples[0]
 same_trajectory = [e for e in train_examples if e.task == example.task]
 print(f"task {example.task} ({example.task_type}, scene {example.scene})")
@@ -210,13 +248,20 @@ for view in ("summary", "instructions", "pddl", "actions", "actions_compact"):
   print(f"{view:>16}: {getattr(example, view)}\n")
 print("the other annotations of this trajectory:")
 for e in same_trajectory:
-  print(f"  [{e.repeat_idx}] {e.summary}")'''),
-    ("markdown", r'''## Lengths in words and in SentencePiece tokens
+  print(f"  [{e.repeat_idx}] {e.summary}")""",
+  ),
+  (
+    "markdown",
+    r"""## Lengths in words and in SentencePiece tokens
 
 Tokens as the T5 models see them: a SentencePiece model trained on the train texts, as the
 preprocessing does. "truncated" counts texts (+ EOS) longer than the largest bucket of `configs/t5.py`
-for that view, which the input pipeline cuts.'''),
-    ("code", MARKDOWN_TABLE + r'''
+for that view, which the input pipeline cuts.""",
+  ),
+  (
+    "code",
+    MARKDOWN_TABLE
+    + r"""
 
 
 import tempfile
@@ -244,8 +289,11 @@ for view, bucket in largest_bucket.items():
                f"{np.mean(pieces + 1 > bucket):.2%}"))
 print(f"train split, {len(train_examples)} annotations; SentencePiece vocabulary {spm.vocab_size}")
 markdown_table(["view", "words mean", "words p50", "tokens mean", "p50", "p90", "p99", "max",
-                "largest bucket", "truncated"], rows)'''),
-    ("code", r'''import matplotlib.pyplot as plt
+                "largest bucket", "truncated"], rows)""",
+  ),
+  (
+    "code",
+    r"""import matplotlib.pyplot as plt
 
 fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
 for ax, view in zip(axes, ("summary", "instructions", "pddl", "actions")):
@@ -256,13 +304,19 @@ for ax, view in zip(axes, ("summary", "instructions", "pddl", "actions")):
   ax.legend(fontsize=8)
 axes[0].set_ylabel("train annotations")
 fig.tight_layout()
-plt.show()'''),
-    ("markdown", r'''## The paper's dedup
+plt.show()""",
+  ),
+  (
+    "markdown",
+    r"""## The paper's dedup
 
 A validation trajectory whose high-level PDDL sequence (the `(action, args)` steps without `NoOp`) also
 occurs in train is removed; on the real valid_seen this leaves 244 of 820 annotations (70 of 251
-trajectories).'''),
-    ("code", r'''import collections
+trajectories).""",
+  ),
+  (
+    "code",
+    r"""import collections
 
 rows = []
 for split, result in results.items():
@@ -280,13 +334,16 @@ if "valid_seen" in results:
     by_type[e.task_type][0] += 1
     by_type[e.task_type][1] += not e.pddl_in_train
   markdown_table(["valid_seen task type", "examples", "kept by the dedup"],
-                 sorted((t, n, kept) for t, (n, kept) in by_type.items()))'''),
+                 sorted((t, n, kept) for t, (n, kept) in by_type.items()))""",
+  ),
 ]
 
 # ----------------------------------------------------------------------------- summarize
 
 SUMMARIZE = [
-    ("markdown", r'''# Summarize a robot's trajectory
+  (
+    "markdown",
+    r"""# Summarize a robot's trajectory
 
 Load a trained model and summarize what a robot did:
 
@@ -298,8 +355,11 @@ Load a trained model and summarize what a robot did:
 
 The input is an ALFRED `traj_data.json` (its PDDL plan or low-level actions, whichever view the model
 reads) or a log typed in that view. Decoding is `alfsum_jax.predict.predict_texts` (greedy, or beam
-search with `BEAM_SIZE > 1`).'''),
-    ("parameters", _parameters(r'''
+search with `BEAM_SIZE > 1`).""",
+  ),
+  (
+    "parameters",
+    _parameters(r"""
 WORKDIR = os.environ.get("ALFSUM_WORKDIR", "runs/colab_quickstart")          # a trained run
 CONFIG_FILE = os.environ.get("ALFSUM_CONFIG_FILE", "configs/quickstart.py")   # the config it was trained with
 CONFIG_ARG = os.environ.get("ALFSUM_CONFIG_ARG", "data_dir=colab_data/synthetic")
@@ -307,9 +367,12 @@ HF_T5_DIR = os.environ.get("ALFSUM_HF_T5_DIR", "")       # instead of WORKDIR: a
 TRAJECTORY = os.environ.get("ALFSUM_TRAJECTORY", "")     # a traj_data.json; empty: a new synthetic one
 TYPED_LOG = os.environ.get("ALFSUM_TYPED_LOG", "")       # empty: an example in the model's input view
 BEAM_SIZE = int(os.environ.get("ALFSUM_BEAM_SIZE", 1))
-''')),
-    ("code", SETUP),
-    ("code", r'''from alfsum_jax import train
+"""),
+  ),
+  ("code", SETUP),
+  (
+    "code",
+    r"""from alfsum_jax import train
 
 if HF_T5_DIR:   # a pretrained / fine-tuned Hugging Face T5 and its tokenizer, through t5_hf.from_pretrained
   config = load_config("configs/t5.py", f"input=pddl,target=summary,init_from={HF_T5_DIR}")
@@ -320,9 +383,12 @@ else:
   exp, variables, step = train.load_for_inference(config, WORKDIR)   # {'params': ..., **model state}
 n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
 print(f"{type(exp.module).__name__} with {n_params:,} parameters, step {step}: "
-      f"{exp.spec.source_view} -> {exp.spec.target_view}")'''),
-    ("markdown", "## A trajectory file"),
-    ("code", r'''import json, tempfile
+      f"{exp.spec.source_view} -> {exp.spec.target_view}")""",
+  ),
+  ("markdown", "## A trajectory file"),
+  (
+    "code",
+    r"""import json, tempfile
 from alfsum_jax import predict
 from alfsum_jax.data import alfred, synthetic
 
@@ -335,9 +401,12 @@ with open(TRAJECTORY, "rb") as f:
   episode = alfred.example_from_json_bytes(f.read(), path=TRAJECTORY)
 source = predict.source_text(TRAJECTORY, exp.spec.source_view)
 print(f"{TRAJECTORY}\n  pddl:    {episode.pddl}\n  actions: {episode.actions_compact}\n"
-      f"  a human summary in the file: {episode.summary}")'''),
-    ("markdown", "## A typed log"),
-    ("code", r'''EXAMPLE_LOGS = {
+      f"  a human summary in the file: {episode.summary}")""",
+  ),
+  ("markdown", "## A typed log"),
+  (
+    "code",
+    r"""EXAMPLE_LOGS = {
     "pddl": "GotoLocation countertop, PickupObject mug, GotoLocation microwave, HeatObject mug, "
             "GotoLocation diningtable, PutObject mug diningtable",
     "actions": "RotateLeft, MoveAhead, MoveAhead, PickupObject mug, RotateRight, MoveAhead, OpenObject microwave, "
@@ -349,18 +418,23 @@ inputs = [source, predict.source_text(typed, exp.spec.source_view)]
 outputs = predict.predict_texts(exp, variables, inputs, max_len=config.decode.max_len or 64, beam_size=BEAM_SIZE,
                                 length_penalty=config.decode.length_penalty)
 for name, text, output in zip(("trajectory", "typed log"), inputs, outputs):
-  print(f"{name}\n  input ({exp.spec.source_view}): {text}\n  {exp.spec.target_view}: {output}\n")'''),
+  print(f"{name}\n  input ({exp.spec.source_view}): {text}\n  {exp.spec.target_view}: {output}\n")""",
+  ),
 ]
 
-NOTEBOOKS = {"quickstart.ipynb": QUICKSTART, "explore_alfred.ipynb": EXPLORE, "summarize.ipynb": SUMMARIZE}
+NOTEBOOKS = {
+  "quickstart.ipynb": QUICKSTART,
+  "explore_alfred.ipynb": EXPLORE,
+  "summarize.ipynb": SUMMARIZE,
+}
 
 
 def build(name: str) -> nbformat.NotebookNode:
   nb = v4.new_notebook()
   nb.metadata = {
-      "kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
-      "language_info": {"name": "python"},
-      "colab": {"provenance": [], "name": name},
+    "kernelspec": {"display_name": "Python 3", "language": "python", "name": "python3"},
+    "language_info": {"name": "python"},
+    "colab": {"provenance": [], "name": name},
   }
   stem = name.split(".")[0]
   for i, (kind, source) in enumerate(NOTEBOOKS[name]):
@@ -393,7 +467,9 @@ def main() -> int:
         f.write(text)
       print(f"wrote {path}")
   if stale:
-    print(f"out of date (run python colabs/build_notebooks.py): {', '.join(stale)}", file=sys.stderr)
+    print(
+      f"out of date (run python colabs/build_notebooks.py): {', '.join(stale)}", file=sys.stderr
+    )
   return 1 if stale else 0
 
 

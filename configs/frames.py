@@ -16,8 +16,9 @@ from alfsum_jax import config_lib
 
 
 def get_config(arg=None):
-  a = config_lib.parse_arg(arg, input="images", target="summary", model="", smoke=False,
-                           data_dir="data/alfred")
+  a = config_lib.parse_arg(
+    arg, input="images", target="summary", model="", smoke=False, data_dir="data/alfred"
+  )
   c = config_lib.base_config()
   source = config_lib.view(a.input)
   c.model.name = a.model or ("rnn_frames" if source is None else "multimodal")

@@ -13,7 +13,9 @@ def get_config(arg=None):
   a = config_lib.parse_arg(arg, data_dir="data/synthetic", steps=600)
   c = config_lib.base_config()
   c.model.name = "t5"
-  c.model.t5.update(dict(preset="tiny", d_model=128, d_ff=256, d_kv=32, num_layers=2, dropout_rate=0.0))
+  c.model.t5.update(
+    dict(preset="tiny", d_model=128, d_ff=256, d_kv=32, num_layers=2, dropout_rate=0.0)
+  )
   c.data.data_dir = a.data_dir
   c.data.source_view, c.data.target_view = "pddl", "summary"
   c.data.source_buckets, c.data.target_buckets = (32, 64), (16, 32)

@@ -13,8 +13,16 @@ from alfsum_jax import config_lib
 
 
 def get_config(arg=None):
-  a = config_lib.parse_arg(arg, input="pddl", target="summary", size="small", smoke=False, init_from="",
-                           tokenizer="", data_dir="data/alfred")
+  a = config_lib.parse_arg(
+    arg,
+    input="pddl",
+    target="summary",
+    size="small",
+    smoke=False,
+    init_from="",
+    tokenizer="",
+    data_dir="data/alfred",
+  )
   c = config_lib.base_config()
   c.model.name = "t5"
   c.model.t5.preset = a.size
@@ -31,7 +39,7 @@ def get_config(arg=None):
   # Batches of similar lengths (sorted in windows of 16 batches): on ALFRED 0.70 of the padded
   # tokens are real against 0.40 for random batches (instructions, actions inputs).
   c.data.length_grouping = 16
-  if a.init_from:   # fine-tuning a pretrained t5-base as the paper does
+  if a.init_from:  # fine-tuning a pretrained t5-base as the paper does
     c.optimizer.update(dict(name="adamw", learning_rate=3e-4, warmup_steps=100, weight_decay=0.0))
   if a.smoke:
     config_lib.apply_smoke(c)

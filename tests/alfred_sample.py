@@ -8,8 +8,13 @@ import subprocess
 import tarfile
 
 
-def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("train", 40), ("valid_seen", 15)),
-                        extra: tuple[tuple[str, str], ...] = ()):
+def small_alfred_sample(
+  archive: str,
+  split_file: str,
+  out_dir: str,
+  counts=(("train", 40), ("valid_seen", 15)),
+  extra: tuple[tuple[str, str], ...] = (),
+):
   """Extracts the first trajectories of each split that the split file lists, plus the ``extra``
   ``(split, task)`` ones (archive order, GNU tar); writes a matching split file with only
   their entries. Returns ``(alfred_root, split_file)``."""
@@ -21,10 +26,12 @@ def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("t
   missing_extra = set(extra)
   # GNU tar lists (and later extracts) the 1.3 GB archive in seconds; Python's tarfile, reading
   # every member header in Python, took ~40 s for the same pass.
-  names = subprocess.run(["tar", "-tJf", archive], check=True, capture_output=True, text=True).stdout.split("\n")
+  names = subprocess.run(
+    ["tar", "-tJf", archive], check=True, capture_output=True, text=True
+  ).stdout.split("\n")
   members = []
   for name in names:
-    parts = name.split("/")   # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
+    parts = name.split("/")  # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
     if len(parts) != 5 or parts[-1] != "traj_data.json":
       continue
     split, task = parts[1], "/".join(parts[2:4])
@@ -37,8 +44,20 @@ def small_alfred_sample(archive: str, split_file: str, out_dir: str, counts=(("t
     if not missing_extra and all(len(chosen[s]) >= wanted[s] for s in wanted):
       break
   os.makedirs(out_dir, exist_ok=True)
-  subprocess.run(["tar", "-xJf", archive, "-C", out_dir, "--no-same-owner", "--no-same-permissions", "--", *members],
-                 check=True)
+  subprocess.run(
+    [
+      "tar",
+      "-xJf",
+      archive,
+      "-C",
+      out_dir,
+      "--no-same-owner",
+      "--no-same-permissions",
+      "--",
+      *members,
+    ],
+    check=True,
+  )
   assert not missing_extra, missing_extra
   assert all(len(chosen[s]) >= wanted[s] for s in wanted), {s: len(v) for s, v in chosen.items()}
   reduced = {s: [e for e in entries[s] if e["task"] in set(chosen.get(s, ()))] for s in entries}

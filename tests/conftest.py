@@ -18,8 +18,9 @@ import pathlib
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # One persistent XLA compilation cache for the whole session, subprocesses included: many tests
 # compile the same tiny models, and a cached executable is the same program (bitwise results).
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:   # .ci/run sets one for all pytest-xdist workers
-  import tempfile  # pylint: disable=g-import-not-at-top
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # .ci/run sets one for all pytest-xdist workers
+  import tempfile
+
   os.environ["JAX_COMPILATION_CACHE_DIR"] = tempfile.mkdtemp(prefix="alfsum_xla_cache_")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The suite is bound by XLA:CPU compile time (a tiny T5 train step: 20-60 s here). LLVM's expensive
@@ -27,14 +28,17 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # took 30% less time (measured on tests/test_visual_rows.py::test_images_to_text: 269 s -> 191 s).
 # Dots and convolutions run in the same runtime libraries either way. ALFSUM_TEST_FULL_XLA_OPT=1
 # keeps XLA's defaults. Tests that give a subprocess its own XLA_FLAGS prepend ALFSUM_TEST_XLA_FLAGS.
-TEST_XLA_FLAGS = ("" if os.environ.get("ALFSUM_TEST_FULL_XLA_OPT") == "1" else
-                  "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+TEST_XLA_FLAGS = (
+  ""
+  if os.environ.get("ALFSUM_TEST_FULL_XLA_OPT") == "1"
+  else "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+)
 os.environ["ALFSUM_TEST_XLA_FLAGS"] = TEST_XLA_FLAGS
 if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-import pytest  # pylint: disable=wrong-import-position
+import pytest
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 ALFRED_SHARED = REPO_ROOT.parent / "shared" / "alfred"
@@ -45,8 +49,16 @@ ALFRED_SPLIT_FILE = "oct21.json"
 # The longest test files, longest first (as seen in CI runs). ``pytest -n 2 --dist loadfile`` hands whole
 # files to the two workers in collection order, so starting with these keeps one worker from
 # being left alone with a long file at the end (longest-first scheduling).
-LONG_FILES = ("test_visual_rows.py", "test_reliability_train.py", "test_t5.py", "test_data_real.py",
-              "test_train.py", "test_notebooks.py", "test_multiprocess.py", "test_steps.py")
+LONG_FILES = (
+  "test_visual_rows.py",
+  "test_reliability_train.py",
+  "test_t5.py",
+  "test_data_real.py",
+  "test_train.py",
+  "test_notebooks.py",
+  "test_multiprocess.py",
+  "test_steps.py",
+)
 
 
 def pytest_collection_modifyitems(items):
@@ -54,7 +66,9 @@ def pytest_collection_modifyitems(items):
     if "alfred_shared" in getattr(item, "fixturenames", ()):
       item.add_marker(pytest.mark.real_data)
   rank = {name: i for i, name in enumerate(LONG_FILES)}
-  items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))   # stable: order within a file kept
+  items.sort(
+    key=lambda item: rank.get(item.path.name, len(LONG_FILES))
+  )  # stable: order within a file kept
 
 
 # ----------------------------------------------------------------------------- real ALFRED data
@@ -95,7 +109,8 @@ class Preprocessed:
 @pytest.fixture(scope="session")
 def real_loaded(alfred_shared):
   """``load_alfred`` straight from the shared archive (no unpacking): ``(results, provenance)``."""
-  from alfsum_jax.data import alfred  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import alfred
+
   return alfred.load_alfred(alfred_shared.archive, alfred_shared.split_file)
 
 
@@ -106,7 +121,8 @@ def real_preprocessed(alfred_shared, real_loaded, tmp_path_factory) -> Preproces
   ``preprocess.preprocess`` is ``load_alfred`` + ``write_dataset``; the session's one load is
   reused here (the load through the command line is tested on a real sample in test_train.py).
   """
-  from alfsum_jax.data import preprocess  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import preprocess
+
   out = str(tmp_path_factory.mktemp("alfred_real_data"))
   manifest = preprocess.write_dataset(*real_loaded, out, show_progress=False)
   return Preprocessed(out, manifest, alfred_shared.archive, alfred_shared.split_file)
@@ -114,13 +130,19 @@ def real_preprocessed(alfred_shared, real_loaded, tmp_path_factory) -> Preproces
 
 # ----------------------------------------------------------------------------- synthetic data
 
-SYNTHETIC_SIZES = {"num_train": 60, "num_valid_seen": 12, "num_valid_unseen": 12, "num_annotations": 3}
+SYNTHETIC_SIZES = {
+  "num_train": 60,
+  "num_valid_seen": 12,
+  "num_valid_unseen": 12,
+  "num_annotations": 3,
+}
 
 
 @pytest.fixture(scope="session")
 def synthetic_alfred(tmp_path_factory) -> tuple[str, str]:
   """``(alfred_root, split_file)`` of a small synthetic dataset (read-only: do not modify)."""
-  from alfsum_jax.data import synthetic  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import synthetic
+
   out = tmp_path_factory.mktemp("synthetic_alfred")
   return synthetic.write_synthetic_alfred(str(out), seed=0, **SYNTHETIC_SIZES)
 
@@ -128,7 +150,8 @@ def synthetic_alfred(tmp_path_factory) -> tuple[str, str]:
 @pytest.fixture(scope="session")
 def synthetic_data(synthetic_alfred, tmp_path_factory) -> Preprocessed:
   """The synthetic dataset preprocessed (SentencePiece vocabulary ~300)."""
-  from alfsum_jax.data import preprocess  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import preprocess
+
   root, split_file = synthetic_alfred
   out = str(tmp_path_factory.mktemp("synthetic_data"))
   manifest = preprocess.preprocess(root, split_file, out, spm_vocab_size=300, show_progress=False)

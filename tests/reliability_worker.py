@@ -44,18 +44,34 @@ def get_config(arg=None):
 '''
 
 
-def write_config(path: str, repo_root: str, data_dir: str, *, num_train_steps: int, checkpoint_every: int = 1,
-                 keep_checkpoints: int = 2, log_every: int = 1) -> str:
+def write_config(
+  path: str,
+  repo_root: str,
+  data_dir: str,
+  *,
+  num_train_steps: int,
+  checkpoint_every: int = 1,
+  keep_checkpoints: int = 2,
+  log_every: int = 1,
+) -> str:
   with open(path, "w") as f:
-    f.write(CONFIG_FILE.format(t5_config=os.path.join(repo_root, "configs", "t5.py"), data_dir=data_dir,
-                               num_train_steps=num_train_steps, checkpoint_every=checkpoint_every,
-                               keep_checkpoints=keep_checkpoints, log_every=log_every))
+    f.write(
+      CONFIG_FILE.format(
+        t5_config=os.path.join(repo_root, "configs", "t5.py"),
+        data_dir=data_dir,
+        num_train_steps=num_train_steps,
+        checkpoint_every=checkpoint_every,
+        keep_checkpoints=keep_checkpoints,
+        log_every=log_every,
+      )
+    )
   return path
 
 
 def load_config(path: str):
   """``get_config()`` of a config file, as ``--config path`` gives it."""
-  import importlib.util  # pylint: disable=import-outside-toplevel
+  import importlib.util
+
   spec = importlib.util.spec_from_file_location(f"crash_config_{abs(hash(path))}", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
@@ -63,11 +79,16 @@ def load_config(path: str):
 
 
 def compilation_cache_env(cache_dir: str) -> dict:
-  return {"JAX_COMPILATION_CACHE_DIR": cache_dir, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
-          "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
+  return {
+    "JAX_COMPILATION_CACHE_DIR": cache_dir,
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+    "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+  }
 
 
-def run_training(config_path: str, workdir: str, log_path: str, cache_dir: str, poison_step: int | None = None):
+def run_training(
+  config_path: str, workdir: str, log_path: str, cache_dir: str, poison_step: int | None = None
+):
   """The body of one training process (a fork-server child): train, output into ``log_path``.
 
   ``poison_step``: the loss weights of that step's batch are NaN (the test's NaN injection).
@@ -78,13 +99,15 @@ def run_training(config_path: str, workdir: str, log_path: str, cache_dir: str, 
   sys.stdout = os.fdopen(1, "w", buffering=1, closefd=False)
   sys.stderr = os.fdopen(2, "w", buffering=1, closefd=False)
   print(f"child {os.getpid()} starts", flush=True)
-  import jax  # pylint: disable=import-outside-toplevel
-  import numpy as np  # pylint: disable=import-outside-toplevel
-  jax.config.update("jax_platforms", "cpu")   # bitwise comparisons are made on CPU
-  jax.config.update("jax_compilation_cache_dir", cache_dir)   # jax was imported before: no env vars
+  import jax
+  import numpy as np
+
+  jax.config.update("jax_platforms", "cpu")  # bitwise comparisons are made on CPU
+  jax.config.update("jax_compilation_cache_dir", cache_dir)  # jax was imported before: no env vars
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-  from alfsum_jax import train  # pylint: disable=import-outside-toplevel
+  from alfsum_jax import train
+
   config = load_config(config_path)
   if poison_step is not None:
     original = train.sharding.global_batch
@@ -93,8 +116,11 @@ def run_training(config_path: str, workdir: str, log_path: str, cache_dir: str, 
     def poisoned(local, mesh):
       calls[0] += 1
       if calls[0] == poison_step:
-        local = dict(local, decoder_loss_weights=np.full_like(local["decoder_loss_weights"], np.nan))
+        local = dict(
+          local, decoder_loss_weights=np.full_like(local["decoder_loss_weights"], np.nan)
+        )
       return original(local, mesh)
+
     train.sharding.global_batch = poisoned
   try:
     train.train_and_evaluate(config, workdir)

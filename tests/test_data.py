@@ -19,7 +19,9 @@ from alfsum_jax.data.views import FieldError
 # ============================================================================= views
 
 
-@pytest.mark.parametrize("raw, expected", [
+@pytest.mark.parametrize(
+  "raw, expected",
+  [
     ("Put the mug on the table.", "Put the mug on the table."),
     ("  Put  the\tmug\non the   table.  ", "Put the mug on the table."),
     ("Put the mug on the table .", "Put the mug on the table."),
@@ -27,55 +29,88 @@ from alfsum_jax.data.views import FieldError
     ("Turn on the lamp..", "Turn on the lamp."),
     ("Turn on the lamp. . .", "Turn on the lamp."),
     ("Really?!", "Really?"),
-    ("Wait... then go.", "Wait... then go."),          # only the final run collapses
-    ("put a clean slice of lettuce on to the counter", "put a clean slice of lettuce on to the counter"),
-    ("PUT The Mug", "PUT The Mug"),                     # case kept
+    ("Wait... then go.", "Wait... then go."),  # only the final run collapses
+    (
+      "put a clean slice of lettuce on to the counter",
+      "put a clean slice of lettuce on to the counter",
+    ),
+    ("PUT The Mug", "PUT The Mug"),  # case kept
     ("\x08Put cold lettuce in the sink.", "Put cold lettuce in the sink."),  # real train data
     ("a\x00b\x1bc", "abc"),
     ("  \n\t ", ""),
     ("", ""),
-])
+  ],
+)
 def test_normalize_text(raw, expected):
   assert views.normalize_text(raw) == expected
 
 
-@pytest.mark.parametrize("object_id, expected", [
+@pytest.mark.parametrize(
+  "object_id, expected",
+  [
     ("AlarmClock|-01.35|+01.24|-00.65", "alarmclock"),
     ("Microwave|-00.37|+01.11|+00.43", "microwave"),
     ("Apple|-01.49|+00.97|-01.03|AppleSliced_1", "applesliced"),
     ("Bread|+00.10|+00.95|-02.20|BreadSliced_10", "breadsliced"),
-    ("Sink|-04.19|+00.92|+03.28|SinkBasin", "sinkbasin"),   # fifth field without a _N suffix
+    ("Sink|-04.19|+00.92|+03.28|SinkBasin", "sinkbasin"),  # fifth field without a _N suffix
     ("Bathtub|-01.55|+00.36|+00.63|BathtubBasin", "bathtubbasin"),
     ("Mug", "mug"),
-])
+  ],
+)
 def test_object_type(object_id, expected):
   assert views.object_type(object_id) == expected
 
 
 def test_action_steps_objects_and_receptacles():
   low = [
-      {"api_action": {"action": "MoveAhead", "forceAction": True, "moveMagnitude": 0.25}},
-      {"api_action": {"action": "PickupObject", "objectId": "Apple|+01|+02|+03|AppleSliced_2"}},
-      {"api_action": {"action": "PutObject", "objectId": "Apple|+01|+02|+03|AppleSliced_2",
-                      "receptacleObjectId": "Fridge|-00.32|00.00|+03.60", "forceAction": True}},
-      # coordinateReceptacleObjectId / cleanObjectId are not the receptacle
-      {"api_action": {"action": "ToggleObjectOn", "objectId": "Faucet|-01.79|+01.14|-03.91",
-                      "cleanObjectId": "Lettuce|-01.32|+00.99|-03.76",
-                      "coordinateReceptacleObjectId": ["SinkBasin", [1.0, 2.0]]}},
+    {"api_action": {"action": "MoveAhead", "forceAction": True, "moveMagnitude": 0.25}},
+    {"api_action": {"action": "PickupObject", "objectId": "Apple|+01|+02|+03|AppleSliced_2"}},
+    {
+      "api_action": {
+        "action": "PutObject",
+        "objectId": "Apple|+01|+02|+03|AppleSliced_2",
+        "receptacleObjectId": "Fridge|-00.32|00.00|+03.60",
+        "forceAction": True,
+      }
+    },
+    # coordinateReceptacleObjectId / cleanObjectId are not the receptacle
+    {
+      "api_action": {
+        "action": "ToggleObjectOn",
+        "objectId": "Faucet|-01.79|+01.14|-03.91",
+        "cleanObjectId": "Lettuce|-01.32|+00.99|-03.76",
+        "coordinateReceptacleObjectId": ["SinkBasin", [1.0, 2.0]],
+      }
+    },
   ]
   assert views.action_steps(low) == (
-      "MoveAhead", "PickupObject applesliced", "PutObject applesliced fridge", "ToggleObjectOn faucet")
+    "MoveAhead",
+    "PickupObject applesliced",
+    "PutObject applesliced fridge",
+    "ToggleObjectOn faucet",
+  )
 
 
-@pytest.mark.parametrize("low, field", [
+@pytest.mark.parametrize(
+  "low, field",
+  [
     ({"api_action": {}}, "plan.low_actions"),
     ([], "plan.low_actions"),
-    ([{"api_action": {"action": "MoveAhead"}}, {"discrete_action": {}}], "plan.low_actions[1].api_action"),
+    (
+      [{"api_action": {"action": "MoveAhead"}}, {"discrete_action": {}}],
+      "plan.low_actions[1].api_action",
+    ),
     ([{"api_action": {"action": 3}}], "plan.low_actions[0].api_action.action"),
-    ([{"api_action": {"action": "PickupObject", "objectId": None}}], "plan.low_actions[0].api_action.objectId"),
-    ([{"api_action": {"action": "PutObject", "objectId": "Mug|1|2|3", "receptacleObjectId": 7}}],
-     "plan.low_actions[0].api_action.receptacleObjectId"),
-])
+    (
+      [{"api_action": {"action": "PickupObject", "objectId": None}}],
+      "plan.low_actions[0].api_action.objectId",
+    ),
+    (
+      [{"api_action": {"action": "PutObject", "objectId": "Mug|1|2|3", "receptacleObjectId": 7}}],
+      "plan.low_actions[0].api_action.receptacleObjectId",
+    ),
+  ],
+)
 def test_action_steps_errors_name_the_field(low, field):
   with pytest.raises(FieldError) as info:
     views.action_steps(low)
@@ -84,51 +119,82 @@ def test_action_steps_errors_name_the_field(low, field):
 
 
 def test_pddl_steps_and_text():
-  high = [{"discrete_action": {"action": "GotoLocation", "args": ["dresser"]}},
-          {"discrete_action": {"action": "PickupObject", "args": ["alarmclock"]}},
-          {"discrete_action": {"action": "PutObject", "args": ["alarmclock", "desk"]}},
-          {"discrete_action": {"action": "NoOp", "args": []}}]
+  high = [
+    {"discrete_action": {"action": "GotoLocation", "args": ["dresser"]}},
+    {"discrete_action": {"action": "PickupObject", "args": ["alarmclock"]}},
+    {"discrete_action": {"action": "PutObject", "args": ["alarmclock", "desk"]}},
+    {"discrete_action": {"action": "NoOp", "args": []}},
+  ]
   steps = views.pddl_steps(high)
-  assert steps == (("GotoLocation", ("dresser",)), ("PickupObject", ("alarmclock",)),
-                   ("PutObject", ("alarmclock", "desk")))
-  assert views.pddl_text(steps) == "GotoLocation dresser, PickupObject alarmclock, PutObject alarmclock desk"
+  assert steps == (
+    ("GotoLocation", ("dresser",)),
+    ("PickupObject", ("alarmclock",)),
+    ("PutObject", ("alarmclock", "desk")),
+  )
+  assert (
+    views.pddl_text(steps)
+    == "GotoLocation dresser, PickupObject alarmclock, PutObject alarmclock desk"
+  )
 
 
-@pytest.mark.parametrize("high, field", [
+@pytest.mark.parametrize(
+  "high, field",
+  [
     ("GotoLocation", "plan.high_pddl"),
     ([{"discrete_action": {"action": "NoOp", "args": []}}], "plan.high_pddl"),
     ([{"high_idx": 0}], "plan.high_pddl[0].discrete_action"),
     ([{"discrete_action": {"args": []}}], "plan.high_pddl[0].discrete_action.action"),
-    ([{"discrete_action": {"action": "GotoLocation", "args": "desk"}}], "plan.high_pddl[0].discrete_action.args"),
-    ([{"discrete_action": {"action": "GotoLocation", "args": [1]}}], "plan.high_pddl[0].discrete_action.args"),
-])
+    (
+      [{"discrete_action": {"action": "GotoLocation", "args": "desk"}}],
+      "plan.high_pddl[0].discrete_action.args",
+    ),
+    (
+      [{"discrete_action": {"action": "GotoLocation", "args": [1]}}],
+      "plan.high_pddl[0].discrete_action.args",
+    ),
+  ],
+)
 def test_pddl_steps_errors(high, field):
   with pytest.raises(FieldError) as info:
     views.pddl_steps(high)
   assert info.value.field == field
 
 
-@pytest.mark.parametrize("steps, expected", [
+@pytest.mark.parametrize(
+  "steps, expected",
+  [
     (["MoveAhead"] * 3 + ["RotateLeft", "MoveAhead"], "MoveAhead x3, RotateLeft, MoveAhead"),
-    (["LookDown", "LookDown", "PickupObject mug", "PickupObject mug", "PickupObject apple"],
-     "LookDown x2, PickupObject mug x2, PickupObject apple"),
+    (
+      ["LookDown", "LookDown", "PickupObject mug", "PickupObject mug", "PickupObject apple"],
+      "LookDown x2, PickupObject mug x2, PickupObject apple",
+    ),
     (["RotateLeft", "RotateRight", "RotateLeft"], "RotateLeft, RotateRight, RotateLeft"),
     (["MoveAhead"], "MoveAhead"),
     (["MoveAhead"] * 12, "MoveAhead x12"),
-])
+  ],
+)
 def test_actions_compact_runs(steps, expected):
   assert views.actions_compact_text(steps) == expected
   assert views.actions_text(steps) == ", ".join(steps)
 
 
 def test_frame_indices_first_frame_per_action_then_stop_frame():
-  images = [{"low_idx": 0}, {"low_idx": 0}, {"low_idx": 1}, {"low_idx": 1}, {"low_idx": 1},
-            {"low_idx": 2}, {"low_idx": 2}]
+  images = [
+    {"low_idx": 0},
+    {"low_idx": 0},
+    {"low_idx": 1},
+    {"low_idx": 1},
+    {"low_idx": 1},
+    {"low_idx": 2},
+    {"low_idx": 2},
+  ]
   assert views.frame_indices(images, 3) == (0, 2, 5, 6)
   assert views.frame_indices([{"low_idx": 0}], 1) == (0, 0)
 
 
-@pytest.mark.parametrize("images, num, field, reason", [
+@pytest.mark.parametrize(
+  "images, num, field, reason",
+  [
     ([], 2, "images", "non-empty"),
     ("000.png", 2, "images", "non-empty"),
     ([{"low_idx": 0}, {"low_idx": 2}], 2, "images[1].low_idx", "out of range"),
@@ -138,7 +204,8 @@ def test_frame_indices_first_frame_per_action_then_stop_frame():
     ([{"low_idx": True}], 2, "images[0].low_idx", "expected int"),
     ([{"low_idx": 0}, {"low_idx": 2}], 3, "images", "no frame for low-level action(s) [1]"),
     (["000.png"], 1, "images[0]", "expected an object"),
-])
+  ],
+)
 def test_frame_indices_errors(images, num, field, reason):
   with pytest.raises(FieldError) as info:
     views.frame_indices(images, num)
@@ -148,7 +215,7 @@ def test_frame_indices_errors(images, num, field, reason):
 
 # ============================================================================= bad input
 
-TASK_INDEX = 1   # the train trajectory the bad-input cases break
+TASK_INDEX = 1  # the train trajectory the bad-input cases break
 
 
 def _small_alfred(tmp_path, **kw):
@@ -176,6 +243,7 @@ def _write_bytes(data: bytes):
   def apply(path):
     with open(path, "wb") as f:
       f.write(data)
+
   return apply
 
 
@@ -194,6 +262,7 @@ def _set(keys, value):
     for k in keys[:-1]:
       node = node[k]
     node[keys[-1]] = value
+
   return fn
 
 
@@ -203,6 +272,7 @@ def _delete(keys):
     for k in keys[:-1]:
       node = node[k]
     del node[keys[-1]]
+
   return fn
 
 
@@ -221,46 +291,110 @@ def _low_idx_past_end(data):
 def _not_utf8(path):
   with open(path, "rb") as f:
     raw = f.read()
-  with open(path, "wb") as f:   # a Latin-1 byte inside a JSON string
+  with open(path, "wb") as f:  # a Latin-1 byte inside a JSON string
     f.write(raw.replace(b'"task_desc": "', b'"task_desc": "caf\xe9 ', 1))
 
 
 # name -> (mutation of the file, expected field (or a function of the clean file), reason fragment,
 #          rejected repeat_idx values)
 BAD_INPUTS = {
-    "missing_file": (os.remove, "", "file not found", {0, 1, 2}),
-    "directory_instead_of_file": (_make_directory, "", "directory", {0, 1, 2}),
-    "not_json": (_write_bytes(b'{"plan": {"high_pddl": ['), "", "not valid JSON", {0, 1, 2}),
-    "json_not_object": (_write_bytes(b"[1, 2]"), "", "expected a JSON object", {0, 1, 2}),
-    "not_utf8": (_not_utf8, "", "not UTF-8", {0, 1, 2}),
-    "no_plan": (_json_edit(_delete(["plan"])), "plan", "missing", {0, 1, 2}),
-    "high_pddl_not_list": (_json_edit(_set(["plan", "high_pddl"], {"0": "GotoLocation"})), "plan.high_pddl",
-                           "expected list", {0, 1, 2}),
-    "high_pddl_only_noop": (_json_edit(_set(["plan", "high_pddl"], [{"discrete_action": {"action": "NoOp", "args": []}}])),
-                            "plan.high_pddl", "NoOp", {0, 1, 2}),
-    "no_low_actions": (_json_edit(_delete(["plan", "low_actions"])), "plan.low_actions", "missing", {0, 1, 2}),
-    "low_action_without_api_action": (_json_edit(_set(["plan", "low_actions", 2], {"high_idx": 0})),
-                                      "plan.low_actions[2].api_action", "missing", {0, 1, 2}),
-    "object_id_not_string": (_json_edit(_bad_object_id),
-                             lambda d: f"plan.low_actions[{_first_interaction(d)}].api_action.objectId",
-                             "expected str", {0, 1, 2}),
-    "no_images": (_json_edit(_delete(["images"])), "images", "missing", {0, 1, 2}),
-    "images_not_list": (_json_edit(_set(["images"], "000000000.png")), "images", "expected list", {0, 1, 2}),
-    "low_idx_out_of_range": (_json_edit(_low_idx_past_end), "images[3].low_idx", "out of range", {0, 1, 2}),
-    "low_idx_not_int": (_json_edit(_set(["images", 0, "low_idx"], "0")), "images[0].low_idx", "expected int",
-                        {0, 1, 2}),
-    "scene_num_missing": (_json_edit(_delete(["scene", "scene_num"])), "scene.scene_num", "missing", {0, 1, 2}),
-    "pddl_params_not_object": (_json_edit(_set(["pddl_params"], [])), "pddl_params", "expected dict", {0, 1, 2}),
-    "anns_not_list": (_json_edit(_set(["turk_annotations", "anns"], {})), "turk_annotations.anns",
-                      "expected list", {0, 1, 2}),
-    "task_desc_empty": (_json_edit(_set(["turk_annotations", "anns", 1, "task_desc"], " \n\t ")),
-                        "turk_annotations.anns[1].task_desc", "empty", {1}),
-    "task_desc_not_string": (_json_edit(_set(["turk_annotations", "anns", 0, "task_desc"], ["Put"])),
-                             "turk_annotations.anns[0].task_desc", "expected str", {0, 1, 2}),
-    "high_descs_has_empty": (_json_edit(_set(["turk_annotations", "anns", 2, "high_descs", 1], "  ")),
-                             "turk_annotations.anns[2].high_descs", "empty", {2}),
-    "repeat_idx_beyond_annotations": (_json_edit(lambda d: d["turk_annotations"]["anns"].pop()),
-                                      "turk_annotations.anns", "repeat_idx 2 but only 2", {2}),
+  "missing_file": (os.remove, "", "file not found", {0, 1, 2}),
+  "directory_instead_of_file": (_make_directory, "", "directory", {0, 1, 2}),
+  "not_json": (_write_bytes(b'{"plan": {"high_pddl": ['), "", "not valid JSON", {0, 1, 2}),
+  "json_not_object": (_write_bytes(b"[1, 2]"), "", "expected a JSON object", {0, 1, 2}),
+  "not_utf8": (_not_utf8, "", "not UTF-8", {0, 1, 2}),
+  "no_plan": (_json_edit(_delete(["plan"])), "plan", "missing", {0, 1, 2}),
+  "high_pddl_not_list": (
+    _json_edit(_set(["plan", "high_pddl"], {"0": "GotoLocation"})),
+    "plan.high_pddl",
+    "expected list",
+    {0, 1, 2},
+  ),
+  "high_pddl_only_noop": (
+    _json_edit(_set(["plan", "high_pddl"], [{"discrete_action": {"action": "NoOp", "args": []}}])),
+    "plan.high_pddl",
+    "NoOp",
+    {0, 1, 2},
+  ),
+  "no_low_actions": (
+    _json_edit(_delete(["plan", "low_actions"])),
+    "plan.low_actions",
+    "missing",
+    {0, 1, 2},
+  ),
+  "low_action_without_api_action": (
+    _json_edit(_set(["plan", "low_actions", 2], {"high_idx": 0})),
+    "plan.low_actions[2].api_action",
+    "missing",
+    {0, 1, 2},
+  ),
+  "object_id_not_string": (
+    _json_edit(_bad_object_id),
+    lambda d: f"plan.low_actions[{_first_interaction(d)}].api_action.objectId",
+    "expected str",
+    {0, 1, 2},
+  ),
+  "no_images": (_json_edit(_delete(["images"])), "images", "missing", {0, 1, 2}),
+  "images_not_list": (
+    _json_edit(_set(["images"], "000000000.png")),
+    "images",
+    "expected list",
+    {0, 1, 2},
+  ),
+  "low_idx_out_of_range": (
+    _json_edit(_low_idx_past_end),
+    "images[3].low_idx",
+    "out of range",
+    {0, 1, 2},
+  ),
+  "low_idx_not_int": (
+    _json_edit(_set(["images", 0, "low_idx"], "0")),
+    "images[0].low_idx",
+    "expected int",
+    {0, 1, 2},
+  ),
+  "scene_num_missing": (
+    _json_edit(_delete(["scene", "scene_num"])),
+    "scene.scene_num",
+    "missing",
+    {0, 1, 2},
+  ),
+  "pddl_params_not_object": (
+    _json_edit(_set(["pddl_params"], [])),
+    "pddl_params",
+    "expected dict",
+    {0, 1, 2},
+  ),
+  "anns_not_list": (
+    _json_edit(_set(["turk_annotations", "anns"], {})),
+    "turk_annotations.anns",
+    "expected list",
+    {0, 1, 2},
+  ),
+  "task_desc_empty": (
+    _json_edit(_set(["turk_annotations", "anns", 1, "task_desc"], " \n\t ")),
+    "turk_annotations.anns[1].task_desc",
+    "empty",
+    {1},
+  ),
+  "task_desc_not_string": (
+    _json_edit(_set(["turk_annotations", "anns", 0, "task_desc"], ["Put"])),
+    "turk_annotations.anns[0].task_desc",
+    "expected str",
+    {0, 1, 2},
+  ),
+  "high_descs_has_empty": (
+    _json_edit(_set(["turk_annotations", "anns", 2, "high_descs", 1], "  ")),
+    "turk_annotations.anns[2].high_descs",
+    "empty",
+    {2},
+  ),
+  "repeat_idx_beyond_annotations": (
+    _json_edit(lambda d: d["turk_annotations"]["anns"].pop()),
+    "turk_annotations.anns",
+    "repeat_idx 2 but only 2",
+    {2},
+  ),
 }
 
 
@@ -270,7 +404,9 @@ def _entry_set(entries):
 
 def _check_accounting(result, entries):
   """Every split-file entry is exactly one example or one rejected entry."""
-  got = [(e.task, e.repeat_idx) for e in result.examples] + [(r.task, r.repeat_idx) for r in result.rejected]
+  got = [(e.task, e.repeat_idx) for e in result.examples] + [
+    (r.task, r.repeat_idx) for r in result.rejected
+  ]
   assert sorted(got) == sorted(_entry_set(entries))
   assert len(result.examples) + len(result.rejected) == result.entries == len(entries)
 
@@ -282,14 +418,18 @@ def test_bad_input_is_rejected_with_path_and_field(tmp_path, name):
   bad_task = tasks[TASK_INDEX]
   path = _traj_path(root, "train", bad_task)
   mutate, field, reason, bad_repeats = BAD_INPUTS[name]
-  if callable(field):   # depends on the generated plan
+  if callable(field):  # depends on the generated plan
     with open(path) as f:
       field = field(json.load(f))
   mutate(path)
 
-  results, provenance = alfred.load_alfred(root, split_file, ["train", "valid_seen"], on_error="skip")
+  results, provenance = alfred.load_alfred(
+    root, split_file, ["train", "valid_seen"], on_error="skip"
+  )
   train = results["train"]
-  assert [(r.task, r.repeat_idx) for r in train.rejected] == [(bad_task, k) for k in sorted(bad_repeats)]
+  assert [(r.task, r.repeat_idx) for r in train.rejected] == [
+    (bad_task, k) for k in sorted(bad_repeats)
+  ]
   for r in train.rejected:
     assert (r.path, r.field, r.split) == (path, field, "train")
     assert reason in r.reason, r.reason
@@ -299,7 +439,7 @@ def test_bad_input_is_rejected_with_path_and_field(tmp_path, name):
   assert len(results["valid_seen"].examples) == len(entries["valid_seen"])
   assert results["valid_seen"].rejected == []
   assert train.counts()["rejected_count"] == len(bad_repeats)
-  assert provenance["absent_splits"] == []   # valid_unseen was not asked for
+  assert provenance["absent_splits"] == []  # valid_unseen was not asked for
 
   with pytest.raises(AlfredError) as info:
     alfred.load_alfred(root, split_file, ["train", "valid_seen"], on_error="fail")
@@ -312,8 +452,16 @@ def test_bad_input_is_rejected_with_path_and_field(tmp_path, name):
 def test_many_bad_inputs_at_once_account_for_every_entry(tmp_path):
   root, split_file, entries = _small_alfred(tmp_path, num_train=8, num_valid_seen=3)
   tasks = list(dict.fromkeys(e["task"] for e in entries["train"]))
-  for task, name in zip(tasks, ["missing_file", "not_json", "task_desc_empty", "repeat_idx_beyond_annotations",
-                                "low_idx_out_of_range"]):
+  for task, name in zip(
+    tasks,
+    [
+      "missing_file",
+      "not_json",
+      "task_desc_empty",
+      "repeat_idx_beyond_annotations",
+      "low_idx_out_of_range",
+    ],
+  ):
     BAD_INPUTS[name][0](_traj_path(root, "train", task))
   results, _ = alfred.load_alfred(root, split_file, ["train", "valid_seen"])
   _check_accounting(results["train"], entries["train"])
@@ -329,7 +477,9 @@ def test_split_file_errors_name_path_and_field(tmp_path):
   bad.write_bytes(b"{\xff}")
   with pytest.raises(AlfredError, match="not a UTF-8 JSON split file"):
     alfred.read_split_file(str(bad))
-  bad.write_text(json.dumps({"train": [{"task": "a/b", "repeat_idx": 0}, {"task": "a/b", "repeat_idx": -1}]}))
+  bad.write_text(
+    json.dumps({"train": [{"task": "a/b", "repeat_idx": 0}, {"task": "a/b", "repeat_idx": -1}]})
+  )
   with pytest.raises(AlfredError) as info:
     alfred.read_split_file(str(bad))
   assert info.value.field == "train[1].repeat_idx" and str(bad) in str(info.value)
@@ -380,12 +530,20 @@ def _tar(root, path, mode="w:gz"):
 
 
 def _comparable(results):
-  return {s: ([e for e in r.examples], [(r2.task, r2.repeat_idx, r2.field) for r2 in r.rejected], r.counts()["examples"])
-          for s, r in results.items()}
+  return {
+    s: (
+      [e for e in r.examples],
+      [(r2.task, r2.repeat_idx, r2.field) for r2 in r.rejected],
+      r.counts()["examples"],
+    )
+    for s, r in results.items()
+  }
 
 
 def test_tar_gz_reads_like_the_folder_including_bad_files(tmp_path):
-  root, split_file, entries = _small_alfred(tmp_path, num_train=6, num_valid_seen=3, num_valid_unseen=2)
+  root, split_file, entries = _small_alfred(
+    tmp_path, num_train=6, num_valid_seen=3, num_valid_unseen=2
+  )
   tasks = list(dict.fromkeys(e["task"] for e in entries["train"]))
   BAD_INPUTS["not_json"][0](_traj_path(root, "train", tasks[0]))
   BAD_INPUTS["task_desc_empty"][0](_traj_path(root, "train", tasks[2]))
@@ -410,7 +568,9 @@ def test_tar_gz_reads_like_the_folder_including_bad_files(tmp_path):
 def test_split_whose_listed_files_are_all_missing_is_rejected_in_folder_and_archive(tmp_path):
   root, split_file, entries = _small_alfred(tmp_path)
   # the split file names valid_seen trials that the data does not hold (another ALFRED version)
-  entries["valid_seen"] = [{"task": e["task"] + "_other", "repeat_idx": e["repeat_idx"]} for e in entries["valid_seen"]]
+  entries["valid_seen"] = [
+    {"task": e["task"] + "_other", "repeat_idx": e["repeat_idx"]} for e in entries["valid_seen"]
+  ]
   with open(split_file, "w") as f:
     json.dump(entries, f)
   archive = _tar(root, str(tmp_path / "alfred.tar.gz"))
@@ -438,8 +598,11 @@ def test_directory_member_in_archive_is_rejected(tmp_path):
 def _independent_pddl_key(path):
   with open(path) as f:
     data = json.load(f)
-  return tuple((s["discrete_action"]["action"], tuple(s["discrete_action"]["args"]))
-               for s in data["plan"]["high_pddl"] if s["discrete_action"]["action"] != "NoOp")
+  return tuple(
+    (s["discrete_action"]["action"], tuple(s["discrete_action"]["args"]))
+    for s in data["plan"]["high_pddl"]
+    if s["discrete_action"]["action"] != "NoOp"
+  )
 
 
 def test_dedup_flags_exactly_validation_examples_whose_pddl_is_in_train(synthetic_alfred):
@@ -449,13 +612,19 @@ def test_dedup_flags_exactly_validation_examples_whose_pddl_is_in_train(syntheti
   train_keys = {_independent_pddl_key(_traj_path(root, "train", t)) for t, _ in entries["train"]}
   assert not any(e.pddl_in_train for e in results["train"].examples)
   for split in ("valid_seen", "valid_unseen"):
-    expected = {(t, k) for t, k in entries[split] if _independent_pddl_key(_traj_path(root, split, t)) in train_keys}
+    expected = {
+      (t, k)
+      for t, k in entries[split]
+      if _independent_pddl_key(_traj_path(root, split, t)) in train_keys
+    }
     got = {(e.task, e.repeat_idx) for e in results[split].examples if e.pddl_in_train}
     assert got == expected
     assert 0 < len(got) < len(entries[split]), "the synthetic data must exercise both outcomes"
     counts = results[split].counts()
     assert counts["dedup_examples"] == len(entries[split]) - len(expected)
-    assert counts["dedup_trajectories"] == len({t for t, _ in entries[split]} - {t for t, _ in expected})
+    assert counts["dedup_trajectories"] == len(
+      {t for t, _ in entries[split]} - {t for t, _ in expected}
+    )
 
 
 def test_dedup_is_exact_sequence_equality(tmp_path):
@@ -467,7 +636,9 @@ def test_dedup_is_exact_sequence_equality(tmp_path):
   same = [dict(h) for h in train_high]
   reordered = same[:-1][::-1] + same[-1:]
   extra_noop = same[:1] + [{"discrete_action": {"action": "NoOp", "args": []}}] + same[1:]
-  _edit_json(_traj_path(root, "valid_seen", valid_tasks[0]), _set(["plan", "high_pddl"], extra_noop))
+  _edit_json(
+    _traj_path(root, "valid_seen", valid_tasks[0]), _set(["plan", "high_pddl"], extra_noop)
+  )
   _edit_json(_traj_path(root, "valid_seen", valid_tasks[1]), _set(["plan", "high_pddl"], reordered))
   _edit_json(_traj_path(root, "valid_seen", valid_tasks[2]), _set(["plan", "high_pddl"], same[1:]))
   results, _ = alfred.load_alfred(root, split_file, ["valid_seen"])
@@ -497,7 +668,7 @@ def test_preprocess_writes_shards_manifest_and_tokenizers(synthetic_data, synthe
     assert tokenizers.load_tokenizer(spec, out).vocab_size == info["vocab_size"]
   assert 100 < tok["spm"]["vocab_size"] <= 300
   shared = set(tokenizers.load_tokenizer("words:all", out).words)
-  for view in preprocess.WORD_VIEWS:   # the shared vocabulary is the union of the views'
+  for view in preprocess.WORD_VIEWS:  # the shared vocabulary is the union of the views'
     assert set(tokenizers.load_tokenizer(f"words:{view}", out).words) <= shared
 
 
@@ -595,7 +766,7 @@ def test_train_epochs_are_permutations_in_different_orders(synthetic_data, spm):
   ds = pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=3)
   per_epoch = TRAIN_SIZE // SPEC.batch_size
   order = _order(_take(ds, 3 * per_epoch))
-  epochs = [order[i * TRAIN_SIZE:(i + 1) * TRAIN_SIZE] for i in range(3)]
+  epochs = [order[i * TRAIN_SIZE : (i + 1) * TRAIN_SIZE] for i in range(3)]
   for epoch in epochs:
     assert sorted(epoch) == list(range(TRAIN_SIZE))
   assert epochs[0] != epochs[1] and epochs[1] != epochs[2]
@@ -603,14 +774,24 @@ def test_train_epochs_are_permutations_in_different_orders(synthetic_data, spm):
 
 def _concat_chunks(chunks):
   """The global batch from the processes' chunks (rows in process order)."""
-  return {k: np.concatenate([c[k] for c in chunks]) if np.ndim(chunks[0][k]) else chunks[0][k] for k in chunks[0]}
+  return {
+    k: np.concatenate([c[k] for c in chunks]) if np.ndim(chunks[0][k]) else chunks[0][k]
+    for k in chunks[0]
+  }
 
 
 def test_train_processes_take_disjoint_chunks_of_the_same_global_batches(synthetic_data, spm):
   per_epoch = TRAIN_SIZE // SPEC.batch_size
   whole = _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=0), per_epoch)
-  parts = [_take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=0, process_index=p,
-                                        process_count=2), per_epoch) for p in range(2)]
+  parts = [
+    _take(
+      pipeline.train_dataset(
+        synthetic_data.data_dir, SPEC, spm, spm, seed=0, process_index=p, process_count=2
+      ),
+      per_epoch,
+    )
+    for p in range(2)
+  ]
   for i in range(per_epoch):
     for p in range(2):
       assert parts[p][i]["decoder_target_tokens"].shape[0] == SPEC.batch_size // 2
@@ -625,17 +806,24 @@ def test_train_processes_take_disjoint_chunks_of_the_same_global_batches(synthet
 
 def _row_tokens(row):
   nonzero = np.flatnonzero(row)
-  return row[:nonzero[-1] + 1].tolist() if len(nonzero) else []
+  return row[: nonzero[-1] + 1].tolist() if len(nonzero) else []
 
 
 def test_batches_padded_to_smallest_bucket_with_correct_masks(synthetic_data, spm):
-  spec = pipeline.PipelineSpec("actions_compact", "summary", source_buckets=(8, 16, 32, 48, 64, 128),
-                               target_buckets=(4, 8, 12, 16, 32), batch_size=4)
+  spec = pipeline.PipelineSpec(
+    "actions_compact",
+    "summary",
+    source_buckets=(8, 16, 32, 48, 64, 128),
+    target_buckets=(4, 8, 12, 16, 32),
+    batch_size=4,
+  )
   full = shards.open_split(synthetic_data.data_dir, "train")
   widths = set()
   for batch in _take(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=1), 30):
-    for tokens_key, view, buckets in (("decoder_target_tokens", "summary", spec.target_buckets),
-                                      ("encoder_input_tokens", "actions_compact", spec.source_buckets)):
+    for tokens_key, view, buckets in (
+      ("decoder_target_tokens", "summary", spec.target_buckets),
+      ("encoder_input_tokens", "actions_compact", spec.source_buckets),
+    ):
       tokens = batch[tokens_key]
       assert tokens.dtype == np.int32 and tokens.shape[1] in buckets
       longest = max(len(_row_tokens(r)) for r in tokens)
@@ -655,17 +843,21 @@ def test_batches_padded_to_smallest_bucket_with_correct_masks(synthetic_data, sp
 
 
 def test_truncation_keeps_eos_and_is_counted(synthetic_data, spm):
-  spec = pipeline.PipelineSpec("actions", "instructions", source_buckets=(24,), target_buckets=(10,), batch_size=6)
+  spec = pipeline.PipelineSpec(
+    "actions", "instructions", source_buckets=(24,), target_buckets=(10,), batch_size=6
+  )
   full = shards.open_split(synthetic_data.data_dir, "train")
   flags = []
   for batch in _take(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=0), 5):
-    for key, view, flag_key, limit in (("decoder_target_tokens", "instructions", "target_truncated", 10),
-                                       ("encoder_input_tokens", "actions", "source_truncated", 24)):
+    for key, view, flag_key, limit in (
+      ("decoder_target_tokens", "instructions", "target_truncated", 10),
+      ("encoder_input_tokens", "actions", "source_truncated", 24),
+    ):
       assert batch[key].shape[1] == limit
       for row, index, flag in zip(batch[key], batch["example_index"], batch[flag_key]):
         ids = spm.encode(full[int(index)][view].decode())
         assert bool(flag) == (len(ids) + 1 > limit)
-        assert _row_tokens(row) == ids[:limit - 1] + [tokenizers.EOS_ID]
+        assert _row_tokens(row) == ids[: limit - 1] + [tokenizers.EOS_ID]
         flags.append(bool(flag))
   assert any(flags)
 
@@ -678,20 +870,38 @@ def test_eval_covers_every_example_once_and_pads(synthetic_data, spm, dedup, pro
   expected = [i for i in range(len(full)) if not (dedup and full[i]["pddl_in_train"])]
   assert len(expected) == (24 if dedup else 36)
   num_batches = -(-len(expected) // spec.batch_size)
-  per_process = [list(pipeline.eval_dataset(synthetic_data.data_dir, spec, spm, spm, split="valid_seen",
-                                            dedup=dedup, process_index=p, process_count=process_count))
-                 for p in range(process_count)]
-  for batches in per_process:   # every process runs the same number of batches, even all-padding ones
+  per_process = [
+    list(
+      pipeline.eval_dataset(
+        synthetic_data.data_dir,
+        spec,
+        spm,
+        spm,
+        split="valid_seen",
+        dedup=dedup,
+        process_index=p,
+        process_count=process_count,
+      )
+    )
+    for p in range(process_count)
+  ]
+  for (
+    batches
+  ) in per_process:  # every process runs the same number of batches, even all-padding ones
     assert len(batches) == num_batches
     assert all(b["example_valid"].shape == (spec.batch_size // process_count,) for b in batches)
-  rows = [_concat_chunks([per_process[p][i] for p in range(process_count)]) for i in range(num_batches)]
+  rows = [
+    _concat_chunks([per_process[p][i] for p in range(process_count)]) for i in range(num_batches)
+  ]
   valid = np.concatenate([b["example_valid"] for b in rows])
   index = np.concatenate([b["example_index"] for b in rows])
   weights = np.concatenate([b["decoder_loss_weights"].any(axis=1) for b in rows])
-  assert index[valid].tolist() == expected           # each once, in record order, none dropped
-  assert valid.tolist() == [True] * len(expected) + [False] * (num_batches * spec.batch_size - len(expected))
+  assert index[valid].tolist() == expected  # each once, in record order, none dropped
+  assert valid.tolist() == [True] * len(expected) + [False] * (
+    num_batches * spec.batch_size - len(expected)
+  )
   assert (index[~valid] == -1).all()
-  assert (weights == valid).all()                      # padding rows carry no loss
+  assert (weights == valid).all()  # padding rows carry no loss
   for b in rows:
     text_rows = b["decoder_target_tokens"][b["example_valid"]]
     for row, i in zip(text_rows, b["example_index"][b["example_valid"]]):
@@ -700,8 +910,9 @@ def test_eval_covers_every_example_once_and_pads(synthetic_data, spm, dedup, pro
 
 def test_eval_max_examples_takes_a_prefix(synthetic_data, spm):
   spec = pipeline.PipelineSpec("pddl", "summary", batch_size=4)
-  ds = pipeline.eval_dataset(synthetic_data.data_dir, spec, spm, spm, split="valid_seen", dedup=False,
-                             max_examples=6)
+  ds = pipeline.eval_dataset(
+    synthetic_data.data_dir, spec, spm, spm, split="valid_seen", dedup=False, max_examples=6
+  )
   batches = list(ds)
   assert len(batches) == 2
   index = np.concatenate([b["example_index"] for b in batches]).tolist()
@@ -750,7 +961,7 @@ def _assert_batches_equal(a, b):
 def test_iterator_state_restores_identically(synthetic_data, spm, json_round_trip):
   make = lambda: iter(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7))
   it = make()
-  for _ in range(17):   # past the first epoch boundary (15 batches)
+  for _ in range(17):  # past the first epoch boundary (15 batches)
     next(it)
   state = it.get_state()
   if json_round_trip:
@@ -760,8 +971,10 @@ def test_iterator_state_restores_identically(synthetic_data, spm, json_round_tri
   restored.set_state(state)
   _assert_batches_equal([next(restored) for _ in range(6)], continued)
   fresh = make()
-  _assert_batches_equal(_take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 3),
-                        [next(fresh) for _ in range(3)])
+  _assert_batches_equal(
+    _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 3),
+    [next(fresh) for _ in range(3)],
+  )
 
 
 @pytest.mark.parametrize("threads, ahead", [(0, 0), (2, 3)])
@@ -774,15 +987,19 @@ def test_train_batches_made_ahead_are_bounded_and_in_order(synthetic_data, spm, 
     return batch
 
   spec = dataclasses.replace(SPEC, read_threads=threads, prefetch_batches=ahead)
-  it = iter(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=7, batch_maps=[count]))
+  it = iter(
+    pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=7, batch_maps=[count])
+  )
   first = next(it)
-  deadline = time.monotonic() + 10.0   # time for the background threads to fill their buffer
+  deadline = time.monotonic() + 10.0  # time for the background threads to fill their buffer
   while len(made) < 1 + ahead and time.monotonic() < deadline:
     time.sleep(0.01)
-  time.sleep(0.3)   # and to overshoot it, were it unbounded
+  time.sleep(0.3)  # and to overshoot it, were it unbounded
   assert len(made) <= 1 + ahead and (len(made) > 1) == (ahead > 0), (len(made), ahead)
-  _assert_batches_equal([first] + [next(it) for _ in range(4)],
-                        _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 5))
+  _assert_batches_equal(
+    [first] + [next(it) for _ in range(4)],
+    _take(pipeline.train_dataset(synthetic_data.data_dir, SPEC, spm, spm, seed=7), 5),
+  )
 
 
 # ============================================================================= tokenizers
@@ -797,14 +1014,16 @@ def test_word_tokenizer_round_trips_every_view(synthetic_data, synthetic_alfred)
       ids = tok.encode(text)
       assert tokenizers.UNK_ID not in ids and min(ids) > tokenizers.EOS_ID
       assert tok.decode(ids) == text
-      assert tok.decode(ids + [tokenizers.EOS_ID] + ids) == text   # stops at EOS
+      assert tok.decode(ids + [tokenizers.EOS_ID] + ids) == text  # stops at EOS
       assert tok.decode(ids + [tokenizers.PAD_ID] * 3) == text
 
 
 def test_word_tokenizer_unknown_words_save_load(tmp_path):
-  tok = tokenizers.WordTokenizer.build(["Put the mug on the shelf.", "Put the apple in the fridge."])
+  tok = tokenizers.WordTokenizer.build(
+    ["Put the mug on the shelf.", "Put the apple in the fridge."]
+  )
   assert tok.words[:3] == ["<pad>", "</s>", "<unk>"]
-  assert tok.words[3:6] == ["the", ".", "Put"]   # by count (4, 2, 2), then by string
+  assert tok.words[3:6] == ["the", ".", "Put"]  # by count (4, 2, 2), then by string
   ids = tok.encode("Put the zebra on the shelf.")
   assert ids[2] == tokenizers.UNK_ID and ids.count(tokenizers.UNK_ID) == 1
   assert tok.decode(ids) == "Put the <unk> on the shelf."
@@ -823,7 +1042,11 @@ def test_word_tokenizer_unknown_words_save_load(tmp_path):
 
 def test_sentencepiece_round_trip_and_ids(synthetic_data, synthetic_alfred, spm):
   results, _ = alfred.load_alfred(*synthetic_alfred, ["train"])
-  texts = [getattr(e, v) for e in results["train"].examples[:30] for v in ("summary", "pddl", "actions_compact")]
+  texts = [
+    getattr(e, v)
+    for e in results["train"].examples[:30]
+    for v in ("summary", "pddl", "actions_compact")
+  ]
   batch = spm.encode_batch(texts)
   for text, ids in zip(texts, batch):
     assert ids == spm.encode(text)
@@ -839,13 +1062,16 @@ def test_sentencepiece_round_trip_and_ids(synthetic_data, synthetic_alfred, spm)
 
 
 def _hf_tokenizer(num_tokens, specials=("<pad>", "</s>", "<unk>")):
-  from tokenizers import Tokenizer, models, pre_tokenizers  # pylint: disable=import-outside-toplevel
-  from transformers import PreTrainedTokenizerFast  # pylint: disable=import-outside-toplevel
+  from tokenizers import Tokenizer, models, pre_tokenizers
+  from transformers import PreTrainedTokenizerFast
+
   vocab = {t: i for i, t in enumerate(specials)}
   vocab.update({f"w{i}": len(specials) + i for i in range(num_tokens - len(specials))})
   model = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
   model.pre_tokenizer = pre_tokenizers.Whitespace()
-  return PreTrainedTokenizerFast(tokenizer_object=model, pad_token="<pad>", eos_token="</s>", unk_token="<unk>")
+  return PreTrainedTokenizerFast(
+    tokenizer_object=model, pad_token="<pad>", eos_token="</s>", unk_token="<unk>"
+  )
 
 
 def test_check_tokenizer_refuses_the_offline_placeholder(tmp_path):
@@ -881,8 +1107,13 @@ def test_check_tokenizer_accepts_a_plausible_vocabulary(tmp_path):
 
 # ----------------------------------------------------------------------------- length-grouped batches
 
-GROUPED = dataclasses.replace(SPEC, source_buckets=(16, 24, 32, 64, 128), target_buckets=(8, 12, 16, 24, 32),
-                              length_grouping=3, batch_size=7)   # 180 examples: 26 batches, 2 repeats
+GROUPED = dataclasses.replace(
+  SPEC,
+  source_buckets=(16, 24, 32, 64, 128),
+  target_buckets=(8, 12, 16, 24, 32),
+  length_grouping=3,
+  batch_size=7,
+)  # 180 examples: 26 batches, 2 repeats
 
 
 def test_length_grouped_epochs_hold_every_example_and_differ(synthetic_data, spm):
@@ -890,12 +1121,14 @@ def test_length_grouped_epochs_hold_every_example_and_differ(synthetic_data, spm
   per_epoch = -(-TRAIN_SIZE // GROUPED.batch_size)
   order = _order(_take(ds, 3 * per_epoch))
   n = per_epoch * GROUPED.batch_size
-  epochs = [order[i * n:(i + 1) * n] for i in range(3)]
+  epochs = [order[i * n : (i + 1) * n] for i in range(3)]
   for epoch in epochs:
-    assert sorted(set(epoch)) == list(range(TRAIN_SIZE))   # nobody left out
+    assert sorted(set(epoch)) == list(range(TRAIN_SIZE))  # nobody left out
     assert len(epoch) - len(set(epoch)) == n - TRAIN_SIZE  # the last batch is filled with repeats
   assert epochs[0] != epochs[1] != epochs[2]
-  same = _order(_take(pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=5), per_epoch))
+  same = _order(
+    _take(pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=5), per_epoch)
+  )
   assert same == epochs[0]
 
 
@@ -903,13 +1136,19 @@ def test_length_grouping_pads_less_than_random_batches(synthetic_data, spm):
   def padded_tokens(spec):
     batches = _take(pipeline.train_dataset(synthetic_data.data_dir, spec, spm, spm, seed=1), 26)
     return sum(b["decoder_target_tokens"].size for b in batches)
-  grouped, plain = padded_tokens(GROUPED), padded_tokens(dataclasses.replace(GROUPED, length_grouping=0))
+
+  grouped, plain = (
+    padded_tokens(GROUPED),
+    padded_tokens(dataclasses.replace(GROUPED, length_grouping=0)),
+  )
   assert grouped < 0.9 * plain, (grouped, plain)
 
 
 def test_length_grouped_order_sorts_within_windows():
   rng = np.random.default_rng(0)
-  keys = np.stack([rng.integers(0, 50, 103), rng.integers(0, 4, 103)], axis=1)   # last column most significant
+  keys = np.stack(
+    [rng.integers(0, 50, 103), rng.integers(0, 4, 103)], axis=1
+  )  # last column most significant
   order = pipeline.LengthGroupedOrder(keys, batch_size=5, window_batches=4, seed=0)
   assert order.epoch_len == 105 and len(set(order.epoch(0).tolist())) == 103
   batches = order.epoch(0).reshape(-1, 5)
@@ -923,7 +1162,7 @@ def test_length_grouped_order_sorts_within_windows():
 def test_length_grouped_iterator_state_restores_identically(synthetic_data, spm):
   make = lambda: iter(pipeline.train_dataset(synthetic_data.data_dir, GROUPED, spm, spm, seed=7))
   it = make()
-  for _ in range(30):   # past the first epoch boundary (26 batches)
+  for _ in range(30):  # past the first epoch boundary (26 batches)
     next(it)
   state = json.loads(json.dumps(it.get_state()))
   continued = [next(it) for _ in range(5)]

@@ -11,18 +11,18 @@ import dataclasses
 import json
 import random
 
+from alfred_sample import pack, small_alfred_sample
 import grain
 import numpy as np
 import pytest
 
-from alfred_sample import pack, small_alfred_sample
 from alfsum_jax.data import alfred, pipeline, shards, tokenizers
 
 pytestmark = pytest.mark.real_data
 
 TRAIN_ENTRIES, VALID_SEEN_ENTRIES = 21_023, 820
 TRAIN_TRAJECTORIES, VALID_SEEN_TRAJECTORIES = 6_574, 251
-DEDUP_EXAMPLES, DEDUP_TRAJECTORIES = 244, 70   # the paper's figure
+DEDUP_EXAMPLES, DEDUP_TRAJECTORIES = 244, 70  # the paper's figure
 
 
 THREE_ANNS = "pick_two_obj_and_place-CellPhone-None-Sofa-224/trial_T20190907_194445_206988"
@@ -32,8 +32,13 @@ THREE_ANNS = "pick_two_obj_and_place-CellPhone-None-Sofa-224/trial_T20190907_194
 def real_sample(alfred_shared, tmp_path_factory):
   """150 (+ THREE_ANNS) train + 60 valid_seen real trajectories as a folder and as a ``.tar.xz``: (folder, archive, split file)."""
   out = tmp_path_factory.mktemp("alfred_sample")
-  root, split_file = small_alfred_sample(alfred_shared.archive, alfred_shared.split_file, str(out / "sample"),
-                                         counts=(("train", 150), ("valid_seen", 60)), extra=(("train", THREE_ANNS),))
+  root, split_file = small_alfred_sample(
+    alfred_shared.archive,
+    alfred_shared.split_file,
+    str(out / "sample"),
+    counts=(("train", 150), ("valid_seen", 60)),
+    extra=(("train", THREE_ANNS),),
+  )
   return root, pack(root, str(out / "sample.tar.xz")), split_file
 
 
@@ -49,16 +54,28 @@ def _example(results, split, task, repeat_idx):
 def test_counts_dedup_and_absent_split(real_loaded):
   results, provenance = real_loaded
   assert sorted(results) == ["train", "valid_seen"]
-  assert provenance["absent_splits"] == ["valid_unseen"]   # absent, not rejected
+  assert provenance["absent_splits"] == ["valid_unseen"]  # absent, not rejected
   train, valid = results["train"].counts(), results["valid_seen"].counts()
   assert (train["entries"], train["examples"], train["trajectories"]) == (
-      TRAIN_ENTRIES, TRAIN_ENTRIES, TRAIN_TRAJECTORIES)
+    TRAIN_ENTRIES,
+    TRAIN_ENTRIES,
+    TRAIN_TRAJECTORIES,
+  )
   assert (valid["entries"], valid["examples"], valid["trajectories"]) == (
-      VALID_SEEN_ENTRIES, VALID_SEEN_ENTRIES, VALID_SEEN_TRAJECTORIES)
+    VALID_SEEN_ENTRIES,
+    VALID_SEEN_ENTRIES,
+    VALID_SEEN_TRAJECTORIES,
+  )
   assert train["rejected_count"] == valid["rejected_count"] == 0
   assert train["rejected"] == valid["rejected"] == []
-  assert (valid["dedup_examples"], valid["dedup_trajectories"]) == (DEDUP_EXAMPLES, DEDUP_TRAJECTORIES)
-  assert (train["dedup_examples"], train["dedup_trajectories"]) == (TRAIN_ENTRIES, TRAIN_TRAJECTORIES)
+  assert (valid["dedup_examples"], valid["dedup_trajectories"]) == (
+    DEDUP_EXAMPLES,
+    DEDUP_TRAJECTORIES,
+  )
+  assert (train["dedup_examples"], train["dedup_trajectories"]) == (
+    TRAIN_ENTRIES,
+    TRAIN_TRAJECTORIES,
+  )
   # the dedup flag is per trajectory: all annotations of a trajectory agree
   flags = {}
   for e in results["valid_seen"].examples:
@@ -78,14 +95,22 @@ def test_archive_reads_exactly_like_the_unpacked_folder(real_sample, real_loaded
   assert sorted(packed) == sorted(folder) == ["train", "valid_seen"]
   for split in folder:
     assert packed[split].counts() == folder[split].counts()
-    assert packed[split].examples == folder[split].examples   # every field of every example, in order
-  assert [len({e.task for e in folder[s].examples}) for s in ("train", "valid_seen")] in ([150, 60], [151, 60])
+    assert (
+      packed[split].examples == folder[split].examples
+    )  # every field of every example, in order
+  assert [len({e.task for e in folder[s].examples}) for s in ("train", "valid_seen")] in (
+    [150, 60],
+    [151, 60],
+  )
   # ... and the folder's examples are the full archive's (but for the dedup flag, which depends on all of train)
   full, _ = real_loaded
   for split in folder:
     by_id = {(e.task, e.repeat_idx): e for e in full[split].examples}
     for e in folder[split].examples:
-      assert dataclasses.replace(e, pddl_in_train=by_id[e.task, e.repeat_idx].pddl_in_train) == by_id[e.task, e.repeat_idx]
+      assert (
+        dataclasses.replace(e, pddl_in_train=by_id[e.task, e.repeat_idx].pddl_in_train)
+        == by_id[e.task, e.repeat_idx]
+      )
 
 
 def test_file_with_three_annotations_listed_once_gives_one_example(real_loaded, real_sample):
@@ -100,22 +125,40 @@ def test_file_with_three_annotations_listed_once_gives_one_example(real_loaded, 
 
 def test_backspace_in_annotations_is_dropped(real_loaded):
   results, _ = real_loaded
-  assert _example(results, "train", "pick_cool_then_place_in_recep-Lettuce-None-SinkBasin-7/trial_T20190909_001149_762893",
-                  1).summary == "Put cold lettuce in the sink."
-  assert _example(results, "train", "pick_two_obj_and_place-KeyChain-None-Drawer-307/trial_T20190919_014613_455486",
-                  2).summary == "Put two sets of keys in the top drawer of the desk."
+  assert (
+    _example(
+      results,
+      "train",
+      "pick_cool_then_place_in_recep-Lettuce-None-SinkBasin-7/trial_T20190909_001149_762893",
+      1,
+    ).summary
+    == "Put cold lettuce in the sink."
+  )
+  assert (
+    _example(
+      results,
+      "train",
+      "pick_two_obj_and_place-KeyChain-None-Drawer-307/trial_T20190919_014613_455486",
+      2,
+    ).summary
+    == "Put two sets of keys in the top drawer of the desk."
+  )
   for split in results:
     for e in results[split].examples:
       for text in (e.summary, e.instructions):
         assert text == text.strip() and "  " not in text
-        assert not any(ord(c) < 32 or 0x7f <= ord(c) < 0xa0 for c in text), (e.example_id, text)
+        assert not any(ord(c) < 32 or 0x7F <= ord(c) < 0xA0 for c in text), (e.example_id, text)
 
 
 # ============================================================================= hand-checked views
 
 EGG = "pick_and_place_simple-Egg-None-Microwave-4/trial_T20190906_234406_356490"
-LETTUCE = "pick_clean_then_place_in_recep-LettuceSliced-None-CounterTop-19/trial_T20190909_005709_232606"
-POTATO = "pick_heat_then_place_in_recep-PotatoSliced-None-SinkBasin-13/trial_T20190909_115736_122556"
+LETTUCE = (
+  "pick_clean_then_place_in_recep-LettuceSliced-None-CounterTop-19/trial_T20190909_005709_232606"
+)
+POTATO = (
+  "pick_heat_then_place_in_recep-PotatoSliced-None-SinkBasin-13/trial_T20190909_115736_122556"
+)
 
 
 def test_views_egg_in_microwave(real_loaded):
@@ -123,26 +166,54 @@ def test_views_egg_in_microwave(real_loaded):
   results, _ = real_loaded
   e = _example(results, "valid_seen", EGG, 0)
   assert e.summary == "Put an egg in the microwave."
-  assert e.high_descs == ("Move to the sink.", "Pick up the egg in the sink.", "Bring the egg to the microwave.",
-                          "Put the egg in the microwave.")
-  assert e.instructions == ("Move to the sink. Pick up the egg in the sink. Bring the egg to the microwave. "
-                            "Put the egg in the microwave.")
-  assert e.pddl == "GotoLocation sinkbasin, PickupObject egg, GotoLocation microwave, PutObject egg microwave"
-  assert e.actions == ("LookDown, RotateLeft, MoveAhead, MoveAhead, MoveAhead, MoveAhead, PickupObject egg, "
-                       "RotateLeft, LookUp, OpenObject microwave, PutObject egg microwave, CloseObject microwave")
-  assert e.actions_compact == ("LookDown, RotateLeft, MoveAhead x4, PickupObject egg, RotateLeft, LookUp, "
-                               "OpenObject microwave, PutObject egg microwave, CloseObject microwave")
+  assert e.high_descs == (
+    "Move to the sink.",
+    "Pick up the egg in the sink.",
+    "Bring the egg to the microwave.",
+    "Put the egg in the microwave.",
+  )
+  assert e.instructions == (
+    "Move to the sink. Pick up the egg in the sink. Bring the egg to the microwave. "
+    "Put the egg in the microwave."
+  )
+  assert (
+    e.pddl
+    == "GotoLocation sinkbasin, PickupObject egg, GotoLocation microwave, PutObject egg microwave"
+  )
+  assert e.actions == (
+    "LookDown, RotateLeft, MoveAhead, MoveAhead, MoveAhead, MoveAhead, PickupObject egg, "
+    "RotateLeft, LookUp, OpenObject microwave, PutObject egg microwave, CloseObject microwave"
+  )
+  assert e.actions_compact == (
+    "LookDown, RotateLeft, MoveAhead x4, PickupObject egg, RotateLeft, LookUp, "
+    "OpenObject microwave, PutObject egg microwave, CloseObject microwave"
+  )
   assert e.frame_indices == (0, 11, 22, 24, 26, 28, 30, 45, 56, 67, 71, 86, 89)
-  assert (e.num_images, e.num_low_actions, e.scene, e.task_type) == (90, 12, 4, "pick_and_place_simple")
-  assert e.pddl_params == {"mrecep_target": "", "object_sliced": False, "object_target": "Egg",
-                           "parent_target": "Microwave", "toggle_target": ""}
+  assert (e.num_images, e.num_low_actions, e.scene, e.task_type) == (
+    90,
+    12,
+    4,
+    "pick_and_place_simple",
+  )
+  assert e.pddl_params == {
+    "mrecep_target": "",
+    "object_sliced": False,
+    "object_target": "Egg",
+    "parent_target": "Microwave",
+    "toggle_target": "",
+  }
   assert e.pddl_in_train is False
   assert e.example_id == f"valid_seen/{EGG}/0"
-  assert (e.task_folder, e.trial) == ("pick_and_place_simple-Egg-None-Microwave-4", "trial_T20190906_234406_356490")
+  assert (e.task_folder, e.trial) == (
+    "pick_and_place_simple-Egg-None-Microwave-4",
+    "trial_T20190906_234406_356490",
+  )
   other = _example(results, "valid_seen", EGG, 2)
   assert other.summary == "Put a potato in the microwave."
-  assert other.instructions == ("Turn left, go to the sink. Take the potato in the right of the sink above the "
-                                "knife. Turn left, face towards the microwave. Put the potato in the microwave.")
+  assert other.instructions == (
+    "Turn left, go to the sink. Take the potato in the right of the sink above the "
+    "knife. Turn left, face towards the microwave. Put the potato in the microwave."
+  )
   assert (other.pddl, other.actions, other.frame_indices) == (e.pddl, e.actions, e.frame_indices)
 
 
@@ -152,61 +223,253 @@ def test_views_sliced_lettuce_washed_in_sink(real_loaded):
   e = _example(results, "valid_seen", LETTUCE, 0)
   assert e.summary == "Put a washed piece of lettuce on the counter by the sink."
   assert e.instructions == (
-      "Go to the counter to the left of the toaster. Pick up the butter knife on the counter. Turn to the counter "
-      "on the left of the sink. Slice the lettuce on the counter. Move away from the counter. Set the butter "
-      "knife in front of the lettuce on the counter. Move back to the counter to the left of the sink. Pick up a "
-      "slice of lettuce. Move over to the sink on the right. Wash the lettuce in the sink. Take the cleaned "
-      "lettuce to the counter to the left of the sink. Set the lettuce down on the counter.")
+    "Go to the counter to the left of the toaster. Pick up the butter knife on the counter. Turn to the counter "
+    "on the left of the sink. Slice the lettuce on the counter. Move away from the counter. Set the butter "
+    "knife in front of the lettuce on the counter. Move back to the counter to the left of the sink. Pick up a "
+    "slice of lettuce. Move over to the sink on the right. Wash the lettuce in the sink. Take the cleaned "
+    "lettuce to the counter to the left of the sink. Set the lettuce down on the counter."
+  )
   assert e.pddl == (
-      "GotoLocation countertop, PickupObject butterknife, GotoLocation lettuce, SliceObject lettuce, "
-      "GotoLocation countertop, PutObject butterknife countertop, GotoLocation countertop, PickupObject lettuce, "
-      "GotoLocation sinkbasin, CleanObject lettuce, GotoLocation countertop, PutObject lettuce countertop")
+    "GotoLocation countertop, PickupObject butterknife, GotoLocation lettuce, SliceObject lettuce, "
+    "GotoLocation countertop, PutObject butterknife countertop, GotoLocation countertop, PickupObject lettuce, "
+    "GotoLocation sinkbasin, CleanObject lettuce, GotoLocation countertop, PutObject lettuce countertop"
+  )
   assert e.actions == (
-      "LookDown, RotateRight, MoveAhead, MoveAhead, RotateLeft, MoveAhead, MoveAhead, PickupObject butterknife, "
-      "RotateRight, RotateRight, MoveAhead, RotateLeft, MoveAhead, SliceObject lettuce, RotateLeft, MoveAhead, "
-      "RotateRight, RotateRight, PutObject butterknife countertop, MoveAhead, RotateLeft, "
-      "PickupObject lettucesliced, RotateRight, MoveAhead, MoveAhead, RotateLeft, LookDown, "
-      "PutObject lettucesliced sinkbasin, ToggleObjectOn faucet, ToggleObjectOff faucet, "
-      "PickupObject lettucesliced, LookUp, RotateLeft, MoveAhead, MoveAhead, MoveAhead, RotateRight, RotateRight, "
-      "PutObject lettucesliced countertop")
+    "LookDown, RotateRight, MoveAhead, MoveAhead, RotateLeft, MoveAhead, MoveAhead, PickupObject butterknife, "
+    "RotateRight, RotateRight, MoveAhead, RotateLeft, MoveAhead, SliceObject lettuce, RotateLeft, MoveAhead, "
+    "RotateRight, RotateRight, PutObject butterknife countertop, MoveAhead, RotateLeft, "
+    "PickupObject lettucesliced, RotateRight, MoveAhead, MoveAhead, RotateLeft, LookDown, "
+    "PutObject lettucesliced sinkbasin, ToggleObjectOn faucet, ToggleObjectOff faucet, "
+    "PickupObject lettucesliced, LookUp, RotateLeft, MoveAhead, MoveAhead, MoveAhead, RotateRight, RotateRight, "
+    "PutObject lettucesliced countertop"
+  )
   assert e.actions_compact == (
-      "LookDown, RotateRight, MoveAhead x2, RotateLeft, MoveAhead x2, PickupObject butterknife, RotateRight x2, "
-      "MoveAhead, RotateLeft, MoveAhead, SliceObject lettuce, RotateLeft, MoveAhead, RotateRight x2, "
-      "PutObject butterknife countertop, MoveAhead, RotateLeft, PickupObject lettucesliced, RotateRight, "
-      "MoveAhead x2, RotateLeft, LookDown, PutObject lettucesliced sinkbasin, ToggleObjectOn faucet, "
-      "ToggleObjectOff faucet, PickupObject lettucesliced, LookUp, RotateLeft, MoveAhead x3, RotateRight x2, "
-      "PutObject lettucesliced countertop")
-  assert e.frame_indices == (0, 11, 22, 24, 26, 37, 39, 41, 56, 67, 78, 80, 91, 93, 103, 114, 116, 127, 138, 153,
-                             155, 166, 181, 192, 194, 196, 207, 218, 233, 251, 257, 272, 283, 294, 296, 298, 300,
-                             311, 322, 336)
+    "LookDown, RotateRight, MoveAhead x2, RotateLeft, MoveAhead x2, PickupObject butterknife, RotateRight x2, "
+    "MoveAhead, RotateLeft, MoveAhead, SliceObject lettuce, RotateLeft, MoveAhead, RotateRight x2, "
+    "PutObject butterknife countertop, MoveAhead, RotateLeft, PickupObject lettucesliced, RotateRight, "
+    "MoveAhead x2, RotateLeft, LookDown, PutObject lettucesliced sinkbasin, ToggleObjectOn faucet, "
+    "ToggleObjectOff faucet, PickupObject lettucesliced, LookUp, RotateLeft, MoveAhead x3, RotateRight x2, "
+    "PutObject lettucesliced countertop"
+  )
+  assert e.frame_indices == (
+    0,
+    11,
+    22,
+    24,
+    26,
+    37,
+    39,
+    41,
+    56,
+    67,
+    78,
+    80,
+    91,
+    93,
+    103,
+    114,
+    116,
+    127,
+    138,
+    153,
+    155,
+    166,
+    181,
+    192,
+    194,
+    196,
+    207,
+    218,
+    233,
+    251,
+    257,
+    272,
+    283,
+    294,
+    296,
+    298,
+    300,
+    311,
+    322,
+    336,
+  )
   assert (e.num_images, e.num_low_actions, e.scene) == (337, 39, 19)
   assert e.pddl_in_train is True
   lowercase = _example(results, "valid_seen", LETTUCE, 2)
-  assert lowercase.summary == "put a clean slice of lettuce on to the counter"   # no final mark added
+  assert (
+    lowercase.summary == "put a clean slice of lettuce on to the counter"
+  )  # no final mark added
 
 
 POTATO_ACTIONS = (
-    ["LookDown"] + ["RotateRight"] * 2 + ["MoveAhead"] * 12 + ["RotateLeft"] + ["MoveAhead"] * 2
-    + ["PickupObject butterknife", "RotateLeft"] + ["MoveAhead"] * 8 + ["RotateLeft"] + ["MoveAhead"] * 7
-    + ["LookUp", "OpenObject fridge", "SliceObject potato", "CloseObject fridge", "LookDown"]
-    + ["RotateRight"] * 2 + ["MoveAhead"] * 7 + ["RotateLeft"] + ["MoveAhead"] * 4 + ["LookUp"] * 2
-    + ["OpenObject microwave", "PutObject butterknife microwave", "CloseObject microwave"]
-    + ["LookDown"] * 2 + ["RotateLeft"] * 2 + ["MoveAhead"] * 4 + ["RotateRight"] + ["MoveAhead"] * 7
-    + ["LookUp", "OpenObject fridge", "PickupObject potatosliced", "CloseObject fridge", "LookDown"]
-    + ["RotateRight"] * 2 + ["MoveAhead"] * 7 + ["RotateLeft"] + ["MoveAhead"] * 4 + ["LookUp"] * 2
-    + ["OpenObject microwave", "PutObject potatosliced microwave", "CloseObject microwave",
-       "ToggleObjectOn microwave", "ToggleObjectOff microwave", "OpenObject microwave",
-       "PickupObject potatosliced", "CloseObject microwave"]
-    + ["LookDown"] * 2 + ["RotateRight"] * 2 + ["MoveAhead"] * 4 + ["RotateLeft"] + ["MoveAhead"] * 4
-    + ["LookDown", "PutObject potatosliced sinkbasin"])
+  ["LookDown"]
+  + ["RotateRight"] * 2
+  + ["MoveAhead"] * 12
+  + ["RotateLeft"]
+  + ["MoveAhead"] * 2
+  + ["PickupObject butterknife", "RotateLeft"]
+  + ["MoveAhead"] * 8
+  + ["RotateLeft"]
+  + ["MoveAhead"] * 7
+  + ["LookUp", "OpenObject fridge", "SliceObject potato", "CloseObject fridge", "LookDown"]
+  + ["RotateRight"] * 2
+  + ["MoveAhead"] * 7
+  + ["RotateLeft"]
+  + ["MoveAhead"] * 4
+  + ["LookUp"] * 2
+  + ["OpenObject microwave", "PutObject butterknife microwave", "CloseObject microwave"]
+  + ["LookDown"] * 2
+  + ["RotateLeft"] * 2
+  + ["MoveAhead"] * 4
+  + ["RotateRight"]
+  + ["MoveAhead"] * 7
+  + ["LookUp", "OpenObject fridge", "PickupObject potatosliced", "CloseObject fridge", "LookDown"]
+  + ["RotateRight"] * 2
+  + ["MoveAhead"] * 7
+  + ["RotateLeft"]
+  + ["MoveAhead"] * 4
+  + ["LookUp"] * 2
+  + [
+    "OpenObject microwave",
+    "PutObject potatosliced microwave",
+    "CloseObject microwave",
+    "ToggleObjectOn microwave",
+    "ToggleObjectOff microwave",
+    "OpenObject microwave",
+    "PickupObject potatosliced",
+    "CloseObject microwave",
+  ]
+  + ["LookDown"] * 2
+  + ["RotateRight"] * 2
+  + ["MoveAhead"] * 4
+  + ["RotateLeft"]
+  + ["MoveAhead"] * 4
+  + ["LookDown", "PutObject potatosliced sinkbasin"]
+)
 
 POTATO_FRAMES = (
-    0, 11, 22, 33, 35, 37, 39, 41, 43, 45, 47, 49, 51, 53, 55, 57, 68, 70, 72, 87, 98, 100, 102, 104, 106, 108, 110,
-    112, 114, 125, 127, 129, 131, 133, 135, 137, 139, 150, 154, 164, 168, 179, 190, 201, 203, 205, 207, 209, 211,
-    213, 215, 226, 228, 230, 232, 234, 245, 256, 260, 275, 279, 290, 301, 312, 323, 325, 327, 329, 331, 342, 344,
-    346, 348, 350, 352, 354, 356, 367, 371, 386, 390, 401, 412, 423, 425, 427, 429, 431, 433, 435, 437, 448, 450,
-    452, 454, 456, 467, 478, 482, 497, 501, 519, 525, 529, 544, 548, 559, 570, 581, 592, 594, 596, 598, 600, 611,
-    613, 615, 617, 619, 630, 644)
+  0,
+  11,
+  22,
+  33,
+  35,
+  37,
+  39,
+  41,
+  43,
+  45,
+  47,
+  49,
+  51,
+  53,
+  55,
+  57,
+  68,
+  70,
+  72,
+  87,
+  98,
+  100,
+  102,
+  104,
+  106,
+  108,
+  110,
+  112,
+  114,
+  125,
+  127,
+  129,
+  131,
+  133,
+  135,
+  137,
+  139,
+  150,
+  154,
+  164,
+  168,
+  179,
+  190,
+  201,
+  203,
+  205,
+  207,
+  209,
+  211,
+  213,
+  215,
+  226,
+  228,
+  230,
+  232,
+  234,
+  245,
+  256,
+  260,
+  275,
+  279,
+  290,
+  301,
+  312,
+  323,
+  325,
+  327,
+  329,
+  331,
+  342,
+  344,
+  346,
+  348,
+  350,
+  352,
+  354,
+  356,
+  367,
+  371,
+  386,
+  390,
+  401,
+  412,
+  423,
+  425,
+  427,
+  429,
+  431,
+  433,
+  435,
+  437,
+  448,
+  450,
+  452,
+  454,
+  456,
+  467,
+  478,
+  482,
+  497,
+  501,
+  519,
+  525,
+  529,
+  544,
+  548,
+  559,
+  570,
+  581,
+  592,
+  594,
+  596,
+  598,
+  600,
+  611,
+  613,
+  615,
+  617,
+  619,
+  630,
+  644,
+)
 
 
 def test_views_first_valid_seen_trajectory(real_loaded):
@@ -218,27 +481,30 @@ def test_views_first_valid_seen_trajectory(real_loaded):
   e = _example(results, "valid_seen", POTATO, 1)
   assert e.summary == "Put a cooked piece of potato in the sink."
   assert e.instructions == (
-      "Go to the counter across the room from the stove. Pick up the butter knife on the counter. Go to the "
-      "fridge. Cut the potato in the fridge. Take the knife to the microwave. Put the knife in the microwave. "
-      "Go to the fridge. Pick up the potato slice in the fridge. Take the potato slice to the microwave. Cook the "
-      "potato in the microwave. Take the cooked potato slice to the sink. Put the potato slice in the sink.")
+    "Go to the counter across the room from the stove. Pick up the butter knife on the counter. Go to the "
+    "fridge. Cut the potato in the fridge. Take the knife to the microwave. Put the knife in the microwave. "
+    "Go to the fridge. Pick up the potato slice in the fridge. Take the potato slice to the microwave. Cook the "
+    "potato in the microwave. Take the cooked potato slice to the sink. Put the potato slice in the sink."
+  )
   assert e.pddl == (
-      "GotoLocation countertop, PickupObject butterknife, GotoLocation potato, SliceObject potato, "
-      "GotoLocation microwave, PutObject butterknife microwave, GotoLocation fridge, PickupObject potato, "
-      "GotoLocation microwave, HeatObject potato, GotoLocation sinkbasin, PutObject potato sinkbasin")
+    "GotoLocation countertop, PickupObject butterknife, GotoLocation potato, SliceObject potato, "
+    "GotoLocation microwave, PutObject butterknife microwave, GotoLocation fridge, PickupObject potato, "
+    "GotoLocation microwave, HeatObject potato, GotoLocation sinkbasin, PutObject potato sinkbasin"
+  )
   assert len(POTATO_ACTIONS) == 120
   assert e.actions == ", ".join(POTATO_ACTIONS)
   assert e.actions_compact == (
-      "LookDown, RotateRight x2, MoveAhead x12, RotateLeft, MoveAhead x2, PickupObject butterknife, RotateLeft, "
-      "MoveAhead x8, RotateLeft, MoveAhead x7, LookUp, OpenObject fridge, SliceObject potato, CloseObject fridge, "
-      "LookDown, RotateRight x2, MoveAhead x7, RotateLeft, MoveAhead x4, LookUp x2, OpenObject microwave, "
-      "PutObject butterknife microwave, CloseObject microwave, LookDown x2, RotateLeft x2, MoveAhead x4, "
-      "RotateRight, MoveAhead x7, LookUp, OpenObject fridge, PickupObject potatosliced, CloseObject fridge, "
-      "LookDown, RotateRight x2, MoveAhead x7, RotateLeft, MoveAhead x4, LookUp x2, OpenObject microwave, "
-      "PutObject potatosliced microwave, CloseObject microwave, ToggleObjectOn microwave, "
-      "ToggleObjectOff microwave, OpenObject microwave, PickupObject potatosliced, CloseObject microwave, "
-      "LookDown x2, RotateRight x2, MoveAhead x4, RotateLeft, MoveAhead x4, LookDown, "
-      "PutObject potatosliced sinkbasin")
+    "LookDown, RotateRight x2, MoveAhead x12, RotateLeft, MoveAhead x2, PickupObject butterknife, RotateLeft, "
+    "MoveAhead x8, RotateLeft, MoveAhead x7, LookUp, OpenObject fridge, SliceObject potato, CloseObject fridge, "
+    "LookDown, RotateRight x2, MoveAhead x7, RotateLeft, MoveAhead x4, LookUp x2, OpenObject microwave, "
+    "PutObject butterknife microwave, CloseObject microwave, LookDown x2, RotateLeft x2, MoveAhead x4, "
+    "RotateRight, MoveAhead x7, LookUp, OpenObject fridge, PickupObject potatosliced, CloseObject fridge, "
+    "LookDown, RotateRight x2, MoveAhead x7, RotateLeft, MoveAhead x4, LookUp x2, OpenObject microwave, "
+    "PutObject potatosliced microwave, CloseObject microwave, ToggleObjectOn microwave, "
+    "ToggleObjectOff microwave, OpenObject microwave, PickupObject potatosliced, CloseObject microwave, "
+    "LookDown x2, RotateRight x2, MoveAhead x4, RotateLeft, MoveAhead x4, LookDown, "
+    "PutObject potatosliced sinkbasin"
+  )
   assert len(POTATO_FRAMES) == 121
   assert e.frame_indices == POTATO_FRAMES
   assert (e.num_images, e.num_low_actions, e.scene) == (645, 120, 13)
@@ -258,12 +524,18 @@ def test_manifest_of_the_real_preprocessing(real_preprocessed, real_loaded):
   assert len(manifest["provenance"]["inputs_sha256"]) == 64
   assert manifest["provenance"]["absent_splits"] == ["valid_unseen"]
   assert sorted(manifest["splits"]) == ["train", "valid_seen"]
-  expected = {"train": (TRAIN_TRAJECTORIES, TRAIN_ENTRIES, TRAIN_TRAJECTORIES, TRAIN_ENTRIES),
-              "valid_seen": (VALID_SEEN_TRAJECTORIES, VALID_SEEN_ENTRIES, DEDUP_TRAJECTORIES, DEDUP_EXAMPLES)}
+  expected = {
+    "train": (TRAIN_TRAJECTORIES, TRAIN_ENTRIES, TRAIN_TRAJECTORIES, TRAIN_ENTRIES),
+    "valid_seen": (VALID_SEEN_TRAJECTORIES, VALID_SEEN_ENTRIES, DEDUP_TRAJECTORIES, DEDUP_EXAMPLES),
+  }
   for split, (trajectories, examples, dedup_trajectories, dedup_examples) in expected.items():
     counts = manifest["splits"][split]
-    assert (counts["trajectories"], counts["examples"], counts["dedup_trajectories"],
-            counts["dedup_examples"]) == (trajectories, examples, dedup_trajectories, dedup_examples)
+    assert (
+      counts["trajectories"],
+      counts["examples"],
+      counts["dedup_trajectories"],
+      counts["dedup_examples"],
+    ) == (trajectories, examples, dedup_trajectories, dedup_examples)
     assert counts["rejected"] == [] and counts["rejected_count"] == 0
     assert counts == results[split].counts()
   assert manifest["tokenizers"]["spm"]["vocab_size"] >= 1000
@@ -311,7 +583,9 @@ def test_real_eval_pipeline_covers_the_dedup_subset(real_preprocessed):
   ds = pipeline.eval_dataset(real_preprocessed.data_dir, spec, tok, tok, split="valid_seen")
   index = np.concatenate([b["example_index"][b["example_valid"]] for b in ds])
   assert len(ds) == -(-DEDUP_EXAMPLES // 64)
-  assert index.tolist() == pipeline.eval_records(real_preprocessed.data_dir, "valid_seen", dedup=True)[0]
+  assert (
+    index.tolist() == pipeline.eval_records(real_preprocessed.data_dir, "valid_seen", dedup=True)[0]
+  )
   assert len(index) == DEDUP_EXAMPLES
 
 
@@ -319,9 +593,11 @@ def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_load
   results, _ = real_loaded
   tok = tokenizers.load_tokenizer("spm", real_preprocessed.data_dir)
   assert tok.vocab_size == real_preprocessed.manifest["tokenizers"]["spm"]["vocab_size"]
-  sp = tok._sp  # pylint: disable=protected-access
+  sp = tok._sp
   assert (sp.pad_id(), sp.eos_id(), sp.unk_id(), sp.bos_id()) == (0, 1, 2, -1)
-  texts = {e.summary for e in results["train"].examples} | {e.pddl for e in results["train"].examples}
+  texts = {e.summary for e in results["train"].examples} | {
+    e.pddl for e in results["train"].examples
+  }
   for e in results["valid_seen"].examples:
     texts |= {e.summary, e.instructions, e.pddl, e.actions, e.actions_compact}
   texts = sorted(texts)
@@ -330,4 +606,6 @@ def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_load
     assert tok.decode(ids) == text
   ids = tok.encode("Put an egg in the microwave.")
   assert tok.decode(ids + [tokenizers.EOS_ID] + ids) == "Put an egg in the microwave."
-  assert len(tok.encode("GotoLocation countertop, PickupObject butterknife")) < 20   # the vocabulary fits the views
+  assert (
+    len(tok.encode("GotoLocation countertop, PickupObject butterknife")) < 20
+  )  # the vocabulary fits the views

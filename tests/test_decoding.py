@@ -11,7 +11,7 @@ import pytest
 from alfsum_jax import decoding as D
 
 EOS = 1
-PRIME = 101   # size of the toy model's hashed-prefix table
+PRIME = 101  # size of the toy model's hashed-prefix table
 
 
 # ------------------------------------------------------------------ toy models
@@ -24,399 +24,439 @@ PRIME = 101   # size of the toy model's hashed-prefix table
 
 
 def _hash(h, token):
-    return (h * 31 + token + 7) % PRIME
+  return (h * 31 + token + 7) % PRIME
 
 
 def make_hash_model(vocab_size, seed=0, eos_bias=0.0, pad_bias=0.0, scale=2.0):
-    table = np.random.default_rng(seed).normal(size=(PRIME, vocab_size)) * scale
-    table[:, EOS] += eos_bias
-    table[:, 0] += pad_bias
-    table = table.astype(np.float32)
-    table_j = jnp.asarray(table)
+  table = np.random.default_rng(seed).normal(size=(PRIME, vocab_size)) * scale
+  table[:, EOS] += eos_bias
+  table[:, 0] += pad_bias
+  table = table.astype(np.float32)
+  table_j = jnp.asarray(table)
 
-    def step_fn(tokens_B, state, step):
-        h_B = _hash(state['h'], tokens_B)
-        return table_j[h_B], {'h': h_B, 'steps': state['steps'] + 1}
+  def step_fn(tokens_B, state, step):
+    h_B = _hash(state["h"], tokens_B)
+    return table_j[h_B], {"h": h_B, "steps": state["steps"] + 1}
 
-    return table, step_fn
+  return table, step_fn
 
 
 def init_state(h0):
-    h0 = jnp.asarray(h0, jnp.int32)
-    return {'h': h0, 'steps': jnp.zeros_like(h0)}
+  h0 = jnp.asarray(h0, jnp.int32)
+  return {"h": h0, "steps": jnp.zeros_like(h0)}
 
 
 def log_softmax_np(x):
-    x = x - x.max(-1, keepdims=True)
-    return x - np.log(np.exp(x).sum(-1, keepdims=True))
+  x = x - x.max(-1, keepdims=True)
+  return x - np.log(np.exp(x).sum(-1, keepdims=True))
 
 
 def np_greedy(table, h0, max_len):
-    out = np.zeros((len(h0), max_len), np.int32)
-    for b, h in enumerate(h0):
-        token = 0
-        for t in range(max_len):
-            h = _hash(h, token)
-            token = int(np.argmax(table[h]))
-            out[b, t] = token
-            if token == EOS:
-                break
-    return out
+  out = np.zeros((len(h0), max_len), np.int32)
+  for b, h in enumerate(h0):
+    token = 0
+    for t in range(max_len):
+      h = _hash(h, token)
+      token = int(np.argmax(table[h]))
+      out[b, t] = token
+      if token == EOS:
+        break
+  return out
 
 
 def gnmt_lp(length, alpha):
-    return ((5.0 + length) / 6.0) ** alpha
+  return ((5.0 + length) / 6.0) ** alpha
 
 
 def exhaustive(table, h, vocab_size, max_len, alpha):
-    """All sequences (EOS-terminated, or max_len long without EOS) with scores, best first."""
-    results = []
+  """All sequences (EOS-terminated, or max_len long without EOS) with scores, best first."""
+  results = []
 
-    def walk(h, token, prefix, logp):
-        h = _hash(h, token)
-        logp_V = log_softmax_np(table[h].astype(np.float64))
-        for v in range(vocab_size):
-            seq, total = prefix + [v], logp + logp_V[v]
-            if v == EOS or len(seq) == max_len:
-                results.append((total / gnmt_lp(len(seq), alpha), seq))
-            else:
-                walk(h, v, seq, total)
+  def walk(h, token, prefix, logp):
+    h = _hash(h, token)
+    logp_V = log_softmax_np(table[h].astype(np.float64))
+    for v in range(vocab_size):
+      seq, total = prefix + [v], logp + logp_V[v]
+      if v == EOS or len(seq) == max_len:
+        results.append((total / gnmt_lp(len(seq), alpha), seq))
+      else:
+        walk(h, v, seq, total)
 
-    walk(h, 0, [], 0.0)
-    return sorted(results, key=lambda r: -r[0])
+  walk(h, 0, [], 0.0)
+  return sorted(results, key=lambda r: -r[0])
 
 
 def padded(seq, max_len):
-    return seq + [0] * (max_len - len(seq))
+  return seq + [0] * (max_len - len(seq))
 
 
 # ---------------------------------------------------------------------- greedy
 
 
 def test_greedy_matches_numpy_loop_and_pads_after_eos():
-    table, step_fn = make_hash_model(vocab_size=6, seed=1, eos_bias=1.0)
-    h0 = np.arange(12) * 7
-    tokens = D.greedy_decode(step_fn, init_state(h0), batch_size=12, max_len=8)
-    expected = np_greedy(table, h0, 8)
-    np.testing.assert_array_equal(np.asarray(tokens), expected)
-    assert tokens.dtype == jnp.int32 and tokens.shape == (12, 8)
-    eos_positions = [list(r).index(EOS) if EOS in r else None for r in expected]
-    assert len(set(eos_positions)) > 2, 'rows should finish at different steps'
-    for row, pos in zip(expected, eos_positions):
-        if pos is not None:
-            assert (row[pos + 1:] == 0).all()
+  table, step_fn = make_hash_model(vocab_size=6, seed=1, eos_bias=1.0)
+  h0 = np.arange(12) * 7
+  tokens = D.greedy_decode(step_fn, init_state(h0), batch_size=12, max_len=8)
+  expected = np_greedy(table, h0, 8)
+  np.testing.assert_array_equal(np.asarray(tokens), expected)
+  assert tokens.dtype == jnp.int32 and tokens.shape == (12, 8)
+  eos_positions = [list(r).index(EOS) if EOS in r else None for r in expected]
+  assert len(set(eos_positions)) > 2, "rows should finish at different steps"
+  for row, pos in zip(expected, eos_positions):
+    if pos is not None:
+      assert (row[pos + 1 :] == 0).all()
 
 
 def test_greedy_respects_max_len_without_eos():
-    _, step_fn = make_hash_model(vocab_size=5, seed=2, eos_bias=-100.0, pad_bias=-100.0)
-    tokens = np.asarray(D.greedy_decode(step_fn, init_state([3, 4]), batch_size=2, max_len=5))
-    assert tokens.shape == (2, 5)
-    assert (tokens != EOS).all() and (tokens != 0).all()
+  _, step_fn = make_hash_model(vocab_size=5, seed=2, eos_bias=-100.0, pad_bias=-100.0)
+  tokens = np.asarray(D.greedy_decode(step_fn, init_state([3, 4]), batch_size=2, max_len=5))
+  assert tokens.shape == (2, 5)
+  assert (tokens != EOS).all() and (tokens != 0).all()
 
 
 def count_calls(step_fn, calls):
-    def counted(tokens_B, state, step):
-        jax.debug.callback(lambda s: calls.append(int(s)), step)
-        return step_fn(tokens_B, state, step)
-    return counted
+  def counted(tokens_B, state, step):
+    jax.debug.callback(lambda s: calls.append(int(s)), step)
+    return step_fn(tokens_B, state, step)
+
+  return counted
 
 
 def test_greedy_stops_when_all_rows_finished_and_invalid_rows_do_not_delay():
-    # EOS dominates everywhere: valid rows finish at step 0. The invalid row's
-    # logits would never pick EOS, yet it must not keep the loop running.
-    def step_fn(tokens_B, state, step):
-        logits = jnp.where(jnp.arange(4)[None, :] == EOS, 10.0, 0.0)
-        logits = jnp.where(state['never_eos'][:, None] & (jnp.arange(4) == EOS), -10.0, logits)
-        logits = logits + jnp.where(jnp.arange(4) == 3, 5.0, 0.0)
-        return logits, state
+  # EOS dominates everywhere: valid rows finish at step 0. The invalid row's
+  # logits would never pick EOS, yet it must not keep the loop running.
+  def step_fn(tokens_B, state, step):
+    logits = jnp.where(jnp.arange(4)[None, :] == EOS, 10.0, 0.0)
+    logits = jnp.where(state["never_eos"][:, None] & (jnp.arange(4) == EOS), -10.0, logits)
+    logits = logits + jnp.where(jnp.arange(4) == 3, 5.0, 0.0)
+    return logits, state
 
-    calls = []
-    valid = jnp.array([True, False, True])
-    state = {'never_eos': jnp.array([False, True, False])}
-    tokens = D.greedy_decode(count_calls(step_fn, calls), state, batch_size=3, max_len=6,
-                             valid_B=valid)
-    tokens = np.asarray(jax.block_until_ready(tokens))
-    np.testing.assert_array_equal(tokens, [[1, 0, 0, 0, 0, 0], [0] * 6, [1, 0, 0, 0, 0, 0]])
-    assert calls == [0]
+  calls = []
+  valid = jnp.array([True, False, True])
+  state = {"never_eos": jnp.array([False, True, False])}
+  tokens = D.greedy_decode(
+    count_calls(step_fn, calls), state, batch_size=3, max_len=6, valid_B=valid
+  )
+  tokens = np.asarray(jax.block_until_ready(tokens))
+  np.testing.assert_array_equal(tokens, [[1, 0, 0, 0, 0, 0], [0] * 6, [1, 0, 0, 0, 0, 0]])
+  assert calls == [0]
 
 
 def test_greedy_jits():
-    table, step_fn = make_hash_model(vocab_size=6, seed=3, eos_bias=1.0)
-    fn = jax.jit(lambda s: D.greedy_decode(step_fn, s, batch_size=4, max_len=7))
-    np.testing.assert_array_equal(np.asarray(fn(init_state([1, 2, 3, 4]))),
-                                  np_greedy(table, [1, 2, 3, 4], 7))
+  table, step_fn = make_hash_model(vocab_size=6, seed=3, eos_bias=1.0)
+  fn = jax.jit(lambda s: D.greedy_decode(step_fn, s, batch_size=4, max_len=7))
+  np.testing.assert_array_equal(
+    np.asarray(fn(init_state([1, 2, 3, 4]))), np_greedy(table, [1, 2, 3, 4], 7)
+  )
 
 
 # ----------------------------------------------------------------- beam search
 
 
 def test_tile_and_gather_beams():
-    tree = {'a': jnp.array([[10], [20]]), 'b': jnp.array([1, 2])}
-    tiled = D.tile_beams(tree, 3)
-    np.testing.assert_array_equal(tiled['b'], [1, 1, 1, 2, 2, 2])
-    tree = {'x': jnp.arange(6) * 10}                       # B=2, K=3
-    gathered = D.gather_beams(tree, jnp.array([[2, 0, 0], [1, 1, 2]]))
-    np.testing.assert_array_equal(gathered['x'], [20, 0, 0, 40, 40, 50])
-    state = {'encoded': {'h': jnp.arange(6)}, 'cache': {'cross_k': jnp.arange(6), 'self_k': jnp.arange(6)}}
-    class Declares:
-        beam_invariant_cache_keys = frozenset({'cross_k'})
-    gathered = D.gather_beams(state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(Declares()))
-    np.testing.assert_array_equal(gathered['encoded']['h'], np.arange(6))      # left as it is
-    np.testing.assert_array_equal(gathered['cache']['cross_k'], np.arange(6))
-    np.testing.assert_array_equal(gathered['cache']['self_k'], [2, 0, 0, 4, 4, 5])
-    # a model that declares nothing (the RNN seq2seq): only ``encoded`` is left as it is
-    gathered = D.gather_beams(state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(object()))
-    np.testing.assert_array_equal(gathered['encoded']['h'], np.arange(6))
-    np.testing.assert_array_equal(gathered['cache']['cross_k'], [2, 0, 0, 4, 4, 5])
+  tree = {"a": jnp.array([[10], [20]]), "b": jnp.array([1, 2])}
+  tiled = D.tile_beams(tree, 3)
+  np.testing.assert_array_equal(tiled["b"], [1, 1, 1, 2, 2, 2])
+  tree = {"x": jnp.arange(6) * 10}  # B=2, K=3
+  gathered = D.gather_beams(tree, jnp.array([[2, 0, 0], [1, 1, 2]]))
+  np.testing.assert_array_equal(gathered["x"], [20, 0, 0, 40, 40, 50])
+  state = {
+    "encoded": {"h": jnp.arange(6)},
+    "cache": {"cross_k": jnp.arange(6), "self_k": jnp.arange(6)},
+  }
+
+  class Declares:
+    beam_invariant_cache_keys = frozenset({"cross_k"})
+
+  gathered = D.gather_beams(
+    state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(Declares())
+  )
+  np.testing.assert_array_equal(gathered["encoded"]["h"], np.arange(6))  # left as it is
+  np.testing.assert_array_equal(gathered["cache"]["cross_k"], np.arange(6))
+  np.testing.assert_array_equal(gathered["cache"]["self_k"], [2, 0, 0, 4, 4, 5])
+  # a model that declares nothing (the RNN seq2seq): only ``encoded`` is left as it is
+  gathered = D.gather_beams(
+    state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(object())
+  )
+  np.testing.assert_array_equal(gathered["encoded"]["h"], np.arange(6))
+  np.testing.assert_array_equal(gathered["cache"]["cross_k"], [2, 0, 0, 4, 4, 5])
 
 
 def test_tile_beams_keeps_shared_leaves():
-    state = {'encoded': {'h': jnp.arange(2)}, 'cache': {'cross_k': jnp.arange(2), 'self_k': jnp.arange(2)}}
-    class Declares:
-        beam_invariant_cache_keys = frozenset({'cross_k'})
-    tiled = D.tile_beams(state, 3, D.beam_invariant_state(Declares()))
-    np.testing.assert_array_equal(tiled['encoded']['h'], [0, 1])
-    np.testing.assert_array_equal(tiled['cache']['cross_k'], [0, 1])
-    np.testing.assert_array_equal(tiled['cache']['self_k'], [0, 0, 0, 1, 1, 1])
-    with pytest.raises(ValueError, match='share_invariant needs'):
-        D.beam_search(lambda t, s, i: (None, s), state, batch_size=2, beam_size=3, max_len=2,
-                      share_invariant=True)
+  state = {
+    "encoded": {"h": jnp.arange(2)},
+    "cache": {"cross_k": jnp.arange(2), "self_k": jnp.arange(2)},
+  }
+
+  class Declares:
+    beam_invariant_cache_keys = frozenset({"cross_k"})
+
+  tiled = D.tile_beams(state, 3, D.beam_invariant_state(Declares()))
+  np.testing.assert_array_equal(tiled["encoded"]["h"], [0, 1])
+  np.testing.assert_array_equal(tiled["cache"]["cross_k"], [0, 1])
+  np.testing.assert_array_equal(tiled["cache"]["self_k"], [0, 0, 0, 1, 1, 1])
+  with pytest.raises(ValueError, match="share_invariant needs"):
+    D.beam_search(
+      lambda t, s, i: (None, s), state, batch_size=2, beam_size=3, max_len=2, share_invariant=True
+    )
 
 
-@pytest.mark.parametrize('width', [9, 300, 2048, 32128, 4 * 32128 + 5])
-@pytest.mark.parametrize('k', [1, 2, 8])
+@pytest.mark.parametrize("width", [9, 300, 2048, 32128, 4 * 32128 + 5])
+@pytest.mark.parametrize("k", [1, 2, 8])
 def test_top_k_last_equals_lax_top_k_ties_included(width, k):
-    rng = np.random.default_rng(width + k)
-    fn = jax.jit(functools.partial(D.top_k_last, k=k))
-    for x in (rng.normal(size=(3, width)),                 # distinct values
-              rng.integers(0, 4, size=(3, width)),         # many ties: the lower index must win
-              np.full((3, width), -1e9)):                  # all equal (NEG_INF rows of beam search)
-        x = jnp.asarray(x, jnp.float32)
-        want_v, want_i = jax.lax.top_k(x, k)
-        got_v, got_i = fn(x)
-        np.testing.assert_array_equal(got_v, want_v)
-        np.testing.assert_array_equal(got_i, want_i)
+  rng = np.random.default_rng(width + k)
+  fn = jax.jit(functools.partial(D.top_k_last, k=k))
+  for x in (
+    rng.normal(size=(3, width)),  # distinct values
+    rng.integers(0, 4, size=(3, width)),  # many ties: the lower index must win
+    np.full((3, width), -1e9),
+  ):  # all equal (NEG_INF rows of beam search)
+    x = jnp.asarray(x, jnp.float32)
+    want_v, want_i = jax.lax.top_k(x, k)
+    got_v, got_i = fn(x)
+    np.testing.assert_array_equal(got_v, want_v)
+    np.testing.assert_array_equal(got_i, want_i)
 
 
-@pytest.mark.parametrize('width', [5, 32128])
+@pytest.mark.parametrize("width", [5, 32128])
 def test_argmax_last_equals_argmax_first_index(width):
-    rng = np.random.default_rng(width)
-    for x in (rng.normal(size=(4, width)), rng.integers(0, 3, size=(4, width)), np.zeros((4, width))):
-        x = jnp.asarray(x, jnp.float32)
-        got = jax.jit(D.argmax_last)(x)
-        assert got.dtype == jnp.int32
-        np.testing.assert_array_equal(got, np.argmax(np.asarray(x), axis=-1))
+  rng = np.random.default_rng(width)
+  for x in (rng.normal(size=(4, width)), rng.integers(0, 3, size=(4, width)), np.zeros((4, width))):
+    x = jnp.asarray(x, jnp.float32)
+    got = jax.jit(D.argmax_last)(x)
+    assert got.dtype == jnp.int32
+    np.testing.assert_array_equal(got, np.argmax(np.asarray(x), axis=-1))
 
 
 def test_length_penalty_is_gnmt():
-    assert float(D.length_penalty_factor(3, 0.6)) == pytest.approx((8 / 6) ** 0.6)
-    assert float(D.length_penalty_factor(7, 0.0)) == 1.0
+  assert float(D.length_penalty_factor(3, 0.6)) == pytest.approx((8 / 6) ** 0.6)
+  assert float(D.length_penalty_factor(7, 0.0)) == 1.0
 
 
-@pytest.mark.parametrize('alpha', [0.0, 0.6, 2.0])
+@pytest.mark.parametrize("alpha", [0.0, 0.6, 2.0])
 def test_large_beam_equals_exhaustive_search(alpha):
-    vocab_size, max_len, beam = 4, 3, 32   # 40 sequences in all; nothing pruned
-    table, step_fn = make_hash_model(vocab_size, seed=4)
-    h0 = [5, 17]
-    tokens, scores = D.beam_search(step_fn, init_state(h0), batch_size=2, beam_size=beam,
-                                   max_len=max_len, length_penalty=alpha)
-    tokens, scores = np.asarray(tokens), np.asarray(scores)
-    assert tokens.shape == (2, beam, max_len) and scores.shape == (2, beam)
-    for b, h in enumerate(h0):
-        ref = exhaustive(table, h, vocab_size, max_len, alpha)[:beam]
-        np.testing.assert_allclose(scores[b], [s for s, _ in ref], rtol=1e-5, atol=1e-5)
-        np.testing.assert_array_equal(tokens[b], [padded(seq, max_len) for _, seq in ref])
+  vocab_size, max_len, beam = 4, 3, 32  # 40 sequences in all; nothing pruned
+  table, step_fn = make_hash_model(vocab_size, seed=4)
+  h0 = [5, 17]
+  tokens, scores = D.beam_search(
+    step_fn, init_state(h0), batch_size=2, beam_size=beam, max_len=max_len, length_penalty=alpha
+  )
+  tokens, scores = np.asarray(tokens), np.asarray(scores)
+  assert tokens.shape == (2, beam, max_len) and scores.shape == (2, beam)
+  for b, h in enumerate(h0):
+    ref = exhaustive(table, h, vocab_size, max_len, alpha)[:beam]
+    np.testing.assert_allclose(scores[b], [s for s, _ in ref], rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(tokens[b], [padded(seq, max_len) for _, seq in ref])
 
 
 def test_small_beam_scores_are_consistent_with_model():
-    """Every returned hypothesis' score is recomputed from its tokens (needs correct gathers)."""
-    vocab_size, max_len, beam, alpha = 7, 6, 3, 0.6
-    table, step_fn = make_hash_model(vocab_size, seed=5, eos_bias=1.0)
-    h0 = [3, 8, 40]
-    tokens, scores = D.beam_search(step_fn, init_state(h0), batch_size=3, beam_size=beam,
-                                   max_len=max_len, length_penalty=alpha)
-    tokens, scores = np.asarray(tokens), np.asarray(scores)
-    for b, h0_b in enumerate(h0):
-        assert (np.diff(scores[b]) <= 1e-6).all(), 'best first'
-        assert len({tuple(t) for t in tokens[b]}) == beam, 'distinct hypotheses'
-        for k in range(beam):
-            h, prev, logp, length = h0_b, 0, 0.0, 0
-            for t in range(max_len):
-                h = _hash(h, prev)
-                tok = int(tokens[b, k, t])
-                logp += log_softmax_np(table[h].astype(np.float64))[tok]
-                length, prev = t + 1, tok
-                if tok == EOS:
-                    assert (tokens[b, k, t + 1:] == 0).all()
-                    break
-            assert scores[b, k] == pytest.approx(logp / gnmt_lp(length, alpha), abs=1e-4)
+  """Every returned hypothesis' score is recomputed from its tokens (needs correct gathers)."""
+  vocab_size, max_len, beam, alpha = 7, 6, 3, 0.6
+  table, step_fn = make_hash_model(vocab_size, seed=5, eos_bias=1.0)
+  h0 = [3, 8, 40]
+  tokens, scores = D.beam_search(
+    step_fn, init_state(h0), batch_size=3, beam_size=beam, max_len=max_len, length_penalty=alpha
+  )
+  tokens, scores = np.asarray(tokens), np.asarray(scores)
+  for b, h0_b in enumerate(h0):
+    assert (np.diff(scores[b]) <= 1e-6).all(), "best first"
+    assert len({tuple(t) for t in tokens[b]}) == beam, "distinct hypotheses"
+    for k in range(beam):
+      h, prev, logp, length = h0_b, 0, 0.0, 0
+      for t in range(max_len):
+        h = _hash(h, prev)
+        tok = int(tokens[b, k, t])
+        logp += log_softmax_np(table[h].astype(np.float64))[tok]
+        length, prev = t + 1, tok
+        if tok == EOS:
+          assert (tokens[b, k, t + 1 :] == 0).all()
+          break
+      assert scores[b, k] == pytest.approx(logp / gnmt_lp(length, alpha), abs=1e-4)
 
 
 def test_beam_size_one_without_length_penalty_equals_greedy():
-    # K=1: a finished EOS hypothesis must have been the step's best extension
-    # (greedy's choice), and with alpha=0 no worse alive beam can overtake it.
-    table, step_fn = make_hash_model(vocab_size=6, seed=6, eos_bias=1.0)
-    h0 = np.arange(16) * 5
-    tokens, _ = D.beam_search(step_fn, init_state(h0), batch_size=16, beam_size=1, max_len=7,
-                              length_penalty=0.0)
-    expected = np_greedy(table, h0, 7)
-    assert (expected == EOS).any(axis=1).sum() >= 4, 'most rows should end with EOS'
-    np.testing.assert_array_equal(np.asarray(tokens)[:, 0], expected)
+  # K=1: a finished EOS hypothesis must have been the step's best extension
+  # (greedy's choice), and with alpha=0 no worse alive beam can overtake it.
+  table, step_fn = make_hash_model(vocab_size=6, seed=6, eos_bias=1.0)
+  h0 = np.arange(16) * 5
+  tokens, _ = D.beam_search(
+    step_fn, init_state(h0), batch_size=16, beam_size=1, max_len=7, length_penalty=0.0
+  )
+  expected = np_greedy(table, h0, 7)
+  assert (expected == EOS).any(axis=1).sum() >= 4, "most rows should end with EOS"
+  np.testing.assert_array_equal(np.asarray(tokens)[:, 0], expected)
 
 
 def test_beam_early_stop_and_invalid_rows():
-    # EOS is ~certain at every step, token 3 the runner-up (log-prob ~ -10):
-    # after step 1 the finished set is {[EOS], [3, EOS]} (scores ~0 and
-    # -10 / lp(2) = -9.1) and the best alive beam [3, 3] (~ -20) can reach at
-    # most -20 / lp(10) = -11.5, so the loop stops after 2 of 10 steps.
-    def step_fn(tokens_B, state, step):
-        logits = jnp.where(jnp.arange(5) == EOS, 20.0, jnp.where(jnp.arange(5) == 3, 10.0, 0.0))
-        return jnp.broadcast_to(logits, (tokens_B.shape[0], 5)), state
+  # EOS is ~certain at every step, token 3 the runner-up (log-prob ~ -10):
+  # after step 1 the finished set is {[EOS], [3, EOS]} (scores ~0 and
+  # -10 / lp(2) = -9.1) and the best alive beam [3, 3] (~ -20) can reach at
+  # most -20 / lp(10) = -11.5, so the loop stops after 2 of 10 steps.
+  def step_fn(tokens_B, state, step):
+    logits = jnp.where(jnp.arange(5) == EOS, 20.0, jnp.where(jnp.arange(5) == 3, 10.0, 0.0))
+    return jnp.broadcast_to(logits, (tokens_B.shape[0], 5)), state
 
-    calls = []
-    tokens, scores = D.beam_search(count_calls(step_fn, calls), {'x': jnp.zeros((2, 3))},
-                                   batch_size=2, beam_size=2, max_len=10,
-                                   valid_B=jnp.array([True, False]))
-    tokens, scores = np.asarray(jax.block_until_ready(tokens)), np.asarray(scores)
-    assert calls == [0, 1]
-    np.testing.assert_array_equal(tokens[0, 0], [EOS] + [0] * 9)
-    np.testing.assert_array_equal(tokens[0, 1], [3, EOS] + [0] * 8)
-    assert (tokens[1] == 0).all()
-    assert scores[1].tolist() == [0.0, 0.0]
+  calls = []
+  tokens, scores = D.beam_search(
+    count_calls(step_fn, calls),
+    {"x": jnp.zeros((2, 3))},
+    batch_size=2,
+    beam_size=2,
+    max_len=10,
+    valid_B=jnp.array([True, False]),
+  )
+  tokens, scores = np.asarray(jax.block_until_ready(tokens)), np.asarray(scores)
+  assert calls == [0, 1]
+  np.testing.assert_array_equal(tokens[0, 0], [EOS] + [0] * 9)
+  np.testing.assert_array_equal(tokens[0, 1], [3, EOS] + [0] * 8)
+  assert (tokens[1] == 0).all()
+  assert scores[1].tolist() == [0.0, 0.0]
 
 
 def test_beam_respects_max_len_and_jits():
-    table, step_fn = make_hash_model(vocab_size=5, seed=7, eos_bias=-100.0, pad_bias=-100.0)
-    # only tokens 2, 3, 4 are plausible: K = 3**3 keeps every plausible prefix
-    fn = jax.jit(lambda s: D.beam_search(step_fn, s, batch_size=2, beam_size=27, max_len=4))
-    tokens, scores = fn(init_state([2, 9]))
-    tokens = np.asarray(tokens)[:, :3]
-    assert tokens.shape == (2, 3, 4)
-    assert (tokens != EOS).all() and (tokens != 0).all()
-    for b, h in enumerate([2, 9]):
-        ref = exhaustive(table, h, 5, 4, 0.6)[:3]
-        np.testing.assert_array_equal(tokens[b], [seq for _, seq in ref])
+  table, step_fn = make_hash_model(vocab_size=5, seed=7, eos_bias=-100.0, pad_bias=-100.0)
+  # only tokens 2, 3, 4 are plausible: K = 3**3 keeps every plausible prefix
+  fn = jax.jit(lambda s: D.beam_search(step_fn, s, batch_size=2, beam_size=27, max_len=4))
+  tokens, scores = fn(init_state([2, 9]))
+  tokens = np.asarray(tokens)[:, :3]
+  assert tokens.shape == (2, 3, 4)
+  assert (tokens != EOS).all() and (tokens != 0).all()
+  for b, h in enumerate([2, 9]):
+    ref = exhaustive(table, h, 5, 4, 0.6)[:3]
+    np.testing.assert_array_equal(tokens[b], [seq for _, seq in ref])
 
 
 # ---------------------------------------------------------- interface end to end
 
 
 class TinyGRU(nn.Module):
-    """Embedding + GRU decoder implementing models.interface (for tests)."""
-    vocab_size: int = 9
-    hidden: int = 16
+  """Embedding + GRU decoder implementing models.interface (for tests)."""
 
-    def setup(self):
-        self.embed = nn.Embed(self.vocab_size, self.hidden)
-        self.cell = nn.GRUCell(features=self.hidden)
-        self.out = nn.Dense(self.vocab_size)
+  vocab_size: int = 9
+  hidden: int = 16
 
-    def encode(self, batch):
-        tokens_BxL = batch['encoder_input_tokens']
-        mask_BxLx1 = (tokens_BxL > 0)[..., None]
-        summed_BxH = (self.embed(tokens_BxL) * mask_BxLx1).sum(1)
-        return {'h0': jnp.tanh(summed_BxH / jnp.maximum(mask_BxLx1.sum(1), 1))}
+  def setup(self):
+    self.embed = nn.Embed(self.vocab_size, self.hidden)
+    self.cell = nn.GRUCell(features=self.hidden)
+    self.out = nn.Dense(self.vocab_size)
 
-    def init_cache(self, encoded, max_decode_len):
-        return {'h': encoded['h0']}
+  def encode(self, batch):
+    tokens_BxL = batch["encoder_input_tokens"]
+    mask_BxLx1 = (tokens_BxL > 0)[..., None]
+    summed_BxH = (self.embed(tokens_BxL) * mask_BxLx1).sum(1)
+    return {"h0": jnp.tanh(summed_BxH / jnp.maximum(mask_BxLx1.sum(1), 1))}
 
-    def decode_step(self, encoded, cache, tokens_B, step):
-        h_BxH, y_BxH = self.cell(cache['h'], self.embed(tokens_B))
-        return self.out(y_BxH).astype(jnp.float32), {'h': h_BxH}
+  def init_cache(self, encoded, max_decode_len):
+    return {"h": encoded["h0"]}
 
-    def __call__(self, batch, *, deterministic=True):
-        h_BxH = self.encode(batch)['h0']
-        logits = []
-        for t in range(batch['decoder_input_tokens'].shape[1]):
-            h_BxH, y_BxH = self.cell(h_BxH, self.embed(batch['decoder_input_tokens'][:, t]))
-            logits.append(self.out(y_BxH))
-        return jnp.stack(logits, axis=1).astype(jnp.float32)
+  def decode_step(self, encoded, cache, tokens_B, step):
+    h_BxH, y_BxH = self.cell(cache["h"], self.embed(tokens_B))
+    return self.out(y_BxH).astype(jnp.float32), {"h": h_BxH}
+
+  def __call__(self, batch, *, deterministic=True):
+    h_BxH = self.encode(batch)["h0"]
+    logits = []
+    for t in range(batch["decoder_input_tokens"].shape[1]):
+      h_BxH, y_BxH = self.cell(h_BxH, self.embed(batch["decoder_input_tokens"][:, t]))
+      logits.append(self.out(y_BxH))
+    return jnp.stack(logits, axis=1).astype(jnp.float32)
 
 
-@pytest.fixture(scope='module')
+@pytest.fixture(scope="module")
 def tiny_model():
-    module = TinyGRU()
-    rng = np.random.default_rng(0)
-    batch = {
-        'encoder_input_tokens': jnp.asarray(rng.integers(2, 9, size=(6, 5)), jnp.int32),
-        'decoder_input_tokens': jnp.zeros((6, 8), jnp.int32),
-        'example_valid': jnp.array([True] * 5 + [False]),
-    }
-    variables = module.init(jax.random.PRNGKey(0), batch)
-    # push EOS up a little so some rows stop before max_len (tree_map copies the dicts)
-    variables = jax.tree_util.tree_map(lambda x: x, variables)
-    bias = variables['params']['out']['bias']
-    variables['params']['out']['bias'] = bias.at[EOS].add(0.3)
-    return module, variables, batch
+  module = TinyGRU()
+  rng = np.random.default_rng(0)
+  batch = {
+    "encoder_input_tokens": jnp.asarray(rng.integers(2, 9, size=(6, 5)), jnp.int32),
+    "decoder_input_tokens": jnp.zeros((6, 8), jnp.int32),
+    "example_valid": jnp.array([True] * 5 + [False]),
+  }
+  variables = module.init(jax.random.PRNGKey(0), batch)
+  # push EOS up a little so some rows stop before max_len (tree_map copies the dicts)
+  variables = jax.tree_util.tree_map(lambda x: x, variables)
+  bias = variables["params"]["out"]["bias"]
+  variables["params"]["out"]["bias"] = bias.at[EOS].add(0.3)
+  return module, variables, batch
 
 
 def test_decode_batch_greedy_equals_teacher_forced_argmax(tiny_model):
-    module, variables, batch = tiny_model
-    max_len = 8
-    decode = jax.jit(functools.partial(D.decode_batch, module, max_len=max_len, beam_size=1))
-    tokens = np.asarray(decode(variables, batch))
-    assert tokens.shape == (6, max_len) and (tokens[5] == 0).all()
-    # feed greedy's own outputs back, shifted right behind the start token
-    fed = dict(batch, decoder_input_tokens=jnp.asarray(
-        np.concatenate([np.zeros((6, 1), np.int32), tokens[:, :-1]], axis=1)))
-    argmax = np.asarray(module.apply(variables, fed, deterministic=True).argmax(-1))
-    for row in range(5):
-        end = list(tokens[row]).index(EOS) + 1 if EOS in tokens[row] else max_len
-        np.testing.assert_array_equal(tokens[row, :end], argmax[row, :end])
-        assert (tokens[row, end:] == 0).all()
+  module, variables, batch = tiny_model
+  max_len = 8
+  decode = jax.jit(functools.partial(D.decode_batch, module, max_len=max_len, beam_size=1))
+  tokens = np.asarray(decode(variables, batch))
+  assert tokens.shape == (6, max_len) and (tokens[5] == 0).all()
+  # feed greedy's own outputs back, shifted right behind the start token
+  fed = dict(
+    batch,
+    decoder_input_tokens=jnp.asarray(
+      np.concatenate([np.zeros((6, 1), np.int32), tokens[:, :-1]], axis=1)
+    ),
+  )
+  argmax = np.asarray(module.apply(variables, fed, deterministic=True).argmax(-1))
+  for row in range(5):
+    end = list(tokens[row]).index(EOS) + 1 if EOS in tokens[row] else max_len
+    np.testing.assert_array_equal(tokens[row, :end], argmax[row, :end])
+    assert (tokens[row, end:] == 0).all()
 
 
 def test_decode_batch_beam_jits_and_beam_one_is_greedy(tiny_model):
-    module, variables, batch = tiny_model
-    greedy = D.decode_batch(module, variables, batch, max_len=8)
-    beam1 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=1))(
-        variables, batch)
-    np.testing.assert_array_equal(np.asarray(greedy), np.asarray(beam1))
-    beam4 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=4))(
-        variables, batch)
-    beam4 = np.asarray(beam4)
-    assert beam4.shape == (6, 8) and beam4.dtype == np.int32
-    assert (beam4[5] == 0).all()
+  module, variables, batch = tiny_model
+  greedy = D.decode_batch(module, variables, batch, max_len=8)
+  beam1 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=1))(
+    variables, batch
+  )
+  np.testing.assert_array_equal(np.asarray(greedy), np.asarray(beam1))
+  beam4 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=4))(
+    variables, batch
+  )
+  beam4 = np.asarray(beam4)
+  assert beam4.shape == (6, 8) and beam4.dtype == np.int32
+  assert (beam4[5] == 0).all()
 
 
 # ----------------------------------------------------------------- repeated n-grams
 
 
 def _ngrams(seq, n):
-    return [tuple(seq[i:i + n]) for i in range(len(seq) - n + 1)]
+  return [tuple(seq[i : i + n]) for i in range(len(seq) - n + 1)]
 
 
 def test_repeated_ngram_mask_matches_a_python_reference():
-    rng = np.random.default_rng(0)
-    for n in (1, 2, 3):
-        seq = rng.integers(3, 7, (5, 12)).astype(np.int32)
-        for step in range(12):
-            mask = np.asarray(D.repeated_ngram_mask(jnp.asarray(seq), jnp.int32(step), n, 9))
-            for r in range(5):
-                done = seq[r, :step].tolist()
-                expected = set()
-                if len(done) >= n - 1:
-                    prefix = tuple(done[len(done) - (n - 1):]) if n > 1 else ()
-                    expected = {g[-1] for g in _ngrams(done, n) if g[:-1] == prefix}
-                assert set(np.flatnonzero(mask[r]).tolist()) == expected, (n, step, r)
+  rng = np.random.default_rng(0)
+  for n in (1, 2, 3):
+    seq = rng.integers(3, 7, (5, 12)).astype(np.int32)
+    for step in range(12):
+      mask = np.asarray(D.repeated_ngram_mask(jnp.asarray(seq), jnp.int32(step), n, 9))
+      for r in range(5):
+        done = seq[r, :step].tolist()
+        expected = set()
+        if len(done) >= n - 1:
+          prefix = tuple(done[len(done) - (n - 1) :]) if n > 1 else ()
+          expected = {g[-1] for g in _ngrams(done, n) if g[:-1] == prefix}
+        assert set(np.flatnonzero(mask[r]).tolist()) == expected, (n, step, r)
 
 
 def _looping_step_fn(vocab=8):
-    """A 'model' that always prefers 3, then 4, then 5, ...: greedy output would be 3 3 3 ..."""
-    prefs = jnp.concatenate([jnp.full((3,), -10.0), jnp.arange(vocab, 3, -1, dtype=jnp.float32)])  # PAD/EOS/UNK last
+  """A 'model' that always prefers 3, then 4, then 5, ...: greedy output would be 3 3 3 ..."""
+  prefs = jnp.concatenate(
+    [jnp.full((3,), -10.0), jnp.arange(vocab, 3, -1, dtype=jnp.float32)]
+  )  # PAD/EOS/UNK last
 
-    def step_fn(tokens_B, state, step):
-        return jnp.broadcast_to(prefs, (tokens_B.shape[0], vocab)), state
-    return step_fn
+  def step_fn(tokens_B, state, step):
+    return jnp.broadcast_to(prefs, (tokens_B.shape[0], vocab)), state
+
+  return step_fn
 
 
 @pytest.mark.parametrize("n", [1, 2, 3])
 def test_no_repeat_ngram_greedy_and_beam_never_repeat(n):
-    step_fn = _looping_step_fn()
-    plain = D.greedy_decode(step_fn, {}, batch_size=2, max_len=9)
-    assert np.all(np.asarray(plain) == 3)                  # the loop the option exists for
-    for out in (D.greedy_decode(step_fn, {}, batch_size=2, max_len=9, no_repeat_ngram=n),
-                D.beam_search(step_fn, {}, batch_size=2, beam_size=3, max_len=9, no_repeat_ngram=n)[0][:, 0]):
-        for row in np.asarray(out).tolist():
-            grams = _ngrams([t for t in row if t > 2], n)
-            assert len(grams) == len(set(grams)), (n, row)
+  step_fn = _looping_step_fn()
+  plain = D.greedy_decode(step_fn, {}, batch_size=2, max_len=9)
+  assert np.all(np.asarray(plain) == 3)  # the loop the option exists for
+  for out in (
+    D.greedy_decode(step_fn, {}, batch_size=2, max_len=9, no_repeat_ngram=n),
+    D.beam_search(step_fn, {}, batch_size=2, beam_size=3, max_len=9, no_repeat_ngram=n)[0][:, 0],
+  ):
+    for row in np.asarray(out).tolist():
+      grams = _ngrams([t for t in row if t > 2], n)
+      assert len(grams) == len(set(grams)), (n, row)

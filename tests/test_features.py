@@ -8,8 +8,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from alfsum_jax.data import features  # pylint: disable=wrong-import-position
-from alfsum_jax.data.features import FeatureError  # pylint: disable=wrong-import-position
+from alfsum_jax.data import features
+from alfsum_jax.data.features import FeatureError
 
 
 def _save(tmp_path, obj, name="feat_conv.pt"):
@@ -32,12 +32,15 @@ def test_half_precision_file_is_widened_exactly(tmp_path):
   np.testing.assert_array_equal(got, feats.float().numpy())
 
 
-@pytest.mark.parametrize("obj, field", [
+@pytest.mark.parametrize(
+  "obj, field",
+  [
     ({"feat": torch.zeros(2, 512, 7, 7)}, "tensor"),
     (torch.zeros(512, 7, 7), "shape"),
     (torch.zeros(2, 7, 7, 512), "shape"),
     (torch.zeros(2, 512, 7, 7, dtype=torch.int64), "dtype"),
-])
+  ],
+)
 def test_wrong_content_names_path_and_field(tmp_path, obj, field):
   path = _save(tmp_path, obj)
   with pytest.raises(FeatureError) as info:
@@ -145,6 +148,7 @@ def test_learnable_batch_target_is_function_of_features():
     objects = np.argmax(frames @ protos.T, axis=1)
     np.testing.assert_array_equal(batch["decoder_target_tokens"][n, :length], 3 + objects)
     assert batch["decoder_target_tokens"][n, length] == 1
-  np.testing.assert_array_equal(batch["decoder_input_tokens"][:, 1:],
-                                batch["decoder_target_tokens"][:, :-1])
+  np.testing.assert_array_equal(
+    batch["decoder_input_tokens"][:, 1:], batch["decoder_target_tokens"][:, :-1]
+  )
   assert (batch["decoder_input_tokens"][:, 0] == 0).all()

@@ -10,278 +10,304 @@ from alfsum_jax import metrics as M
 
 
 def toks(text):
-    return text.split()
+  return text.split()
 
 
 # ----------------------------------------------------------------- tokenisation
 
 
 def test_treebank_splits_final_punctuation():
-    assert M.bleu_tokenize('Put the apple on the table.') == [
-        'Put', 'the', 'apple', 'on', 'the', 'table', '.']
+  assert M.bleu_tokenize("Put the apple on the table.") == [
+    "Put",
+    "the",
+    "apple",
+    "on",
+    "the",
+    "table",
+    ".",
+  ]
 
 
 def test_treebank_splits_every_sentence_period_commas_and_clitics():
-    assert M.bleu_tokenize("Pick up the apple. Put it in the fridge, it isn't cold!") == [
-        'Pick', 'up', 'the', 'apple', '.', 'Put', 'it', 'in', 'the', 'fridge', ',',
-        'it', 'is', "n't", 'cold', '!']
+  assert M.bleu_tokenize("Pick up the apple. Put it in the fridge, it isn't cold!") == [
+    "Pick",
+    "up",
+    "the",
+    "apple",
+    ".",
+    "Put",
+    "it",
+    "in",
+    "the",
+    "fridge",
+    ",",
+    "it",
+    "is",
+    "n't",
+    "cold",
+    "!",
+  ]
 
 
 def test_treebank_keeps_case():
-    assert M.bleu_tokenize('The Mug') == ['The', 'Mug']
+  assert M.bleu_tokenize("The Mug") == ["The", "Mug"]
 
 
 # ------------------------------------------------------------------------- BLEU
 
 
 def test_bleu_zero_four_gram_matches_gives_zero_and_smooth_is_add_one():
-    ref = toks('the cat sat on the mat')        # 6 tokens
-    hyp = toks('the cat on the mat')            # 5 tokens
-    # 1-grams: the x2 (ref has 2), cat, on, mat          -> 5/5
-    # 2-grams: the cat, cat on, on the, the mat; 'cat on' missing -> 3/4
-    # 3-grams: the cat on, cat on the, on the mat; only 'on the mat' -> 1/3
-    # 4-grams: the cat on the, cat on the mat              -> 0/2
-    result = M.compute_bleu([[ref]], [hyp])
-    assert result.precisions == pytest.approx([1.0, 0.75, 1 / 3, 0.0])
-    assert result.bleu == 0.0
-    assert result.ratio == pytest.approx(5 / 6)
-    assert result.brevity_penalty == pytest.approx(math.exp(1 - 6 / 5))
-    smoothed = M.compute_bleu([[ref]], [hyp], smooth=True)
-    # (5+1)/(5+1), (3+1)/(4+1), (1+1)/(3+1), (0+1)/(2+1)
-    assert smoothed.precisions == pytest.approx([1.0, 0.8, 0.5, 1 / 3])
-    geo = (1.0 * 0.8 * 0.5 * (1 / 3)) ** 0.25
-    assert smoothed.bleu == pytest.approx(geo * math.exp(-0.2))
+  ref = toks("the cat sat on the mat")  # 6 tokens
+  hyp = toks("the cat on the mat")  # 5 tokens
+  # 1-grams: the x2 (ref has 2), cat, on, mat          -> 5/5
+  # 2-grams: the cat, cat on, on the, the mat; 'cat on' missing -> 3/4
+  # 3-grams: the cat on, cat on the, on the mat; only 'on the mat' -> 1/3
+  # 4-grams: the cat on the, cat on the mat              -> 0/2
+  result = M.compute_bleu([[ref]], [hyp])
+  assert result.precisions == pytest.approx([1.0, 0.75, 1 / 3, 0.0])
+  assert result.bleu == 0.0
+  assert result.ratio == pytest.approx(5 / 6)
+  assert result.brevity_penalty == pytest.approx(math.exp(1 - 6 / 5))
+  smoothed = M.compute_bleu([[ref]], [hyp], smooth=True)
+  # (5+1)/(5+1), (3+1)/(4+1), (1+1)/(3+1), (0+1)/(2+1)
+  assert smoothed.precisions == pytest.approx([1.0, 0.8, 0.5, 1 / 3])
+  geo = (1.0 * 0.8 * 0.5 * (1 / 3)) ** 0.25
+  assert smoothed.bleu == pytest.approx(geo * math.exp(-0.2))
 
 
 def test_bleu_shorter_prediction_brevity_penalty():
-    ref = toks('the cat sat on the red mat')    # 7 tokens
-    hyp = toks('the cat sat on the mat')        # 6 tokens
-    # 1-grams: all 6 match (the x2 in both)                 -> 6/6
-    # 2-grams: the cat, cat sat, sat on, on the match; the mat not -> 4/5
-    # 3-grams: the cat sat, cat sat on, sat on the; on the mat not -> 3/4
-    # 4-grams: the cat sat on, cat sat on the; sat on the mat not  -> 2/3
-    # geo mean = (1 * 4/5 * 3/4 * 2/3) ** (1/4) = 0.4 ** 0.25
-    # ratio 6/7 < 1 -> BP = exp(1 - 7/6) = exp(-1/6)
-    result = M.compute_bleu([[ref]], [hyp])
-    assert result.precisions == pytest.approx([1.0, 0.8, 0.75, 2 / 3])
-    assert result.brevity_penalty == pytest.approx(math.exp(-1 / 6))
-    assert result.bleu == pytest.approx(0.4 ** 0.25 * math.exp(-1 / 6))
-    assert (result.translation_length, result.reference_length) == (6, 7)
-    bleu1 = M.compute_bleu([[ref]], [hyp], max_order=1)
-    assert bleu1.bleu == pytest.approx(math.exp(-1 / 6))
+  ref = toks("the cat sat on the red mat")  # 7 tokens
+  hyp = toks("the cat sat on the mat")  # 6 tokens
+  # 1-grams: all 6 match (the x2 in both)                 -> 6/6
+  # 2-grams: the cat, cat sat, sat on, on the match; the mat not -> 4/5
+  # 3-grams: the cat sat, cat sat on, sat on the; on the mat not -> 3/4
+  # 4-grams: the cat sat on, cat sat on the; sat on the mat not  -> 2/3
+  # geo mean = (1 * 4/5 * 3/4 * 2/3) ** (1/4) = 0.4 ** 0.25
+  # ratio 6/7 < 1 -> BP = exp(1 - 7/6) = exp(-1/6)
+  result = M.compute_bleu([[ref]], [hyp])
+  assert result.precisions == pytest.approx([1.0, 0.8, 0.75, 2 / 3])
+  assert result.brevity_penalty == pytest.approx(math.exp(-1 / 6))
+  assert result.bleu == pytest.approx(0.4**0.25 * math.exp(-1 / 6))
+  assert (result.translation_length, result.reference_length) == (6, 7)
+  bleu1 = M.compute_bleu([[ref]], [hyp], max_order=1)
+  assert bleu1.bleu == pytest.approx(math.exp(-1 / 6))
 
 
 def test_bleu_sums_counts_over_corpus_and_longer_prediction_has_bp_one():
-    refs = [[toks('the cat sat on the red mat')], [toks('a dog ran')]]
-    hyps = [toks('the cat sat on the mat'), toks('a dog ran fast today')]
-    # example 1 as above: 6/6, 4/5, 3/4, 2/3
-    # example 2: 1-grams a, dog, ran match of 5 -> 3/5; 2-grams a dog, dog ran of 4 -> 2/4;
-    #            3-grams a dog ran of 3 -> 1/3; 4-grams 0/2
-    # corpus: 9/11, 6/9, 4/7, 2/5 (NOT the mean of per-sentence precisions)
-    # lengths 11 vs 10 -> ratio 1.1 > 1 -> BP = 1
-    result = M.compute_bleu(refs, hyps)
-    assert result.precisions == pytest.approx([9 / 11, 6 / 9, 4 / 7, 2 / 5])
-    assert result.brevity_penalty == 1.0
-    assert result.ratio == pytest.approx(1.1)
-    assert result.bleu == pytest.approx((9 / 11 * 6 / 9 * 4 / 7 * 2 / 5) ** 0.25)
+  refs = [[toks("the cat sat on the red mat")], [toks("a dog ran")]]
+  hyps = [toks("the cat sat on the mat"), toks("a dog ran fast today")]
+  # example 1 as above: 6/6, 4/5, 3/4, 2/3
+  # example 2: 1-grams a, dog, ran match of 5 -> 3/5; 2-grams a dog, dog ran of 4 -> 2/4;
+  #            3-grams a dog ran of 3 -> 1/3; 4-grams 0/2
+  # corpus: 9/11, 6/9, 4/7, 2/5 (NOT the mean of per-sentence precisions)
+  # lengths 11 vs 10 -> ratio 1.1 > 1 -> BP = 1
+  result = M.compute_bleu(refs, hyps)
+  assert result.precisions == pytest.approx([9 / 11, 6 / 9, 4 / 7, 2 / 5])
+  assert result.brevity_penalty == 1.0
+  assert result.ratio == pytest.approx(1.1)
+  assert result.bleu == pytest.approx((9 / 11 * 6 / 9 * 4 / 7 * 2 / 5) ** 0.25)
 
 
 def test_bleu_clips_counts():
-    # 'the' appears 3 times in the prediction, once in the reference -> 1/3
-    result = M.compute_bleu([[toks('the cat')]], [toks('the the the')], max_order=1)
-    assert result.precisions == [pytest.approx(1 / 3)]
-    assert result.bleu == pytest.approx(1 / 3)   # ratio 3/2 -> BP 1
+  # 'the' appears 3 times in the prediction, once in the reference -> 1/3
+  result = M.compute_bleu([[toks("the cat")]], [toks("the the the")], max_order=1)
+  assert result.precisions == [pytest.approx(1 / 3)]
+  assert result.bleu == pytest.approx(1 / 3)  # ratio 3/2 -> BP 1
 
 
 def test_bleu_multi_reference_clips_against_max_count():
-    refs = [[toks('the the cat'), toks('the mat')]]
-    # max ref counts: the 2 (first ref), cat 1, mat 1 -> 'the the the mat': the 2 + mat 1 = 3/4
-    result = M.compute_bleu(refs, [toks('the the the mat')], max_order=1)
-    assert result.precisions == [pytest.approx(3 / 4)]
-    assert result.reference_length == 2          # shortest reference
+  refs = [[toks("the the cat"), toks("the mat")]]
+  # max ref counts: the 2 (first ref), cat 1, mat 1 -> 'the the the mat': the 2 + mat 1 = 3/4
+  result = M.compute_bleu(refs, [toks("the the the mat")], max_order=1)
+  assert result.precisions == [pytest.approx(3 / 4)]
+  assert result.reference_length == 2  # shortest reference
 
 
 def test_bleu_brevity_uses_shortest_reference_not_closest():
-    refs = [[toks('the cat'), toks('the cat sat on mat')]]   # lengths 2 and 5
-    hyp = toks('the cat sat on')                              # length 4
-    # every n-gram of the prediction is in the second reference: precisions all 1
-    # nmt: reference_length = min(2, 5) = 2, ratio 2 -> BP 1 -> BLEU 1
-    result = M.compute_bleu(refs, [hyp])
-    assert result.precisions == pytest.approx([1.0, 1.0, 1.0, 1.0])
-    assert result.bleu == pytest.approx(1.0)
-    # sacreBLEU uses the closest length (5): BP = exp(1 - 5/4)
-    sacre = sacrebleu.metrics.BLEU(tokenize='none', smooth_method='none').corpus_score(
-        ['the cat sat on'], [['the cat'], ['the cat sat on mat']])
-    assert sacre.score / 100 == pytest.approx(math.exp(1 - 5 / 4))
+  refs = [[toks("the cat"), toks("the cat sat on mat")]]  # lengths 2 and 5
+  hyp = toks("the cat sat on")  # length 4
+  # every n-gram of the prediction is in the second reference: precisions all 1
+  # nmt: reference_length = min(2, 5) = 2, ratio 2 -> BP 1 -> BLEU 1
+  result = M.compute_bleu(refs, [hyp])
+  assert result.precisions == pytest.approx([1.0, 1.0, 1.0, 1.0])
+  assert result.bleu == pytest.approx(1.0)
+  # sacreBLEU uses the closest length (5): BP = exp(1 - 5/4)
+  sacre = sacrebleu.metrics.BLEU(tokenize="none", smooth_method="none").corpus_score(
+    ["the cat sat on"], [["the cat"], ["the cat sat on mat"]]
+  )
+  assert sacre.score / 100 == pytest.approx(math.exp(1 - 5 / 4))
 
 
 def test_bleu_empty_prediction():
-    assert M.compute_bleu([[toks('a dog ran')]], [[]]).bleu == 0.0
-    refs = [[toks('the cat sat on the mat')], [toks('a dog')]]
-    hyps = [toks('the cat sat on the mat'), []]
-    # all precisions 6/6, 5/5, 4/4, 3/3; lengths 6 vs 8 -> BP = exp(1 - 8/6)
-    result = M.compute_bleu(refs, hyps)
-    assert result.bleu == pytest.approx(math.exp(1 - 8 / 6))
+  assert M.compute_bleu([[toks("a dog ran")]], [[]]).bleu == 0.0
+  refs = [[toks("the cat sat on the mat")], [toks("a dog")]]
+  hyps = [toks("the cat sat on the mat"), []]
+  # all precisions 6/6, 5/5, 4/4, 3/3; lengths 6 vs 8 -> BP = exp(1 - 8/6)
+  result = M.compute_bleu(refs, hyps)
+  assert result.bleu == pytest.approx(math.exp(1 - 8 / 6))
 
 
 def test_bleu_is_case_sensitive():
-    result = M.compute_bleu([[M.bleu_tokenize('the cat')]], [M.bleu_tokenize('The cat')],
-                            max_order=1)
-    assert result.precisions == [pytest.approx(0.5)]
+  result = M.compute_bleu([[M.bleu_tokenize("the cat")]], [M.bleu_tokenize("The cat")], max_order=1)
+  assert result.precisions == [pytest.approx(0.5)]
 
 
 def test_bleu_matches_sacrebleu_on_pretokenised_single_reference():
-    rng = np.random.default_rng(0)
-    vocab = ['the', 'a', 'cat', 'dog', 'sat', 'on', 'mat', 'red', '.', ',']
-    refs, hyps = [], []
-    for _ in range(30):
-        ref = list(rng.choice(vocab, size=rng.integers(3, 12)))
-        hyp = list(ref)
-        for _ in range(rng.integers(0, 4)):          # perturb: replace / drop / insert
-            op = rng.integers(3)
-            pos = int(rng.integers(len(hyp))) if hyp else 0
-            if op == 0 and hyp:
-                hyp[pos] = str(rng.choice(vocab))
-            elif op == 1 and hyp:
-                del hyp[pos]
-            else:
-                hyp.insert(pos, str(rng.choice(vocab)))
-        refs.append(ref)
-        hyps.append(hyp)
-    ours = M.compute_bleu([[r] for r in refs], hyps)
-    assert ours.bleu > 0.1
-    sacre = sacrebleu.metrics.BLEU(tokenize='none', smooth_method='none').corpus_score(
-        [' '.join(h) for h in hyps], [[' '.join(r) for r in refs]])
-    assert ours.bleu == pytest.approx(sacre.score / 100, abs=1e-6)
+  rng = np.random.default_rng(0)
+  vocab = ["the", "a", "cat", "dog", "sat", "on", "mat", "red", ".", ","]
+  refs, hyps = [], []
+  for _ in range(30):
+    ref = list(rng.choice(vocab, size=rng.integers(3, 12)))
+    hyp = list(ref)
+    for _ in range(rng.integers(0, 4)):  # perturb: replace / drop / insert
+      op = rng.integers(3)
+      pos = int(rng.integers(len(hyp))) if hyp else 0
+      if op == 0 and hyp:
+        hyp[pos] = str(rng.choice(vocab))
+      elif op == 1 and hyp:
+        del hyp[pos]
+      else:
+        hyp.insert(pos, str(rng.choice(vocab)))
+    refs.append(ref)
+    hyps.append(hyp)
+  ours = M.compute_bleu([[r] for r in refs], hyps)
+  assert ours.bleu > 0.1
+  sacre = sacrebleu.metrics.BLEU(tokenize="none", smooth_method="none").corpus_score(
+    [" ".join(h) for h in hyps], [[" ".join(r) for r in refs]]
+  )
+  assert ours.bleu == pytest.approx(sacre.score / 100, abs=1e-6)
 
 
 def test_bleu_matches_sacrebleu_multi_reference_equal_lengths():
-    refs = [[toks('the cat sat on the mat'), toks('a cat is on the mat')],
-            [toks('a dog ran to me'), toks('the dog ran to us')]]
-    hyps = [toks('the cat is on the mat'), toks('a dog ran to us')]
-    ours = M.compute_bleu(refs, hyps)
-    sacre = sacrebleu.metrics.BLEU(tokenize='none', smooth_method='none').corpus_score(
-        [' '.join(h) for h in hyps],
-        [[' '.join(r[0]) for r in refs], [' '.join(r[1]) for r in refs]])
-    assert ours.bleu > 0.5
-    assert ours.bleu == pytest.approx(sacre.score / 100, abs=1e-6)
+  refs = [
+    [toks("the cat sat on the mat"), toks("a cat is on the mat")],
+    [toks("a dog ran to me"), toks("the dog ran to us")],
+  ]
+  hyps = [toks("the cat is on the mat"), toks("a dog ran to us")]
+  ours = M.compute_bleu(refs, hyps)
+  sacre = sacrebleu.metrics.BLEU(tokenize="none", smooth_method="none").corpus_score(
+    [" ".join(h) for h in hyps], [[" ".join(r[0]) for r in refs], [" ".join(r[1]) for r in refs]]
+  )
+  assert ours.bleu > 0.5
+  assert ours.bleu == pytest.approx(sacre.score / 100, abs=1e-6)
 
 
 # ------------------------------------------------------------------------ ROUGE
 
 
 def test_rouge_single_reference_hand_computed():
-    s = M.rouge_multi_score(['the cat sat on the mat'], 'the cat on the mat')
-    # 1-grams: overlap the x2, cat, on, mat = 5; ref 6, pred 5
-    assert s['rouge1'].recall == pytest.approx(5 / 6)
-    assert s['rouge1'].precision == pytest.approx(1.0)
-    # 2-grams: ref the cat, cat sat, sat on, on the, the mat; pred shares 3 of its 4
-    assert s['rouge2'].recall == pytest.approx(3 / 5)
-    assert s['rouge2'].precision == pytest.approx(3 / 4)
-    # LCS = 'the cat on the mat' = 5: R 5/6, P 1, F = 2 * 5/6 / (11/6) = 10/11
-    assert s['rougeL'].fmeasure == pytest.approx(10 / 11)
+  s = M.rouge_multi_score(["the cat sat on the mat"], "the cat on the mat")
+  # 1-grams: overlap the x2, cat, on, mat = 5; ref 6, pred 5
+  assert s["rouge1"].recall == pytest.approx(5 / 6)
+  assert s["rouge1"].precision == pytest.approx(1.0)
+  # 2-grams: ref the cat, cat sat, sat on, on the, the mat; pred shares 3 of its 4
+  assert s["rouge2"].recall == pytest.approx(3 / 5)
+  assert s["rouge2"].precision == pytest.approx(3 / 4)
+  # LCS = 'the cat on the mat' = 5: R 5/6, P 1, F = 2 * 5/6 / (11/6) = 10/11
+  assert s["rougeL"].fmeasure == pytest.approx(10 / 11)
 
 
 def test_rouge_l_uses_longest_common_subsequence_not_overlap():
-    s = M.rouge_multi_score(['cup on the box'], 'the box on cup')
-    assert s['rouge1'].recall == pytest.approx(1.0)     # same bag of words
-    # LCS: 'the box' (2); 'on' then nothing after in both orders -> 2 of 4
-    assert s['rougeL'].fmeasure == pytest.approx(0.5)
-    # 2-grams: ref cup on, on the, the box; shared: the box -> 1/3
-    assert s['rouge2'].recall == pytest.approx(1 / 3)
+  s = M.rouge_multi_score(["cup on the box"], "the box on cup")
+  assert s["rouge1"].recall == pytest.approx(1.0)  # same bag of words
+  # LCS: 'the box' (2); 'on' then nothing after in both orders -> 2 of 4
+  assert s["rougeL"].fmeasure == pytest.approx(0.5)
+  # 2-grams: ref cup on, on the, the box; shared: the box -> 1/3
+  assert s["rouge2"].recall == pytest.approx(1 / 3)
 
 
 def test_rouge_stems_and_ignores_case_and_punctuation():
-    # Porter: picked -> pick, apples/apple -> appl; 'the', 'up' (<= 3 chars) untouched
-    s = M.rouge_multi_score(['Pick up the apples.'], 'picked up THE apple')
-    assert s['rouge1'].recall == pytest.approx(1.0)
-    assert s['rouge2'].recall == pytest.approx(1.0)
+  # Porter: picked -> pick, apples/apple -> appl; 'the', 'up' (<= 3 chars) untouched
+  s = M.rouge_multi_score(["Pick up the apples."], "picked up THE apple")
+  assert s["rouge1"].recall == pytest.approx(1.0)
+  assert s["rouge2"].recall == pytest.approx(1.0)
 
 
 def test_rouge_multi_reference_best_f_vs_best_each():
-    refs = ['the cat', 'the cat sat on a big red mat']
-    pred = 'the cat sat on the mat'
-    # ref A: overlap 2, R 2/2 = 1, P 2/6, F = 2 * (1/3) / (4/3) = 0.5
-    # ref B (8 tokens): overlap the, cat, sat, on, mat = 5; R 5/8, P 5/6,
-    #        F = 2 * (5/8)(5/6) / (5/8 + 5/6) = 5/7 > 0.5  -> best_f picks B
-    best_f = M.rouge_multi_score(refs, pred, 'best_f')
-    assert best_f['rouge1'].recall == pytest.approx(5 / 8)
-    assert best_f['rouge1'].fmeasure == pytest.approx(5 / 7)
-    best_each = M.rouge_multi_score(refs, pred, 'best_each')
-    assert best_each['rouge1'].recall == pytest.approx(1.0)
-    assert best_each['rouge1'].precision == pytest.approx(5 / 6)
+  refs = ["the cat", "the cat sat on a big red mat"]
+  pred = "the cat sat on the mat"
+  # ref A: overlap 2, R 2/2 = 1, P 2/6, F = 2 * (1/3) / (4/3) = 0.5
+  # ref B (8 tokens): overlap the, cat, sat, on, mat = 5; R 5/8, P 5/6,
+  #        F = 2 * (5/8)(5/6) / (5/8 + 5/6) = 5/7 > 0.5  -> best_f picks B
+  best_f = M.rouge_multi_score(refs, pred, "best_f")
+  assert best_f["rouge1"].recall == pytest.approx(5 / 8)
+  assert best_f["rouge1"].fmeasure == pytest.approx(5 / 7)
+  best_each = M.rouge_multi_score(refs, pred, "best_each")
+  assert best_each["rouge1"].recall == pytest.approx(1.0)
+  assert best_each["rouge1"].precision == pytest.approx(5 / 6)
 
 
 # ----------------------------------------------------------------- entry points
 
 
 def test_compute_metrics_single_reference():
-    m = M.compute_metrics(['the cat sat on the mat'], ['the cat sat on the red mat'])
-    assert m['rouge1_recall'] == pytest.approx(6 / 7)
-    assert m['rouge2_recall'] == pytest.approx(4 / 6)        # 4 of the ref's 6 bigrams
-    assert m['rougeL_f1'] == pytest.approx(12 / 13)          # LCS 6: R 6/7, P 1
-    assert m['bleu'] == pytest.approx(0.4 ** 0.25 * math.exp(-1 / 6))
-    assert m['bleu1_precision'] == pytest.approx(1.0)
-    assert m['bleu1'] == pytest.approx(math.exp(-1 / 6))
-    assert m['num_examples'] == 1 and m['num_references'] == 1
-    assert 'tok:13a' in m['sacrebleu_signature'] and 'nrefs:1' in m['sacrebleu_signature']
-    assert 0.0 <= m['sacrebleu'] <= 1.0
+  m = M.compute_metrics(["the cat sat on the mat"], ["the cat sat on the red mat"])
+  assert m["rouge1_recall"] == pytest.approx(6 / 7)
+  assert m["rouge2_recall"] == pytest.approx(4 / 6)  # 4 of the ref's 6 bigrams
+  assert m["rougeL_f1"] == pytest.approx(12 / 13)  # LCS 6: R 6/7, P 1
+  assert m["bleu"] == pytest.approx(0.4**0.25 * math.exp(-1 / 6))
+  assert m["bleu1_precision"] == pytest.approx(1.0)
+  assert m["bleu1"] == pytest.approx(math.exp(-1 / 6))
+  assert m["num_examples"] == 1 and m["num_references"] == 1
+  assert "tok:13a" in m["sacrebleu_signature"] and "nrefs:1" in m["sacrebleu_signature"]
+  assert 0.0 <= m["sacrebleu"] <= 1.0
 
 
 def test_compute_metrics_averages_rouge_and_handles_empty_prediction():
-    m = M.compute_metrics(['', 'the cat on the mat'],
-                          [['a dog'], ['the cat sat on the mat']])
-    assert m['rouge1_recall'] == pytest.approx((0 + 5 / 6) / 2)
-    assert m['rougeL_f1'] == pytest.approx((0 + 10 / 11) / 2)
+  m = M.compute_metrics(["", "the cat on the mat"], [["a dog"], ["the cat sat on the mat"]])
+  assert m["rouge1_recall"] == pytest.approx((0 + 5 / 6) / 2)
+  assert m["rougeL_f1"] == pytest.approx((0 + 10 / 11) / 2)
 
 
 def test_compute_metrics_multi_reference_and_tokenised_punctuation():
-    m = M.compute_metrics(['Put the mug on the table.'],
-                          [['Put the mug on the table.', 'Place a cup on the table.']])
-    assert m['bleu'] == pytest.approx(1.0)
-    assert m['rouge1_recall'] == pytest.approx(1.0)
-    assert m['num_references'] == 2
-    m2 = M.compute_metrics(['Put the mug on the table'], ['Put the mug on the table.'])
-    # prediction 6 tokens all match; ref 7 tokens ('.' split) -> BP exp(1 - 7/6)
-    assert m2['bleu1'] == pytest.approx(math.exp(1 - 7 / 6))
+  m = M.compute_metrics(
+    ["Put the mug on the table."], [["Put the mug on the table.", "Place a cup on the table."]]
+  )
+  assert m["bleu"] == pytest.approx(1.0)
+  assert m["rouge1_recall"] == pytest.approx(1.0)
+  assert m["num_references"] == 2
+  m2 = M.compute_metrics(["Put the mug on the table"], ["Put the mug on the table."])
+  # prediction 6 tokens all match; ref 7 tokens ('.' split) -> BP exp(1 - 7/6)
+  assert m2["bleu1"] == pytest.approx(math.exp(1 - 7 / 6))
 
 
 def test_compute_metrics_variable_reference_counts_sacrebleu():
-    m = M.compute_metrics(['a b c', 'd e f'], [['a b c'], ['d e f', 'd e g']])
-    assert 'nrefs:var' in m['sacrebleu_signature']
+  m = M.compute_metrics(["a b c", "d e f"], [["a b c"], ["d e f", "d e g"]])
+  assert "nrefs:var" in m["sacrebleu_signature"]
 
 
 def test_bootstrap_is_seeded_and_leaves_global_rng_alone():
-    preds = ['the cat sat', 'a dog ran', 'put the mug on the table', 'open the fridge']
-    refs = ['the cat sat down', 'the dog ran', 'put a mug on a table', 'close the fridge']
-    np.random.seed(123)
-    before = np.random.get_state()[1].copy()
-    m1 = M.compute_metrics(preds, refs, bootstrap=True, seed=7)
-    assert np.array_equal(np.random.get_state()[1], before)
-    m2 = M.compute_metrics(preds, refs, bootstrap=True, seed=7)
-    for key in ('rouge1_recall_mid', 'rouge1_recall_low', 'rougeL_f1_high'):
-        assert m1[key] == m2[key]
-    assert m1['rouge1_recall_low'] <= m1['rouge1_recall_mid'] <= m1['rouge1_recall_high']
-    assert m1['rouge1_recall_low'] <= m1['rouge1_recall'] <= m1['rouge1_recall_high']
+  preds = ["the cat sat", "a dog ran", "put the mug on the table", "open the fridge"]
+  refs = ["the cat sat down", "the dog ran", "put a mug on a table", "close the fridge"]
+  np.random.seed(123)
+  before = np.random.get_state()[1].copy()
+  m1 = M.compute_metrics(preds, refs, bootstrap=True, seed=7)
+  assert np.array_equal(np.random.get_state()[1], before)
+  m2 = M.compute_metrics(preds, refs, bootstrap=True, seed=7)
+  for key in ("rouge1_recall_mid", "rouge1_recall_low", "rougeL_f1_high"):
+    assert m1[key] == m2[key]
+  assert m1["rouge1_recall_low"] <= m1["rouge1_recall_mid"] <= m1["rouge1_recall_high"]
+  assert m1["rouge1_recall_low"] <= m1["rouge1_recall"] <= m1["rouge1_recall_high"]
 
 
 def test_group_by_trajectory_keeps_first_prediction_and_all_references():
-    ids = ['a', 'a', 'b', 'a', 'b']
-    preds = ['p1', 'p2', 'p3', 'p4', 'p5']
-    refs = ['r1', 'r2', 'r3', 'r4', 'r5']
-    traj, p, r = M.group_by_trajectory(ids, preds, refs)
-    assert traj == ['a', 'b']
-    assert p == ['p1', 'p3']
-    assert r == [['r1', 'r2', 'r4'], ['r3', 'r5']]
+  ids = ["a", "a", "b", "a", "b"]
+  preds = ["p1", "p2", "p3", "p4", "p5"]
+  refs = ["r1", "r2", "r3", "r4", "r5"]
+  traj, p, r = M.group_by_trajectory(ids, preds, refs)
+  assert traj == ["a", "b"]
+  assert p == ["p1", "p3"]
+  assert r == [["r1", "r2", "r4"], ["r3", "r5"]]
 
 
 def test_paper_table_formats_five_columns():
-    single = M.compute_metrics(['the cat sat on the mat'], ['the cat sat on the red mat'])
-    multi = M.compute_metrics(['the cat sat on the mat'],
-                              [['the cat sat on the red mat', 'the cat sat on the mat']])
-    table = M.paper_table(single, multi, name='toy')
-    lines = table.splitlines()
-    assert lines[0] == '| model | protocol | R-1 R | R-2 R | R-L F1 | BLEU | BLEU-1 |'
-    assert len(lines) == 4
-    assert lines[2].startswith('| toy | single reference | 0.857 | 0.667 | 0.923 |')
-    assert '| 1.000 | 1.000 | 1.000 | 1.000 | 1.000 |' in lines[3]
+  single = M.compute_metrics(["the cat sat on the mat"], ["the cat sat on the red mat"])
+  multi = M.compute_metrics(
+    ["the cat sat on the mat"], [["the cat sat on the red mat", "the cat sat on the mat"]]
+  )
+  table = M.paper_table(single, multi, name="toy")
+  lines = table.splitlines()
+  assert lines[0] == "| model | protocol | R-1 R | R-2 R | R-L F1 | BLEU | BLEU-1 |"
+  assert len(lines) == 4
+  assert lines[2].startswith("| toy | single reference | 0.857 | 0.667 | 0.923 |")
+  assert "| 1.000 | 1.000 | 1.000 | 1.000 | 1.000 |" in lines[3]

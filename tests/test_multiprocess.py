@@ -31,7 +31,13 @@ from alfsum_jax.data import pipeline, tokenizers
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LAUNCH_DIR = os.path.join(REPO_ROOT, "launch")
 STEPS = 4
-COMPARED = ("train/loss", "train/accuracy", "train/grad_norm", "train/param_norm", "train/target_tokens")
+COMPARED = (
+  "train/loss",
+  "train/accuracy",
+  "train/grad_norm",
+  "train/param_norm",
+  "train/target_tokens",
+)
 
 
 def free_port() -> int:
@@ -41,18 +47,33 @@ def free_port() -> int:
 
 
 def main_args(data_dir: str, workdir: str) -> list[str]:
-  return ["--config", f"configs/t5.py:smoke,data_dir={data_dir}", "--workdir", workdir,
-          "--config.progress_bar=False", f"--config.num_train_steps={STEPS}", "--config.log_every=1",
-          "--config.checkpoint_every=100", "--config.evals.valid_seen.max_examples=8"]
+  return [
+    "--config",
+    f"configs/t5.py:smoke,data_dir={data_dir}",
+    "--workdir",
+    workdir,
+    "--config.progress_bar=False",
+    f"--config.num_train_steps={STEPS}",
+    "--config.log_every=1",
+    "--config.checkpoint_every=100",
+    "--config.evals.valid_seen.max_examples=8",
+  ]
 
 
 def cpu_env(**extra: str) -> dict[str, str]:
   env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_PLATFORMS", "PORT")}
-  flags = " ".join(filter(None, [os.environ.get("ALFSUM_TEST_XLA_FLAGS"), extra.pop("XLA_FLAGS", None)]))
+  flags = " ".join(
+    filter(None, [os.environ.get("ALFSUM_TEST_XLA_FLAGS"), extra.pop("XLA_FLAGS", None)])
+  )
   if flags:
     env["XLA_FLAGS"] = flags
-  env.update(HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", PYTHON=sys.executable,
-             PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""), **extra)
+  env.update(
+    HF_HUB_OFFLINE="1",
+    JAX_PLATFORMS="cpu",
+    PYTHON=sys.executable,
+    PATH=os.path.dirname(sys.executable) + os.pathsep + env.get("PATH", ""),
+    **extra,
+  )
   return env
 
 
@@ -86,25 +107,51 @@ def two_runs(synthetic_data, tmp_path_factory):
   start = time.monotonic()
   deadline = start + 420
   single = subprocess.Popen(
-      [sys.executable, "-m", "alfsum_jax.main", *main_args(synthetic_data.data_dir, str(root / "single"))],
-      cwd=REPO_ROOT, env=cpu_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
-      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    [
+      sys.executable,
+      "-m",
+      "alfsum_jax.main",
+      *main_args(synthetic_data.data_dir, str(root / "single")),
+    ],
+    cwd=REPO_ROOT,
+    env=cpu_env(XLA_FLAGS="--xla_force_host_platform_device_count=2"),
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    start_new_session=True,
+  )
   multi = subprocess.Popen(
-      ["bash", os.path.join(LAUNCH_DIR, "cpu_multiprocess.sh"), "2",
-       *main_args(synthetic_data.data_dir, str(root / "multi"))],
-      cwd=REPO_ROOT, env=cpu_env(PORT=str(free_port()), LOG_PREFIX=str(root / "process")),
-      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    [
+      "bash",
+      os.path.join(LAUNCH_DIR, "cpu_multiprocess.sh"),
+      "2",
+      *main_args(synthetic_data.data_dir, str(root / "multi")),
+    ],
+    cwd=REPO_ROOT,
+    env=cpu_env(PORT=str(free_port()), LOG_PREFIX=str(root / "process")),
+    stdout=subprocess.PIPE,
+    stderr=subprocess.STDOUT,
+    text=True,
+    start_new_session=True,
+  )
   try:
     multi_out = finish(multi, "the 2-process run (launch/cpu_multiprocess.sh 2)", deadline)
     single_out = finish(single, "the 1-process 2-device run", deadline)
   finally:
     for proc in (single, multi):
-      if proc.poll() is None:   # the other run failed first
+      if proc.poll() is None:  # the other run failed first
         os.killpg(proc.pid, signal.SIGKILL)
         proc.communicate()
-  print(f"\n2-process and 1-process runs ({STEPS} steps each, concurrently): {time.monotonic() - start:.1f} s")
-  return {"root": root, "single": str(root / "single"), "multi": str(root / "multi"),
-          "single_out": single_out, "multi_out": multi_out}
+  print(
+    f"\n2-process and 1-process runs ({STEPS} steps each, concurrently): {time.monotonic() - start:.1f} s"
+  )
+  return {
+    "root": root,
+    "single": str(root / "single"),
+    "multi": str(root / "multi"),
+    "single_out": single_out,
+    "multi_out": multi_out,
+  }
 
 
 def test_two_processes_really_ran_with_one_device_each(two_runs):
@@ -142,12 +189,16 @@ def test_predictions_match_across_process_counts(two_runs):
   def samples(workdir):
     with open(os.path.join(workdir, "samples_valid_seen.jsonl")) as f:
       return [(r["example_id"], r["prediction"]) for r in map(json.loads, f)]
+
   assert samples(two_runs["multi"]) == samples(two_runs["single"])
 
 
 def test_checkpoint_is_written_once_by_the_two_processes(two_runs):
-  steps = sorted(int(os.path.basename(p)) for p in glob.glob(os.path.join(two_runs["multi"], "checkpoints", "*"))
-                 if os.path.basename(p).isdigit())
+  steps = sorted(
+    int(os.path.basename(p))
+    for p in glob.glob(os.path.join(two_runs["multi"], "checkpoints", "*"))
+    if os.path.basename(p).isdigit()
+  )
   assert steps == [STEPS]
 
 
@@ -155,18 +206,35 @@ def test_checkpoint_is_written_once_by_the_two_processes(two_runs):
 
 
 def _spec(batch_size: int) -> pipeline.PipelineSpec:
-  return pipeline.PipelineSpec(source_view="pddl", target_view="summary", source_buckets=(64, 256),
-                               target_buckets=(32, 128), batch_size=batch_size)
+  return pipeline.PipelineSpec(
+    source_view="pddl",
+    target_view="summary",
+    source_buckets=(64, 256),
+    target_buckets=(32, 128),
+    batch_size=batch_size,
+  )
 
 
 @pytest.mark.parametrize("process_count", [2, 4])
 def test_each_process_reads_only_its_chunk_of_every_global_batch(synthetic_data, process_count):
   tok = tokenizers.load_tokenizer("spm", synthetic_data.data_dir)
   spec = _spec(8)
-  num_batches = 30   # 240 rows: more than one epoch of the 180 train examples
+  num_batches = 30  # 240 rows: more than one epoch of the 180 train examples
   whole = iter(pipeline.train_dataset(synthetic_data.data_dir, spec, tok, tok, seed=0))
-  parts = [iter(pipeline.train_dataset(synthetic_data.data_dir, spec, tok, tok, seed=0, process_index=p,
-                                       process_count=process_count)) for p in range(process_count)]
+  parts = [
+    iter(
+      pipeline.train_dataset(
+        synthetic_data.data_dir,
+        spec,
+        tok,
+        tok,
+        seed=0,
+        process_index=p,
+        process_count=process_count,
+      )
+    )
+    for p in range(process_count)
+  ]
   for b in range(num_batches):
     reference = next(whole)
     local = [next(it) for it in parts]
@@ -176,22 +244,40 @@ def test_each_process_reads_only_its_chunk_of_every_global_batch(synthetic_data,
       for q in range(p):
         assert not index_sets[p] & index_sets[q], f"batch {b}: processes {q} and {p} share rows"
     assert set().union(*index_sets) == set(reference["example_index"].tolist())
-    for key, value in reference.items():   # the chunks, in process order, are the global batch
-      np.testing.assert_array_equal(np.concatenate([batch[key] for batch in local]), value, err_msg=key)
+    for key, value in reference.items():  # the chunks, in process order, are the global batch
+      np.testing.assert_array_equal(
+        np.concatenate([batch[key] for batch in local]), value, err_msg=key
+      )
 
 
 def test_eval_batches_split_the_same_way(synthetic_data):
   tok = tokenizers.load_tokenizer("spm", synthetic_data.data_dir)
   spec = _spec(8)
   whole = list(pipeline.eval_dataset(synthetic_data.data_dir, spec, tok, tok, split="valid_seen"))
-  parts = [list(pipeline.eval_dataset(synthetic_data.data_dir, spec, tok, tok, split="valid_seen",
-                                      process_index=p, process_count=2)) for p in range(2)]
+  parts = [
+    list(
+      pipeline.eval_dataset(
+        synthetic_data.data_dir,
+        spec,
+        tok,
+        tok,
+        split="valid_seen",
+        process_index=p,
+        process_count=2,
+      )
+    )
+    for p in range(2)
+  ]
   assert len(parts[0]) == len(parts[1]) == len(whole)
   for reference, first, second in zip(whole, *parts):
     for key, value in reference.items():
       np.testing.assert_array_equal(np.concatenate([first[key], second[key]]), value, err_msg=key)
   valid = np.concatenate([b["example_index"][b["example_valid"]] for b in whole])
-  assert len(valid) == len(set(valid.tolist())) == synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  assert (
+    len(valid)
+    == len(set(valid.tolist()))
+    == synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  )
 
 
 def test_a_batch_that_does_not_split_evenly_is_refused(synthetic_data):
@@ -204,7 +290,7 @@ def test_a_batch_that_does_not_split_evenly_is_refused(synthetic_data):
 
 
 LAUNCH_SCRIPTS = sorted(glob.glob(os.path.join(LAUNCH_DIR, "*.sh")))
-DOCUMENTED = ("cpu_multiprocess.sh", "tpu_vm.sh", "gpu_slurm.sh")   # headers show the exact command
+DOCUMENTED = ("cpu_multiprocess.sh", "tpu_vm.sh", "gpu_slurm.sh")  # headers show the exact command
 
 
 def test_the_launch_scripts_are_all_there():
@@ -221,20 +307,30 @@ def test_launch_script_parses(path):
   assert text.startswith(("#!/usr/bin/env bash\n", "#!/bin/bash\n")), f"{path}: not a bash script"
   if os.path.basename(path) in DOCUMENTED:
     header = re.match(r"(#[^\n]*\n)+", text).group(0)
-    assert f"launch/{os.path.basename(path)}" in header, f"{path}: the header should show the exact command"
+    assert f"launch/{os.path.basename(path)}" in header, (
+      f"{path}: the header should show the exact command"
+    )
 
 
 def test_cpu_launcher_stops_the_other_processes_when_one_fails(tmp_path):
   """Process 1 exits 3 at once, process 0 would wait forever: the launcher must not hang."""
   fake = tmp_path / "fake_python.sh"
-  fake.write_text("#!/usr/bin/env bash\n"
-                  "if [[ \" $* \" == *\" --process_id 1 \"* ]]; then echo boom; exit 3; fi\n"
-                  "exec sleep 300\n")
+  fake.write_text(
+    "#!/usr/bin/env bash\n"
+    'if [[ " $* " == *" --process_id 1 "* ]]; then echo boom; exit 3; fi\n'
+    "exec sleep 300\n"
+  )
   fake.chmod(0o755)
   env = dict(os.environ, PYTHON=str(fake), PORT="1", LOG_PREFIX=str(tmp_path / "p"))
   start = time.monotonic()
-  proc = subprocess.run(["bash", os.path.join(LAUNCH_DIR, "cpu_multiprocess.sh"), "3", "--anything"],
-                        env=env, capture_output=True, text=True, timeout=60, start_new_session=True)
+  proc = subprocess.run(
+    ["bash", os.path.join(LAUNCH_DIR, "cpu_multiprocess.sh"), "3", "--anything"],
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=60,
+    start_new_session=True,
+  )
   assert proc.returncode == 3
   assert "process 1 failed (exit 3)" in proc.stderr and "boom" in proc.stderr
   assert time.monotonic() - start < 30
@@ -242,32 +338,70 @@ def test_cpu_launcher_stops_the_other_processes_when_one_fails(tmp_path):
 
 def test_tpu_script_runs_the_same_main_command_on_every_worker(tmp_path):
   env = dict(os.environ, DRY_RUN="1", ZONE="us-central2-b", ACCELERATOR="v5litepod-8", TPU_NAME="t")
-  proc = subprocess.run(["bash", os.path.join(LAUNCH_DIR, "tpu_vm.sh"), "all", "--config",
-                         "configs/t5.py:input=pddl,target=summary", "--workdir", "runs/x"],
-                        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+  proc = subprocess.run(
+    [
+      "bash",
+      os.path.join(LAUNCH_DIR, "tpu_vm.sh"),
+      "all",
+      "--config",
+      "configs/t5.py:input=pddl,target=summary",
+      "--workdir",
+      "runs/x",
+    ],
+    cwd=tmp_path,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=60,
+  )
   assert proc.returncode == 0, proc.stderr
   lines = proc.stdout.splitlines()
-  assert lines[0].startswith("gcloud compute tpus tpu-vm create t --accelerator-type=v5litepod-8 "
-                             "--version=v2-alpha-tpuv5-lite --zone=us-central2-b")
+  assert lines[0].startswith(
+    "gcloud compute tpus tpu-vm create t --accelerator-type=v5litepod-8 "
+    "--version=v2-alpha-tpuv5-lite --zone=us-central2-b"
+  )
   remote = [line for line in lines if " ssh t --worker=all " in line]
-  assert len(remote) == 3, lines   # install, data, train
+  assert len(remote) == 3, lines  # install, data, train
   assert "pip\\ install" in remote[0] and "jax\\[tpu\\]" in remote[0]
-  assert "python\\ -m\\ alfsum_jax.main\\ --jax_distributed\\ --config\\ configs/t5.py:input=pddl" in remote[-1]
+  assert (
+    "python\\ -m\\ alfsum_jax.main\\ --jax_distributed\\ --config\\ configs/t5.py:input=pddl"
+    in remote[-1]
+  )
   assert sum(" scp " in line and "--worker=all" in line for line in lines) == 2
 
 
 def test_slurm_script_starts_one_task_per_gpu_with_jax_distributed():
   env = dict(os.environ, DRY_RUN="1")
-  proc = subprocess.run(["bash", os.path.join(LAUNCH_DIR, "gpu_slurm.sh"), "--config", "configs/t5.py:smoke",
-                         "--workdir", "/shared/x"], env=env, capture_output=True, text=True, timeout=60)
+  proc = subprocess.run(
+    [
+      "bash",
+      os.path.join(LAUNCH_DIR, "gpu_slurm.sh"),
+      "--config",
+      "configs/t5.py:smoke",
+      "--workdir",
+      "/shared/x",
+    ],
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=60,
+  )
   assert proc.returncode == 0, proc.stderr
-  assert proc.stdout.splitlines()[-1].strip() == ("srun --kill-on-bad-exit=1 --cpu-bind=none python -m "
-                                                  "alfsum_jax.main --jax_distributed --config configs/t5.py:smoke "
-                                                  "--workdir /shared/x")
+  assert proc.stdout.splitlines()[-1].strip() == (
+    "srun --kill-on-bad-exit=1 --cpu-bind=none python -m "
+    "alfsum_jax.main --jax_distributed --config configs/t5.py:smoke "
+    "--workdir /shared/x"
+  )
   with open(os.path.join(LAUNCH_DIR, "gpu_slurm.sh")) as f:
-    directives = dict(line[len("#SBATCH --"):].strip().split("=", 1) for line in f if line.startswith("#SBATCH --"))
+    directives = dict(
+      line[len("#SBATCH --") :].strip().split("=", 1) for line in f if line.startswith("#SBATCH --")
+    )
   assert directives["ntasks-per-node"] == directives["gpus-per-node"], "one process per GPU"
-  outside = subprocess.run(["bash", os.path.join(LAUNCH_DIR, "gpu_slurm.sh"), "--workdir", "x"],
-                           env={k: v for k, v in os.environ.items() if not k.startswith("SLURM_")},
-                           capture_output=True, text=True, timeout=60)
+  outside = subprocess.run(
+    ["bash", os.path.join(LAUNCH_DIR, "gpu_slurm.sh"), "--workdir", "x"],
+    env={k: v for k, v in os.environ.items() if not k.startswith("SLURM_")},
+    capture_output=True,
+    text=True,
+    timeout=60,
+  )
   assert outside.returncode == 2 and "sbatch" in outside.stderr

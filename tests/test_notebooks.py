@@ -19,21 +19,32 @@ import time
 import nbformat
 import pytest
 
-nbclient = pytest.importorskip("nbclient", reason="nbclient is in the 'test' extra: pip install -e '.[test]'")
+nbclient = pytest.importorskip(
+  "nbclient", reason="nbclient is in the 'test' extra: pip install -e '.[test]'"
+)
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COLABS = os.path.join(REPO_ROOT, "colabs")
 ORDER = ("quickstart.ipynb", "explore_alfred.ipynb", "summarize.ipynb")
 TINY = {
-    "ALFSUM_NUM_TRAIN": "60", "ALFSUM_NUM_VALID": "12", "ALFSUM_SPM_VOCAB": "300", "ALFSUM_STEPS": "6",
-    "ALFSUM_EVAL_EXAMPLES": "8", "ALFSUM_EXPLORE_DATA": "synthetic", "ALFSUM_DATA_ROOT": "data",
-    "ALFSUM_WORKDIR": "runs/quickstart", "ALFSUM_CONFIG_ARG": "data_dir=data/synthetic", "HF_HUB_OFFLINE": "1",
-    "JAX_PLATFORMS": "cpu",
+  "ALFSUM_NUM_TRAIN": "60",
+  "ALFSUM_NUM_VALID": "12",
+  "ALFSUM_SPM_VOCAB": "300",
+  "ALFSUM_STEPS": "6",
+  "ALFSUM_EVAL_EXAMPLES": "8",
+  "ALFSUM_EXPLORE_DATA": "synthetic",
+  "ALFSUM_DATA_ROOT": "data",
+  "ALFSUM_WORKDIR": "runs/quickstart",
+  "ALFSUM_CONFIG_ARG": "data_dir=data/synthetic",
+  "HF_HUB_OFFLINE": "1",
+  "JAX_PLATFORMS": "cpu",
 }
 
 
 def _builder():
-  spec = importlib.util.spec_from_file_location("build_notebooks", os.path.join(COLABS, "build_notebooks.py"))
+  spec = importlib.util.spec_from_file_location(
+    "build_notebooks", os.path.join(COLABS, "build_notebooks.py")
+  )
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   return module
@@ -58,10 +69,13 @@ def notebook_text(nb) -> str:
 @pytest.fixture(scope="module")
 def executed(tmp_path_factory):
   work = tmp_path_factory.mktemp("notebooks")
-  env = dict(TINY, ALFSUM_CACHE_DIR=str(work / "jax_cache"),
-             PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""))
+  env = dict(
+    TINY,
+    ALFSUM_CACHE_DIR=str(work / "jax_cache"),
+    PATH=os.path.dirname(sys.executable) + os.pathsep + os.environ.get("PATH", ""),
+  )
   runs, seconds = {}, {}
-  with pytest.MonkeyPatch.context() as mp:   # the kernel inherits this process's environment
+  with pytest.MonkeyPatch.context() as mp:  # the kernel inherits this process's environment
     if os.environ.get("ALFSUM_TEST_XLA_FLAGS"):
       mp.setenv("XLA_FLAGS", os.environ["ALFSUM_TEST_XLA_FLAGS"])
     else:
@@ -70,8 +84,13 @@ def executed(tmp_path_factory):
       mp.setenv(key, value)
     for name in ORDER:
       nb = nbformat.read(os.path.join(COLABS, name), as_version=4)
-      client = nbclient.NotebookClient(nb, kernel_name="python3", timeout=300, allow_errors=False,
-                                       resources={"metadata": {"path": str(work)}})
+      client = nbclient.NotebookClient(
+        nb,
+        kernel_name="python3",
+        timeout=300,
+        allow_errors=False,
+        resources={"metadata": {"path": str(work)}},
+      )
       start = time.perf_counter()
       try:
         client.execute()
@@ -79,8 +98,11 @@ def executed(tmp_path_factory):
         pytest.fail(f"{name}: a cell failed:\n{str(e)[-4000:]}")
       seconds[name] = time.perf_counter() - start
       runs[name] = nb
-  print("\nnotebook run times: " + ", ".join(f"{n} {s:.0f} s" for n, s in seconds.items())
-        + f", total {sum(seconds.values()):.0f} s")
+  print(
+    "\nnotebook run times: "
+    + ", ".join(f"{n} {s:.0f} s" for n, s in seconds.items())
+    + f", total {sum(seconds.values()):.0f} s"
+  )
   return {"work": work, "nb": runs, "seconds": seconds}
 
 
@@ -91,7 +113,9 @@ def test_notebooks_are_what_the_generator_writes():
     with open(os.path.join(COLABS, name)) as f:
       text = f.read()
     nbformat.validate(nbformat.reads(text, as_version=4))
-    assert text == nbformat.writes(builder.build(name)) + "\n", f"{name} is stale: run python colabs/build_notebooks.py"
+    assert text == nbformat.writes(builder.build(name)) + "\n", (
+      f"{name} is stale: run python colabs/build_notebooks.py"
+    )
 
 
 def test_notebooks_start_with_parameters_and_are_saved_without_outputs():
@@ -115,11 +139,15 @@ def test_quickstart_trains_evaluates_and_plots(executed):
   text = notebook_text(nb)
   assert "| train | 60 | 180 |" in text, "the preprocessing summary table"
   assert "6 steps, pddl -> summary" in text
-  assert text.count("| model | protocol | R-1 R | R-2 R | R-L F1 | BLEU | BLEU-1 |") >= 2, \
-      "the metrics table after training and after run_eval"
-  assert any(out.get("data", {}).get("image/png") for c in nb.cells for out in c.get("outputs", [])), \
-      "the learning curves image"
-  assert "predictions; the first 10:" in text and "| input (PDDL) | reference | prediction |" in text
+  assert text.count("| model | protocol | R-1 R | R-2 R | R-L F1 | BLEU | BLEU-1 |") >= 2, (
+    "the metrics table after training and after run_eval"
+  )
+  assert any(
+    out.get("data", {}).get("image/png") for c in nb.cells for out in c.get("outputs", [])
+  ), "the learning curves image"
+  assert (
+    "predictions; the first 10:" in text and "| input (PDDL) | reference | prediction |" in text
+  )
   work = executed["work"]
   assert (work / "runs" / "quickstart" / "curves.png").is_file()
   assert (work / "runs" / "quickstart" / "eval" / "metrics_valid_seen_dedup.json").is_file()
@@ -132,9 +160,12 @@ def test_explore_shows_views_lengths_and_dedup(executed):
   for view in ("summary", "instructions", "pddl", "actions", "actions_compact"):
     assert f"{view:>16}: " in text
   assert "| view | words mean | words p50 | tokens mean |" in text
-  assert "| split | trajectories | examples | dedup trajectories | dedup examples | removed |" in text
-  assert any(out.get("data", {}).get("image/png") for c in nb.cells for out in c.get("outputs", [])), \
-      "the length histograms"
+  assert (
+    "| split | trajectories | examples | dedup trajectories | dedup examples | removed |" in text
+  )
+  assert any(
+    out.get("data", {}).get("image/png") for c in nb.cells for out in c.get("outputs", [])
+  ), "the length histograms"
 
 
 def test_summarize_loads_the_checkpoint_and_summarizes(executed):
@@ -143,4 +174,3 @@ def test_summarize_loads_the_checkpoint_and_summarizes(executed):
   assert "trajectory\n  input (pddl): GotoLocation" in text
   assert "typed log\n  input (pddl): GotoLocation countertop, PickupObject mug" in text
   assert text.count("\n  summary: ") == 2
-

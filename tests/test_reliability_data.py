@@ -36,6 +36,7 @@ anything is compiled.
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 import copy
 import dataclasses
 import json
@@ -47,7 +48,6 @@ import subprocess
 import sys
 import tarfile
 import time
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -65,7 +65,7 @@ IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
 
 @dataclasses.dataclass(frozen=True)
 class Real:
-  task: str            # "<task folder>/<trial>"
+  task: str  # "<task folder>/<trial>"
   raw: bytes
 
   @property
@@ -96,7 +96,7 @@ def reals(alfred_shared) -> list[Real]:
   out = []
   with tarfile.open(alfred_shared.archive, "r|xz") as tar:
     for member in tar:
-      parts = member.name.split("/")   # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
+      parts = member.name.split("/")  # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
       if len(parts) == 5 and parts[1] == "train" and parts[-1] == TRAJ and member.isfile():
         task = "/".join(parts[2:4])
         if task in listed:
@@ -104,8 +104,12 @@ def reals(alfred_shared) -> list[Real]:
           if len(out) == NUM_REAL:
             break
   assert len(out) == NUM_REAL
-  for real in out:   # the corpus edits assume these
-    assert real.num_anns >= 3 and len(real.data["images"]) > 6 and len(real.data["plan"]["low_actions"]) > 3
+  for real in out:  # the corpus edits assume these
+    assert (
+      real.num_anns >= 3
+      and len(real.data["images"]) > 6
+      and len(real.data["plan"]["low_actions"]) > 3
+    )
   return out
 
 
@@ -114,8 +118,8 @@ def reals(alfred_shared) -> list[Real]:
 
 @dataclasses.dataclass
 class Ctx:
-  root: pathlib.Path        # the fake ALFRED root (holds json_2.1.0/)
-  outside: pathlib.Path     # a folder outside the root
+  root: pathlib.Path  # the fake ALFRED root (holds json_2.1.0/)
+  outside: pathlib.Path  # a folder outside the root
 
   @property
   def layout(self) -> pathlib.Path:
@@ -132,6 +136,7 @@ class Variant:
   ``entries(task, real, ctx)``: split-file entries other than one per annotation of ``task``;
   ``rejects(entries)`` then says which of them are rejected.
   """
+
   name: str
   category: str
   write: Callable
@@ -140,7 +145,7 @@ class Variant:
   repeats: tuple[int, ...] | None = None
   entries: Callable | None = None
   rejects: Callable | None = None
-  check: Callable | None = None      # accepted with changed text: fn(summaries by repeat, real)
+  check: Callable | None = None  # accepted with changed text: fn(summaries by repeat, real)
   split: str = "train"
 
 
@@ -152,6 +157,7 @@ def _node(data, keys):
 
 def edit(*changes, ascii_only: bool = True):
   """A write() that applies ``(keys, value)`` changes (value ``DELETE`` removes the key) to the JSON."""
+
   def write(path, real, ctx):
     data = real.data
     for keys, value in changes:
@@ -163,6 +169,7 @@ def edit(*changes, ascii_only: bool = True):
       else:
         parent[keys[-1]] = value(copy.deepcopy(parent[keys[-1]])) if callable(value) else value
     path.write_bytes(json.dumps(data, ensure_ascii=ascii_only).encode("utf-8"))
+
   return write
 
 
@@ -177,12 +184,14 @@ def raw(fn):
 
 def placeholder(keys, replacement: bytes):
   """Sets ``keys`` to a placeholder string, then swaps it for raw bytes (for invalid JSON/UTF-8)."""
+
   def write(path, real, ctx):
     data = real.data
     _node(data, keys[:-1])[keys[-1]] = PLACEHOLDER
     text = json.dumps(data).encode("utf-8")
     assert text.count(f'"{PLACEHOLDER}"'.encode()) == 1
     path.write_bytes(text.replace(f'"{PLACEHOLDER}"'.encode(), replacement))
+
   return write
 
 
@@ -199,6 +208,7 @@ def _ann(k, *rest):
 
 
 # --- filesystem writers
+
 
 def _nothing(path, real, ctx):
   pass
@@ -237,11 +247,11 @@ def _symlink_outside(path, real, ctx):
 
 
 def _sparse_too_large(path, real, ctx):
-  with open(path, "wb") as f:   # sparse: no disk used
+  with open(path, "wb") as f:  # sparse: no disk used
     f.truncate(alfred.MAX_FILE_BYTES + 1)
 
 
-def _absolute_target(path, real, ctx):   # a real file outside the root that an absolute task names
+def _absolute_target(path, real, ctx):  # a real file outside the root that an absolute task names
   target = ctx.outside / "absolute" / real.folder / real.trial
   target.mkdir(parents=True)
   (target / TRAJ).write_bytes(real.raw)
@@ -249,13 +259,14 @@ def _absolute_target(path, real, ctx):   # a real file outside the root that an 
 
 # --- split-file entry builders
 
+
 def _all(task, real):
   return [(task, k) for k in range(real.num_anns)]
 
 
 def _low_idx_one_too_large(path, real, ctx):
   data = real.data
-  data["images"][3]["low_idx"] = _num_actions(data)   # valid range is [0, number of low actions)
+  data["images"][3]["low_idx"] = _num_actions(data)  # valid range is [0, number of low actions)
   path.write_bytes(json.dumps(data).encode())
 
 
@@ -267,212 +278,668 @@ HUGE = 5_000_000
 MAX = alfred.MAX_TEXT_CHARS
 
 CORPUS: list[Variant] = [
-    # --- truncated / not JSON
-    Variant("truncated_half", "truncated", raw(lambda b: b[: len(b) // 2]), "", "not valid JSON"),
-    Variant("truncated_last_byte", "truncated", raw(lambda b: b.rstrip()[:-1]), "", "not valid JSON"),
-    Variant("truncated_to_one_byte", "truncated", raw(lambda b: b[:1]), "", "not valid JSON"),
-    Variant("empty_file", "truncated", raw(lambda b: b""), "", "not valid JSON"),
-    Variant("truncated_inside_a_string", "truncated",
-            raw(lambda b: b[: b.index(b"task_desc") + 15]), "", "not valid JSON"),
-    Variant("trailing_garbage", "truncated", raw(lambda b: b + b"\n{}"), "", r"not valid JSON \(Extra data"),
-    Variant("deeply_nested_arrays", "truncated",
-            placeholder(["pddl_params", "extra"], b"[" * 100_000 + b"]" * 100_000), "", "nested too deeply"),
-    Variant("integer_of_5000_digits", "truncated", placeholder(["scene", "scene_num"], b"9" * 5000), "",
-            "not valid JSON .*digits"),
-    # --- encoding
-    Variant("invalid_utf8_byte", "encoding", placeholder(_ann(0, "task_desc"), b'"Put \xff the clock"'), "",
-            "not UTF-8"),
-    Variant("latin1_text", "encoding", placeholder(_ann(1, "task_desc"), b'"Caf\xe9 clock"'), "", "not UTF-8"),
-    Variant("utf16_file", "encoding", raw(lambda b: b.decode("utf-8").encode("utf-16")), "", "not UTF-8"),
-    Variant("utf8_bom", "encoding", raw(lambda b: b"\xef\xbb\xbf" + b), "", "not valid JSON.*BOM"),
-    Variant("lone_surrogate_task_desc", "encoding", edit((_ann(1, "task_desc"), _surrogate)),
-            "turk_annotations.anns[1].task_desc", "not encodable as UTF-8", (1,)),
-    Variant("lone_surrogate_high_desc", "encoding", edit((_ann(2, "high_descs", 0), _surrogate)),
-            "turk_annotations.anns[2].high_descs[0]", "not encodable as UTF-8", (2,)),
-    Variant("lone_surrogate_action", "encoding",
-            edit((["plan", "low_actions", 0, "api_action", "action"], _surrogate)),
-            "plan.low_actions", "not encodable as UTF-8"),
-    Variant("lone_surrogate_task_type", "encoding", edit((["task_type"], _surrogate)), "task_type",
-            "not encodable as UTF-8"),
-    Variant("control_characters_dropped", "encoding",
-            edit((_ann(0, "task_desc"), lambda s: "\x00\x08" + s[:4] + "\x07" + s[4:] + "\x1b")),
-            check=lambda got, real: got[0] == real.summary(0)),
-    Variant("non_ascii_utf8_kept", "encoding",
-            edit((_ann(1, "task_desc"), lambda s: s + " Café ☕"), ascii_only=False),
-            check=lambda got, real: got[1].endswith("Café ☕") and got[1].startswith(real.summary(1)[:5])),
-    Variant("surrogate_pair_escape_kept", "encoding", edit((_ann(2, "task_desc"), lambda s: "\U0001F600 " + s)),
-            check=lambda got, real: got[2].startswith("\U0001F600 ")),
-    # --- not an object / wrong types
-    Variant("top_level_list", "wrong_type", raw(lambda b: b"[" + b + b"]"), "", "expected a JSON object, got list"),
-    Variant("top_level_null", "wrong_type", raw(lambda b: b"null"), "", "got NoneType"),
-    Variant("top_level_string", "wrong_type", raw(lambda b: b'"traj_data"'), "", "got str"),
-    Variant("plan_a_list", "wrong_type", edit((["plan"], lambda p: [p])), "plan", "expected dict, got list"),
-    Variant("plan_null", "wrong_type", edit((["plan"], None)), "plan", "expected dict, got NoneType"),
-    Variant("high_pddl_a_dict", "wrong_type", edit((["plan", "high_pddl"], lambda h: {"0": h[0]})),
-            "plan.high_pddl", "expected list, got dict"),
-    Variant("high_pddl_entry_a_string", "wrong_type", edit((["plan", "high_pddl", 0], "GotoLocation")),
-            "plan.high_pddl[0]", "expected an object, got str"),
-    Variant("pddl_action_an_int", "wrong_type", edit((["plan", "high_pddl", 0, "discrete_action", "action"], 3)),
-            "plan.high_pddl[0].discrete_action.action", "expected str, got int"),
-    Variant("pddl_args_a_string", "wrong_type", edit((["plan", "high_pddl", 0, "discrete_action", "args"], "desk")),
-            "plan.high_pddl[0].discrete_action.args", "expected list, got str"),
-    Variant("pddl_args_hold_an_int", "wrong_type", edit((["plan", "high_pddl", 0, "discrete_action", "args"], [7])),
-            "plan.high_pddl[0].discrete_action.args", "expected a list of strings"),
-    Variant("low_actions_a_dict", "wrong_type", edit((["plan", "low_actions"], lambda a: {"0": a[0]})),
-            "plan.low_actions", "expected list, got dict"),
-    Variant("low_actions_entries_strings", "wrong_type",
-            edit((["plan", "low_actions"], lambda a: [x["api_action"]["action"] for x in a])),
-            "plan.low_actions[0]", "expected an object, got str"),
-    Variant("api_action_a_list", "wrong_type", edit((["plan", "low_actions", 1, "api_action"], ["MoveAhead"])),
-            "plan.low_actions[1].api_action", "expected dict, got list"),
-    Variant("api_action_name_an_int", "wrong_type", edit((["plan", "low_actions", 2, "api_action", "action"], 12)),
-            "plan.low_actions[2].api_action.action", "expected str, got int"),
-    Variant("object_id_an_int", "wrong_type",
-            edit((lambda d: ["plan", "low_actions", _interaction(d), "api_action", "objectId"], 17)),
-            lambda d: f"plan.low_actions[{_interaction(d)}].api_action.objectId", "expected str, got int"),
-    Variant("images_a_dict", "wrong_type", edit((["images"], lambda im: {"0": im[0]})), "images",
-            "expected list, got dict"),
-    Variant("images_entries_strings", "wrong_type", edit((["images"], lambda im: [i["image_name"] for i in im])),
-            "images[0]", "expected an object, got str"),
-    Variant("low_idx_a_string", "wrong_type", edit((["images", 0, "low_idx"], "0")), "images[0].low_idx",
-            "expected int, got str"),
-    Variant("low_idx_a_float", "wrong_type", edit((["images", 1, "low_idx"], 0.0)), "images[1].low_idx",
-            "expected int, got float"),
-    Variant("low_idx_a_bool", "wrong_type", edit((["images", 2, "low_idx"], False)), "images[2].low_idx",
-            "expected int, got bool"),
-    Variant("scene_num_a_float", "wrong_type", edit((["scene", "scene_num"], float)), "scene.scene_num",
-            "expected int, got float"),
-    Variant("scene_num_a_string", "wrong_type", edit((["scene", "scene_num"], str)), "scene.scene_num",
-            "expected int, got str"),
-    Variant("scene_num_a_bool", "wrong_type", edit((["scene", "scene_num"], True)), "scene.scene_num",
-            "expected int, got bool"),
-    Variant("scene_num_nan", "wrong_type", edit((["scene", "scene_num"], float("nan"))), "scene.scene_num",
-            "expected int, got float"),
-    Variant("scene_a_list", "wrong_type", edit((["scene"], lambda s: [s])), "scene", "expected dict, got list"),
-    Variant("task_type_an_int", "wrong_type", edit((["task_type"], 1)), "task_type", "expected str, got int"),
-    Variant("pddl_params_a_list", "wrong_type", edit((["pddl_params"], [])), "pddl_params", "expected dict, got list"),
-    Variant("turk_annotations_a_list", "wrong_type", edit((["turk_annotations"], lambda t: [t])), "turk_annotations",
-            "expected dict, got list"),
-    Variant("anns_a_dict", "wrong_type", edit((["turk_annotations", "anns"], lambda a: {"0": a[0]})),
-            "turk_annotations.anns", "expected list, got dict"),
-    Variant("annotation_a_string", "wrong_type", edit((_ann(1), "Put the clock on the desk.")),
-            "turk_annotations.anns[1]", "expected an object, got str"),
-    Variant("task_desc_an_int", "wrong_type", edit((_ann(0, "task_desc"), 5)), "turk_annotations.anns[0].task_desc",
-            "expected str, got int"),
-    Variant("task_desc_a_list", "wrong_type", edit((_ann(2, "task_desc"), lambda s: [s])),
-            "turk_annotations.anns[2].task_desc", "expected str, got list"),
-    Variant("high_descs_a_string", "wrong_type", edit((_ann(2, "high_descs"), " ".join)),
-            "turk_annotations.anns[2].high_descs", "expected list, got str"),
-    Variant("high_descs_hold_null", "wrong_type", edit((_ann(0, "high_descs", 1), None)),
-            "turk_annotations.anns[0].high_descs", "expected a list of strings"),
-    # --- missing or empty
-    Variant("no_plan", "missing_or_empty", edit((["plan"], DELETE)), "plan", "missing"),
-    Variant("plan_empty_object", "missing_or_empty", edit((["plan"], {})), "plan.high_pddl", "missing"),
-    Variant("no_high_pddl", "missing_or_empty", edit((["plan", "high_pddl"], DELETE)), "plan.high_pddl", "missing"),
-    Variant("high_pddl_empty", "missing_or_empty", edit((["plan", "high_pddl"], [])), "plan.high_pddl",
-            "no step other than NoOp"),
-    Variant("high_pddl_only_noop", "missing_or_empty",
-            edit((["plan", "high_pddl"], [{"discrete_action": {"action": "NoOp", "args": []}}])), "plan.high_pddl",
-            "no step other than NoOp"),
-    Variant("no_discrete_action", "missing_or_empty", edit((["plan", "high_pddl", 1, "discrete_action"], DELETE)),
-            "plan.high_pddl[1].discrete_action", "missing"),
-    Variant("no_low_actions", "missing_or_empty", edit((["plan", "low_actions"], DELETE)), "plan.low_actions",
-            "missing"),
-    Variant("low_actions_empty", "missing_or_empty", edit((["plan", "low_actions"], [])), "plan.low_actions",
-            "empty"),
-    Variant("no_api_action", "missing_or_empty", edit((["plan", "low_actions", 2], {"high_idx": 0})),
-            "plan.low_actions[2].api_action", "missing"),
-    Variant("no_images", "missing_or_empty", edit((["images"], DELETE)), "images", "missing"),
-    Variant("images_empty", "missing_or_empty", edit((["images"], [])), "images", "expected a non-empty list"),
-    Variant("no_low_idx", "missing_or_empty", edit((["images", 0, "low_idx"], DELETE)), "images[0].low_idx",
-            "missing"),
-    Variant("no_scene", "missing_or_empty", edit((["scene"], DELETE)), "scene", "missing"),
-    Variant("no_scene_num", "missing_or_empty", edit((["scene", "scene_num"], DELETE)), "scene.scene_num", "missing"),
-    Variant("no_task_type", "missing_or_empty", edit((["task_type"], DELETE)), "task_type", "missing"),
-    Variant("no_pddl_params", "missing_or_empty", edit((["pddl_params"], DELETE)), "pddl_params", "missing"),
-    Variant("no_turk_annotations", "missing_or_empty", edit((["turk_annotations"], DELETE)), "turk_annotations",
-            "missing"),
-    Variant("no_anns", "missing_or_empty", edit((["turk_annotations", "anns"], DELETE)), "turk_annotations.anns",
-            "missing"),
-    Variant("anns_empty", "missing_or_empty", edit((["turk_annotations", "anns"], [])), "turk_annotations.anns",
-            "repeat_idx [0-9] but only 0 annotation"),
-    Variant("no_task_desc", "missing_or_empty", edit((_ann(1, "task_desc"), DELETE)),
-            "turk_annotations.anns[1].task_desc", "missing"),
-    Variant("no_high_descs", "missing_or_empty", edit((_ann(0, "high_descs"), DELETE)),
-            "turk_annotations.anns[0].high_descs", "missing"),
-    # --- low_idx out of range
-    Variant("low_idx_negative", "low_idx_range", edit((["images", 5, "low_idx"], -1)), "images[5].low_idx",
-            r"-1 out of range \[0, "),
-    Variant("low_idx_one_too_large", "low_idx_range", _low_idx_one_too_large, "images[3].low_idx",
-            r"out of range \[0, "),
-    Variant("low_idx_huge", "low_idx_range", edit((["images", 4, "low_idx"], 10 ** 12)), "images[4].low_idx",
-            "out of range"),
-    Variant("action_without_frame", "low_idx_range",
-            edit((["images"], lambda im: [dict(i, low_idx=0) for i in im])), "images",
-            r"no frame for low-level action\(s\) \[1, 2"),
-    # --- empty texts (annotation level)
-    Variant("task_desc_empty", "empty_text", edit((_ann(1, "task_desc"), "")), "turk_annotations.anns[1].task_desc",
-            "empty", (1,)),
-    Variant("task_desc_whitespace", "empty_text", edit((_ann(0, "task_desc"), " \t\n  ")),
-            "turk_annotations.anns[0].task_desc", "empty", (0,)),
-    Variant("task_desc_control_characters_only", "empty_text", edit((_ann(2, "task_desc"), "\x08\x07\x1b")),
-            "turk_annotations.anns[2].task_desc", "empty", (2,)),
-    Variant("high_descs_one_empty_string", "empty_text", edit((_ann(2, "high_descs"), [""])),
-            "turk_annotations.anns[2].high_descs", "empty or holds an empty instruction", (2,)),
-    Variant("high_descs_empty_list", "empty_text", edit((_ann(0, "high_descs"), [])),
-            "turk_annotations.anns[0].high_descs", "empty or holds an empty instruction", (0,)),
-    Variant("high_descs_one_blank_of_many", "empty_text", edit((_ann(1, "high_descs", 1), "  ")),
-            "turk_annotations.anns[1].high_descs", "empty or holds an empty instruction", (1,)),
-    # --- huge texts and files (policy: rejected, see alfred.MAX_TEXT_CHARS / MAX_FILE_BYTES)
-    Variant("task_desc_5MB", "huge", edit((_ann(0, "task_desc"), "Put " + "x" * HUGE)),
-            "turk_annotations.anns[0].task_desc", "5,000,004 characters, more than the 10,000 allowed", (0,)),
-    Variant("high_desc_1MB", "huge", edit((_ann(1, "high_descs", 0), "go " * 350_000)),
-            "turk_annotations.anns[1].high_descs[0]", "characters, more than the 10,000 allowed", (1,)),
-    Variant("task_desc_one_over_the_limit", "huge", edit((_ann(2, "task_desc"), "y" * (MAX + 1))),
-            "turk_annotations.anns[2].task_desc", "10,001 characters", (2,)),
-    Variant("task_desc_at_the_limit", "huge", edit((_ann(2, "task_desc"), "z" * MAX)),
-            check=lambda got, real: got[2] == "z" * MAX and got[0] == real.summary(0)),
-    Variant("file_over_64MiB", "huge", _sparse_too_large, "", "larger than the 67,108,864 allowed"),
-    # --- split-file entries that point nowhere, or twice
-    Variant("task_folder_missing", "split_entries", _nothing, "", "file not found",
-            entries=lambda task, real, ctx: [(f"no_such_task_folder/{real.trial}", 0)]),
-    Variant("trial_folder_without_file", "split_entries", _nothing, "", "file not found"),
-    Variant("task_without_trial", "split_entries", _nothing, "", "file not found",
-            entries=lambda task, real, ctx: [("just_a_trial_name", 0)]),
-    Variant("task_absolute_path", "split_entries", _absolute_target, "", "absolute or contains '..'",
-            entries=lambda task, real, ctx: [(str(ctx.outside / "absolute" / real.folder / real.trial), 0)]),
-    Variant("task_escapes_with_dotdot", "split_entries", _nothing, "", "absolute or contains '..'",
-            entries=lambda task, real, ctx: [(f"../valid_seen/{real.folder}-copy/{real.trial}", 1)]),
-    Variant("task_not_encodable", "split_entries", _nothing, "", "unreadable",
-            entries=lambda task, real, ctx: [(f"bad\ud800folder/{real.trial}", 0)]),
-    Variant("repeat_idx_far_beyond_annotations", "split_entries", raw(lambda b: b), "turk_annotations.anns",
-            "repeat_idx 7 but only 3 annotation", entries=lambda task, real, ctx: _all(task, real) + [(task, 7)],
-            rejects=lambda entries: [entries[-1]]),
-    Variant("repeat_idx_one_beyond_annotations", "split_entries", raw(lambda b: b), "turk_annotations.anns",
-            "repeat_idx 3 but only 3 annotation", entries=lambda task, real, ctx: _all(task, real) + [(task, 3)],
-            rejects=lambda entries: [entries[-1]]),
-    Variant("entry_listed_twice", "split_entries", raw(lambda b: b), "repeat_idx", "listed more than once",
-            entries=lambda task, real, ctx: [(task, 0), (task, 1), (task, 1), (task, 2)],
-            rejects=lambda entries: [entries[2]]),
-    # --- the file system
-    Variant("directory_instead_of_file", "filesystem", _directory, "", "is a directory"),
-    Variant("dangling_symlink", "filesystem", _dangling_symlink, "", r"file not found \(dangling symbolic link\)"),
-    Variant("fifo_instead_of_file", "filesystem", _fifo, "", "not a regular file"),
-    Variant("symlink_to_dev_zero", "filesystem", _dev_zero, "", "not a regular file"),
-    Variant("symlink_loop", "filesystem", _symlink_loop, "", "unreadable .*symbolic links"),
-    Variant("chmod_000", "filesystem", _chmod_000, *((None, "") if IS_ROOT else ("", "Permission denied"))),
-    Variant("symlink_to_a_file_outside", "filesystem", _symlink_outside),
-    # --- valid_seen: the same kinds of faults in another split (per-split accounting)
-    Variant("valid_truncated", "truncated", raw(lambda b: b[:1000]), "", "not valid JSON", split="valid_seen"),
-    Variant("valid_no_images", "missing_or_empty", edit((["images"], DELETE)), "images", "missing",
-            split="valid_seen"),
-    Variant("valid_task_desc_empty", "empty_text", edit((_ann(0, "task_desc"), "")),
-            "turk_annotations.anns[0].task_desc", "empty", (0,), split="valid_seen"),
-    Variant("valid_missing_file", "split_entries", _nothing, "", "file not found", split="valid_seen"),
-    Variant("valid_repeat_idx_beyond", "split_entries", raw(lambda b: b), "turk_annotations.anns",
-            "repeat_idx 9 but only 3", entries=lambda task, real, ctx: _all(task, real) + [(task, 9)],
-            rejects=lambda entries: [entries[-1]], split="valid_seen"),
-    Variant("valid_fifo", "filesystem", _fifo, "", "not a regular file", split="valid_seen"),
+  # --- truncated / not JSON
+  Variant("truncated_half", "truncated", raw(lambda b: b[: len(b) // 2]), "", "not valid JSON"),
+  Variant("truncated_last_byte", "truncated", raw(lambda b: b.rstrip()[:-1]), "", "not valid JSON"),
+  Variant("truncated_to_one_byte", "truncated", raw(lambda b: b[:1]), "", "not valid JSON"),
+  Variant("empty_file", "truncated", raw(lambda b: b""), "", "not valid JSON"),
+  Variant(
+    "truncated_inside_a_string",
+    "truncated",
+    raw(lambda b: b[: b.index(b"task_desc") + 15]),
+    "",
+    "not valid JSON",
+  ),
+  Variant(
+    "trailing_garbage", "truncated", raw(lambda b: b + b"\n{}"), "", r"not valid JSON \(Extra data"
+  ),
+  Variant(
+    "deeply_nested_arrays",
+    "truncated",
+    placeholder(["pddl_params", "extra"], b"[" * 100_000 + b"]" * 100_000),
+    "",
+    "nested too deeply",
+  ),
+  Variant(
+    "integer_of_5000_digits",
+    "truncated",
+    placeholder(["scene", "scene_num"], b"9" * 5000),
+    "",
+    "not valid JSON .*digits",
+  ),
+  # --- encoding
+  Variant(
+    "invalid_utf8_byte",
+    "encoding",
+    placeholder(_ann(0, "task_desc"), b'"Put \xff the clock"'),
+    "",
+    "not UTF-8",
+  ),
+  Variant(
+    "latin1_text",
+    "encoding",
+    placeholder(_ann(1, "task_desc"), b'"Caf\xe9 clock"'),
+    "",
+    "not UTF-8",
+  ),
+  Variant(
+    "utf16_file", "encoding", raw(lambda b: b.decode("utf-8").encode("utf-16")), "", "not UTF-8"
+  ),
+  Variant("utf8_bom", "encoding", raw(lambda b: b"\xef\xbb\xbf" + b), "", "not valid JSON.*BOM"),
+  Variant(
+    "lone_surrogate_task_desc",
+    "encoding",
+    edit((_ann(1, "task_desc"), _surrogate)),
+    "turk_annotations.anns[1].task_desc",
+    "not encodable as UTF-8",
+    (1,),
+  ),
+  Variant(
+    "lone_surrogate_high_desc",
+    "encoding",
+    edit((_ann(2, "high_descs", 0), _surrogate)),
+    "turk_annotations.anns[2].high_descs[0]",
+    "not encodable as UTF-8",
+    (2,),
+  ),
+  Variant(
+    "lone_surrogate_action",
+    "encoding",
+    edit((["plan", "low_actions", 0, "api_action", "action"], _surrogate)),
+    "plan.low_actions",
+    "not encodable as UTF-8",
+  ),
+  Variant(
+    "lone_surrogate_task_type",
+    "encoding",
+    edit((["task_type"], _surrogate)),
+    "task_type",
+    "not encodable as UTF-8",
+  ),
+  Variant(
+    "control_characters_dropped",
+    "encoding",
+    edit((_ann(0, "task_desc"), lambda s: "\x00\x08" + s[:4] + "\x07" + s[4:] + "\x1b")),
+    check=lambda got, real: got[0] == real.summary(0),
+  ),
+  Variant(
+    "non_ascii_utf8_kept",
+    "encoding",
+    edit((_ann(1, "task_desc"), lambda s: s + " Café ☕"), ascii_only=False),
+    check=lambda got, real: got[1].endswith("Café ☕") and got[1].startswith(real.summary(1)[:5]),
+  ),
+  Variant(
+    "surrogate_pair_escape_kept",
+    "encoding",
+    edit((_ann(2, "task_desc"), lambda s: "\U0001f600 " + s)),
+    check=lambda got, real: got[2].startswith("\U0001f600 "),
+  ),
+  # --- not an object / wrong types
+  Variant(
+    "top_level_list",
+    "wrong_type",
+    raw(lambda b: b"[" + b + b"]"),
+    "",
+    "expected a JSON object, got list",
+  ),
+  Variant("top_level_null", "wrong_type", raw(lambda b: b"null"), "", "got NoneType"),
+  Variant("top_level_string", "wrong_type", raw(lambda b: b'"traj_data"'), "", "got str"),
+  Variant(
+    "plan_a_list", "wrong_type", edit((["plan"], lambda p: [p])), "plan", "expected dict, got list"
+  ),
+  Variant("plan_null", "wrong_type", edit((["plan"], None)), "plan", "expected dict, got NoneType"),
+  Variant(
+    "high_pddl_a_dict",
+    "wrong_type",
+    edit((["plan", "high_pddl"], lambda h: {"0": h[0]})),
+    "plan.high_pddl",
+    "expected list, got dict",
+  ),
+  Variant(
+    "high_pddl_entry_a_string",
+    "wrong_type",
+    edit((["plan", "high_pddl", 0], "GotoLocation")),
+    "plan.high_pddl[0]",
+    "expected an object, got str",
+  ),
+  Variant(
+    "pddl_action_an_int",
+    "wrong_type",
+    edit((["plan", "high_pddl", 0, "discrete_action", "action"], 3)),
+    "plan.high_pddl[0].discrete_action.action",
+    "expected str, got int",
+  ),
+  Variant(
+    "pddl_args_a_string",
+    "wrong_type",
+    edit((["plan", "high_pddl", 0, "discrete_action", "args"], "desk")),
+    "plan.high_pddl[0].discrete_action.args",
+    "expected list, got str",
+  ),
+  Variant(
+    "pddl_args_hold_an_int",
+    "wrong_type",
+    edit((["plan", "high_pddl", 0, "discrete_action", "args"], [7])),
+    "plan.high_pddl[0].discrete_action.args",
+    "expected a list of strings",
+  ),
+  Variant(
+    "low_actions_a_dict",
+    "wrong_type",
+    edit((["plan", "low_actions"], lambda a: {"0": a[0]})),
+    "plan.low_actions",
+    "expected list, got dict",
+  ),
+  Variant(
+    "low_actions_entries_strings",
+    "wrong_type",
+    edit((["plan", "low_actions"], lambda a: [x["api_action"]["action"] for x in a])),
+    "plan.low_actions[0]",
+    "expected an object, got str",
+  ),
+  Variant(
+    "api_action_a_list",
+    "wrong_type",
+    edit((["plan", "low_actions", 1, "api_action"], ["MoveAhead"])),
+    "plan.low_actions[1].api_action",
+    "expected dict, got list",
+  ),
+  Variant(
+    "api_action_name_an_int",
+    "wrong_type",
+    edit((["plan", "low_actions", 2, "api_action", "action"], 12)),
+    "plan.low_actions[2].api_action.action",
+    "expected str, got int",
+  ),
+  Variant(
+    "object_id_an_int",
+    "wrong_type",
+    edit((lambda d: ["plan", "low_actions", _interaction(d), "api_action", "objectId"], 17)),
+    lambda d: f"plan.low_actions[{_interaction(d)}].api_action.objectId",
+    "expected str, got int",
+  ),
+  Variant(
+    "images_a_dict",
+    "wrong_type",
+    edit((["images"], lambda im: {"0": im[0]})),
+    "images",
+    "expected list, got dict",
+  ),
+  Variant(
+    "images_entries_strings",
+    "wrong_type",
+    edit((["images"], lambda im: [i["image_name"] for i in im])),
+    "images[0]",
+    "expected an object, got str",
+  ),
+  Variant(
+    "low_idx_a_string",
+    "wrong_type",
+    edit((["images", 0, "low_idx"], "0")),
+    "images[0].low_idx",
+    "expected int, got str",
+  ),
+  Variant(
+    "low_idx_a_float",
+    "wrong_type",
+    edit((["images", 1, "low_idx"], 0.0)),
+    "images[1].low_idx",
+    "expected int, got float",
+  ),
+  Variant(
+    "low_idx_a_bool",
+    "wrong_type",
+    edit((["images", 2, "low_idx"], False)),
+    "images[2].low_idx",
+    "expected int, got bool",
+  ),
+  Variant(
+    "scene_num_a_float",
+    "wrong_type",
+    edit((["scene", "scene_num"], float)),
+    "scene.scene_num",
+    "expected int, got float",
+  ),
+  Variant(
+    "scene_num_a_string",
+    "wrong_type",
+    edit((["scene", "scene_num"], str)),
+    "scene.scene_num",
+    "expected int, got str",
+  ),
+  Variant(
+    "scene_num_a_bool",
+    "wrong_type",
+    edit((["scene", "scene_num"], True)),
+    "scene.scene_num",
+    "expected int, got bool",
+  ),
+  Variant(
+    "scene_num_nan",
+    "wrong_type",
+    edit((["scene", "scene_num"], float("nan"))),
+    "scene.scene_num",
+    "expected int, got float",
+  ),
+  Variant(
+    "scene_a_list",
+    "wrong_type",
+    edit((["scene"], lambda s: [s])),
+    "scene",
+    "expected dict, got list",
+  ),
+  Variant(
+    "task_type_an_int", "wrong_type", edit((["task_type"], 1)), "task_type", "expected str, got int"
+  ),
+  Variant(
+    "pddl_params_a_list",
+    "wrong_type",
+    edit((["pddl_params"], [])),
+    "pddl_params",
+    "expected dict, got list",
+  ),
+  Variant(
+    "turk_annotations_a_list",
+    "wrong_type",
+    edit((["turk_annotations"], lambda t: [t])),
+    "turk_annotations",
+    "expected dict, got list",
+  ),
+  Variant(
+    "anns_a_dict",
+    "wrong_type",
+    edit((["turk_annotations", "anns"], lambda a: {"0": a[0]})),
+    "turk_annotations.anns",
+    "expected list, got dict",
+  ),
+  Variant(
+    "annotation_a_string",
+    "wrong_type",
+    edit((_ann(1), "Put the clock on the desk.")),
+    "turk_annotations.anns[1]",
+    "expected an object, got str",
+  ),
+  Variant(
+    "task_desc_an_int",
+    "wrong_type",
+    edit((_ann(0, "task_desc"), 5)),
+    "turk_annotations.anns[0].task_desc",
+    "expected str, got int",
+  ),
+  Variant(
+    "task_desc_a_list",
+    "wrong_type",
+    edit((_ann(2, "task_desc"), lambda s: [s])),
+    "turk_annotations.anns[2].task_desc",
+    "expected str, got list",
+  ),
+  Variant(
+    "high_descs_a_string",
+    "wrong_type",
+    edit((_ann(2, "high_descs"), " ".join)),
+    "turk_annotations.anns[2].high_descs",
+    "expected list, got str",
+  ),
+  Variant(
+    "high_descs_hold_null",
+    "wrong_type",
+    edit((_ann(0, "high_descs", 1), None)),
+    "turk_annotations.anns[0].high_descs",
+    "expected a list of strings",
+  ),
+  # --- missing or empty
+  Variant("no_plan", "missing_or_empty", edit((["plan"], DELETE)), "plan", "missing"),
+  Variant(
+    "plan_empty_object", "missing_or_empty", edit((["plan"], {})), "plan.high_pddl", "missing"
+  ),
+  Variant(
+    "no_high_pddl",
+    "missing_or_empty",
+    edit((["plan", "high_pddl"], DELETE)),
+    "plan.high_pddl",
+    "missing",
+  ),
+  Variant(
+    "high_pddl_empty",
+    "missing_or_empty",
+    edit((["plan", "high_pddl"], [])),
+    "plan.high_pddl",
+    "no step other than NoOp",
+  ),
+  Variant(
+    "high_pddl_only_noop",
+    "missing_or_empty",
+    edit((["plan", "high_pddl"], [{"discrete_action": {"action": "NoOp", "args": []}}])),
+    "plan.high_pddl",
+    "no step other than NoOp",
+  ),
+  Variant(
+    "no_discrete_action",
+    "missing_or_empty",
+    edit((["plan", "high_pddl", 1, "discrete_action"], DELETE)),
+    "plan.high_pddl[1].discrete_action",
+    "missing",
+  ),
+  Variant(
+    "no_low_actions",
+    "missing_or_empty",
+    edit((["plan", "low_actions"], DELETE)),
+    "plan.low_actions",
+    "missing",
+  ),
+  Variant(
+    "low_actions_empty",
+    "missing_or_empty",
+    edit((["plan", "low_actions"], [])),
+    "plan.low_actions",
+    "empty",
+  ),
+  Variant(
+    "no_api_action",
+    "missing_or_empty",
+    edit((["plan", "low_actions", 2], {"high_idx": 0})),
+    "plan.low_actions[2].api_action",
+    "missing",
+  ),
+  Variant("no_images", "missing_or_empty", edit((["images"], DELETE)), "images", "missing"),
+  Variant(
+    "images_empty",
+    "missing_or_empty",
+    edit((["images"], [])),
+    "images",
+    "expected a non-empty list",
+  ),
+  Variant(
+    "no_low_idx",
+    "missing_or_empty",
+    edit((["images", 0, "low_idx"], DELETE)),
+    "images[0].low_idx",
+    "missing",
+  ),
+  Variant("no_scene", "missing_or_empty", edit((["scene"], DELETE)), "scene", "missing"),
+  Variant(
+    "no_scene_num",
+    "missing_or_empty",
+    edit((["scene", "scene_num"], DELETE)),
+    "scene.scene_num",
+    "missing",
+  ),
+  Variant(
+    "no_task_type", "missing_or_empty", edit((["task_type"], DELETE)), "task_type", "missing"
+  ),
+  Variant(
+    "no_pddl_params", "missing_or_empty", edit((["pddl_params"], DELETE)), "pddl_params", "missing"
+  ),
+  Variant(
+    "no_turk_annotations",
+    "missing_or_empty",
+    edit((["turk_annotations"], DELETE)),
+    "turk_annotations",
+    "missing",
+  ),
+  Variant(
+    "no_anns",
+    "missing_or_empty",
+    edit((["turk_annotations", "anns"], DELETE)),
+    "turk_annotations.anns",
+    "missing",
+  ),
+  Variant(
+    "anns_empty",
+    "missing_or_empty",
+    edit((["turk_annotations", "anns"], [])),
+    "turk_annotations.anns",
+    "repeat_idx [0-9] but only 0 annotation",
+  ),
+  Variant(
+    "no_task_desc",
+    "missing_or_empty",
+    edit((_ann(1, "task_desc"), DELETE)),
+    "turk_annotations.anns[1].task_desc",
+    "missing",
+  ),
+  Variant(
+    "no_high_descs",
+    "missing_or_empty",
+    edit((_ann(0, "high_descs"), DELETE)),
+    "turk_annotations.anns[0].high_descs",
+    "missing",
+  ),
+  # --- low_idx out of range
+  Variant(
+    "low_idx_negative",
+    "low_idx_range",
+    edit((["images", 5, "low_idx"], -1)),
+    "images[5].low_idx",
+    r"-1 out of range \[0, ",
+  ),
+  Variant(
+    "low_idx_one_too_large",
+    "low_idx_range",
+    _low_idx_one_too_large,
+    "images[3].low_idx",
+    r"out of range \[0, ",
+  ),
+  Variant(
+    "low_idx_huge",
+    "low_idx_range",
+    edit((["images", 4, "low_idx"], 10**12)),
+    "images[4].low_idx",
+    "out of range",
+  ),
+  Variant(
+    "action_without_frame",
+    "low_idx_range",
+    edit((["images"], lambda im: [dict(i, low_idx=0) for i in im])),
+    "images",
+    r"no frame for low-level action\(s\) \[1, 2",
+  ),
+  # --- empty texts (annotation level)
+  Variant(
+    "task_desc_empty",
+    "empty_text",
+    edit((_ann(1, "task_desc"), "")),
+    "turk_annotations.anns[1].task_desc",
+    "empty",
+    (1,),
+  ),
+  Variant(
+    "task_desc_whitespace",
+    "empty_text",
+    edit((_ann(0, "task_desc"), " \t\n  ")),
+    "turk_annotations.anns[0].task_desc",
+    "empty",
+    (0,),
+  ),
+  Variant(
+    "task_desc_control_characters_only",
+    "empty_text",
+    edit((_ann(2, "task_desc"), "\x08\x07\x1b")),
+    "turk_annotations.anns[2].task_desc",
+    "empty",
+    (2,),
+  ),
+  Variant(
+    "high_descs_one_empty_string",
+    "empty_text",
+    edit((_ann(2, "high_descs"), [""])),
+    "turk_annotations.anns[2].high_descs",
+    "empty or holds an empty instruction",
+    (2,),
+  ),
+  Variant(
+    "high_descs_empty_list",
+    "empty_text",
+    edit((_ann(0, "high_descs"), [])),
+    "turk_annotations.anns[0].high_descs",
+    "empty or holds an empty instruction",
+    (0,),
+  ),
+  Variant(
+    "high_descs_one_blank_of_many",
+    "empty_text",
+    edit((_ann(1, "high_descs", 1), "  ")),
+    "turk_annotations.anns[1].high_descs",
+    "empty or holds an empty instruction",
+    (1,),
+  ),
+  # --- huge texts and files (policy: rejected, see alfred.MAX_TEXT_CHARS / MAX_FILE_BYTES)
+  Variant(
+    "task_desc_5MB",
+    "huge",
+    edit((_ann(0, "task_desc"), "Put " + "x" * HUGE)),
+    "turk_annotations.anns[0].task_desc",
+    "5,000,004 characters, more than the 10,000 allowed",
+    (0,),
+  ),
+  Variant(
+    "high_desc_1MB",
+    "huge",
+    edit((_ann(1, "high_descs", 0), "go " * 350_000)),
+    "turk_annotations.anns[1].high_descs[0]",
+    "characters, more than the 10,000 allowed",
+    (1,),
+  ),
+  Variant(
+    "task_desc_one_over_the_limit",
+    "huge",
+    edit((_ann(2, "task_desc"), "y" * (MAX + 1))),
+    "turk_annotations.anns[2].task_desc",
+    "10,001 characters",
+    (2,),
+  ),
+  Variant(
+    "task_desc_at_the_limit",
+    "huge",
+    edit((_ann(2, "task_desc"), "z" * MAX)),
+    check=lambda got, real: got[2] == "z" * MAX and got[0] == real.summary(0),
+  ),
+  Variant("file_over_64MiB", "huge", _sparse_too_large, "", "larger than the 67,108,864 allowed"),
+  # --- split-file entries that point nowhere, or twice
+  Variant(
+    "task_folder_missing",
+    "split_entries",
+    _nothing,
+    "",
+    "file not found",
+    entries=lambda task, real, ctx: [(f"no_such_task_folder/{real.trial}", 0)],
+  ),
+  Variant("trial_folder_without_file", "split_entries", _nothing, "", "file not found"),
+  Variant(
+    "task_without_trial",
+    "split_entries",
+    _nothing,
+    "",
+    "file not found",
+    entries=lambda task, real, ctx: [("just_a_trial_name", 0)],
+  ),
+  Variant(
+    "task_absolute_path",
+    "split_entries",
+    _absolute_target,
+    "",
+    "absolute or contains '..'",
+    entries=lambda task, real, ctx: [(str(ctx.outside / "absolute" / real.folder / real.trial), 0)],
+  ),
+  Variant(
+    "task_escapes_with_dotdot",
+    "split_entries",
+    _nothing,
+    "",
+    "absolute or contains '..'",
+    entries=lambda task, real, ctx: [(f"../valid_seen/{real.folder}-copy/{real.trial}", 1)],
+  ),
+  Variant(
+    "task_not_encodable",
+    "split_entries",
+    _nothing,
+    "",
+    "unreadable",
+    entries=lambda task, real, ctx: [(f"bad\ud800folder/{real.trial}", 0)],
+  ),
+  Variant(
+    "repeat_idx_far_beyond_annotations",
+    "split_entries",
+    raw(lambda b: b),
+    "turk_annotations.anns",
+    "repeat_idx 7 but only 3 annotation",
+    entries=lambda task, real, ctx: _all(task, real) + [(task, 7)],
+    rejects=lambda entries: [entries[-1]],
+  ),
+  Variant(
+    "repeat_idx_one_beyond_annotations",
+    "split_entries",
+    raw(lambda b: b),
+    "turk_annotations.anns",
+    "repeat_idx 3 but only 3 annotation",
+    entries=lambda task, real, ctx: _all(task, real) + [(task, 3)],
+    rejects=lambda entries: [entries[-1]],
+  ),
+  Variant(
+    "entry_listed_twice",
+    "split_entries",
+    raw(lambda b: b),
+    "repeat_idx",
+    "listed more than once",
+    entries=lambda task, real, ctx: [(task, 0), (task, 1), (task, 1), (task, 2)],
+    rejects=lambda entries: [entries[2]],
+  ),
+  # --- the file system
+  Variant("directory_instead_of_file", "filesystem", _directory, "", "is a directory"),
+  Variant(
+    "dangling_symlink",
+    "filesystem",
+    _dangling_symlink,
+    "",
+    r"file not found \(dangling symbolic link\)",
+  ),
+  Variant("fifo_instead_of_file", "filesystem", _fifo, "", "not a regular file"),
+  Variant("symlink_to_dev_zero", "filesystem", _dev_zero, "", "not a regular file"),
+  Variant("symlink_loop", "filesystem", _symlink_loop, "", "unreadable .*symbolic links"),
+  Variant(
+    "chmod_000", "filesystem", _chmod_000, *((None, "") if IS_ROOT else ("", "Permission denied"))
+  ),
+  Variant("symlink_to_a_file_outside", "filesystem", _symlink_outside),
+  # --- valid_seen: the same kinds of faults in another split (per-split accounting)
+  Variant(
+    "valid_truncated",
+    "truncated",
+    raw(lambda b: b[:1000]),
+    "",
+    "not valid JSON",
+    split="valid_seen",
+  ),
+  Variant(
+    "valid_no_images",
+    "missing_or_empty",
+    edit((["images"], DELETE)),
+    "images",
+    "missing",
+    split="valid_seen",
+  ),
+  Variant(
+    "valid_task_desc_empty",
+    "empty_text",
+    edit((_ann(0, "task_desc"), "")),
+    "turk_annotations.anns[0].task_desc",
+    "empty",
+    (0,),
+    split="valid_seen",
+  ),
+  Variant(
+    "valid_missing_file", "split_entries", _nothing, "", "file not found", split="valid_seen"
+  ),
+  Variant(
+    "valid_repeat_idx_beyond",
+    "split_entries",
+    raw(lambda b: b),
+    "turk_annotations.anns",
+    "repeat_idx 9 but only 3",
+    entries=lambda task, real, ctx: _all(task, real) + [(task, 9)],
+    rejects=lambda entries: [entries[-1]],
+    split="valid_seen",
+  ),
+  Variant("valid_fifo", "filesystem", _fifo, "", "not a regular file", split="valid_seen"),
 ]
 
 BY_NAME = {v.name: v for v in CORPUS}
@@ -484,10 +951,10 @@ REJECTED_VARIANTS = [v.name for v in CORPUS if v.field is not None]
 class Corpus:
   ctx: Ctx
   split_file: str
-  entries: dict[str, list[tuple[str, int]]]           # the split file
-  good: dict[str, list[tuple[str, int]]]              # entries of the unmodified copies
-  by_variant: dict[str, list[tuple[str, int]]]        # variant -> its entries
-  real_of: dict[str, Real]                            # variant -> the real trajectory it breaks
+  entries: dict[str, list[tuple[str, int]]]  # the split file
+  good: dict[str, list[tuple[str, int]]]  # entries of the unmodified copies
+  by_variant: dict[str, list[tuple[str, int]]]  # variant -> its entries
+  real_of: dict[str, Real]  # variant -> the real trajectory it breaks
   expected_rejects: dict[str, list[tuple[str, int]]]  # variant -> entries that must be rejected
 
   def path(self, split: str, task: str) -> str:
@@ -499,7 +966,7 @@ def build_corpus(reals: list[Real], base: pathlib.Path) -> Corpus:
   ctx.outside.mkdir(parents=True)
   entries = {"train": [], "valid_seen": [], "valid_unseen": []}
   good = {"train": [], "valid_seen": []}
-  for real in reals:   # unmodified copies: train under their own names, valid_seen as "-copy"
+  for real in reals:  # unmodified copies: train under their own names, valid_seen as "-copy"
     for split, task in (("train", real.task), ("valid_seen", f"{real.folder}-copy/{real.trial}")):
       folder = ctx.layout / split / task
       folder.mkdir(parents=True)
@@ -526,7 +993,9 @@ def build_corpus(reals: list[Real], base: pathlib.Path) -> Corpus:
     half = len(good[split]) // 2
     entries[split] = good[split][:half] + variant_entries + good[split][half:]
   split_file = base / "split.json"
-  split_file.write_text(json.dumps({s: [{"task": t, "repeat_idx": r} for t, r in e] for s, e in entries.items()}))
+  split_file.write_text(
+    json.dumps({s: [{"task": t, "repeat_idx": r} for t, r in e] for s, e in entries.items()})
+  )
   return Corpus(ctx, str(split_file), entries, good, by_variant, real_of, expected)
 
 
@@ -539,8 +1008,15 @@ def _expected_field(variant: Variant, real: Real) -> str:
   return variant.field(real.data) if callable(variant.field) else variant.field
 
 
-def check_report(corpus: Corpus, rejected: dict[str, list[dict]], examples: dict[str, list[tuple[str, int]]],
-                 path_of: Callable[[str, str], str], *, reasons: bool = True, fs_differs: bool = False) -> dict:
+def check_report(
+  corpus: Corpus,
+  rejected: dict[str, list[dict]],
+  examples: dict[str, list[tuple[str, int]]],
+  path_of: Callable[[str, str], str],
+  *,
+  reasons: bool = True,
+  fs_differs: bool = False,
+) -> dict:
   """Asserts the rejected / example accounting; returns per-category figures."""
   figures = collections.defaultdict(lambda: collections.Counter())
   rejected_by_entry = collections.defaultdict(list)
@@ -552,7 +1028,7 @@ def check_report(corpus: Corpus, rejected: dict[str, list[dict]], examples: dict
     real = corpus.real_of[v.name]
     want = corpus.expected_rejects[v.name]
     tar_fs = fs_differs and v.category in ("filesystem", "split_entries") and not want
-    if tar_fs and v.name != "chmod_000":   # in an archive a symlink is not a file: rejected
+    if tar_fs and v.name != "chmod_000":  # in an archive a symlink is not a file: rejected
       want = corpus.by_variant[v.name]
     for task, repeat in want:
       expected_rejected[(v.split, task, repeat)] += 1
@@ -575,31 +1051,45 @@ def check_report(corpus: Corpus, rejected: dict[str, list[dict]], examples: dict
   # Everything else is an example, exactly once.
   for split in ("train", "valid_seen"):
     want = collections.Counter(corpus.entries[split]) - collections.Counter(
-        {(t, r): n for (s, t, r), n in expected_rejected.items() if s == split})
+      {(t, r): n for (s, t, r), n in expected_rejected.items() if s == split}
+    )
     got = collections.Counter(examples[split])
     lost, extra = want - got, got - want
     assert not lost, f"{split}: examples lost: {sorted(lost)[:5]}"
     assert not extra, f"{split}: unexpected examples: {sorted(extra)[:5]}"
-    assert sum(got.values()) + sum(1 for (s, _, _) in expected_rejected.elements() if s == split) == len(
-        corpus.entries[split])
+    assert sum(got.values()) + sum(
+      1 for (s, _, _) in expected_rejected.elements() if s == split
+    ) == len(corpus.entries[split])
   return figures
 
 
 def test_corpus_size(corpus):
   counts = collections.Counter(v.category for v in CORPUS)
-  print("\ncorrupted traj_data.json variants per category:", dict(counts), "total", len(CORPUS),
-        f"({len(REJECTED_VARIANTS)} to reject, {len(CORPUS) - len(REJECTED_VARIANTS)} to accept)")
+  print(
+    "\ncorrupted traj_data.json variants per category:",
+    dict(counts),
+    "total",
+    len(CORPUS),
+    f"({len(REJECTED_VARIANTS)} to reject, {len(CORPUS) - len(REJECTED_VARIANTS)} to accept)",
+  )
   assert len(REJECTED_VARIANTS) >= 50
-  assert sum(len(e) for e in corpus.entries.values()) == sum(len(e) for e in corpus.by_variant.values()) + sum(
-      len(e) for e in corpus.good.values())
+  assert sum(len(e) for e in corpus.entries.values()) == sum(
+    len(e) for e in corpus.by_variant.values()
+  ) + sum(len(e) for e in corpus.good.values())
 
 
 @pytest.fixture(scope="module")
 def preprocessed(corpus, tmp_path_factory):
   out = str(tmp_path_factory.mktemp("corrupted_out"))
   start = time.perf_counter()
-  manifest = preprocess.preprocess(str(corpus.ctx.root), corpus.split_file, out, on_error="skip",
-                                   spm_vocab_size=0, show_progress=False)
+  manifest = preprocess.preprocess(
+    str(corpus.ctx.root),
+    corpus.split_file,
+    out,
+    on_error="skip",
+    spm_vocab_size=0,
+    show_progress=False,
+  )
   return out, manifest, time.perf_counter() - start
 
 
@@ -615,29 +1105,37 @@ def test_skip_reports_every_variant_and_loses_no_example(corpus, preprocessed):
     assert counts["examples"] + counts["rejected_count"] == counts["entries"], split
     assert counts["rejected_count"] == len(counts["rejected"])
   examples = {}
-  for split in splits:   # what the shards hold, not only what the manifest says
+  for split in splits:  # what the shards hold, not only what the manifest says
     source = shards.open_split(out, split, ("task", "repeat_idx", "summary"))
     rows = [source[i] for i in range(len(source))]
     assert len(rows) == splits[split]["examples"]
     examples[split] = [(r["task"].decode(), int(r["repeat_idx"])) for r in rows]
     summaries = {(r["task"].decode(), int(r["repeat_idx"])): r["summary"].decode() for r in rows}
-    for v in CORPUS:   # the texts of the processed entries are the real ones (or the checked change)
+    for v in CORPUS:  # the texts of the processed entries are the real ones (or the checked change)
       if v.split != split:
         continue
       real = corpus.real_of[v.name]
-      got = {k[1]: s for k, s in summaries.items() if k[0] in {t for t, _ in corpus.by_variant[v.name]}}
+      got = {
+        k[1]: s for k, s in summaries.items() if k[0] in {t for t, _ in corpus.by_variant[v.name]}
+      }
       if v.check:
         assert v.check(got, real), (v.name, {k: s[:80] for k, s in got.items()})
       else:
         assert all(s == real.summary(k) for k, s in got.items()), v.name
-  figures = check_report(corpus, {s: c["rejected"] for s, c in splits.items()}, examples, corpus.path)
+  figures = check_report(
+    corpus, {s: c["rejected"] for s, c in splits.items()}, examples, corpus.path
+  )
   total_rejected = sum(c["rejected_count"] for c in splits.values())
-  print(f"\npreprocess(on_error='skip') of {len(CORPUS)} variants + {NUM_REAL} real copies x 2 splits "
-        f"in {seconds:.1f} s: entries {sum(c['entries'] for c in splits.values())}, examples "
-        f"{sum(c['examples'] for c in splits.values())}, rejected {total_rejected}, examples lost 0")
+  print(
+    f"\npreprocess(on_error='skip') of {len(CORPUS)} variants + {NUM_REAL} real copies x 2 splits "
+    f"in {seconds:.1f} s: entries {sum(c['entries'] for c in splits.values())}, examples "
+    f"{sum(c['examples'] for c in splits.values())}, rejected {total_rejected}, examples lost 0"
+  )
   for category, c in figures.items():
-    print(f"  {category:18s} variants {c['variants']:3d}  rejected entries {c['rejected_entries']:3d}  "
-          f"processed entries {c['accepted_entries']:3d}")
+    print(
+      f"  {category:18s} variants {c['variants']:3d}  rejected entries {c['rejected_entries']:3d}  "
+      f"processed entries {c['accepted_entries']:3d}"
+    )
 
 
 def test_archive_reads_like_the_folder(corpus, preprocessed, tmp_path):
@@ -647,12 +1145,23 @@ def test_archive_reads_like_the_folder(corpus, preprocessed, tmp_path):
   archive = tmp_path / "corrupted.tar"
   with tarfile.open(archive, "w") as tar:
     tar.add(corpus.ctx.layout, arcname="json_2.1.0")
-  results, _ = alfred.load_alfred(str(archive), corpus.split_file, ("train", "valid_seen"), on_error="skip")
+  results, _ = alfred.load_alfred(
+    str(archive), corpus.split_file, ("train", "valid_seen"), on_error="skip"
+  )
   rejected = {s: [r.to_json() for r in res.rejected] for s, res in results.items()}
   examples = {s: [(e.task, e.repeat_idx) for e in res.examples] for s, res in results.items()}
-  check_report(corpus, rejected, examples, lambda split, task: f"{archive}!{split}/{task}/{TRAJ}", fs_differs=True)
-  for split, res in results.items():   # content variants: identical reports in both layouts
-    folder = {(r["task"], r["repeat_idx"]): (r["field"], r["reason"]) for r in manifest["splits"][split]["rejected"]}
+  check_report(
+    corpus,
+    rejected,
+    examples,
+    lambda split, task: f"{archive}!{split}/{task}/{TRAJ}",
+    fs_differs=True,
+  )
+  for split, res in results.items():  # content variants: identical reports in both layouts
+    folder = {
+      (r["task"], r["repeat_idx"]): (r["field"], r["reason"])
+      for r in manifest["splits"][split]["rejected"]
+    }
     for v in CORPUS:
       if v.split == split and v.category not in ("filesystem", "split_entries"):
         for r in res.rejected:
@@ -668,7 +1177,9 @@ def _fail_split_file(corpus: Corpus, tmp_path, *names: str) -> tuple[str, tuple[
     v = BY_NAME[name]
     entries[v.split] += corpus.by_variant[name]
   path = tmp_path / "split_fail.json"
-  path.write_text(json.dumps({s: [{"task": t, "repeat_idx": r} for t, r in e] for s, e in entries.items()}))
+  path.write_text(
+    json.dumps({s: [{"task": t, "repeat_idx": r} for t, r in e] for s, e in entries.items()})
+  )
   return str(path), ("train", "valid_seen") if entries["valid_seen"] else ("train",)
 
 
@@ -691,8 +1202,15 @@ def test_fail_stops_at_the_first_of_two_bad_files_and_writes_no_manifest(corpus,
   split_file, splits = _fail_split_file(corpus, tmp_path, "plan_a_list", "truncated_half")
   out = tmp_path / "out"
   with pytest.raises(alfred.AlfredError) as info:
-    preprocess.preprocess(str(corpus.ctx.root), split_file, str(out), splits, on_error="fail",
-                          spm_vocab_size=0, show_progress=False)
+    preprocess.preprocess(
+      str(corpus.ctx.root),
+      split_file,
+      str(out),
+      splits,
+      on_error="fail",
+      spm_vocab_size=0,
+      show_progress=False,
+    )
   assert info.value.field == "plan" and "-plan_a_list/" in info.value.path
   assert "truncated_half" not in str(info.value)
   assert not (out / "manifest.json").exists()
@@ -702,13 +1220,35 @@ def test_fail_on_the_command_line(corpus, tmp_path):
   split_file, _ = _fail_split_file(corpus, tmp_path, "low_idx_negative", "no_plan")
   out = tmp_path / "out"
   proc = subprocess.run(
-      [sys.executable, "-m", "alfsum_jax.data.preprocess", "--alfred_root", str(corpus.ctx.root), "--split_file",
-       split_file, "--out", str(out), "--splits", "train", "--on_error", "fail", "--spm_vocab_size", "0"],
-      cwd=REPO_ROOT, env=dict(os.environ, HF_HUB_OFFLINE="1"), capture_output=True, text=True, timeout=300,
-      check=False)
+    [
+      sys.executable,
+      "-m",
+      "alfsum_jax.data.preprocess",
+      "--alfred_root",
+      str(corpus.ctx.root),
+      "--split_file",
+      split_file,
+      "--out",
+      str(out),
+      "--splits",
+      "train",
+      "--on_error",
+      "fail",
+      "--spm_vocab_size",
+      "0",
+    ],
+    cwd=REPO_ROOT,
+    env=dict(os.environ, HF_HUB_OFFLINE="1"),
+    capture_output=True,
+    text=True,
+    timeout=300,
+    check=False,
+  )
   assert proc.returncode == 2, proc.stderr[-3000:]
   path = corpus.path("train", corpus.by_variant["low_idx_negative"][0][0])
-  assert f"error: {path}: field 'images[5].low_idx': -1 out of range" in proc.stderr, proc.stderr[-3000:]
+  assert f"error: {path}: field 'images[5].low_idx': -1 out of range" in proc.stderr, proc.stderr[
+    -3000:
+  ]
   assert "Traceback" not in proc.stderr
   assert not (out / "manifest.json").exists()
 
@@ -739,6 +1279,7 @@ def _save(obj_fn):
   def write(path, real, ctx):
     torch = _torch()
     torch.save(obj_fn(torch, real, ctx), path)
+
   return write
 
 
@@ -767,7 +1308,9 @@ def _malicious_inside_dict(path, real, ctx):
 
 def _legacy_format(path, real, ctx):
   torch = _torch()
-  torch.save(torch.from_numpy(_feats(_n_actions(real) + 1, 4)), path, _use_new_zipfile_serialization=False)
+  torch.save(
+    torch.from_numpy(_feats(_n_actions(real) + 1, 4)), path, _use_new_zipfile_serialization=False
+  )
 
 
 def _truncated_zip(path, real, ctx):
@@ -785,66 +1328,159 @@ def _fs(fn):
 class FeatureVariant:
   name: str
   write: Callable
-  field: str | None = None          # None: accepted
+  field: str | None = None  # None: accepted
   reason: str = ""
-  frames: Callable | None = None    # accepted: the expected float32 [F, 512, 7, 7] before selection
+  frames: Callable | None = None  # accepted: the expected float32 [F, 512, 7, 7] before selection
   malicious: bool = False
 
 
 FEATURE_CORPUS = [
-    FeatureVariant("missing_file", _fs(_nothing), "file", "not found"),
-    FeatureVariant("directory", _fs(_directory), "file", "not a regular file"),
-    FeatureVariant("dangling_symlink", _fs(_dangling_symlink), "file", "not found"),
-    FeatureVariant("fifo", _fs(_fifo), "file", "not a regular file"),
-    FeatureVariant("empty_file", lambda p, r, c: p.write_bytes(b""), "pickle", "refused or unreadable"),
-    FeatureVariant("random_bytes", lambda p, r, c: p.write_bytes(os.urandom(4096)), "pickle", "refused or unreadable"),
-    FeatureVariant("truncated_zip", _truncated_zip, "pickle", "refused or unreadable"),
-    FeatureVariant("shape_3d", _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7)), "shape",
-                   r"expected \[num_frames>=1, 512, 7, 7\]"),
-    FeatureVariant("shape_256_channels", _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 256, 7, 7)), "shape",
-                   "got .*256, 7, 7"),
-    FeatureVariant("shape_nhwc", _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 7, 7, 512)), "shape",
-                   "got .*7, 7, 512"),
-    FeatureVariant("zero_frames", _save(lambda t, r, c: t.zeros(0, 512, 7, 7)), "shape", r"got \[0, 512, 7, 7\]"),
-    FeatureVariant("scalar", _save(lambda t, r, c: t.tensor(1.0)), "shape", r"got \[\]"),
-    FeatureVariant("int_tensor", _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7, 7, dtype=t.int32)),
-                   "dtype", "expected a float tensor, got torch.int32"),
-    FeatureVariant("bool_tensor", _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7, 7, dtype=t.bool)),
-                   "dtype", "got torch.bool"),
-    FeatureVariant("dict_not_tensor", _save(lambda t, r, c: {"feat": t.zeros(_n_actions(r) + 1, 512, 7, 7)}),
-                   "tensor", "expected a torch.Tensor, got dict"),
-    FeatureVariant("list_of_tensors", _save(lambda t, r, c: [t.zeros(512, 7, 7)] * 3), "tensor", "got list"),
-    FeatureVariant("numpy_array_pickle", _save(lambda t, r, c: _feats(_n_actions(r) + 1)), "pickle",
-                   "weights_only"),
-    FeatureVariant("malicious_torch_save", _malicious_torch, "pickle", "weights_only", malicious=True),
-    FeatureVariant("malicious_raw_pickle", _malicious_raw_pickle, "pickle", "refused or unreadable", malicious=True),
-    FeatureVariant("malicious_inside_dict", _malicious_inside_dict, "pickle", "weights_only", malicious=True),
-    FeatureVariant("frames_match_neither", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 3))),
-                   "num_frames", "feature frames, but the trajectory has"),
-    FeatureVariant("one_frame_more_than_images", _save(lambda t, r, c: t.from_numpy(_feats(_n_images(r) + 1))),
-                   "num_frames", "feature frames, but the trajectory has"),
-    FeatureVariant("nan_values", _save(lambda t, r, c: t.full((_n_actions(r) + 1, 512, 7, 7), float("nan"))),
-                   "values", "non-finite values in"),
-    FeatureVariant("inf_value", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1)).index_put_(
-        (t.tensor([1]),), t.tensor(float("inf")))), "values", "non-finite values in 1 of"),
-    # accepted
-    FeatureVariant("actions_plus_one_float32", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 1))),
-                   frames=lambda r: _feats(_n_actions(r) + 1, 1)),
-    FeatureVariant("one_per_image_float32", _save(lambda t, r, c: t.from_numpy(_feats(_n_images(r), 2))),
-                   frames=lambda r: _feats(_n_images(r), 2)),
-    FeatureVariant("float16", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 3, np.float16))),
-                   frames=lambda r: _feats(_n_actions(r) + 1, 3, np.float16)),
-    FeatureVariant("bfloat16", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 6)).to(t.bfloat16)),
-                   frames=lambda r: _torch().from_numpy(_feats(_n_actions(r) + 1, 6)).to(_torch().bfloat16)
-                   .to(_torch().float32).numpy()),
-    FeatureVariant("float64", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 7, np.float64))),
-                   frames=lambda r: _feats(_n_actions(r) + 1, 7, np.float64)),
-    FeatureVariant("legacy_torch_format", _legacy_format, frames=lambda r: _feats(_n_actions(r) + 1, 4)),
-    FeatureVariant("non_contiguous", _save(lambda t, r, c: t.from_numpy(
-        np.ascontiguousarray(np.swapaxes(_feats(_n_actions(r) + 1, 8), 0, 1))).transpose(0, 1)),
-                   frames=lambda r: _feats(_n_actions(r) + 1, 8)),
-    FeatureVariant("requires_grad", _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 9)).requires_grad_()),
-                   frames=lambda r: _feats(_n_actions(r) + 1, 9)),
+  FeatureVariant("missing_file", _fs(_nothing), "file", "not found"),
+  FeatureVariant("directory", _fs(_directory), "file", "not a regular file"),
+  FeatureVariant("dangling_symlink", _fs(_dangling_symlink), "file", "not found"),
+  FeatureVariant("fifo", _fs(_fifo), "file", "not a regular file"),
+  FeatureVariant(
+    "empty_file", lambda p, r, c: p.write_bytes(b""), "pickle", "refused or unreadable"
+  ),
+  FeatureVariant(
+    "random_bytes",
+    lambda p, r, c: p.write_bytes(os.urandom(4096)),
+    "pickle",
+    "refused or unreadable",
+  ),
+  FeatureVariant("truncated_zip", _truncated_zip, "pickle", "refused or unreadable"),
+  FeatureVariant(
+    "shape_3d",
+    _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7)),
+    "shape",
+    r"expected \[num_frames>=1, 512, 7, 7\]",
+  ),
+  FeatureVariant(
+    "shape_256_channels",
+    _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 256, 7, 7)),
+    "shape",
+    "got .*256, 7, 7",
+  ),
+  FeatureVariant(
+    "shape_nhwc",
+    _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 7, 7, 512)),
+    "shape",
+    "got .*7, 7, 512",
+  ),
+  FeatureVariant(
+    "zero_frames", _save(lambda t, r, c: t.zeros(0, 512, 7, 7)), "shape", r"got \[0, 512, 7, 7\]"
+  ),
+  FeatureVariant("scalar", _save(lambda t, r, c: t.tensor(1.0)), "shape", r"got \[\]"),
+  FeatureVariant(
+    "int_tensor",
+    _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7, 7, dtype=t.int32)),
+    "dtype",
+    "expected a float tensor, got torch.int32",
+  ),
+  FeatureVariant(
+    "bool_tensor",
+    _save(lambda t, r, c: t.zeros(_n_actions(r) + 1, 512, 7, 7, dtype=t.bool)),
+    "dtype",
+    "got torch.bool",
+  ),
+  FeatureVariant(
+    "dict_not_tensor",
+    _save(lambda t, r, c: {"feat": t.zeros(_n_actions(r) + 1, 512, 7, 7)}),
+    "tensor",
+    "expected a torch.Tensor, got dict",
+  ),
+  FeatureVariant(
+    "list_of_tensors", _save(lambda t, r, c: [t.zeros(512, 7, 7)] * 3), "tensor", "got list"
+  ),
+  FeatureVariant(
+    "numpy_array_pickle", _save(lambda t, r, c: _feats(_n_actions(r) + 1)), "pickle", "weights_only"
+  ),
+  FeatureVariant(
+    "malicious_torch_save", _malicious_torch, "pickle", "weights_only", malicious=True
+  ),
+  FeatureVariant(
+    "malicious_raw_pickle", _malicious_raw_pickle, "pickle", "refused or unreadable", malicious=True
+  ),
+  FeatureVariant(
+    "malicious_inside_dict", _malicious_inside_dict, "pickle", "weights_only", malicious=True
+  ),
+  FeatureVariant(
+    "frames_match_neither",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 3))),
+    "num_frames",
+    "feature frames, but the trajectory has",
+  ),
+  FeatureVariant(
+    "one_frame_more_than_images",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_images(r) + 1))),
+    "num_frames",
+    "feature frames, but the trajectory has",
+  ),
+  FeatureVariant(
+    "nan_values",
+    _save(lambda t, r, c: t.full((_n_actions(r) + 1, 512, 7, 7), float("nan"))),
+    "values",
+    "non-finite values in",
+  ),
+  FeatureVariant(
+    "inf_value",
+    _save(
+      lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1)).index_put_(
+        (t.tensor([1]),), t.tensor(float("inf"))
+      )
+    ),
+    "values",
+    "non-finite values in 1 of",
+  ),
+  # accepted
+  FeatureVariant(
+    "actions_plus_one_float32",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 1))),
+    frames=lambda r: _feats(_n_actions(r) + 1, 1),
+  ),
+  FeatureVariant(
+    "one_per_image_float32",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_images(r), 2))),
+    frames=lambda r: _feats(_n_images(r), 2),
+  ),
+  FeatureVariant(
+    "float16",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 3, np.float16))),
+    frames=lambda r: _feats(_n_actions(r) + 1, 3, np.float16),
+  ),
+  FeatureVariant(
+    "bfloat16",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 6)).to(t.bfloat16)),
+    frames=lambda r: (
+      _torch()
+      .from_numpy(_feats(_n_actions(r) + 1, 6))
+      .to(_torch().bfloat16)
+      .to(_torch().float32)
+      .numpy()
+    ),
+  ),
+  FeatureVariant(
+    "float64",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 7, np.float64))),
+    frames=lambda r: _feats(_n_actions(r) + 1, 7, np.float64),
+  ),
+  FeatureVariant(
+    "legacy_torch_format", _legacy_format, frames=lambda r: _feats(_n_actions(r) + 1, 4)
+  ),
+  FeatureVariant(
+    "non_contiguous",
+    _save(
+      lambda t, r, c: t.from_numpy(
+        np.ascontiguousarray(np.swapaxes(_feats(_n_actions(r) + 1, 8), 0, 1))
+      ).transpose(0, 1)
+    ),
+    frames=lambda r: _feats(_n_actions(r) + 1, 8),
+  ),
+  FeatureVariant(
+    "requires_grad",
+    _save(lambda t, r, c: t.from_numpy(_feats(_n_actions(r) + 1, 9)).requires_grad_()),
+    frames=lambda r: _feats(_n_actions(r) + 1, 9),
+  ),
 ]
 FEATURES_BY_NAME = {v.name: v for v in FEATURE_CORPUS}
 assert len(FEATURES_BY_NAME) == len(FEATURE_CORPUS)
@@ -868,7 +1504,7 @@ def feature_corpus(reals, tmp_path_factory) -> FeatureCorpus:
   base = tmp_path_factory.mktemp("corrupted_features")
   ctx = Ctx(base / "alfred", base / "outside")
   ctx.outside.mkdir()
-  real = min(reals, key=lambda r: len(r.data["images"]))   # the smallest feature files
+  real = min(reals, key=lambda r: len(r.data["images"]))  # the smallest feature files
   features_root = base / "features"
   task_of, entries = {}, []
   for v in FEATURE_CORPUS:
@@ -895,13 +1531,23 @@ def test_feature_files_skip_reports_every_bad_file(feature_corpus, tmp_path):
   fc = feature_corpus
   out = str(tmp_path / "out")
   start = time.perf_counter()
-  manifest = preprocess.preprocess(str(fc.ctx.root), fc.split_file, out, ("train",), on_error="skip",
-                                   spm_vocab_size=0, features_root=str(fc.features_root), show_progress=False)
+  manifest = preprocess.preprocess(
+    str(fc.ctx.root),
+    fc.split_file,
+    out,
+    ("train",),
+    on_error="skip",
+    spm_vocab_size=0,
+    features_root=str(fc.features_root),
+    show_progress=False,
+  )
   seconds = time.perf_counter() - start
   assert _markers(fc) == [], "a malicious pickle ran code"
   n_anns = fc.real.num_anns
   text = manifest["splits"]["train"]
-  assert text["examples"] == len(FEATURE_CORPUS) * n_anns and text["rejected_count"] == 0   # text is intact
+  assert (
+    text["examples"] == len(FEATURE_CORPUS) * n_anns and text["rejected_count"] == 0
+  )  # text is intact
   summary = manifest["frames"]["train"]
   bad = [v for v in FEATURE_CORPUS if v.field is not None]
   good = [v for v in FEATURE_CORPUS if v.field is None]
@@ -923,9 +1569,11 @@ def test_feature_files_skip_reports_every_bad_file(feature_corpus, tmp_path):
     want = np.transpose(want, (0, 2, 3, 1)).astype(np.float16)
     got = store.get(fc.task_of[v.name])
     assert got.shape == (_n_actions(fc.real) + 1, 7, 7, 512) and np.array_equal(got, want), v.name
-  print(f"\npreprocess --features over {len(FEATURE_CORPUS)} feature files ({len(bad)} bad, "
-        f"{sum(v.malicious for v in bad)} malicious) in {seconds:.1f} s: {len(good)} with frames, "
-        f"{len(bad)} rejected with path+field, no marker file created")
+  print(
+    f"\npreprocess --features over {len(FEATURE_CORPUS)} feature files ({len(bad)} bad, "
+    f"{sum(v.malicious for v in bad)} malicious) in {seconds:.1f} s: {len(good)} with frames, "
+    f"{len(bad)} rejected with path+field, no marker file created"
+  )
 
 
 def test_malicious_payloads_are_live(feature_corpus):
@@ -951,8 +1599,16 @@ def test_feature_files_fail_stops_at_the_first_bad_file(feature_corpus, tmp_path
   split_file.write_text(json.dumps({"train": entries}))
   out = tmp_path / "out"
   with pytest.raises(features.FeatureError) as info:
-    preprocess.preprocess(str(fc.ctx.root), str(split_file), str(out), ("train",), on_error="fail",
-                          spm_vocab_size=0, features_root=str(fc.features_root), show_progress=False)
+    preprocess.preprocess(
+      str(fc.ctx.root),
+      str(split_file),
+      str(out),
+      ("train",),
+      on_error="fail",
+      spm_vocab_size=0,
+      features_root=str(fc.features_root),
+      show_progress=False,
+    )
   assert (info.value.path, info.value.field) == (fc.feat_path("int_tensor"), "dtype")
   assert fc.feat_path("int_tensor") in str(info.value)
   assert not (out / "manifest.json").exists()
@@ -961,20 +1617,34 @@ def test_feature_files_fail_stops_at_the_first_bad_file(feature_corpus, tmp_path
 # ============================================================================= configs
 
 
-def _main(*args: str, env_extra: dict | None = None, timeout: int = 300) -> subprocess.CompletedProcess:
-  env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_LOG_COMPILES="1", **(env_extra or {}))
-  return subprocess.run([sys.executable, "-m", "alfsum_jax.main", *args], cwd=REPO_ROOT, env=env,
-                        capture_output=True, text=True, timeout=timeout, check=False)
+def _main(
+  *args: str, env_extra: dict | None = None, timeout: int = 300
+) -> subprocess.CompletedProcess:
+  env = dict(
+    os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_LOG_COMPILES="1", **(env_extra or {})
+  )
+  return subprocess.run(
+    [sys.executable, "-m", "alfsum_jax.main", *args],
+    cwd=REPO_ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    check=False,
+  )
 
 
-FLAG_ERRORS = {   # override -> what stderr must say (config_flags rejects these while parsing flags)
-    "--config.data.batch_sise=4": ['batch_sise', 'Did you mean "batch_size"'],
-    "--config.modle.name=t5": ["modle", 'Did you mean "model"'],
-    "--config.optimizer.learnig_rate=1e-3": ["learnig_rate", 'Did you mean "learning_rate"'],
-    "--config.num_train_steps=abc": ["--config.num_train_steps=abc", "invalid literal for int()"],
-    "--config.data.batch_size=2.5": ["--config.data.batch_size=2.5", "invalid literal for int()"],
-    "--config.optimizer.learning_rate=fast": ["--config.optimizer.learning_rate=fast", "could not convert"],
-    "--config.async_checkpoints=maybe": ["--config.async_checkpoints=maybe", "Non-boolean argument"],
+FLAG_ERRORS = {  # override -> what stderr must say (config_flags rejects these while parsing flags)
+  "--config.data.batch_sise=4": ["batch_sise", 'Did you mean "batch_size"'],
+  "--config.modle.name=t5": ["modle", 'Did you mean "model"'],
+  "--config.optimizer.learnig_rate=1e-3": ["learnig_rate", 'Did you mean "learning_rate"'],
+  "--config.num_train_steps=abc": ["--config.num_train_steps=abc", "invalid literal for int()"],
+  "--config.data.batch_size=2.5": ["--config.data.batch_size=2.5", "invalid literal for int()"],
+  "--config.optimizer.learning_rate=fast": [
+    "--config.optimizer.learning_rate=fast",
+    "could not convert",
+  ],
+  "--config.async_checkpoints=maybe": ["--config.async_checkpoints=maybe", "Non-boolean argument"],
 }
 
 
@@ -994,60 +1664,98 @@ def test_unknown_key_or_wrong_type_on_the_command_line(override, tmp_path):
 def test_impossible_sizes_on_the_command_line_fail_before_compiling(tmp_path):
   """One run, several impossible values: one error names them all; nothing compiled or created."""
   workdir = tmp_path / "never"
-  proc = _main("--config", "configs/t5.py:smoke", "--workdir", str(workdir), "--config.data.batch_size=3",
-               "--config.model.t5.num_heads=-4", "--config.data.source_buckets=(64,32)",
-               "--config.data.source_view=pdl", "--config.checkpoint_every=0",
-               env_extra={"XLA_FLAGS": f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} "
-                                       "--xla_force_host_platform_device_count=2"})
+  proc = _main(
+    "--config",
+    "configs/t5.py:smoke",
+    "--workdir",
+    str(workdir),
+    "--config.data.batch_size=3",
+    "--config.model.t5.num_heads=-4",
+    "--config.data.source_buckets=(64,32)",
+    "--config.data.source_view=pdl",
+    "--config.checkpoint_every=0",
+    env_extra={
+      "XLA_FLAGS": f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} "
+      "--xla_force_host_platform_device_count=2"
+    },
+  )
   assert proc.returncode != 0
   tail = proc.stderr[-3000:]
   assert "ConfigError: invalid config (5 problems)" in tail, tail
-  for text in ("config.data.batch_size=3: not divisible by the 2 devices", "config.model.t5.num_heads=-4",
-               "config.data.source_buckets=(64, 32): expected strictly increasing",
-               "config.data.source_view='pdl': expected one of", "config.checkpoint_every=0: expected an integer >= 1"):
+  for text in (
+    "config.data.batch_size=3: not divisible by the 2 devices",
+    "config.model.t5.num_heads=-4",
+    "config.data.source_buckets=(64, 32): expected strictly increasing",
+    "config.data.source_view='pdl': expected one of",
+    "config.checkpoint_every=0: expected an integer >= 1",
+  ):
     assert text in tail, tail
   assert "Compiling" not in proc.stderr
   assert not workdir.exists()
 
 
 def _smoke_config():
-  from alfsum_jax import config_lib  # pylint: disable=import-outside-toplevel
-  import importlib.util  # pylint: disable=import-outside-toplevel
-  spec = importlib.util.spec_from_file_location("t5_config_for_validation", REPO_ROOT / "configs" / "t5.py")
+  import importlib.util
+
+  from alfsum_jax import config_lib
+
+  spec = importlib.util.spec_from_file_location(
+    "t5_config_for_validation", REPO_ROOT / "configs" / "t5.py"
+  )
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   config = module.get_config("smoke")
-  config_lib.validate_config(config)   # the baseline is valid
+  config_lib.validate_config(config)  # the baseline is valid
   return config
 
 
 def impossible_values(devices: int) -> dict:
   """dotted key -> (value, what the error must say), for a run on ``devices`` devices."""
   return {
-      "data.batch_size": (0, "config.data.batch_size=0: expected an integer >= 1"),
-      "model.t5.num_heads": (-1, "config.model.t5.num_heads=-1: expected an integer >= 0"),
-      "model.t5.d_model": (-64, "config.model.t5.d_model=-64: expected an integer >= 0"),
-      "model.t5.preset": ("huge", "config.model.t5.preset='huge': expected one of"),
-      "model.t5.dropout_rate": (1.5, "config.model.t5.dropout_rate=1.5: expected a finite number in [0, 1)"),
-      "model.t5.dtype": ("float8", "config.model.t5.dtype='float8': expected one of"),
-      "model.name": ("gpt", "config.model.name='gpt': expected one of"),
-      "data.source_buckets": ((64, 64), "config.data.source_buckets=(64, 64): expected strictly increasing"),
-      "data.target_buckets": ((128, 32), "config.data.target_buckets=(128, 32): expected strictly increasing"),
-      "data.source_view": ("images_and_more", "config.data.source_view='images_and_more': expected one of"),
-      "data.target_view": ("poem", "config.data.target_view='poem': expected one of"),
-      "num_train_steps": (0, "config.num_train_steps=0: expected an integer >= 1"),
-      "log_every": (0, "config.log_every=0: expected an integer >= 1"),
-      "checkpoint_every": (-1, "config.checkpoint_every=-1: expected an integer >= 1"),
-      "keep_checkpoints": (0, "config.keep_checkpoints=0: expected an integer >= 1"),
-      "accum_steps": (3, "config.data.batch_size=8: not divisible by accum_steps=3"),
-      "optimizer.learning_rate": (float("nan"), "config.optimizer.learning_rate=nan: expected a finite number"),
-      "optimizer.name": ("adamx", "config.optimizer.name='adamx': expected one of"),
-      "optimizer.schedule": ("cosinus", "config.optimizer.schedule='cosinus': expected one of"),
-      "optimizer.warmup_steps": (-5, "config.optimizer.warmup_steps=-5: expected an integer >= 0"),
-      "mesh.fsdp": (devices + 1, f"config.mesh.fsdp={devices + 1}: does not divide the {devices} devices"),
-      "mesh.data": (devices * 4, f"config.mesh.data={devices * 4}: mesh.data x mesh.fsdp must equal the "
-                    f"{devices} devices"),
-      "decode.beam_size": (0, "config.decode.beam_size=0: expected an integer >= 1"),
+    "data.batch_size": (0, "config.data.batch_size=0: expected an integer >= 1"),
+    "model.t5.num_heads": (-1, "config.model.t5.num_heads=-1: expected an integer >= 0"),
+    "model.t5.d_model": (-64, "config.model.t5.d_model=-64: expected an integer >= 0"),
+    "model.t5.preset": ("huge", "config.model.t5.preset='huge': expected one of"),
+    "model.t5.dropout_rate": (
+      1.5,
+      "config.model.t5.dropout_rate=1.5: expected a finite number in [0, 1)",
+    ),
+    "model.t5.dtype": ("float8", "config.model.t5.dtype='float8': expected one of"),
+    "model.name": ("gpt", "config.model.name='gpt': expected one of"),
+    "data.source_buckets": (
+      (64, 64),
+      "config.data.source_buckets=(64, 64): expected strictly increasing",
+    ),
+    "data.target_buckets": (
+      (128, 32),
+      "config.data.target_buckets=(128, 32): expected strictly increasing",
+    ),
+    "data.source_view": (
+      "images_and_more",
+      "config.data.source_view='images_and_more': expected one of",
+    ),
+    "data.target_view": ("poem", "config.data.target_view='poem': expected one of"),
+    "num_train_steps": (0, "config.num_train_steps=0: expected an integer >= 1"),
+    "log_every": (0, "config.log_every=0: expected an integer >= 1"),
+    "checkpoint_every": (-1, "config.checkpoint_every=-1: expected an integer >= 1"),
+    "keep_checkpoints": (0, "config.keep_checkpoints=0: expected an integer >= 1"),
+    "accum_steps": (3, "config.data.batch_size=8: not divisible by accum_steps=3"),
+    "optimizer.learning_rate": (
+      float("nan"),
+      "config.optimizer.learning_rate=nan: expected a finite number",
+    ),
+    "optimizer.name": ("adamx", "config.optimizer.name='adamx': expected one of"),
+    "optimizer.schedule": ("cosinus", "config.optimizer.schedule='cosinus': expected one of"),
+    "optimizer.warmup_steps": (-5, "config.optimizer.warmup_steps=-5: expected an integer >= 0"),
+    "mesh.fsdp": (
+      devices + 1,
+      f"config.mesh.fsdp={devices + 1}: does not divide the {devices} devices",
+    ),
+    "mesh.data": (
+      devices * 4,
+      f"config.mesh.data={devices * 4}: mesh.data x mesh.fsdp must equal the {devices} devices",
+    ),
+    "decode.beam_size": (0, "config.decode.beam_size=0: expected an integer >= 1"),
   }
 
 
@@ -1068,8 +1776,10 @@ def _must_not_run(*args, **kwargs):
 
 @pytest.mark.parametrize("key", IMPOSSIBLE_KEYS)
 def test_impossible_value_is_named_before_anything_is_built(key, tmp_path, monkeypatch):
-  import jax  # pylint: disable=import-outside-toplevel
-  from alfsum_jax import config_lib, train  # pylint: disable=import-outside-toplevel
+  import jax
+
+  from alfsum_jax import config_lib, train
+
   config = _smoke_config()
   value, fragment = impossible_values(jax.device_count())[key]
   _set_key(config, key, value)
@@ -1084,20 +1794,26 @@ def test_impossible_value_is_named_before_anything_is_built(key, tmp_path, monke
 
 
 def test_batch_not_divisible_by_the_device_count(monkeypatch):
-  from alfsum_jax import config_lib  # pylint: disable=import-outside-toplevel
-  config = _smoke_config()   # batch 8
+  from alfsum_jax import config_lib
+
+  config = _smoke_config()  # batch 8
   config_lib.validate_config(config, device_count=4, process_count=2)
   with pytest.raises(config_lib.ConfigError, match=r"batch_size=8: not divisible by the 3 devices"):
     config_lib.validate_config(config, device_count=3, process_count=1)
-  with pytest.raises(config_lib.ConfigError, match=r"batch_size=8: not divisible by the 3 processes"):
+  with pytest.raises(
+    config_lib.ConfigError, match=r"batch_size=8: not divisible by the 3 processes"
+  ):
     config_lib.validate_config(config, device_count=24, process_count=3)
 
 
 def test_zero_model_sizes_mean_the_preset():
   """``num_heads=0`` (and the other sizes) is the documented 'take the preset' value, not an error."""
-  from alfsum_jax import config_lib  # pylint: disable=import-outside-toplevel
-  from alfsum_jax.models import registry  # pylint: disable=import-outside-toplevel
+  from alfsum_jax import config_lib
+  from alfsum_jax.models import registry
+
   config = _smoke_config()
   config.model.t5.num_heads = 0
   config_lib.validate_config(config)
-  assert registry.t5_config(config.model.t5, 100).num_heads == registry.T5_PRESETS["tiny"]["num_heads"]
+  assert (
+    registry.t5_config(config.model.t5, 100).num_heads == registry.T5_PRESETS["tiny"]["num_heads"]
+  )

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import glob
 import json
 import multiprocessing
 import os
@@ -44,8 +43,8 @@ import time
 import jax
 import numpy as np
 import pytest
-
 import reliability_worker as worker
+
 from alfsum_jax import checkpointing, metric_writers, optim, train
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -69,9 +68,15 @@ def fork_context():
 @pytest.fixture(scope="module")
 def crash_setup(synthetic_data, tmp_path_factory):
   root = tmp_path_factory.mktemp("crash")
-  config_path = worker.write_config(str(root / "crash_config.py"), REPO_ROOT, synthetic_data.data_dir,
-                                    num_train_steps=NUM_STEPS)
-  return {"root": root, "config": config_path, "cache": str(root / "jax_cache"), "data_dir": synthetic_data.data_dir}
+  config_path = worker.write_config(
+    str(root / "crash_config.py"), REPO_ROOT, synthetic_data.data_dir, num_train_steps=NUM_STEPS
+  )
+  return {
+    "root": root,
+    "config": config_path,
+    "cache": str(root / "jax_cache"),
+    "data_dir": synthetic_data.data_dir,
+  }
 
 
 def checkpoint_dir(workdir) -> str:
@@ -102,21 +107,42 @@ def tmp_entries(entries) -> list[str]:
 class Launch:
   """One training process: a fork-server child, or ``python -m alfsum_jax.main`` (``cli=True``)."""
 
-  def __init__(self, ctx, setup, workdir, log_path, *, cli=False, config_path=None, poison_step=None):
+  def __init__(
+    self, ctx, setup, workdir, log_path, *, cli=False, config_path=None, poison_step=None
+  ):
     self.cli, self.workdir, self.log_path, self.start = cli, workdir, log_path, time.perf_counter()
     self.finalized_at_start = max(finalized_steps(listing(workdir)), default=None)
     config_path = config_path or setup["config"]
     if cli:
       # The environment of the fork server's children (the pytest process's, XLA_FLAGS included).
-      env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", **worker.compilation_cache_env(setup["cache"]))
-      self.log = open(log_path, "a")  # pylint: disable=consider-using-with
-      self.proc = subprocess.Popen([sys.executable, "-m", "alfsum_jax.main", "--config", config_path,
-                                    "--workdir", str(workdir)], cwd=REPO_ROOT, env=env, stdout=self.log,
-                                   stderr=subprocess.STDOUT)
+      env = dict(
+        os.environ,
+        HF_HUB_OFFLINE="1",
+        JAX_PLATFORMS="cpu",
+        **worker.compilation_cache_env(setup["cache"]),
+      )
+      self.log = open(log_path, "a")
+      self.proc = subprocess.Popen(
+        [
+          sys.executable,
+          "-m",
+          "alfsum_jax.main",
+          "--config",
+          config_path,
+          "--workdir",
+          str(workdir),
+        ],
+        cwd=REPO_ROOT,
+        env=env,
+        stdout=self.log,
+        stderr=subprocess.STDOUT,
+      )
       self.pid = self.proc.pid
     else:
-      self.proc = ctx.Process(target=worker.run_training,
-                              args=(config_path, str(workdir), log_path, setup["cache"], poison_step))
+      self.proc = ctx.Process(
+        target=worker.run_training,
+        args=(config_path, str(workdir), log_path, setup["cache"], poison_step),
+      )
       self.proc.start()
       self.pid = self.proc.pid
 
@@ -132,7 +158,9 @@ class Launch:
       self.log.close()
       return code
     self.proc.join(timeout)
-    assert self.proc.exitcode is not None, f"training process {self.pid} still running after {timeout} s"
+    assert self.proc.exitcode is not None, (
+      f"training process {self.pid} still running after {timeout} s"
+    )
     return self.proc.exitcode
 
 
@@ -146,9 +174,11 @@ def restore_final(config_path: str, workdir) -> tuple[int, object, dict]:
   config = worker.load_config(config_path)
   exp = train.build_experiment(config)
   tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
-  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))  # pylint: disable=protected-access
+  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))
   manager = checkpointing.make_manager(str(workdir), async_save=False)
-  step, state, data = checkpointing.restore(manager, checkpointing.abstract_like(abstract, shardings))
+  step, state, data = checkpointing.restore(
+    manager, checkpointing.abstract_like(abstract, shardings)
+  )
   return step, jax.device_get(state), data
 
 
@@ -157,8 +187,12 @@ def assert_bitwise_equal(a, b, what: str) -> int:
   paths_b = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(b)]
   assert paths_a == paths_b, f"{what}: different trees"
   leaves_a, leaves_b = jax.tree.leaves(a), jax.tree.leaves(b)
-  unequal = [p for p, x, y in zip(paths_a, leaves_a, leaves_b)
-             if np.asarray(x).dtype != np.asarray(y).dtype or not np.array_equal(np.asarray(x), np.asarray(y))]
+  unequal = [
+    p
+    for p, x, y in zip(paths_a, leaves_a, leaves_b)
+    if np.asarray(x).dtype != np.asarray(y).dtype
+    or not np.array_equal(np.asarray(x), np.asarray(y))
+  ]
   assert not unequal, f"{what}: {len(unequal)} of {len(paths_a)} leaves differ, e.g. {unequal[:3]}"
   return len(paths_a)
 
@@ -193,11 +227,11 @@ class Kill:
   index: int
   kind: str
   via: str
-  finalized_at_start: int | None   # newest complete checkpoint on disk when the process started
-  origin: str | int | None         # what it restored: a step, "scratch", None if killed before saying
+  finalized_at_start: int | None  # newest complete checkpoint on disk when the process started
+  origin: str | int | None  # what it restored: a step, "scratch", None if killed before saying
   seconds_after_start: float
-  finalized_before: int | None     # newest complete checkpoint seen just before the kill
-  tmp_at_kill: list[str]           # tmp folders on disk right after the kill
+  finalized_before: int | None  # newest complete checkpoint seen just before the kill
+  tmp_at_kill: list[str]  # tmp folders on disk right after the kill
 
 
 def _wait_for(launch: Launch, condition, timeout: float = 180.0, poll: float = 0.001):
@@ -232,14 +266,23 @@ def kill_once(launch: Launch, kind: str, rng: random.Random) -> tuple[float, int
     # The tmp folder of a step >= target written by THIS process: not one left behind by the
     # previous kill (same name, other inode).
     target = min(base + rng.randint(1, 3), NUM_STEPS - 2)
-    entries = _wait_for(launch, lambda e: any(
-        TMP_MARK in n and (n, i) not in stale_tmp and int(n.split(".")[0]) >= target for n, i in e.items()))
-    assert entries is not None, f"process ended before writing a checkpoint:\n{read_log(launch.log_path)[-3000:]}"
+    entries = _wait_for(
+      launch,
+      lambda e: any(
+        TMP_MARK in n and (n, i) not in stale_tmp and int(n.split(".")[0]) >= target
+        for n, i in e.items()
+      ),
+    )
+    assert entries is not None, (
+      f"process ended before writing a checkpoint:\n{read_log(launch.log_path)[-3000:]}"
+    )
     time.sleep(rng.uniform(0.0, 0.02))
-  else:   # after_checkpoint: once step target is finalized, at a random moment of the next step(s)
+  else:  # after_checkpoint: once step target is finalized, at a random moment of the next step(s)
     target = min(base + rng.randint(1, 3), NUM_STEPS - 2)
     entries = _wait_for(launch, lambda e: max(finalized_steps(e), default=0) >= target)
-    assert entries is not None, f"process ended before its checkpoint:\n{read_log(launch.log_path)[-3000:]}"
+    assert entries is not None, (
+      f"process ended before its checkpoint:\n{read_log(launch.log_path)[-3000:]}"
+    )
     time.sleep(rng.uniform(0.0, 0.1))
   before = max(finalized_steps(listing(launch.workdir)), default=None)
   assert launch.alive(), f"the run ended before the planned {kind} kill (increase NUM_STEPS)"
@@ -252,7 +295,7 @@ def kill_once(launch: Launch, kind: str, rng: random.Random) -> tuple[float, int
 def origin(log_text: str, workdir) -> str | int | None:
   marker = f"resumed {workdir} at step "
   if marker in log_text:
-    return int(log_text[log_text.rindex(marker) + len(marker):].split(";")[0])
+    return int(log_text[log_text.rindex(marker) + len(marker) :].split(";")[0])
   return "scratch" if "; scratch;" in log_text else None
 
 
@@ -266,18 +309,34 @@ def crashed(fork_context, crash_setup, reference):
     log = str(crash_setup["root"] / f"crashed_{i:02d}.log")
     launch = Launch(fork_context, crash_setup, workdir, log, cli=(i == 0))
     seconds, before, tmp = kill_once(launch, kind, rng)
-    kills.append(Kill(i, kind, "python -m alfsum_jax.main" if launch.cli else "fork-server child",
-                      launch.finalized_at_start, origin(read_log(log), workdir), seconds, before, tmp))
+    kills.append(
+      Kill(
+        i,
+        kind,
+        "python -m alfsum_jax.main" if launch.cli else "fork-server child",
+        launch.finalized_at_start,
+        origin(read_log(log), workdir),
+        seconds,
+        before,
+        tmp,
+      )
+    )
   log = str(crash_setup["root"] / "crashed_final.log")
   final = Launch(fork_context, crash_setup, workdir, log)
   code = final.wait()
   text = read_log(log)
   assert code == 0, text[-3000:]
-  return {"workdir": workdir, "kills": kills, "seconds": time.perf_counter() - start,
-          "final": (final.finalized_at_start, origin(text, workdir))}
+  return {
+    "workdir": workdir,
+    "kills": kills,
+    "seconds": time.perf_counter() - start,
+    "final": (final.finalized_at_start, origin(text, workdir)),
+  }
 
 
-def test_kill_9_at_random_points_then_resume_is_bitwise_the_uninterrupted_run(crash_setup, reference, crashed):
+def test_kill_9_at_random_points_then_resume_is_bitwise_the_uninterrupted_run(
+  crash_setup, reference, crashed
+):
   kills = crashed["kills"]
   assert len(kills) == NUM_KILLS
   # Each process restored exactly the newest complete checkpoint on disk when it started (none
@@ -294,7 +353,9 @@ def test_kill_9_at_random_points_then_resume_is_bitwise_the_uninterrupted_run(cr
   assert sum(k.kind == "checkpoint_write" for k in during_write) >= 3, kills
   # The restarts cleaned up: no temporary folder left, keep_checkpoints respected.
   entries = listing(crashed["workdir"])
-  assert tmp_entries(entries) == [] and finalized_steps(entries) == [NUM_STEPS - 1, NUM_STEPS], entries
+  assert tmp_entries(entries) == [] and finalized_steps(entries) == [NUM_STEPS - 1, NUM_STEPS], (
+    entries
+  )
 
   step_a, state_a, data_a = restore_final(crash_setup["config"], reference["workdir"])
   step_b, state_b, data_b = restore_final(crash_setup["config"], crashed["workdir"])
@@ -309,37 +370,59 @@ def test_kill_9_at_random_points_then_resume_is_bitwise_the_uninterrupted_run(cr
     assert all(v == ref_losses[step][0] for v in values), (step, values, ref_losses[step])
     redone += len(values) - 1
 
-  print(f"\nuninterrupted run: {reference['seconds']:.1f} s; {NUM_KILLS} kills + restarts: {crashed['seconds']:.1f} s")
-  print("  #  kind              via                        restored  killed at  last ckpt  tmp folders at kill")
+  print(
+    f"\nuninterrupted run: {reference['seconds']:.1f} s; {NUM_KILLS} kills + restarts: {crashed['seconds']:.1f} s"
+  )
+  print(
+    "  #  kind              via                        restored  killed at  last ckpt  tmp folders at kill"
+  )
   for k in kills:
-    print(f"  {k.index:<2d} {k.kind:17s} {k.via:26s} {str(k.origin):8s} {k.seconds_after_start:8.2f}s  "
-          f"{str(k.finalized_before):9s}  {','.join(k.tmp_at_kill) or '-'}")
+    print(
+      f"  {k.index:<2d} {k.kind:17s} {k.via:26s} {str(k.origin):8s} {k.seconds_after_start:8.2f}s  "
+      f"{str(k.finalized_before):9s}  {','.join(k.tmp_at_kill) or '-'}"
+    )
   print(f"  final run restored {crashed['final'][1]} and completed")
-  print(f"  kills during a checkpoint write: {len(during_write)}; steps re-done after a kill: {redone} "
-        f"(each re-done loss bitwise equal); final params ({n_params} arrays) and optimizer state "
-        f"({n_opt} arrays) bitwise equal to the uninterrupted run at step {NUM_STEPS}")
+  print(
+    f"  kills during a checkpoint write: {len(during_write)}; steps re-done after a kill: {redone} "
+    f"(each re-done loss bitwise equal); final params ({n_params} arrays) and optimizer state "
+    f"({n_opt} arrays) bitwise equal to the uninterrupted run at step {NUM_STEPS}"
+  )
 
 
 # ----------------------------------------------------------------------------- NaN
 
 
-def test_non_finite_loss_stops_cleanly_and_the_kept_checkpoint_resumes(fork_context, crash_setup, reference):
+def test_non_finite_loss_stops_cleanly_and_the_kept_checkpoint_resumes(
+  fork_context, crash_setup, reference
+):
   root = crash_setup["root"]
-  config_path = worker.write_config(str(root / "nan_config.py"), REPO_ROOT, crash_setup["data_dir"],
-                                    num_train_steps=NUM_STEPS, checkpoint_every=2, log_every=3)
+  config_path = worker.write_config(
+    str(root / "nan_config.py"),
+    REPO_ROOT,
+    crash_setup["data_dir"],
+    num_train_steps=NUM_STEPS,
+    checkpoint_every=2,
+    log_every=3,
+  )
   workdir = root / "nan"
   log = str(root / "nan.log")
   # NaN loss weights in step 5's batch; logged at 3, 6: the NaN is found at step 6, before its checkpoint.
-  code = Launch(fork_context, crash_setup, workdir, log, config_path=config_path, poison_step=5).wait()
+  code = Launch(
+    fork_context, crash_setup, workdir, log, config_path=config_path, poison_step=5
+  ).wait()
   text = read_log(log)
   assert code == 3, text[-3000:]
-  assert "non-finite loss nan" in text and "at step 5" in text and "last good checkpoint is step 4" in text, text[-2000:]
+  assert (
+    "non-finite loss nan" in text
+    and "at step 5" in text
+    and "last good checkpoint is step 4" in text
+  ), text[-2000:]
   entries = listing(workdir)
   assert finalized_steps(entries) == [2, 4] and tmp_entries(entries) == [], entries
   step, state, _ = restore_final(config_path, workdir)
   assert step == 4 == int(state.step)
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
-  assert max(losses_by_step(workdir)) == 3   # nothing non-finite was logged
+  assert max(losses_by_step(workdir)) == 3  # nothing non-finite was logged
   # Restart without the fault: the same final state as the uninterrupted run.
   code = Launch(fork_context, crash_setup, workdir, log, config_path=config_path).wait()
   assert code == 0, read_log(log)[-3000:]
@@ -360,11 +443,17 @@ def _must_not_build(*args, **kwargs):
 def tmpfs(path, options: str):
   """A tmpfs mounted at ``path`` (root only); skips when mounting is not allowed."""
   os.makedirs(path, exist_ok=True)
-  proc = subprocess.run(["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)], capture_output=True, text=True,
-                        check=False)
+  proc = subprocess.run(
+    ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(path)],
+    capture_output=True,
+    text=True,
+    check=False,
+  )
   if proc.returncode != 0:
-    pytest.skip(f"cannot mount a tmpfs here ({proc.stderr.strip()}); test_train.py covers a full disk by "
-                "monkeypatching shutil.disk_usage")
+    pytest.skip(
+      f"cannot mount a tmpfs here ({proc.stderr.strip()}); test_train.py covers a full disk by "
+      "monkeypatching shutil.disk_usage"
+    )
   try:
     yield path
   finally:
@@ -397,20 +486,23 @@ def test_workdir_under_a_regular_file_fails_at_start(crash_setup, tmp_path, monk
     train.train_and_evaluate(_config(crash_setup), str(blocker / "run"))
 
 
-def test_disk_filling_up_mid_run_stops_and_the_kept_checkpoint_resumes(fork_context, crash_setup, reference,
-                                                                       tmp_path):
+def test_disk_filling_up_mid_run_stops_and_the_kept_checkpoint_resumes(
+  fork_context, crash_setup, reference, tmp_path
+):
   """The disk fills after step 3's checkpoint: the run stops with ENOSPC (no hang), the complete
   checkpoints stay restorable, and once space is freed a restart gives the uninterrupted result."""
   with tmpfs(tmp_path / "disk", "size=64m") as mount:
     workdir = mount / "run"
     log = str(tmp_path / "full.log")
     launch = Launch(fork_context, crash_setup, workdir, log)
-    assert _wait_for(launch, lambda e: max(finalized_steps(e), default=0) >= 3) is not None, read_log(log)[-3000:]
+    assert _wait_for(launch, lambda e: max(finalized_steps(e), default=0) >= 3) is not None, (
+      read_log(log)[-3000:]
+    )
     filler = mount / "filler"
     with open(filler, "wb") as f:
       with contextlib.suppress(OSError):
         while True:
-          f.write(b"\0" * 2 ** 20)
+          f.write(b"\0" * 2**20)
           f.flush()
     stop_code = launch.wait(timeout=180)
     text = read_log(log)
@@ -418,7 +510,9 @@ def test_disk_filling_up_mid_run_stops_and_the_kept_checkpoint_resumes(fork_cont
     kept = finalized_steps(listing(workdir))
     assert kept and kept[-1] >= 3 and "TRAINING DONE" not in text
     step, state, _ = restore_final(crash_setup["config"], workdir)
-    assert step == kept[-1] and all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
+    assert step == kept[-1] and all(
+      np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state)
+    )
     os.remove(filler)
     code = Launch(fork_context, crash_setup, workdir, log).wait()
     assert code == 0, read_log(log)[-3000:]
@@ -426,8 +520,10 @@ def test_disk_filling_up_mid_run_stops_and_the_kept_checkpoint_resumes(fork_cont
     _, state_a, _ = restore_final(crash_setup["config"], reference["workdir"])
     _, state_b, _ = restore_final(crash_setup["config"], workdir)
     assert_bitwise_equal(state_b.params, state_a.params, "params after a full disk and a restart")
-    print(f"\ndisk filled after checkpoint {kept[-1]}: the run stopped (exit code {stop_code}, ENOSPC in its log), "
-          f"checkpoints {kept} restorable; after freeing space the restart resumed at {kept[-1]} and matched")
+    print(
+      f"\ndisk filled after checkpoint {kept[-1]}: the run stopped (exit code {stop_code}, ENOSPC in its log), "
+      f"checkpoints {kept} restorable; after freeing space the restart resumed at {kept[-1]} and matched"
+    )
 
 
 # ----------------------------------------------------------------------------- no unpickling
@@ -479,7 +575,9 @@ def test_checkpoint_restore_unpickles_nothing(crash_setup, reference):
   assert events == [], f"restoring a checkpoint unpickled {events[:3]}"
 
 
-@pytest.mark.parametrize("item", ["data/metadata", "config/metadata", "state/_METADATA", "_CHECKPOINT_METADATA"])
+@pytest.mark.parametrize(
+  "item", ["data/metadata", "config/metadata", "state/_METADATA", "_CHECKPOINT_METADATA"]
+)
 def test_crafted_pickle_in_a_checkpoint_is_never_unpickled(crash_setup, reference, tmp_path, item):
   workdir = tmp_path / "tampered"
   shutil.copytree(reference["workdir"] / "checkpoints", workdir / "checkpoints")
@@ -491,7 +589,7 @@ def test_crafted_pickle_in_a_checkpoint_is_never_unpickled(crash_setup, referenc
     try:
       restore_final(crash_setup["config"], workdir)
       outcome = "restored (the tampered file is not needed for the state)"
-    except Exception as e:  # pylint: disable=broad-except
+    except Exception as e:
       outcome = f"refused: {type(e).__name__}: {str(e)[:200]}"
   assert not marker.exists(), "the pickle payload ran"
   assert events == []
@@ -508,20 +606,33 @@ def _torch():
 @pytest.mark.parametrize("layout", ["single", "sharded"])
 def test_pytorch_model_bin_with_a_payload_is_refused(tmp_path, layout):
   torch = _torch()
-  from alfsum_jax.models import t5_hf  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.models import t5_hf
+
   marker = tmp_path / "pwned"
   ckpt = tmp_path / "t5_evil"
   ckpt.mkdir()
-  (ckpt / "config.json").write_text(json.dumps({
-      "model_type": "t5", "vocab_size": 32, "d_model": 8, "d_kv": 4, "d_ff": 16, "num_layers": 1,
-      "num_heads": 2, "feed_forward_proj": "relu"}))
+  (ckpt / "config.json").write_text(
+    json.dumps(
+      {
+        "model_type": "t5",
+        "vocab_size": 32,
+        "d_model": 8,
+        "d_kv": 4,
+        "d_ff": 16,
+        "num_layers": 1,
+        "num_heads": 2,
+        "feed_forward_proj": "relu",
+      }
+    )
+  )
   state = {"shared.weight": torch.zeros(32, 8), "evil": MarkerPayload(str(marker))}
   if layout == "single":
     torch.save(state, ckpt / "pytorch_model.bin")
   else:
     torch.save(state, ckpt / "pytorch_model-00001-of-00001.bin")
-    (ckpt / "pytorch_model.bin.index.json").write_text(json.dumps(
-        {"weight_map": {"shared.weight": "pytorch_model-00001-of-00001.bin"}}))
+    (ckpt / "pytorch_model.bin.index.json").write_text(
+      json.dumps({"weight_map": {"shared.weight": "pytorch_model-00001-of-00001.bin"}})
+    )
   calls = []
   real_load = torch.load
 
@@ -537,14 +648,15 @@ def test_pytorch_model_bin_with_a_payload_is_refused(tmp_path, layout):
   assert "weights_only" in str(info.value) or "Unsupported global" in str(info.value), info.value
   assert not marker.exists(), "the pickle payload ran"
   path = ckpt / ("pytorch_model.bin" if layout == "single" else "pytorch_model-00001-of-00001.bin")
-  real_load(path, weights_only=False)   # the payload is live: an unsafe load runs it
+  real_load(path, weights_only=False)  # the payload is live: an unsafe load runs it
   assert marker.exists()
 
 
 @pytest.mark.filterwarnings("ignore:Detected pickle protocol")
 def test_feat_conv_with_a_payload_is_refused(tmp_path):
   torch = _torch()
-  from alfsum_jax.data import features  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import features
+
   marker = tmp_path / "pwned"
   path = tmp_path / "feat_conv.pt"
   torch.save(MarkerPayload(str(marker)), path)

@@ -34,9 +34,9 @@ import pytest
 from alfsum_jax import config_lib, flops, optim, sharding, steps
 from alfsum_jax.models import registry, t5
 
-STEPS = 5             # train steps compared across device counts
+STEPS = 5  # train steps compared across device counts
 GLOBAL_BATCH = 16
-VOCAB = 512           # the embedding is big enough (512 x 64) to be FSDP-sharded
+VOCAB = 512  # the embedding is big enough (512 x 64) to be FSDP-sharded
 TOL = 1e-5
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -52,8 +52,15 @@ def tiny_t5_config(dropout_rate: float = 0.1, vocab_size: int = VOCAB):
   return t5.T5Config(vocab_size=vocab_size, dropout_rate=dropout_rate, **sizes)
 
 
-def make_batches(num: int, rows: int = GLOBAL_BATCH, src: int = 24, tgt: int = 12, vocab: int = VOCAB,
-                 seed: int = 0, padding_rows: int = 2) -> list[dict[str, np.ndarray]]:
+def make_batches(
+  num: int,
+  rows: int = GLOBAL_BATCH,
+  src: int = 24,
+  tgt: int = 12,
+  vocab: int = VOCAB,
+  seed: int = 0,
+  padding_rows: int = 2,
+) -> list[dict[str, np.ndarray]]:
   """Model batches (models/interface.py layout) of random lengths; the last rows are eval-style
   padding (``example_valid`` False, zero loss weight)."""
   rng = np.random.default_rng(seed)
@@ -63,19 +70,21 @@ def make_batches(num: int, rows: int = GLOBAL_BATCH, src: int = 24, tgt: int = 1
     target = np.zeros((rows, tgt), np.int32)
     for r in range(rows):
       n_src, n_tgt = rng.integers(3, src + 1), rng.integers(2, tgt + 1)
-      enc[r, :n_src - 1] = rng.integers(3, vocab, n_src - 1)
+      enc[r, : n_src - 1] = rng.integers(3, vocab, n_src - 1)
       enc[r, n_src - 1] = 1
-      target[r, :n_tgt - 1] = rng.integers(3, vocab, n_tgt - 1)
+      target[r, : n_tgt - 1] = rng.integers(3, vocab, n_tgt - 1)
       target[r, n_tgt - 1] = 1
     valid = np.ones(rows, bool)
-    valid[rows - padding_rows:] = False
-    out.append({
+    valid[rows - padding_rows :] = False
+    out.append(
+      {
         "encoder_input_tokens": enc,
         "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
         "decoder_target_tokens": target,
         "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
         "example_valid": valid,
-    })
+      }
+    )
   return out
 
 
@@ -94,7 +103,7 @@ def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) ->
   # would hide the rounding-level agreement this comparison is about.
   module = t5.T5(dataclasses.replace(tiny_t5_config(), feed_forward_proj="gated-gelu"))
   tx, lr_fn = optim.make_optimizer(base_optimizer_config(warmup_steps=2, learning_rate=3e-3), 20)
-  mesh = sharding.make_mesh(mesh_data, mesh_fsdp, devices=jax.devices()[:mesh_data * mesh_fsdp])
+  mesh = sharding.make_mesh(mesh_data, mesh_fsdp, devices=jax.devices()[: mesh_data * mesh_fsdp])
   batches = make_batches(num_steps)
   rng = jax.random.PRNGKey(0)
 
@@ -105,11 +114,17 @@ def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) ->
   state_shardings = sharding.state_shardings(abstract, mesh)
   batch_sharding, repl = sharding.batch_sharding(mesh), sharding.replicated(mesh)
   state = jax.jit(init_fn, out_shardings=state_shardings)(rng)
-  train_step = jax.jit(steps.make_train_step(module, tx, learning_rate_fn=lr_fn),
-                       in_shardings=(state_shardings, batch_sharding, repl),
-                       out_shardings=(state_shardings, repl), donate_argnums=0)
-  sharded_leaves = [jax.tree_util.keystr(path) for path, s in
-                    jax.tree_util.tree_leaves_with_path(state_shardings.params) if "fsdp" in tuple(s.spec)]
+  train_step = jax.jit(
+    steps.make_train_step(module, tx, learning_rate_fn=lr_fn),
+    in_shardings=(state_shardings, batch_sharding, repl),
+    out_shardings=(state_shardings, repl),
+    donate_argnums=0,
+  )
+  sharded_leaves = [
+    jax.tree_util.keystr(path)
+    for path, s in jax.tree_util.tree_leaves_with_path(state_shardings.params)
+    if "fsdp" in tuple(s.spec)
+  ]
   losses, grad_norms = [], []
   for batch in batches:
     state, metrics = train_step(state, sharding.global_batch(batch, mesh), jax.random.PRNGKey(1))
@@ -118,11 +133,16 @@ def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) ->
     grad_norms.append(float(metrics["grad_norm"]))
   embedding = state.params["shared"]["embedding"]
   return {
-      "mesh": {"data": mesh_data, "fsdp": mesh_fsdp}, "devices": len(mesh.devices.flat),
-      "losses": losses, "grad_norms": grad_norms, "sharded_param_leaves": sharded_leaves,
-      "embedding_devices": len(embedding.sharding.device_set),
-      "embedding_shard_shape": list(embedding.addressable_shards[0].data.shape),
-      "param_abs_sum": float(sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(state.params))),
+    "mesh": {"data": mesh_data, "fsdp": mesh_fsdp},
+    "devices": len(mesh.devices.flat),
+    "losses": losses,
+    "grad_norms": grad_norms,
+    "sharded_param_leaves": sharded_leaves,
+    "embedding_devices": len(embedding.sharding.device_set),
+    "embedding_shard_shape": list(embedding.addressable_shards[0].data.shape),
+    "param_abs_sum": float(
+      sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(state.params))
+    ),
   }
 
 
@@ -131,7 +151,7 @@ def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) ->
 B, T, V = 2, 3, 5
 LOGITS = np.random.default_rng(3).normal(size=(B, T, V)).astype(np.float32) * 2.0
 TARGETS = np.array([[2, 4, 1], [0, 3, 0]], np.int32)
-WEIGHTS = np.array([[1, 1, 1], [1, 1, 0]], np.float32)   # the last token is padding
+WEIGHTS = np.array([[1, 1, 1], [1, 1, 0]], np.float32)  # the last token is padding
 
 
 def hand_token_loss(logits_v, target, eps, z_coef):
@@ -140,7 +160,7 @@ def hand_token_loss(logits_v, target, eps, z_coef):
   log_z = math.log(sum(math.exp(x) for x in logits_v))
   q = [(1.0 - eps) * (v == target) + eps / len(logits_v) for v in range(len(logits_v))]
   ce = -sum(q_v * (x - log_z) for q_v, x in zip(q, logits_v))
-  return ce + z_coef * log_z ** 2, z_coef * log_z ** 2
+  return ce + z_coef * log_z**2, z_coef * log_z**2
 
 
 def hand_loss(logits, targets, weights, eps=0.0, z_coef=0.0, normalizer=None):
@@ -152,8 +172,12 @@ def hand_loss(logits, targets, weights, eps=0.0, z_coef=0.0, normalizer=None):
       z_total += weights[b, t] * z
       weight += weights[b, t]
       correct += weights[b, t] * (int(np.argmax(logits[b, t])) == targets[b, t])
-  return {"loss": total / (normalizer or weight), "token_loss": total / weight, "z_loss": z_total / weight,
-          "accuracy": correct / weight}
+  return {
+    "loss": total / (normalizer or weight),
+    "token_loss": total / weight,
+    "z_loss": z_total / weight,
+    "accuracy": correct / weight,
+  }
 
 
 def hand_grad(logits, targets, weights, eps=0.0, z_coef=0.0):
@@ -177,42 +201,54 @@ class FixedLogits(nn.Module):
   @nn.compact
   def __call__(self, batch, *, deterministic):
     del deterministic
-    return self.param("logits", lambda rng: jnp.asarray(LOGITS)) + 0.0 * batch["decoder_input_tokens"][..., None]
+    return (
+      self.param("logits", lambda rng: jnp.asarray(LOGITS))
+      + 0.0 * batch["decoder_input_tokens"][..., None]
+    )
 
 
 def _tiny_batch():
-  return {"decoder_input_tokens": np.zeros((B, T), np.int32), "decoder_target_tokens": TARGETS,
-          "decoder_loss_weights": WEIGHTS}
+  return {
+    "decoder_input_tokens": np.zeros((B, T), np.int32),
+    "decoder_target_tokens": TARGETS,
+    "decoder_loss_weights": WEIGHTS,
+  }
 
 
 @pytest.mark.parametrize("eps,z_coef", [(0.0, 0.0), (0.1, 0.0), (0.0, 1e-2), (0.2, 1e-1)])
 def test_token_mean_cross_entropy_matches_hand_computation(eps, z_coef):
   cfg = steps.LossConfig(label_smoothing=eps, z_loss=z_coef)
   batch = {k: jnp.asarray(v) for k, v in _tiny_batch().items()}
-  loss, stats = steps.loss_and_stats(jnp.asarray(LOGITS), batch, cfg, steps._normalizer(batch, cfg))  # pylint: disable=protected-access
+  loss, stats = steps.loss_and_stats(jnp.asarray(LOGITS), batch, cfg, steps._normalizer(batch, cfg))
   want = hand_loss(LOGITS, TARGETS, WEIGHTS, eps, z_coef)
   np.testing.assert_allclose(float(loss), want["loss"], rtol=1e-6)
   np.testing.assert_allclose(float(stats["weight_sum"]), 5.0)
   np.testing.assert_allclose(float(stats["z_loss_sum"]) / 5.0, want["z_loss"], rtol=1e-5, atol=1e-9)
 
 
-@pytest.mark.parametrize("eps,z_coef,factor", [(0.0, 0.0, None), (0.1, 1e-2, None), (0.0, 0.0, 7.0)])
+@pytest.mark.parametrize(
+  "eps,z_coef,factor", [(0.0, 0.0, None), (0.1, 1e-2, None), (0.0, 0.0, 7.0)]
+)
 def test_train_step_loss_metrics_and_gradient_match_hand_computation(eps, z_coef, factor):
   cfg = steps.LossConfig(label_smoothing=eps, z_loss=z_coef, loss_normalizing_factor=factor)
   module = FixedLogits()
-  tx = optax.sgd(1.0)   # update = -grad
+  tx = optax.sgd(1.0)  # update = -grad
   batch = _tiny_batch()
   state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
-  new_state, metrics = jax.jit(steps.make_train_step(module, tx, loss_cfg=cfg))(state, batch, jax.random.PRNGKey(0))
+  new_state, metrics = jax.jit(steps.make_train_step(module, tx, loss_cfg=cfg))(
+    state, batch, jax.random.PRNGKey(0)
+  )
   want = hand_loss(LOGITS, TARGETS, WEIGHTS, eps, z_coef, normalizer=factor)
   for key in ("loss", "token_loss", "z_loss", "accuracy"):
     np.testing.assert_allclose(float(metrics[key]), want[key], rtol=1e-5, atol=1e-8, err_msg=key)
   assert float(metrics["target_tokens"]) == 5.0
-  grad = hand_grad(LOGITS, TARGETS, WEIGHTS, eps, z_coef) * (WEIGHTS.sum() / factor if factor else 1.0)
+  grad = hand_grad(LOGITS, TARGETS, WEIGHTS, eps, z_coef) * (
+    WEIGHTS.sum() / factor if factor else 1.0
+  )
   update = np.asarray(new_state.params["logits"]) - LOGITS
   np.testing.assert_allclose(update, -grad, atol=1e-6)
   assert not update[1, 2].any(), "a padding token (weight 0) must get no gradient"
-  np.testing.assert_allclose(float(metrics["grad_norm"]), np.sqrt((grad ** 2).sum()), rtol=1e-5)
+  np.testing.assert_allclose(float(metrics["grad_norm"]), np.sqrt((grad**2).sum()), rtol=1e-5)
   assert int(new_state.step) == 1
 
 
@@ -220,16 +256,18 @@ def test_padding_tokens_do_not_change_the_loss():
   batch = {k: jnp.asarray(v) for k, v in _tiny_batch().items()}
   cfg = steps.LossConfig()
   other = LOGITS.copy()
-  other[1, 2] = [50.0, -50.0, 3.0, 0.0, 9.0]   # the padding position
-  a, _ = steps.loss_and_stats(jnp.asarray(LOGITS), batch, cfg, steps._normalizer(batch, cfg))  # pylint: disable=protected-access
-  b, _ = steps.loss_and_stats(jnp.asarray(other), batch, cfg, steps._normalizer(batch, cfg))  # pylint: disable=protected-access
+  other[1, 2] = [50.0, -50.0, 3.0, 0.0, 9.0]  # the padding position
+  a, _ = steps.loss_and_stats(jnp.asarray(LOGITS), batch, cfg, steps._normalizer(batch, cfg))
+  b, _ = steps.loss_and_stats(jnp.asarray(other), batch, cfg, steps._normalizer(batch, cfg))
   assert float(a) == float(b)
 
 
 def test_eval_step_sums_and_counts_only_valid_rows():
   batch = dict(_tiny_batch(), example_valid=np.array([True, False]))
   batch["decoder_loss_weights"] = WEIGHTS * batch["example_valid"][:, None]
-  stats = jax.jit(steps.make_eval_step(FixedLogits()))({"params": {"logits": jnp.asarray(LOGITS)}}, batch)
+  stats = jax.jit(steps.make_eval_step(FixedLogits()))(
+    {"params": {"logits": jnp.asarray(LOGITS)}}, batch
+  )
   want = hand_loss(LOGITS[:1], TARGETS[:1], WEIGHTS[:1])
   np.testing.assert_allclose(float(stats["loss_sum"]), want["loss"] * 3, rtol=1e-5)
   assert float(stats["weight_sum"]) == 3.0 and float(stats["examples"]) == 1.0
@@ -240,13 +278,17 @@ def test_eval_step_sums_and_counts_only_valid_rows():
 
 @pytest.fixture(scope="module")
 def tiny_t5_no_dropout():
-  return t5.T5(tiny_t5_config(dropout_rate=0.0))   # dropout masks depend on the micro-batch split
+  return t5.T5(tiny_t5_config(dropout_rate=0.0))  # dropout masks depend on the micro-batch split
 
 
 def test_gradient_accumulation_gives_the_same_update(tiny_t5_no_dropout):
   module = tiny_t5_no_dropout
-  tx, _ = optim.make_optimizer(base_optimizer_config(name="sgd", b1=0.9, learning_rate=0.5, warmup_steps=0,
-                                                     schedule="constant", grad_clip=0.0), 10)
+  tx, _ = optim.make_optimizer(
+    base_optimizer_config(
+      name="sgd", b1=0.9, learning_rate=0.5, warmup_steps=0, schedule="constant", grad_clip=0.0
+    ),
+    10,
+  )
   [batch] = make_batches(1, rows=8, padding_rows=1)
   # Uneven micro-batches: the first half has ~3x the target tokens of the second, so a
   # per-micro-batch mean (instead of one normalizer for the whole batch) would be caught.
@@ -262,9 +304,11 @@ def test_gradient_accumulation_gives_the_same_update(tiny_t5_no_dropout):
     np.testing.assert_allclose(m2[key], m1[key], rtol=TOL, atol=TOL, err_msg=key)
   update1 = jax.tree.map(lambda new, old: new - old, s1.params, state.params)
   update2 = jax.tree.map(lambda new, old: new - old, s2.params, state.params)
-  max_diff = max(jax.tree.leaves(jax.tree.map(lambda a, b: float(np.max(np.abs(a - b))), update1, update2)))
+  max_diff = max(
+    jax.tree.leaves(jax.tree.map(lambda a, b: float(np.max(np.abs(a - b))), update1, update2))
+  )
   assert max_diff < TOL, f"accum_steps=2 update differs from accum_steps=1 by {max_diff}"
-  assert float(m1["update_norm"]) > 1e-3   # the step really moved the parameters
+  assert float(m1["update_norm"]) > 1e-3  # the step really moved the parameters
 
 
 def test_accumulation_rejects_an_indivisible_batch(tiny_t5_no_dropout):
@@ -272,25 +316,39 @@ def test_accumulation_rejects_an_indivisible_batch(tiny_t5_no_dropout):
   [batch] = make_batches(1, rows=6)
   state = steps.init_state(tiny_t5_no_dropout, tx, batch, jax.random.PRNGKey(0))
   with pytest.raises(ValueError, match="not divisible by accum_steps=4"):
-    steps.make_train_step(tiny_t5_no_dropout, tx, accum_steps=4)(state, batch, jax.random.PRNGKey(0))
+    steps.make_train_step(tiny_t5_no_dropout, tx, accum_steps=4)(
+      state, batch, jax.random.PRNGKey(0)
+    )
 
 
 # ---- 1 device vs 8 fake CPU devices (data parallel and FSDP)
 
 
 def _start_helper(device_count: int, meshes: str) -> subprocess.Popen:
-  env = dict(os.environ, JAX_PLATFORMS="cpu", HF_HUB_OFFLINE="1",
-             XLA_FLAGS=f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} --xla_force_host_platform_device_count={device_count}")
+  env = dict(
+    os.environ,
+    JAX_PLATFORMS="cpu",
+    HF_HUB_OFFLINE="1",
+    XLA_FLAGS=f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} --xla_force_host_platform_device_count={device_count}",
+  )
   env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
-  return subprocess.Popen([sys.executable, os.path.abspath(__file__), "multidevice", "--meshes", meshes],
-                          env=env, cwd=REPO_ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+  return subprocess.Popen(
+    [sys.executable, os.path.abspath(__file__), "multidevice", "--meshes", meshes],
+    env=env,
+    cwd=REPO_ROOT,
+    stdout=subprocess.PIPE,
+    stderr=subprocess.PIPE,
+    text=True,
+  )
 
 
 def _helper_result(proc: subprocess.Popen, device_count: int) -> dict:
   stdout, stderr = proc.communicate(timeout=900)
-  assert proc.returncode == 0, f"helper failed ({proc.returncode}):\n{stdout[-3000:]}\n{stderr[-5000:]}"
+  assert proc.returncode == 0, (
+    f"helper failed ({proc.returncode}):\n{stdout[-3000:]}\n{stderr[-5000:]}"
+  )
   [line] = [l for l in stdout.splitlines() if l.startswith("RESULT ")]
-  result = json.loads(line[len("RESULT "):])
+  result = json.loads(line[len("RESULT ") :])
   assert result["device_count"] == device_count
   return result
 
@@ -314,16 +372,20 @@ def test_one_device_and_eight_devices_give_the_same_losses():
   assert "['shared']['embedding']" in fsdp["sharded_param_leaves"]
   assert any("mlp" in leaf for leaf in fsdp["sharded_param_leaves"]), fsdp["sharded_param_leaves"]
   assert fsdp["embedding_shard_shape"] == [VOCAB // 2, 64]
-  assert single["losses"][-1] < single["losses"][0]   # it trains
+  assert single["losses"][-1] < single["losses"][0]  # it trains
   report = {}
   for name, run in (("data=8", data_parallel), ("data=4,fsdp=2", fsdp)):
     loss_diff = float(np.max(np.abs(np.subtract(run["losses"], single["losses"]))))
     report[name] = loss_diff
     assert loss_diff < TOL, f"{name}: losses {run['losses']} vs 1 device {single['losses']}"
     np.testing.assert_allclose(run["grad_norms"], single["grad_norms"], rtol=1e-4, err_msg=name)
-    np.testing.assert_allclose(run["param_abs_sum"], single["param_abs_sum"], rtol=1e-5, err_msg=name)
-  print(f"\n1 vs 8 devices, {STEPS} steps, max |loss diff|: {report}; losses {single['losses']}; "
-        f"{elapsed:.1f} s")
+    np.testing.assert_allclose(
+      run["param_abs_sum"], single["param_abs_sum"], rtol=1e-5, err_msg=name
+    )
+  print(
+    f"\n1 vs 8 devices, {STEPS} steps, max |loss diff|: {report}; losses {single['losses']}; "
+    f"{elapsed:.1f} s"
+  )
 
 
 # ---- optimizers and schedules
@@ -331,52 +393,83 @@ def test_one_device_and_eight_devices_give_the_same_losses():
 
 def test_warmup_then_cosine_schedule_values():
   peak, warmup, total, final = 1e-3, 10, 110, 0.05
-  lr = optim.make_schedule(base_optimizer_config(learning_rate=peak, warmup_steps=warmup, schedule="cosine",
-                                                 final_lr_fraction=final), total)
+  lr = optim.make_schedule(
+    base_optimizer_config(
+      learning_rate=peak, warmup_steps=warmup, schedule="cosine", final_lr_fraction=final
+    ),
+    total,
+  )
 
-  def cosine(step):   # closed form: linear warmup, then cosine from peak to final * peak over 100 steps
+  def cosine(
+    step,
+  ):  # closed form: linear warmup, then cosine from peak to final * peak over 100 steps
     t = (step - warmup) / (total - warmup)
     return peak * (final + (1 - final) * 0.5 * (1 + math.cos(math.pi * t)))
 
-  expected = {0: 0.0, 1: peak / 10, 5: peak / 2, 10: peak, 35: cosine(35), 60: cosine(60),
-              85: cosine(85), 110: peak * final, 500: peak * final}
+  expected = {
+    0: 0.0,
+    1: peak / 10,
+    5: peak / 2,
+    10: peak,
+    35: cosine(35),
+    60: cosine(60),
+    85: cosine(85),
+    110: peak * final,
+    500: peak * final,
+  }
   for step, want in expected.items():
     np.testing.assert_allclose(float(lr(step)), want, rtol=1e-5, atol=1e-12, err_msg=f"step {step}")
   np.testing.assert_allclose(cosine(60), peak * (final + (1 - final) / 2))
 
 
-@pytest.mark.parametrize("schedule,checks", [
+@pytest.mark.parametrize(
+  "schedule,checks",
+  [
     ("constant", {0: 0.0, 2: 0.5, 4: 1.0, 50: 1.0, 100: 1.0}),
     ("linear", {4: 1.0, 52: 1.0 - 0.5 * 0.9, 100: 0.1, 200: 0.1}),
-    ("rsqrt", {4: 1.0, 16: 0.5, 64: 0.25}),   # peak * sqrt(warmup / step) after warmup
-])
+    ("rsqrt", {4: 1.0, 16: 0.5, 64: 0.25}),  # peak * sqrt(warmup / step) after warmup
+  ],
+)
 def test_other_schedules(schedule, checks):
-  lr = optim.make_schedule(base_optimizer_config(learning_rate=1.0, warmup_steps=4, schedule=schedule,
-                                                 final_lr_fraction=0.1), 100)
+  lr = optim.make_schedule(
+    base_optimizer_config(
+      learning_rate=1.0, warmup_steps=4, schedule=schedule, final_lr_fraction=0.1
+    ),
+    100,
+  )
   for step, want in checks.items():
     np.testing.assert_allclose(float(lr(step)), want, rtol=1e-5, err_msg=f"{schedule} step {step}")
 
 
 def test_no_warmup_starts_at_peak():
-  lr = optim.make_schedule(base_optimizer_config(learning_rate=2.0, warmup_steps=0, schedule="cosine"), 10)
+  lr = optim.make_schedule(
+    base_optimizer_config(learning_rate=2.0, warmup_steps=0, schedule="cosine"), 10
+  )
   np.testing.assert_allclose(float(lr(0)), 2.0)
 
 
 @pytest.mark.parametrize("name", optim.OPTIMIZERS)
 def test_every_optimizer_builds_and_updates(name):
-  tx, lr = optim.make_optimizer(base_optimizer_config(name=name, warmup_steps=0, schedule="constant",
-                                                      learning_rate=0.1), 10)
+  tx, lr = optim.make_optimizer(
+    base_optimizer_config(name=name, warmup_steps=0, schedule="constant", learning_rate=0.1), 10
+  )
   params = {"w": jnp.ones((4, 3)), "b": jnp.zeros((3,))}
   grads = {"w": jnp.full((4, 3), 0.5), "b": jnp.full((3,), -0.5)}
   updates, _ = jax.jit(tx.update)(grads, tx.init(params), params)
   assert all(np.isfinite(np.asarray(u)).all() for u in jax.tree.leaves(updates))
-  assert float(updates["b"][0]) > 0 and float(updates["w"][0, 0]) < 0, "a step goes against the gradient"
+  assert float(updates["b"][0]) > 0 and float(updates["w"][0, 0]) < 0, (
+    "a step goes against the gradient"
+  )
   assert float(lr(3)) == pytest.approx(0.1)
 
 
 def test_grad_clip_bounds_the_update():
-  tx, _ = optim.make_optimizer(base_optimizer_config(name="sgd", b1=0.0, learning_rate=1.0, warmup_steps=0,
-                                                     schedule="constant", grad_clip=1.0), 10)
+  tx, _ = optim.make_optimizer(
+    base_optimizer_config(
+      name="sgd", b1=0.0, learning_rate=1.0, warmup_steps=0, schedule="constant", grad_clip=1.0
+    ),
+    10,
+  )
   params = {"w": jnp.zeros((10,))}
   updates, _ = tx.update({"w": jnp.full((10,), 100.0)}, tx.init(params), params)
   np.testing.assert_allclose(float(optax.global_norm(updates)), 1.0, rtol=1e-5)
@@ -402,12 +495,29 @@ def _xla_flops(fn, *args) -> float:
 
 
 FLOP_CASES = {
-    # matmul-dominated (d_kv 64, d_ff 1024): element-wise work is < 1% of XLA's count
-    "matmul_heavy": (dict(d_model=256, d_kv=64, num_heads=4, d_ff=1024, num_layers=2, vocab_size=2048), 0.02),
-    "smoke_tiny": (dict(d_model=64, d_kv=16, num_heads=4, d_ff=128, num_layers=2, vocab_size=300), 0.10),
-    "gated_untied_1enc_2dec": (dict(d_model=128, d_kv=32, num_heads=4, d_ff=512, num_layers=1,
-                                    num_decoder_layers=2, vocab_size=1000, feed_forward_proj="gated-gelu",
-                                    tie_word_embeddings=False), 0.10),
+  # matmul-dominated (d_kv 64, d_ff 1024): element-wise work is < 1% of XLA's count
+  "matmul_heavy": (
+    dict(d_model=256, d_kv=64, num_heads=4, d_ff=1024, num_layers=2, vocab_size=2048),
+    0.02,
+  ),
+  "smoke_tiny": (
+    dict(d_model=64, d_kv=16, num_heads=4, d_ff=128, num_layers=2, vocab_size=300),
+    0.10,
+  ),
+  "gated_untied_1enc_2dec": (
+    dict(
+      d_model=128,
+      d_kv=32,
+      num_heads=4,
+      d_ff=512,
+      num_layers=1,
+      num_decoder_layers=2,
+      vocab_size=1000,
+      feed_forward_proj="gated-gelu",
+      tie_word_embeddings=False,
+    ),
+    0.10,
+  ),
 }
 
 
@@ -416,12 +526,16 @@ def test_t5_flops_match_xla_cost_analysis(case):
   sizes, tol = FLOP_CASES[case]
   cfg = t5.T5Config(dropout_rate=0.0, **sizes)
   module = t5.T5(cfg)
-  batch_size, src, tgt = 2, 64, 32   # src != tgt: a swapped length would show
-  batch = {"encoder_input_tokens": jnp.ones((batch_size, src), jnp.int32),
-           "decoder_input_tokens": jnp.ones((batch_size, tgt), jnp.int32),
-           "decoder_target_tokens": jnp.ones((batch_size, tgt), jnp.int32),
-           "decoder_loss_weights": jnp.ones((batch_size, tgt), jnp.float32)}
-  params = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), batch, deterministic=True))["params"]
+  batch_size, src, tgt = 2, 64, 32  # src != tgt: a swapped length would show
+  batch = {
+    "encoder_input_tokens": jnp.ones((batch_size, src), jnp.int32),
+    "decoder_input_tokens": jnp.ones((batch_size, tgt), jnp.int32),
+    "decoder_target_tokens": jnp.ones((batch_size, tgt), jnp.int32),
+    "decoder_loss_weights": jnp.ones((batch_size, tgt), jnp.float32),
+  }
+  params = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), batch, deterministic=True))[
+    "params"
+  ]
   xla = _xla_flops(lambda p, b: module.apply({"params": p}, b, deterministic=True), params, batch)
   ours = flops.t5_forward_flops(cfg, batch_size, src, tgt)
   # The analytic count has only the matmuls; XLA also counts the element-wise work.
@@ -432,7 +546,9 @@ def test_t5_flops_match_xla_cost_analysis(case):
     tx = optax.sgd(0.1)
     state = jax.eval_shape(lambda: steps.init_state(module, tx, batch, jax.random.PRNGKey(0)))
     xla_step = _xla_flops(steps.make_train_step(module, tx), state, batch, jax.random.PRNGKey(0))
-    assert 0.9 * xla_step <= step_flops <= 1.001 * xla_step, f"train step: {step_flops:.4g} vs XLA {xla_step:.4g}"
+    assert 0.9 * xla_step <= step_flops <= 1.001 * xla_step, (
+      f"train step: {step_flops:.4g} vs XLA {xla_step:.4g}"
+    )
 
 
 # ----------------------------------------------------------------------------- the subprocess helper
@@ -455,11 +571,20 @@ if __name__ == "__main__":
 
 
 def test_batch_norm_statistics_are_carried_by_the_shared_step():
-  from alfsum_jax.data import features  # pylint: disable=import-outside-toplevel
-  from alfsum_jax.models import rnn  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import features
+  from alfsum_jax.models import rnn
+
   batch = features.make_learnable_batch(8, channels=16, seed=0)
-  cfg = rnn.RNNConfig(vocab_size=16, conv_channels=(8, 4), hidden=16, num_layers=1, embed_dim=16,
-                      decoder_input_dim=16, dropout=0.0, batch_norm=True)
+  cfg = rnn.RNNConfig(
+    vocab_size=16,
+    conv_channels=(8, 4),
+    hidden=16,
+    num_layers=1,
+    embed_dim=16,
+    decoder_input_dim=16,
+    dropout=0.0,
+    batch_norm=True,
+  )
   module = rnn.FrameSeq2Seq(cfg)
   tx = optax.adam(1e-2)
   state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
@@ -477,5 +602,7 @@ def test_batch_norm_statistics_are_carried_by_the_shared_step():
   assert np.isfinite(float(stats["loss_sum"]))
   # accumulation carries the statistics through the micro-batches too
   acc = jax.jit(steps.make_train_step(module, tx, accum_steps=2))
-  state2, _ = acc(steps.init_state(module, tx, batch, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1))
+  state2, _ = acc(
+    steps.init_state(module, tx, batch, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1)
+  )
   assert jax.tree.structure(state2.model_state) == jax.tree.structure(state.model_state)

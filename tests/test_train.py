@@ -23,6 +23,7 @@ import subprocess
 import sys
 import time
 
+from alfred_sample import small_alfred_sample
 import jax
 import ml_collections
 import numpy as np
@@ -30,19 +31,30 @@ import pytest
 
 from alfsum_jax import checkpointing, metric_writers, optim, runner, sharding, train
 from alfsum_jax.data import pipeline
-from alfred_sample import small_alfred_sample
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-N = 3   # steps before the restart; the uninterrupted run has 2N
-METRIC_FIELDS = [f"{protocol}/{name}" for protocol in ("single", "multi")
-                 for name in ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision", "bleu1",
-                              "sacrebleu")] + ["loss", "num_examples"]
+N = 3  # steps before the restart; the uninterrupted run has 2N
+METRIC_FIELDS = [
+  f"{protocol}/{name}"
+  for protocol in ("single", "multi")
+  for name in (
+    "rouge1_recall",
+    "rouge2_recall",
+    "rougeL_f1",
+    "bleu",
+    "bleu1_precision",
+    "bleu1",
+    "sacrebleu",
+  )
+] + ["loss", "num_examples"]
 _GLOBAL_BATCH = sharding.global_batch
 
 
 def load_config(arg: str = "", path: str = "configs/t5.py") -> ml_collections.ConfigDict:
   """``get_config(arg)`` of a config file, as ``--config path:arg`` gives it (unlocked)."""
-  spec = importlib.util.spec_from_file_location(f"config_{abs(hash(path))}", os.path.join(REPO_ROOT, path))
+  spec = importlib.util.spec_from_file_location(
+    f"config_{abs(hash(path))}", os.path.join(REPO_ROOT, path)
+  )
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
   return module.get_config(arg or None)
@@ -100,7 +112,9 @@ class BatchRecorder:
     return _GLOBAL_BATCH(batch, mesh)
 
 
-def run_train(config, workdir: str, recorder: BatchRecorder | None = None, **patches) -> tuple[dict, str]:
+def run_train(
+  config, workdir: str, recorder: BatchRecorder | None = None, **patches
+) -> tuple[dict, str]:
   """``train.train_and_evaluate`` with its stdout captured (and echoed); returns (metrics, stdout)."""
   out = io.StringIO()
   try:
@@ -120,9 +134,11 @@ def restore_state(config, workdir: str, step: int | None = None):
   """``(step, state as numpy, data iterator state)`` of a checkpoint, restored as train.py does."""
   exp = train.build_experiment(config)
   tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
-  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))  # pylint: disable=protected-access
+  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))
   manager = checkpointing.make_manager(workdir, async_save=False)
-  step, state, data = checkpointing.restore(manager, checkpointing.abstract_like(abstract, shardings), step)
+  step, state, data = checkpointing.restore(
+    manager, checkpointing.abstract_like(abstract, shardings), step
+  )
   return step, jax.device_get(state), data
 
 
@@ -135,12 +151,18 @@ def assert_trees_equal(a, b, what: str):
   leaves_b, tree_b = jax.tree.flatten(b)
   assert tree_a == tree_b, f"{what}: different tree structures"
   paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(a)]
-  unequal = [p for p, x, y in zip(paths, leaves_a, leaves_b) if not np.array_equal(np.asarray(x), np.asarray(y))]
+  unequal = [
+    p
+    for p, x, y in zip(paths, leaves_a, leaves_b)
+    if not np.array_equal(np.asarray(x), np.asarray(y))
+  ]
   assert not unequal, f"{what}: {len(unequal)} of {len(paths)} leaves differ, e.g. {unequal[:3]}"
 
 
 def train_losses(workdir: str) -> dict[int, float]:
-  return {r["step"]: r["train/loss"] for r in metric_writers.read_metrics(workdir) if "train/loss" in r}
+  return {
+    r["step"]: r["train/loss"] for r in metric_writers.read_metrics(workdir) if "train/loss" in r
+  }
 
 
 # ----------------------------------------------------------------------------- resume
@@ -156,14 +178,22 @@ def resume_runs(synthetic_data, tmp_path_factory):
   runs["full"] = {"workdir": str(root / "full"), "recorder": BatchRecorder()}
   runs["full"]["output"] = run_train(config, runs["full"]["workdir"], runs["full"]["recorder"])[1]
 
-  part = runs["part"] = {"workdir": str(root / "part"), "recorder": BatchRecorder(),
-                         "restart_recorder": BatchRecorder()}
-  run_train(synthetic_config(synthetic_data.data_dir, num_train_steps=N), part["workdir"], part["recorder"])
+  part = runs["part"] = {
+    "workdir": str(root / "part"),
+    "recorder": BatchRecorder(),
+    "restart_recorder": BatchRecorder(),
+  }
+  run_train(
+    synthetic_config(synthetic_data.data_dir, num_train_steps=N), part["workdir"], part["recorder"]
+  )
   part["steps_before_restart"] = checkpoint_steps(part["workdir"])
   part["output"] = run_train(config, part["workdir"], part["restart_recorder"])[1]
 
-  crash = runs["crash"] = {"workdir": str(root / "crash"), "recorder": BatchRecorder(fail_call=N + 2),
-                           "restart_recorder": BatchRecorder()}
+  crash = runs["crash"] = {
+    "workdir": str(root / "crash"),
+    "recorder": BatchRecorder(fail_call=N + 2),
+    "restart_recorder": BatchRecorder(),
+  }
   with pytest.raises(Preempted):
     run_train(config, crash["workdir"], crash["recorder"])
   crash["steps_before_restart"] = checkpoint_steps(crash["workdir"])
@@ -182,13 +212,17 @@ def test_resume_gives_bitwise_the_uninterrupted_state(resume_runs, name):
   step_b, state_b, data_b = restore_state(config, run["workdir"])
   assert step_a == step_b == 2 * N and int(state_b.step) == 2 * N
   assert_trees_equal(state_b.params, state_a.params, f"{name}: params after 2N steps")
-  assert_trees_equal(state_b.opt_state, state_a.opt_state, f"{name}: optimizer state after 2N steps")
+  assert_trees_equal(
+    state_b.opt_state, state_a.opt_state, f"{name}: optimizer state after 2N steps"
+  )
   assert data_b == data_a, f"{name}: data iterator state after 2N steps"
   losses_a, losses_b = train_losses(full["workdir"]), train_losses(run["workdir"])
   assert set(losses_a) == set(range(1, 2 * N + 1))
   assert all(losses_b[s] == losses_a[s] for s in range(N + 1, 2 * N + 1)), (losses_a, losses_b)
-  print(f"\n{name}: resumed at step {N}, all {len(jax.tree.leaves(state_a))} state leaves bitwise equal "
-        f"after {2 * N} steps")
+  print(
+    f"\n{name}: resumed at step {N}, all {len(jax.tree.leaves(state_a))} state leaves bitwise equal "
+    f"after {2 * N} steps"
+  )
 
 
 @pytest.mark.parametrize("name", ["part", "crash"])
@@ -203,7 +237,9 @@ def test_resume_continues_the_data_iterator(resume_runs, name):
     for key in full_batches[i]:
       assert np.array_equal(batch[key], full_batches[i][key]), f"{name}: batch {i + 1}, {key}"
   # ... and not simply the start of the data again.
-  assert not np.array_equal(after[0]["decoder_target_tokens"], full_batches[0]["decoder_target_tokens"])
+  assert not np.array_equal(
+    after[0]["decoder_target_tokens"], full_batches[0]["decoder_target_tokens"]
+  )
   _, _, data_full_n = restore_state(resume_runs["config"], full["workdir"], step=N)
   _, _, data_run_n = restore_state(resume_runs["config"], run["workdir"], step=N)
   assert data_run_n == data_full_n
@@ -214,13 +250,21 @@ def test_training_writes_metrics_tensorboard_and_curves(resume_runs):
   rows = metric_writers.read_metrics(workdir)
   steps_logged = [r["step"] for r in rows if "train/loss" in r]
   assert steps_logged == list(range(1, 2 * N + 1))
-  for key in ("train/loss", "train/accuracy", "train/grad_norm", "train/learning_rate", "train/steps_per_sec",
-              "train/tokens_per_sec", "train/tflops_per_sec"):
+  for key in (
+    "train/loss",
+    "train/accuracy",
+    "train/grad_norm",
+    "train/learning_rate",
+    "train/steps_per_sec",
+    "train/tokens_per_sec",
+    "train/tflops_per_sec",
+  ):
     assert all(key in r and math.isfinite(r[key]) for r in rows if "train/loss" in r), key
   assert all(r["train/tflops_per_sec"] > 0 for r in rows if "train/loss" in r)
   events = glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*"))
   assert events and all(os.path.getsize(e) > 0 for e in events)
-  from tensorboard.backend.event_processing import event_accumulator  # pylint: disable=import-outside-toplevel
+  from tensorboard.backend.event_processing import event_accumulator
+
   acc = event_accumulator.EventAccumulator(os.path.join(workdir, "tensorboard"))
   acc.Reload()
   tags = acc.Tags()
@@ -239,7 +283,9 @@ def test_training_writes_metrics_tensorboard_and_curves(resume_runs):
 def test_non_finite_loss_stops_with_the_last_good_checkpoint(synthetic_data, tmp_path):
   # NaN at step 5; logged every 4 steps and checkpointed every 2: the NaN sits in the
   # un-logged window (5, 6) and must be caught before the step-6 checkpoint is written.
-  config = synthetic_config(synthetic_data.data_dir, num_train_steps=8, log_every=4, checkpoint_every=2)
+  config = synthetic_config(
+    synthetic_data.data_dir, num_train_steps=8, log_every=4, checkpoint_every=2
+  )
   workdir = str(tmp_path / "nan")
   with pytest.raises(train.NonFiniteLossError) as info:
     run_train(config, workdir, BatchRecorder(poison_call=5))
@@ -250,7 +296,7 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint(synthetic_data, tmp
   step, state, _ = restore_state(config, workdir)
   assert step == 4 and int(state.step) == 4
   assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state))
-  assert max(train_losses(workdir)) == 4   # nothing non-finite was logged
+  assert max(train_losses(workdir)) == 4  # nothing non-finite was logged
 
 
 # ----------------------------------------------------------------------------- workdir checks
@@ -264,17 +310,22 @@ def test_workdir_under_a_file_fails_at_start(synthetic_data, tmp_path):
   blocker = tmp_path / "a_file"
   blocker.write_text("not a folder")
   config = synthetic_config(synthetic_data.data_dir)
-  for workdir in (blocker / "run", blocker):   # a path under a file; a file as the workdir
+  for workdir in (blocker / "run", blocker):  # a path under a file; a file as the workdir
     with pytest.raises(OSError, match=r"workdir .* is not writable"):
       run_train(config, str(workdir), build_experiment=_must_not_build)
 
 
 def test_full_disk_fails_at_start(synthetic_data, tmp_path, monkeypatch):
   class Usage:
-    total, used, free = 10 * 2 ** 30, 10 * 2 ** 30, 2 ** 20
+    total, used, free = 10 * 2**30, 10 * 2**30, 2**20
+
   monkeypatch.setattr(train.shutil, "disk_usage", lambda path: Usage)
   with pytest.raises(OSError, match=r"only 1\.0 MiB free"):
-    run_train(synthetic_config(synthetic_data.data_dir), str(tmp_path / "run"), build_experiment=_must_not_build)
+    run_train(
+      synthetic_config(synthetic_data.data_dir),
+      str(tmp_path / "run"),
+      build_experiment=_must_not_build,
+    )
 
 
 # ----------------------------------------------------------------------------- init_from vs resume
@@ -284,13 +335,15 @@ def test_init_from_loads_params_only(resume_runs, synthetic_data, tmp_path):
   source = resume_runs["full"]["workdir"]
   _, source_state, _ = restore_state(resume_runs["config"], source)
   config = synthetic_config(synthetic_data.data_dir, init_from=source, num_train_steps=1)
-  config.evals.valid_seen = ml_collections.ConfigDict(dict(split="valid_seen", dedup=True, max_examples=8))
+  config.evals.valid_seen = ml_collections.ConfigDict(
+    dict(split="valid_seen", dedup=True, max_examples=8)
+  )
   captured = {}
-  train_restore = train._restore_params_from_run  # pylint: disable=protected-access
+  train_restore = train._restore_params_from_run
 
   def capture(path, state, shardings):
     state = train_restore(path, state, shardings)
-    captured["state"] = jax.device_get(state)   # before the first step donates it
+    captured["state"] = jax.device_get(state)  # before the first step donates it
     return state
 
   workdir = str(tmp_path / "init_from")
@@ -300,8 +353,10 @@ def test_init_from_loads_params_only(resume_runs, synthetic_data, tmp_path):
   assert int(start.step) == 0
   assert_trees_equal(start.params, source_state.params, "init_from params")
   tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
-  assert_trees_equal(start.opt_state, jax.device_get(tx.init(start.params)), "init_from optimizer state (fresh)")
-  assert checkpoint_steps(workdir) == [1]   # step 0 + 1, not the source's 2N + 1
+  assert_trees_equal(
+    start.opt_state, jax.device_get(tx.init(start.params)), "init_from optimizer state (fresh)"
+  )
+  assert checkpoint_steps(workdir) == [1]  # step 0 + 1, not the source's 2N + 1
   # The final eval ran (periodic evaluator path): scalars and samples written.
   assert result["valid_seen"]["num_examples"] == 8
   assert any("eval/valid_seen/loss" in r for r in metric_writers.read_metrics(workdir))
@@ -343,14 +398,23 @@ def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_ru
   assert not missing, f"metrics JSON lacks {missing}"
   for key in METRIC_FIELDS:
     assert isinstance(written[key], (int, float)) and math.isfinite(written[key]), key
-    if key.split("/")[-1] in ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision", "bleu1"):
+    if key.split("/")[-1] in (
+      "rouge1_recall",
+      "rouge2_recall",
+      "rougeL_f1",
+      "bleu",
+      "bleu1_precision",
+      "bleu1",
+    ):
       assert 0.0 <= written[key] <= 1.0, (key, written[key])
   assert 0.0 <= written["single/sacrebleu"] <= 100.0
   assert written["loss"] > 0 and written["checkpoint_step"] == 2 * N and written["dedup"] is True
   dedup_indices, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
   expected = synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
   assert written["num_examples"] == len(dedup_indices) == expected
-  assert expected < synthetic_data.manifest["splits"]["valid_seen"]["examples"], "the dedup removed nothing"
+  assert expected < synthetic_data.manifest["splits"]["valid_seen"]["examples"], (
+    "the dedup removed nothing"
+  )
   assert "wrote " in output and "| valid_seen_dedup | single reference |" in output
   assert result["num_examples"] == expected
 
@@ -361,17 +425,26 @@ def test_eval_mode_writes_one_prediction_row_per_example(evaluated, synthetic_da
   with open(path) as f:
     rows = [json.loads(line) for line in f]
   _, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
-  assert len(rows) == len(records) == synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  assert (
+    len(rows) == len(records) == synthetic_data.manifest["splits"]["valid_seen"]["dedup_examples"]
+  )
   assert len({r["example_id"] for r in rows}) == len(rows)
   for row, record in zip(rows, records):
     assert all(isinstance(row[k], str) for k in ("input", "reference", "prediction"))
-    assert row["reference"] == record["summary"].decode() and row["input"] == record["pddl"].decode()
+    assert (
+      row["reference"] == record["summary"].decode() and row["input"] == record["pddl"].decode()
+    )
 
 
 def test_predict_mode_on_a_trajectory_file_and_on_typed_text(resume_runs, synthetic_data, capsys):
   config = resume_runs["config"]
-  [traj_path] = glob.glob(os.path.join(synthetic_data.alfred_root, "valid_seen", "*", "*", "traj_data.json"))[:1]
-  for predict_input in (traj_path, "GotoLocation desk, PickupObject pen, GotoLocation shelf, PutObject pen shelf"):
+  [traj_path] = glob.glob(
+    os.path.join(synthetic_data.alfred_root, "valid_seen", "*", "*", "traj_data.json")
+  )[:1]
+  for predict_input in (
+    traj_path,
+    "GotoLocation desk, PickupObject pen, GotoLocation shelf, PutObject pen shelf",
+  ):
     config.predict_input = predict_input
     try:
       result = runner.run_predict(config, resume_runs["full"]["workdir"])
@@ -398,24 +471,32 @@ class _FakeExp:
 
   def __init__(self, config):
     self.config = config
-    self.spec = pipeline.PipelineSpec(config.data.source_view, config.data.target_view,
-                                      tuple(config.data.source_buckets), tuple(config.data.target_buckets))
+    self.spec = pipeline.PipelineSpec(
+      config.data.source_view,
+      config.data.target_view,
+      tuple(config.data.source_buckets),
+      tuple(config.data.target_buckets),
+    )
 
 
 @pytest.mark.parametrize("source", ["pddl", "actions"])
 @pytest.mark.parametrize("target", ["summary", "instructions"])
 def test_t5_config_rows_build(source, target):
-  from alfsum_jax.models import registry  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.models import registry
+
   config = load_config(f"input={source},target={target}")
   assert (config.data.source_view, config.data.target_view) == (source, target)
   assert config.model.name == "t5" and config.model.t5.preset == "small"
   assert max(config.data.source_buckets) == (768 if source == "actions" else 128)
   assert max(config.data.target_buckets) == (192 if target == "instructions" else 48)
   module = registry.build_model(config, 32128)
-  shapes = jax.eval_shape(lambda: module.init(jax.random.PRNGKey(0), train.dummy_batch(_FakeExp(config), 1),
-                                              deterministic=True))
+  shapes = jax.eval_shape(
+    lambda: module.init(
+      jax.random.PRNGKey(0), train.dummy_batch(_FakeExp(config), 1), deterministic=True
+    )
+  )
   n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
-  assert 60_000_000 < n_params < 61_000_000, n_params   # t5-small: 60.5M
+  assert 60_000_000 < n_params < 61_000_000, n_params  # t5-small: 60.5M
   smoke = load_config(f"input={source},target={target},smoke")
   assert smoke.model.t5.preset == "tiny" and smoke.num_train_steps < 10
 
@@ -434,15 +515,26 @@ def test_unknown_config_argument_raises():
 
 def _main(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
   env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu")
-  return subprocess.run([sys.executable, "-m", "alfsum_jax.main", *args], cwd=REPO_ROOT, env=env,
-                        capture_output=True, text=True, timeout=timeout, check=False)
+  return subprocess.run(
+    [sys.executable, "-m", "alfsum_jax.main", *args],
+    cwd=REPO_ROOT,
+    env=env,
+    capture_output=True,
+    text=True,
+    timeout=timeout,
+    check=False,
+  )
 
 
 def test_a_typo_in_a_config_override_fails_clearly(tmp_path):
   workdir = tmp_path / "never"
-  proc = _main("--config", "configs/t5.py:smoke", "--config.num_trian_steps=3", "--workdir", str(workdir))
+  proc = _main(
+    "--config", "configs/t5.py:smoke", "--config.num_trian_steps=3", "--workdir", str(workdir)
+  )
   assert proc.returncode != 0
-  assert "num_trian_steps" in proc.stderr and 'Did you mean "num_train_steps"' in proc.stderr, proc.stderr[-2000:]
+  assert "num_trian_steps" in proc.stderr and 'Did you mean "num_train_steps"' in proc.stderr, (
+    proc.stderr[-2000:]
+  )
   assert not workdir.exists()
   proc = _main("--config", "configs/t5.py:smok", "--workdir", str(workdir))
   assert proc.returncode != 0 and "'smok' unknown" in proc.stderr, proc.stderr[-2000:]
@@ -456,43 +548,86 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   """Real sample -> preprocess -> train -> resume -> eval, all through the command line."""
   start = time.perf_counter()
   times = {}
-  env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_COMPILATION_CACHE_DIR=compilation_cache,
-             JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
+  env = dict(
+    os.environ,
+    HF_HUB_OFFLINE="1",
+    JAX_PLATFORMS="cpu",
+    JAX_COMPILATION_CACHE_DIR=compilation_cache,
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+  )
   env.pop("XLA_FLAGS", None)
   if os.environ.get("ALFSUM_TEST_XLA_FLAGS"):
     env["XLA_FLAGS"] = os.environ["ALFSUM_TEST_XLA_FLAGS"]
 
   def cli(stage, *args):
     t = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", *args], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
-                          timeout=600, check=False)
+    proc = subprocess.run(
+      [sys.executable, "-m", *args],
+      cwd=REPO_ROOT,
+      env=env,
+      capture_output=True,
+      text=True,
+      timeout=600,
+      check=False,
+    )
     times[stage] = round(time.perf_counter() - t, 1)
     assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-5000:]}"
     return proc.stdout
 
-  root, split_file = small_alfred_sample(alfred_shared.archive, alfred_shared.split_file, str(tmp_path / "alfred"))
+  root, split_file = small_alfred_sample(
+    alfred_shared.archive, alfred_shared.split_file, str(tmp_path / "alfred")
+  )
   times["extract"] = round(time.perf_counter() - start, 1)
   data_dir, workdir = str(tmp_path / "data"), str(tmp_path / "run")
-  cli("preprocess", "alfsum_jax.data.preprocess", "--alfred_root", root, "--split_file", split_file, "--out", data_dir,
-      "--spm_vocab_size", "300")
+  cli(
+    "preprocess",
+    "alfsum_jax.data.preprocess",
+    "--alfred_root",
+    root,
+    "--split_file",
+    split_file,
+    "--out",
+    data_dir,
+    "--spm_vocab_size",
+    "300",
+  )
   with open(os.path.join(data_dir, "manifest.json")) as f:
     manifest = json.load(f)
   assert manifest["splits"]["train"]["trajectories"] == 40
   assert manifest["splits"]["valid_seen"]["trajectories"] == 15
   assert manifest["provenance"]["absent_splits"] == ["valid_unseen"]
 
-  common = ["--config", f"configs/t5.py:smoke,data_dir={data_dir}", "--workdir", workdir,
-            "--config.progress_bar=False", "--config.evals.valid_seen.max_examples=8"]
-  out = cli("train", "alfsum_jax.main", *common, "--config.num_train_steps=4", "--config.checkpoint_every=2",
-            "--mode=train")
+  common = [
+    "--config",
+    f"configs/t5.py:smoke,data_dir={data_dir}",
+    "--workdir",
+    workdir,
+    "--config.progress_bar=False",
+    "--config.evals.valid_seen.max_examples=8",
+  ]
+  out = cli(
+    "train",
+    "alfsum_jax.main",
+    *common,
+    "--config.num_train_steps=4",
+    "--config.checkpoint_every=2",
+    "--mode=train",
+  )
   assert "scratch" in out and "| valid_seen | single reference |" in out
   assert checkpoint_steps(workdir) == [2, 4]
-  out = cli("resume", "alfsum_jax.main", *common, "--config.num_train_steps=6", "--config.checkpoint_every=2",
-            "--mode=train")
+  out = cli(
+    "resume",
+    "alfsum_jax.main",
+    *common,
+    "--config.num_train_steps=6",
+    "--config.checkpoint_every=2",
+    "--mode=train",
+  )
   assert f"resumed {workdir} at step 4" in out, out[-2000:]
   assert checkpoint_steps(workdir) == [2, 4, 6]
   rows = metric_writers.read_metrics(workdir)
-  assert [r["step"] for r in rows if "train/loss" in r] == [2, 4, 6]   # smoke: log_every 2
+  assert [r["step"] for r in rows if "train/loss" in r] == [2, 4, 6]  # smoke: log_every 2
   assert all(math.isfinite(r["train/loss"]) for r in rows if "train/loss" in r)
   assert glob.glob(os.path.join(workdir, "tensorboard", "events.out.tfevents.*"))
   assert os.path.exists(os.path.join(workdir, "curves.png"))
@@ -507,5 +642,7 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
     assert sum(1 for _ in f) == result["num_examples"]
   duration = time.perf_counter() - start
-  print(f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
-        f"{result['num_examples']} dedup valid_seen examples): {duration:.1f} s; stages {times}")
+  print(
+    f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
+    f"{result['num_examples']} dedup valid_seen examples): {duration:.1f} s; stages {times}"
+  )

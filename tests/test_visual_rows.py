@@ -24,7 +24,8 @@ METRIC_FIELDS = ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_p
 
 
 def _load_config(name: str, arg: str):
-  import importlib.util  # pylint: disable=import-outside-toplevel
+  import importlib.util
+
   spec = importlib.util.spec_from_file_location(name, os.path.join(REPO, "configs", f"{name}.py"))
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)
@@ -34,12 +35,19 @@ def _load_config(name: str, arg: str):
 @pytest.fixture(scope="module")
 def frames_data(tmp_path_factory):
   root = tmp_path_factory.mktemp("visual")
-  alfred_root, split_file = synthetic.write_synthetic_alfred(str(root / "raw"), num_train=12, num_valid_seen=4,
-                                                             num_valid_unseen=2)
+  alfred_root, split_file = synthetic.write_synthetic_alfred(
+    str(root / "raw"), num_train=12, num_valid_seen=4, num_valid_unseen=2
+  )
   synthetic_features.write_feature_files(alfred_root, str(root / "features"))
   out = str(root / "data")
-  manifest = preprocess.preprocess(alfred_root, split_file, out, spm_vocab_size=200,
-                                   features_root=str(root / "features"), show_progress=False)
+  manifest = preprocess.preprocess(
+    alfred_root,
+    split_file,
+    out,
+    spm_vocab_size=200,
+    features_root=str(root / "features"),
+    show_progress=False,
+  )
   assert manifest["frames"]["train"]["trajectories"] == 12
   assert manifest["frames"]["valid_seen"]["rejected_count"] == 0
   return out
@@ -82,7 +90,10 @@ def trained(frames_data, tmp_path_factory):
   def get(name: str, arg: str):
     if (name, arg) not in runs:
       workdir = str(tmp_path_factory.mktemp(f"{name}_run"))
-      runs[name, arg] = (workdir, runner.run("train", _shrink(_load_config(name, arg), frames_data), workdir))
+      runs[name, arg] = (
+        workdir,
+        runner.run("train", _shrink(_load_config(name, arg), frames_data), workdir),
+      )
     return runs[name, arg]
 
   return get
@@ -96,8 +107,15 @@ def test_images_to_text(trained, target):
   _check(result["valid_seen"])
 
 
-@pytest.mark.parametrize("source, target", [("pddl", "summary"), ("pddl", "instructions"),
-                                            ("actions", "summary"), ("actions", "instructions")])
+@pytest.mark.parametrize(
+  "source, target",
+  [
+    ("pddl", "summary"),
+    ("pddl", "instructions"),
+    ("actions", "summary"),
+    ("actions", "instructions"),
+  ],
+)
 def test_images_and_text_to_text(trained, source, target):
   workdir, result = trained("frames", f"smoke,input={source},target={target}")
   with open(os.path.join(workdir, "config.json")) as f:
@@ -106,7 +124,9 @@ def test_images_and_text_to_text(trained, source, target):
 
 
 def test_t5_multimodal_variant(frames_data, tmp_path):
-  config = _shrink(_load_config("frames", "smoke,input=pddl,target=summary,model=t5_multimodal"), frames_data)
+  config = _shrink(
+    _load_config("frames", "smoke,input=pddl,target=summary,model=t5_multimodal"), frames_data
+  )
   config.model.t5.preset = "tiny"
   result = runner.run("train", config, str(tmp_path))
   _check(result["valid_seen"])

@@ -18,13 +18,13 @@ silently.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 import dataclasses
 import hashlib
 import json
 import os
 import stat
 import tarfile
-from collections.abc import Iterator, Sequence
 from typing import Any
 
 from alfsum_jax.data import views
@@ -33,13 +33,14 @@ SPLITS = ("train", "valid_seen", "valid_unseen")
 TRAJ_FILE = "traj_data.json"
 # Input limits, far above real ALFRED (largest traj_data.json 0.86 MB; longest task_desc
 # 164 characters, longest high_desc 292): anything beyond is corrupt, rejected with a reason.
-MAX_FILE_BYTES = 64 * 2 ** 20
+MAX_FILE_BYTES = 64 * 2**20
 MAX_TEXT_CHARS = 10_000
 
 
 @dataclasses.dataclass(frozen=True)
 class Trajectory:
   """The parts of one ``traj_data.json`` that every annotation shares."""
+
   task_type: str
   scene: int
   pddl_steps: tuple[tuple[str, tuple[str, ...]], ...]
@@ -53,7 +54,7 @@ class Trajectory:
 @dataclasses.dataclass(frozen=True)
 class Example:
   split: str
-  task: str             # "<task folder>/<trial>"
+  task: str  # "<task folder>/<trial>"
   repeat_idx: int
   task_type: str
   scene: int
@@ -64,10 +65,10 @@ class Example:
   actions: str
   actions_compact: str
   pddl_params: dict
-  frame_indices: tuple[int, ...]   # num_low_actions + 1 (see views.frame_indices)
+  frame_indices: tuple[int, ...]  # num_low_actions + 1 (see views.frame_indices)
   num_images: int
   num_low_actions: int
-  pddl_in_train: bool = False      # the paper's dedup removes these from validation
+  pddl_in_train: bool = False  # the paper's dedup removes these from validation
 
   @property
   def task_folder(self) -> str:
@@ -181,8 +182,10 @@ class DirectorySource:
       with open(path, "rb") as f:
         return f.read()
     except FileNotFoundError:
-      return _Missing("file not found" + (" (dangling symbolic link)" if os.path.islink(path) else ""))
-    except (OSError, ValueError) as e:   # ValueError: a task name that is not encodable as a path
+      return _Missing(
+        "file not found" + (" (dangling symbolic link)" if os.path.islink(path) else "")
+      )
+    except (OSError, ValueError) as e:  # ValueError: a task name that is not encodable as a path
       return _Missing(f"unreadable ({getattr(e, 'strerror', None) or e})")
 
 
@@ -219,7 +222,9 @@ class TarSource:
             files[key] = _Missing("not a regular file in the archive")
             continue
           if member.size > MAX_FILE_BYTES:
-            files[key] = _Missing(f"{member.size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed")
+            files[key] = _Missing(
+              f"{member.size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed"
+            )
             continue
           handle = tar.extractfile(member)
           files[key] = handle.read() if handle else _Missing("unreadable archive member")
@@ -249,9 +254,13 @@ def open_source(root: str) -> DirectorySource | TarSource:
   if os.path.isdir(root):
     return DirectorySource(root)
   if not os.path.exists(root):
-    raise AlfredError(root, "", "ALFRED root not found (expected a json_2.1.0 folder or a .tar.* archive)")
+    raise AlfredError(
+      root, "", "ALFRED root not found (expected a json_2.1.0 folder or a .tar.* archive)"
+    )
   if root.endswith(".7z"):
-    raise AlfredError(root, "", "7z archives are not streamed: unpack with `7z x` and pass the folder")
+    raise AlfredError(
+      root, "", "7z archives are not streamed: unpack with `7z x` and pass the folder"
+    )
   if not tarfile.is_tarfile(root):
     raise AlfredError(root, "", "not a folder and not a tar archive (.tar, .tar.gz, .tar.xz)")
   return TarSource(root)
@@ -269,21 +278,25 @@ def parse_trajectory(raw: bytes) -> Trajectory:
   try:
     data = json.loads(text)
   except json.JSONDecodeError as e:
-    raise views.FieldError("", f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    raise views.FieldError(
+      "", f"not valid JSON ({e.msg} at line {e.lineno} column {e.colno})"
+    ) from None
   except RecursionError:
     raise views.FieldError("", "not valid JSON (nested too deeply)") from None
-  except ValueError as e:   # e.g. an integer literal of more than 4300 digits
+  except ValueError as e:  # e.g. an integer literal of more than 4300 digits
     raise views.FieldError("", f"not valid JSON ({e})") from None
   if not isinstance(data, dict):
     raise views.FieldError("", f"expected a JSON object, got {type(data).__name__}")
-  req = views._require  # pylint: disable=protected-access
+  req = views._require
   plan = req(data, "plan", dict, "plan")
   pddl = views.pddl_steps(req(plan, "high_pddl", list, "plan.high_pddl"))
   actions = views.action_steps(req(plan, "low_actions", list, "plan.low_actions"))
   images = req(data, "images", list, "images")
   frames = views.frame_indices(images, len(actions))
   scene = req(req(data, "scene", dict, "scene"), "scene_num", int, "scene.scene_num")
-  anns = req(req(data, "turk_annotations", dict, "turk_annotations"), "anns", list, "turk_annotations.anns")
+  anns = req(
+    req(data, "turk_annotations", dict, "turk_annotations"), "anns", list, "turk_annotations.anns"
+  )
   annotations = []
   for i, ann in enumerate(anns):
     where = f"turk_annotations.anns[{i}]"
@@ -293,18 +306,21 @@ def parse_trajectory(raw: bytes) -> Trajectory:
       raise views.FieldError(where + ".high_descs", "expected a list of strings")
     annotations.append((desc, tuple(highs)))
   task_type = req(data, "task_type", str, "task_type")
-  for field, text in (("task_type", task_type), ("plan.high_pddl", views.pddl_text(pddl)),
-                      ("plan.low_actions", views.actions_text(actions))):
+  for field, text in (
+    ("task_type", task_type),
+    ("plan.high_pddl", views.pddl_text(pddl)),
+    ("plan.low_actions", views.actions_text(actions)),
+  ):
     _check_text(text, field, max_chars=None)
   return Trajectory(
-      task_type=task_type,
-      scene=scene,
-      pddl_steps=pddl,
-      action_steps=actions,
-      frame_indices=frames,
-      num_images=len(images),
-      pddl_params=req(data, "pddl_params", dict, "pddl_params"),
-      annotations=tuple(annotations),
+    task_type=task_type,
+    scene=scene,
+    pddl_steps=pddl,
+    action_steps=actions,
+    frame_indices=frames,
+    num_images=len(images),
+    pddl_params=req(data, "pddl_params", dict, "pddl_params"),
+    annotations=tuple(annotations),
   )
 
 
@@ -316,16 +332,18 @@ def _check_text(text: str, field: str, max_chars: int | None = MAX_TEXT_CHARS) -
   try:
     text.encode("utf-8")
   except UnicodeEncodeError as e:
-    raise views.FieldError(field, f"not encodable as UTF-8 ({e.reason}: {text[e.start]!r} at "
-                           f"character {e.start})") from None
+    raise views.FieldError(
+      field, f"not encodable as UTF-8 ({e.reason}: {text[e.start]!r} at character {e.start})"
+    ) from None
 
 
 def make_example(traj: Trajectory, split: str, task: str, repeat_idx: int) -> Example:
   """The example of annotation ``repeat_idx``; raises :class:`views.FieldError`."""
   if repeat_idx >= len(traj.annotations):
     raise views.FieldError(
-        "turk_annotations.anns",
-        f"repeat_idx {repeat_idx} but only {len(traj.annotations)} annotation(s)")
+      "turk_annotations.anns",
+      f"repeat_idx {repeat_idx} but only {len(traj.annotations)} annotation(s)",
+    )
   desc, highs = traj.annotations[repeat_idx]
   where = f"turk_annotations.anns[{repeat_idx}]"
   summary = views.normalize_text(desc)
@@ -338,13 +356,22 @@ def make_example(traj: Trajectory, split: str, task: str, repeat_idx: int) -> Ex
   for j, high in enumerate(high_descs):
     _check_text(high, f"{where}.high_descs[{j}]")
   return Example(
-      split=split, task=task, repeat_idx=repeat_idx, task_type=traj.task_type,
-      scene=traj.scene, summary=summary, instructions=" ".join(high_descs),
-      high_descs=high_descs, pddl=views.pddl_text(traj.pddl_steps),
-      actions=views.actions_text(traj.action_steps),
-      actions_compact=views.actions_compact_text(traj.action_steps),
-      pddl_params=traj.pddl_params, frame_indices=traj.frame_indices,
-      num_images=traj.num_images, num_low_actions=len(traj.action_steps))
+    split=split,
+    task=task,
+    repeat_idx=repeat_idx,
+    task_type=traj.task_type,
+    scene=traj.scene,
+    summary=summary,
+    instructions=" ".join(high_descs),
+    high_descs=high_descs,
+    pddl=views.pddl_text(traj.pddl_steps),
+    actions=views.actions_text(traj.action_steps),
+    actions_compact=views.actions_compact_text(traj.action_steps),
+    pddl_params=traj.pddl_params,
+    frame_indices=traj.frame_indices,
+    num_images=traj.num_images,
+    num_low_actions=len(traj.action_steps),
+  )
 
 
 # ----------------------------------------------------------------------------- splits
@@ -355,7 +382,7 @@ class SplitResult:
   split: str
   examples: list[Example]
   rejected: list[Rejected]
-  pddl_keys: dict[str, tuple]   # task -> dedup key, for every parsed trajectory
+  pddl_keys: dict[str, tuple]  # task -> dedup key, for every parsed trajectory
   entries: int
 
   @property
@@ -365,18 +392,25 @@ class SplitResult:
   def counts(self) -> dict[str, Any]:
     kept = [e for e in self.examples if not e.pddl_in_train]
     return {
-        "entries": self.entries,
-        "trajectories": self.trajectories,
-        "examples": len(self.examples),
-        "dedup_trajectories": len({e.task for e in kept}),
-        "dedup_examples": len(kept),
-        "rejected_count": len(self.rejected),
-        "rejected": [r.to_json() for r in self.rejected],
+      "entries": self.entries,
+      "trajectories": self.trajectories,
+      "examples": len(self.examples),
+      "dedup_trajectories": len({e.task for e in kept}),
+      "dedup_examples": len(kept),
+      "rejected_count": len(self.rejected),
+      "rejected": [r.to_json() for r in self.rejected],
     }
 
 
-def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
-               on_error: str = "skip", hasher=None, progress=None) -> SplitResult:
+def load_split(
+  source,
+  split: str,
+  entries: Sequence[tuple[str, int]],
+  *,
+  on_error: str = "skip",
+  hasher=None,
+  progress=None,
+) -> SplitResult:
   """Parses every trajectory of ``entries`` once and makes one example per entry.
 
   ``on_error='fail'`` raises :class:`AlfredError` at the first bad input;
@@ -385,7 +419,7 @@ def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
   if on_error not in ("skip", "fail"):
     raise ValueError(f"on_error must be 'skip' or 'fail', got {on_error!r}")
   by_task: dict[str, list[int]] = {}
-  duplicates = []   # a repeated (task, repeat_idx) entry would give two examples with one id
+  duplicates = []  # a repeated (task, repeat_idx) entry would give two examples with one id
   for task, repeat in entries:
     if repeat in by_task.get(task, ()):
       duplicates.append((task, repeat))
@@ -401,7 +435,12 @@ def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
       result.rejected.append(Rejected(path, reason, field, split, task, repeat))
 
   for task, repeat in duplicates:
-    reject(task, [repeat], "repeat_idx", f"split-file entry (task, repeat_idx {repeat}) listed more than once")
+    reject(
+      task,
+      [repeat],
+      "repeat_idx",
+      f"split-file entry (task, repeat_idx {repeat}) listed more than once",
+    )
 
   for task, raw in source.read(split, list(by_task)):
     repeats = by_task[task]
@@ -430,13 +469,20 @@ def load_split(source, split: str, entries: Sequence[tuple[str, int]], *,
 def mark_train_overlap(result: SplitResult, train_keys: set[tuple]) -> SplitResult:
   """Flags the validation examples whose PDDL sequence also occurs in train."""
   result.examples = [
-      dataclasses.replace(e, pddl_in_train=result.pddl_keys[e.task] in train_keys)
-      for e in result.examples]
+    dataclasses.replace(e, pddl_in_train=result.pddl_keys[e.task] in train_keys)
+    for e in result.examples
+  ]
   return result
 
 
-def load_alfred(root: str, split_file: str, splits: Sequence[str] = SPLITS, *,
-                on_error: str = "skip", progress_factory=None) -> tuple[dict[str, SplitResult], dict]:
+def load_alfred(
+  root: str,
+  split_file: str,
+  splits: Sequence[str] = SPLITS,
+  *,
+  on_error: str = "skip",
+  progress_factory=None,
+) -> tuple[dict[str, SplitResult], dict]:
   """Loads every requested split that is present; returns results and provenance.
 
   Splits with no folder at all under ``root`` (e.g. ``valid_unseen`` when only
@@ -447,8 +493,12 @@ def load_alfred(root: str, split_file: str, splits: Sequence[str] = SPLITS, *,
   entries = read_split_file(split_file)
   unknown = [s for s in splits if s not in entries]
   if unknown:
-    raise AlfredError(split_file, unknown[0], f"split not in the split file (has {sorted(entries)})")
-  wanted_splits = list(dict.fromkeys((["train"] if any(s != "train" for s in splits) else []) + list(splits)))
+    raise AlfredError(
+      split_file, unknown[0], f"split not in the split file (has {sorted(entries)})"
+    )
+  wanted_splits = list(
+    dict.fromkeys((["train"] if any(s != "train" for s in splits) else []) + list(splits))
+  )
   source = open_source(root)
   if isinstance(source, TarSource):
     source.prepare({(s, t) for s in wanted_splits for t, _ in entries[s]})
@@ -463,8 +513,9 @@ def load_alfred(root: str, split_file: str, splits: Sequence[str] = SPLITS, *,
       continue
     tasks = {t for t, _ in entries[split]}
     bar = progress_factory(total=len(tasks), desc=split) if progress_factory else None
-    results[split] = load_split(source, split, entries[split], on_error=on_error,
-                                hasher=hasher, progress=bar)
+    results[split] = load_split(
+      source, split, entries[split], on_error=on_error, hasher=hasher, progress=bar
+    )
     if bar is not None:
       bar.close()
   if "train" in results:
@@ -473,14 +524,26 @@ def load_alfred(root: str, split_file: str, splits: Sequence[str] = SPLITS, *,
       if split != "train":
         mark_train_overlap(result, train_keys)
   elif any(s != "train" for s in results):
-    raise AlfredError(root, "train", "the train split is needed for the validation dedup but is absent")
-  provenance = {"source": source.description, "split_file": os.path.abspath(split_file),
-                "inputs_sha256": hasher.hexdigest(), "absent_splits": absent}
+    raise AlfredError(
+      root, "train", "the train split is needed for the validation dedup but is absent"
+    )
+  provenance = {
+    "source": source.description,
+    "split_file": os.path.abspath(split_file),
+    "inputs_sha256": hasher.hexdigest(),
+    "absent_splits": absent,
+  }
   return {s: r for s, r in results.items() if s in splits}, provenance
 
 
-def example_from_json_bytes(raw: bytes, *, split: str = "predict", task: str = "input/trajectory",
-                            repeat_idx: int = 0, path: str = "<bytes>") -> Example:
+def example_from_json_bytes(
+  raw: bytes,
+  *,
+  split: str = "predict",
+  task: str = "input/trajectory",
+  repeat_idx: int = 0,
+  path: str = "<bytes>",
+) -> Example:
   """One example from a single ``traj_data.json`` (``main --mode=predict``)."""
   try:
     traj = parse_trajectory(raw)
@@ -489,4 +552,3 @@ def example_from_json_bytes(raw: bytes, *, split: str = "predict", task: str = "
     return make_example(traj, split, task, min(repeat_idx, len(traj.annotations) - 1))
   except views.FieldError as e:
     raise AlfredError(path, e.field, e.reason) from None
-

@@ -17,8 +17,8 @@ learns.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
+import os
 from typing import Any
 
 import numpy as np
@@ -44,23 +44,27 @@ class FeatureError(ValueError):
 
 def _import_torch(path: str):
   try:
-    import torch  # pylint: disable=import-outside-toplevel
+    import torch
   except ImportError as e:
-    raise FeatureError(path, "torch", "reading .pt features needs torch "
-                       "(pip install 'alfsum_jax[features]')") from e
+    raise FeatureError(
+      path, "torch", "reading .pt features needs torch (pip install 'alfsum_jax[features]')"
+    ) from e
   return torch
 
 
 def load_feat_conv(path: str) -> np.ndarray:
   """Reads a ``feat_conv.pt`` as float32 ``[N, 512, 7, 7]`` (NCHW, as ALFRED saves it)."""
   torch = _import_torch(path)
-  if not os.path.isfile(path):   # checked first: torch.load would block on a FIFO
+  if not os.path.isfile(path):  # checked first: torch.load would block on a FIFO
     raise FeatureError(path, "file", "not a regular file" if os.path.exists(path) else "not found")
   try:
     obj = torch.load(path, map_location="cpu", weights_only=True)
   except Exception as e:  # weights_only refusals are UnpicklingError; corrupt zips others
-    raise FeatureError(path, "pickle", f"refused or unreadable by torch.load"
-                       f"(weights_only=True): {type(e).__name__}: {e}") from e
+    raise FeatureError(
+      path,
+      "pickle",
+      f"refused or unreadable by torch.load(weights_only=True): {type(e).__name__}: {e}",
+    ) from e
   if not isinstance(obj, torch.Tensor):
     raise FeatureError(path, "tensor", f"expected a torch.Tensor, got {type(obj).__name__}")
   if not obj.is_floating_point():
@@ -82,8 +86,9 @@ def _action_frame_indices(images: Any, num_low_actions: int, path: str) -> tuple
     raise FeatureError(path, e.field, e.reason) from e
 
 
-def select_action_frames(feats_NxCxHxW: np.ndarray, images: Sequence[dict],
-                         num_low_actions: int, path: str) -> np.ndarray:
+def select_action_frames(
+  feats_NxCxHxW: np.ndarray, images: Sequence[dict], num_low_actions: int, path: str
+) -> np.ndarray:
   """One frame per low-level action plus the stop frame: float16 ``[A+1, 7, 7, 512]`` NHWC.
 
   ALFRED's convention: features with exactly ``num_low_actions + 1`` frames
@@ -97,18 +102,26 @@ def select_action_frames(feats_NxCxHxW: np.ndarray, images: Sequence[dict],
   if num_frames == num_low_actions + 1:
     keep = np.arange(num_frames)
   elif num_frames != len(images):
-    raise FeatureError(path, "num_frames",
-                       f"{num_frames} feature frames, but the trajectory has {len(images)} images "
-                       f"and {num_low_actions} low-level actions (expected {len(images)} or "
-                       f"{num_low_actions + 1})")
+    raise FeatureError(
+      path,
+      "num_frames",
+      f"{num_frames} feature frames, but the trajectory has {len(images)} images "
+      f"and {num_low_actions} low-level actions (expected {len(images)} or "
+      f"{num_low_actions + 1})",
+    )
   else:
     keep = np.asarray(_action_frame_indices(list(images), num_low_actions, path))
   return np.transpose(feats_NxCxHxW[keep], (0, 2, 3, 1)).astype(np.float16)
 
 
-def write_synthetic_features(traj_dir: str, num_frames: int, seed: int, *,
-                             shape_chw: tuple[int, int, int] = FEAT_SHAPE_CHW,
-                             filename: str = FEAT_FILE) -> str:
+def write_synthetic_features(
+  traj_dir: str,
+  num_frames: int,
+  seed: int,
+  *,
+  shape_chw: tuple[int, int, int] = FEAT_SHAPE_CHW,
+  filename: str = FEAT_FILE,
+) -> str:
   """Writes a real-format ``feat_conv.pt`` (float32 ``[num_frames, 512, 7, 7]``); returns its path.
 
   Values are non-negative like post-ReLU ResNet activations.
@@ -129,10 +142,19 @@ def object_prototypes(num_objects: int, channels: int, seed: int) -> np.ndarray:
   return (protos / np.linalg.norm(protos, axis=1, keepdims=True)).astype(np.float32)
 
 
-def make_learnable_batch(num_examples: int, *, num_objects: int = 5, min_frames: int = 2,
-                         max_frames: int = 5, channels: int = 512, height: int = 7,
-                         width: int = 7, noise: float = 0.05, scale: float = 3.0,
-                         seed: int = 0) -> dict[str, np.ndarray]:
+def make_learnable_batch(
+  num_examples: int,
+  *,
+  num_objects: int = 5,
+  min_frames: int = 2,
+  max_frames: int = 5,
+  channels: int = 512,
+  height: int = 7,
+  width: int = 7,
+  noise: float = 0.05,
+  scale: float = 3.0,
+  seed: int = 0,
+) -> dict[str, np.ndarray]:
   """A padded model batch whose target text is a function of the frame features.
 
   Each example has ``min_frames..max_frames`` frames; frame ``f`` shows one
@@ -160,10 +182,10 @@ def make_learnable_batch(num_examples: int, *, num_objects: int = 5, min_frames:
     targets[n, length] = EOS_ID
   inputs = np.concatenate([np.full((num_examples, 1), PAD_ID, np.int32), targets[:, :-1]], axis=1)
   return {
-      "encoder_input_tokens": source,
-      "encoder_features": feats,
-      "encoder_feature_mask": mask,
-      "decoder_input_tokens": inputs,
-      "decoder_target_tokens": targets,
-      "decoder_loss_weights": (targets != PAD_ID).astype(np.float32),
+    "encoder_input_tokens": source,
+    "encoder_features": feats,
+    "encoder_feature_mask": mask,
+    "decoder_input_tokens": inputs,
+    "decoder_target_tokens": targets,
+    "decoder_loss_weights": (targets != PAD_ID).astype(np.float32),
   }

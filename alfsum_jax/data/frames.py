@@ -45,15 +45,25 @@ def select_frames(feats_NxCxHxW: np.ndarray, example, path: str) -> np.ndarray:
     keep = np.asarray(example.frame_indices)
   else:
     raise features.FeatureError(
-        path, "num_frames", f"{num_frames} feature frames, but the trajectory has {example.num_images} "
-        f"images and {actions} low-level actions (expected {example.num_images} or {actions + 1})")
+      path,
+      "num_frames",
+      f"{num_frames} feature frames, but the trajectory has {example.num_images} "
+      f"images and {actions} low-level actions (expected {example.num_images} or {actions + 1})",
+    )
   return np.ascontiguousarray(np.transpose(feats_NxCxHxW[keep], (0, 2, 3, 1))).astype(np.float16)
 
 
-def write_frames(features_root: str, results: dict, out_dir: str, *, on_error: str = "skip",
-                 show_progress: bool = True) -> dict:
+def write_frames(
+  features_root: str,
+  results: dict,
+  out_dir: str,
+  *,
+  on_error: str = "skip",
+  show_progress: bool = True,
+) -> dict:
   """Writes the frames of every trajectory of ``results`` (split -> SplitResult); returns counts."""
-  from array_record.python import array_record_module  # pylint: disable=import-outside-toplevel
+  from array_record.python import array_record_module
+
   os.makedirs(frames_dir(out_dir), exist_ok=True)
   summary = {}
   for split, result in results.items():
@@ -63,8 +73,9 @@ def write_frames(features_root: str, results: dict, out_dir: str, *, on_error: s
     path = os.path.join(frames_dir(out_dir), f"{split}.array_record")
     writer = array_record_module.ArrayRecordWriter(path, "group_size:1")
     tasks, rejected = {}, []
-    for task, example in tqdm.tqdm(first_example.items(), desc=f"frames {split}", unit="traj",
-                                   disable=not show_progress):
+    for task, example in tqdm.tqdm(
+      first_example.items(), desc=f"frames {split}", unit="traj", disable=not show_progress
+    ):
       feat_path = os.path.join(features_root, split, task, features.FEAT_FILE)
       try:
         frames = select_frames(features.load_feat_conv(feat_path), example, feat_path)
@@ -79,8 +90,12 @@ def write_frames(features_root: str, results: dict, out_dir: str, *, on_error: s
     with open(os.path.join(frames_dir(out_dir), f"{split}.json"), "w") as f:
       json.dump({"tasks": tasks, "rejected": rejected}, f)
     lost = sum(1 for e in result.examples if e.task not in tasks)
-    summary[split] = {"trajectories": len(tasks), "rejected_count": len(rejected), "rejected": rejected,
-                      "examples_without_frames": lost}
+    summary[split] = {
+      "trajectories": len(tasks),
+      "rejected_count": len(rejected),
+      "rejected": rejected,
+      "examples_without_frames": lost,
+    }
   return summary
 
 
@@ -94,7 +109,8 @@ class FrameStore:
         self.tasks: dict[str, list[int]] = json.load(f)["tasks"]
     except FileNotFoundError:
       raise FileNotFoundError(
-          f"{index_path} not found: preprocess with --features to add frame features") from None
+        f"{index_path} not found: preprocess with --features to add frame features"
+      ) from None
     self._path = os.path.join(frames_dir(data_dir), f"{split}.array_record")
     self._reader = None
 
@@ -102,8 +118,9 @@ class FrameStore:
     return task in self.tasks
 
   def get(self, task: str) -> np.ndarray:
-    if self._reader is None:   # opened lazily: readers do not survive pickling to workers
-      from array_record.python import array_record_data_source  # pylint: disable=import-outside-toplevel
+    if self._reader is None:  # opened lazily: readers do not survive pickling to workers
+      from array_record.python import array_record_data_source
+
       self._reader = array_record_data_source.ArrayRecordDataSource(self._path)
     record, num_frames = self.tasks[task]
     return np.frombuffer(self._reader[record], np.float16).reshape((num_frames,) + FRAME_HWC)
@@ -131,9 +148,11 @@ class AddFrames:
     mask = np.zeros((len(tasks), length), bool)
     for i, task in enumerate(tasks):
       if task:
-        frames = fit_frames(self.store.get(task.decode() if isinstance(task, bytes) else task), length)
-        feats[i, :len(frames)] = frames
-        mask[i, :len(frames)] = True
+        frames = fit_frames(
+          self.store.get(task.decode() if isinstance(task, bytes) else task), length
+        )
+        feats[i, : len(frames)] = frames
+        mask[i, : len(frames)] = True
     batch["encoder_features"] = feats
     batch["encoder_feature_mask"] = mask
     return batch

@@ -30,8 +30,8 @@ number of processes (a per-process batch is ``batch_size / process_count``).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
+import dataclasses
 from typing import Any
 
 import grain
@@ -46,14 +46,17 @@ TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
 @dataclasses.dataclass(frozen=True)
 class PipelineSpec:
   """What a model sees: which views, tokenizers and shapes."""
-  source_view: str | None          # None: frames only
+
+  source_view: str | None  # None: frames only
   target_view: str
   source_buckets: tuple[int, ...] = (32, 64, 128, 256)
   target_buckets: tuple[int, ...] = (16, 32, 64)
-  batch_size: int = 32             # global batch; each process takes batch_size / process_count
-  dedup_eval: bool = True          # evaluate on the paper's deduplicated validation subset
-  frame_buckets: tuple[int, ...] = ()   # frame models: frame sequence lengths; () = no frames
-  length_grouping: int = 0         # > 0: batches of similar lengths, sorted in windows of this many batches
+  batch_size: int = 32  # global batch; each process takes batch_size / process_count
+  dedup_eval: bool = True  # evaluate on the paper's deduplicated validation subset
+  frame_buckets: tuple[int, ...] = ()  # frame models: frame sequence lengths; () = no frames
+  length_grouping: int = (
+    0  # > 0: batches of similar lengths, sorted in windows of this many batches
+  )
   # Train batches made ahead in background threads (grain ReadOptions). grain's own default, 16
   # threads and 500 elements, means 500 *batches* here: gigabytes of frame features, and threads
   # that take the CPU and the GIL from tracing / compiling the first step. One thread overlaps the
@@ -64,18 +67,24 @@ class PipelineSpec:
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
-      raise ValueError(f"source_view: expected one of {SOURCE_VIEWS} or None, got {self.source_view!r}")
+      raise ValueError(
+        f"source_view: expected one of {SOURCE_VIEWS} or None, got {self.source_view!r}"
+      )
     if self.target_view not in TARGET_VIEWS:
       raise ValueError(f"target_view: expected one of {TARGET_VIEWS}, got {self.target_view!r}")
-    for name in ("source_buckets", "target_buckets") + (("frame_buckets",) if self.frame_buckets else ()):
+    for name in ("source_buckets", "target_buckets") + (
+      ("frame_buckets",) if self.frame_buckets else ()
+    ):
       buckets = getattr(self, name)
       if not buckets or list(buckets) != sorted(set(buckets)) or buckets[0] < 2:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
     if self.length_grouping < 0:
       raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
     if self.read_threads < 0 or self.prefetch_batches < 0:
-      raise ValueError(f"read_threads / prefetch_batches: expected >= 0, got {self.read_threads} / "
-                       f"{self.prefetch_batches}")
+      raise ValueError(
+        f"read_threads / prefetch_batches: expected >= 0, got {self.read_threads} / "
+        f"{self.prefetch_batches}"
+      )
 
 
 def _text(record: dict, field: str) -> str:
@@ -93,7 +102,7 @@ def _bucket(length: int, buckets: Sequence[int]) -> int:
 def _with_eos(ids: Sequence[int], max_len: int) -> tuple[list[int], bool]:
   ids = list(ids)
   truncated = len(ids) + 1 > max_len
-  return ids[:max_len - 1] + [tokenizers.EOS_ID], truncated
+  return ids[: max_len - 1] + [tokenizers.EOS_ID], truncated
 
 
 class Tokenize(grain.transforms.Map):
@@ -116,11 +125,13 @@ class Tokenize(grain.transforms.Map):
     if self.spec.frame_buckets:
       out.update(task=record["task"], num_frames=int(record["num_low_actions"]) + 1)
     target, out["target_truncated"] = _with_eos(
-        self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1])
+      self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1]
+    )
     out["target"] = np.asarray(target, np.int32)
     if self.spec.source_view is not None:
       source, out["source_truncated"] = _with_eos(
-          self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1])
+        self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1]
+      )
       out["source"] = np.asarray(source, np.int32)
     return out
 
@@ -128,7 +139,7 @@ class Tokenize(grain.transforms.Map):
 def _pad_rows(rows: Sequence[np.ndarray], length: int) -> np.ndarray:
   out = np.zeros((len(rows), length), np.int32)
   for i, row in enumerate(rows):
-    out[i, :len(row)] = row
+    out[i, : len(row)] = row
   return out
 
 
@@ -148,26 +159,31 @@ class PadBatch:
 
   def __call__(self, elements: Sequence[dict]) -> dict[str, np.ndarray]:
     t_len = _bucket(max(len(e["target"]) for e in elements), self.spec.target_buckets)
-    s_len = (_bucket(max(len(e["source"]) for e in elements), self.spec.source_buckets)
-             if self.spec.source_view is not None else 0)
+    s_len = (
+      _bucket(max(len(e["source"]) for e in elements), self.spec.source_buckets)
+      if self.spec.source_view is not None
+      else 0
+    )
     per = len(elements) // self.process_count
-    mine = elements[self.process_index * per:(self.process_index + 1) * per]
+    mine = elements[self.process_index * per : (self.process_index + 1) * per]
     valid = np.asarray([e["index"] >= 0 for e in mine], bool)
     target = _pad_rows([e["target"] for e in mine], t_len)
     batch = {
-        "decoder_target_tokens": target,
-        "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),  # shift right, start 0
-        "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
-        "example_valid": valid,
-        "example_index": np.asarray([e["index"] for e in mine], np.int32),
-        "target_truncated": np.asarray([e["target_truncated"] for e in mine], bool),
+      "decoder_target_tokens": target,
+      "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),  # shift right, start 0
+      "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
+      "example_valid": valid,
+      "example_index": np.asarray([e["index"] for e in mine], np.int32),
+      "target_truncated": np.asarray([e["target_truncated"] for e in mine], bool),
     }
     if self.spec.source_view is not None:
       batch["encoder_input_tokens"] = _pad_rows([e["source"] for e in mine], s_len)
       batch["source_truncated"] = np.asarray([e["source_truncated"] for e in mine], bool)
-    if self.spec.frame_buckets:   # frames.AddFrames loads them for these rows
+    if self.spec.frame_buckets:  # frames.AddFrames loads them for these rows
       batch["frame_tasks"] = np.asarray([e["task"] for e in mine], object)
-      batch["frame_length"] = np.int32(_bucket(max(e["num_frames"] for e in elements), self.spec.frame_buckets))
+      batch["frame_length"] = np.int32(
+        _bucket(max(e["num_frames"] for e in elements), self.spec.frame_buckets)
+      )
     return batch
 
 
@@ -192,11 +208,14 @@ def _fields(spec: PipelineSpec) -> tuple[str, ...]:
   return tuple(dict.fromkeys(views + ("pddl_in_train",) + extra))
 
 
-def _with_frames(data_dir: str, split: str, spec: PipelineSpec, source, indices: list[int]) -> list[int]:
+def _with_frames(
+  data_dir: str, split: str, spec: PipelineSpec, source, indices: list[int]
+) -> list[int]:
   """Frame models: only the examples whose trajectory has frames (the rest are in the manifest)."""
   if not spec.frame_buckets:
     return indices
-  from alfsum_jax.data import frames  # pylint: disable=import-outside-toplevel
+  from alfsum_jax.data import frames
+
   store = frames.FrameStore(data_dir, split)
   return [i for i in indices if source[i]["task"].decode() in store]
 
@@ -224,7 +243,7 @@ class LengthGroupedOrder:
   """
 
   def __init__(self, keys: np.ndarray, batch_size: int, window_batches: int, seed: int):
-    self.keys = np.asarray(keys)          # [n, k] sort keys per example, most significant last
+    self.keys = np.asarray(keys)  # [n, k] sort keys per example, most significant last
     self.n = int(self.keys.shape[0])
     if self.n == 0:
       raise ValueError("length grouping: the split has no examples")
@@ -237,11 +256,11 @@ class LengthGroupedOrder:
     if e not in self._cache:
       rng = np.random.default_rng([self.seed, e])
       perm = rng.permutation(self.n)
-      perm = np.concatenate([perm, perm[:self.epoch_len - self.n]])
+      perm = np.concatenate([perm, perm[: self.epoch_len - self.n]])
       for start in range(0, self.epoch_len, self.window):
-        w = perm[start:start + self.window]
+        w = perm[start : start + self.window]
         # lexsort is stable, so equal keys keep the random order
-        perm[start:start + self.window] = w[np.lexsort(self.keys[w].T)]
+        perm[start : start + self.window] = w[np.lexsort(self.keys[w].T)]
       batches = perm.reshape(-1, self.batch_size)
       order = batches[rng.permutation(len(batches))].reshape(-1)
       if len(self._cache) > 2:
@@ -249,7 +268,7 @@ class LengthGroupedOrder:
       self._cache[e] = order
     return self._cache[e]
 
-  def __len__(self) -> int:   # grain needs a length: a practically unbounded number of epochs
+  def __len__(self) -> int:  # grain needs a length: a practically unbounded number of epochs
     return self.epoch_len * 1_000_000
 
   def __getitem__(self, i: int) -> int:
@@ -271,14 +290,25 @@ class _Ordered:
     return index, self._source[index]
 
 
-def length_keys(spec: PipelineSpec, tokenize: Tokenize, source, indices: Sequence[int]) -> np.ndarray:
+def length_keys(
+  spec: PipelineSpec, tokenize: Tokenize, source, indices: Sequence[int]
+) -> np.ndarray:
   """Sort keys per example: (source length, target length, source bucket, target bucket)."""
   rows = []
   for index in indices:
     t = tokenize.map((index, source[index]))
     s_len = len(t["source"]) if "source" in t else (t["num_frames"] if "num_frames" in t else 0)
-    s_buckets = spec.source_buckets if spec.source_view is not None else (spec.frame_buckets or (2,))
-    rows.append((s_len, len(t["target"]), _bucket(s_len, s_buckets), _bucket(len(t["target"]), spec.target_buckets)))
+    s_buckets = (
+      spec.source_buckets if spec.source_view is not None else (spec.frame_buckets or (2,))
+    )
+    rows.append(
+      (
+        s_len,
+        len(t["target"]),
+        _bucket(s_len, s_buckets),
+        _bucket(len(t["target"]), spec.target_buckets),
+      )
+    )
   return np.asarray(rows, np.int64).reshape(-1, 4)
 
 
@@ -288,9 +318,18 @@ def per_process_batch(global_batch: int, process_count: int) -> int:
   return global_batch // process_count
 
 
-def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, seed: int,
-                  split: str = "train", process_index: int = 0, process_count: int = 1,
-                  batch_maps: Sequence[Any] = ()) -> grain.IterDataset:
+def train_dataset(
+  data_dir: str,
+  spec: PipelineSpec,
+  source_tok,
+  target_tok,
+  *,
+  seed: int,
+  split: str = "train",
+  process_index: int = 0,
+  process_count: int = 1,
+  batch_maps: Sequence[Any] = (),
+) -> grain.IterDataset:
   """Infinite, shuffled training batches (this process's rows) as a grain IterDataset.
 
   Every process walks the same globally shuffled order and takes its chunk of
@@ -303,17 +342,22 @@ def train_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, 
   indices = _with_frames(data_dir, split, spec, source, list(range(len(source))))
   tokenize = Tokenize(spec, source_tok, target_tok)
   if spec.length_grouping:
-    order = LengthGroupedOrder(length_keys(spec, tokenize, source, indices), spec.batch_size,
-                               spec.length_grouping, seed)
+    order = LengthGroupedOrder(
+      length_keys(spec, tokenize, source, indices), spec.batch_size, spec.length_grouping, seed
+    )
     ds = grain.MapDataset.source(_Ordered(source, indices, order)).map(tokenize)
   else:
     ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
     ds = ds.shuffle(seed=seed).repeat().map(tokenize)
-  ds = ds.batch(spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count))
+  ds = ds.batch(
+    spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count)
+  )
   for m in batch_maps:
     ds = ds.map(m)
   threads = spec.read_threads if spec.prefetch_batches else 0
-  return ds.to_iter_dataset(grain.ReadOptions(num_threads=threads, prefetch_buffer_size=spec.prefetch_batches))
+  return ds.to_iter_dataset(
+    grain.ReadOptions(num_threads=threads, prefetch_buffer_size=spec.prefetch_batches)
+  )
 
 
 def eval_indices(source, dedup: bool) -> list[int]:
@@ -323,9 +367,19 @@ def eval_indices(source, dedup: bool) -> list[int]:
   return [i for i in range(len(source)) if not bool(source[i]["pddl_in_train"])]
 
 
-def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, split: str,
-                 dedup: bool | None = None, max_examples: int = 0, process_index: int = 0,
-                 process_count: int = 1, batch_maps: Sequence[Any] = ()) -> grain.MapDataset:
+def eval_dataset(
+  data_dir: str,
+  spec: PipelineSpec,
+  source_tok,
+  target_tok,
+  *,
+  split: str,
+  dedup: bool | None = None,
+  max_examples: int = 0,
+  process_index: int = 0,
+  process_count: int = 1,
+  batch_maps: Sequence[Any] = (),
+) -> grain.MapDataset:
   """Every example of ``split`` once, in full batches (``example_valid`` marks real rows).
 
   The index list is padded with empty rows to a whole number of global
@@ -334,11 +388,17 @@ def eval_dataset(data_dir: str, spec: PipelineSpec, source_tok, target_tok, *, s
   per_process_batch(spec.batch_size, process_count)
   source = shards.open_split(data_dir, split, _fields(spec))
   dedup = spec.dedup_eval if dedup is None else dedup
-  indices = _with_frames(data_dir, split, spec, source, eval_indices(source, dedup and split != "train"))
-  indices = indices[:max_examples or None]
+  indices = _with_frames(
+    data_dir, split, spec, source, eval_indices(source, dedup and split != "train")
+  )
+  indices = indices[: max_examples or None]
   indices += [-1] * (-len(indices) % spec.batch_size)
-  ds = grain.MapDataset.source(_Indexed(source, indices)).map(Tokenize(spec, source_tok, target_tok))
-  ds = ds.batch(spec.batch_size, drop_remainder=False, batch_fn=PadBatch(spec, process_index, process_count))
+  ds = grain.MapDataset.source(_Indexed(source, indices)).map(
+    Tokenize(spec, source_tok, target_tok)
+  )
+  ds = ds.batch(
+    spec.batch_size, drop_remainder=False, batch_fn=PadBatch(spec, process_index, process_count)
+  )
   for m in batch_maps:
     ds = ds.map(m)
   return ds
@@ -349,4 +409,3 @@ def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], lis
   source = shards.open_split(data_dir, split)
   indices = eval_indices(source, dedup and split != "train")
   return indices, [source[i] for i in indices]
-

@@ -15,13 +15,13 @@ each bad input in the manifest's ``rejected`` list and goes on;
 from __future__ import annotations
 
 import collections
+from collections.abc import Sequence
 import datetime
 import json
 import os
 import shutil
 import sys
 import time
-from collections.abc import Sequence
 
 from absl import app, flags
 import tqdm
@@ -29,6 +29,7 @@ import tqdm
 from alfsum_jax.data import alfred, features, shards, tokenizers
 
 WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
+
 
 def _define_flags() -> None:
   """Flags exist only when run as a script, so importing this module never clashes."""
@@ -39,8 +40,11 @@ def _define_flags() -> None:
   flags.DEFINE_enum("on_error", "skip", ["skip", "fail"], "Bad input: record and go on, or stop.")
   flags.DEFINE_integer("spm_vocab_size", 4000, "SentencePiece vocabulary size (0: none).")
   flags.DEFINE_integer("word_min_count", 1, "Min train count of a word in a word vocabulary.")
-  flags.DEFINE_string("features", None,
-                      "Folder of ALFRED feat_conv.pt files (<split>/<task>/feat_conv.pt) to add frames.")
+  flags.DEFINE_string(
+    "features",
+    None,
+    "Folder of ALFRED feat_conv.pt files (<split>/<task>/feat_conv.pt) to add frames.",
+  )
 
 
 def train_texts(examples: Sequence[alfred.Example]) -> list[str]:
@@ -52,18 +56,22 @@ def train_texts(examples: Sequence[alfred.Example]) -> list[str]:
   return list(seen)
 
 
-def build_tokenizers(train: Sequence[alfred.Example], out_dir: str, spm_vocab_size: int,
-                     word_min_count: int) -> dict:
+def build_tokenizers(
+  train: Sequence[alfred.Example], out_dir: str, spm_vocab_size: int, word_min_count: int
+) -> dict:
   tok_dir = tokenizers.tokenizer_dir(out_dir)
   os.makedirs(tok_dir, exist_ok=True)
   info = {}
   if spm_vocab_size:
-    path = tokenizers.train_sentencepiece(train_texts(train), os.path.join(tok_dir, "spm.model"),
-                                          spm_vocab_size)
-    info["spm"] = {"path": os.path.relpath(path, out_dir),
-                   "vocab_size": tokenizers.SentencePieceTokenizer(path).vocab_size}
+    path = tokenizers.train_sentencepiece(
+      train_texts(train), os.path.join(tok_dir, "spm.model"), spm_vocab_size
+    )
+    info["spm"] = {
+      "path": os.path.relpath(path, out_dir),
+      "vocab_size": tokenizers.SentencePieceTokenizer(path).vocab_size,
+    }
   counts = {view: tokenizers.count_words(getattr(e, view) for e in train) for view in WORD_VIEWS}
-  counts["all"] = sum(counts.values(), collections.Counter())   # one vocabulary for T5 (shared)
+  counts["all"] = sum(counts.values(), collections.Counter())  # one vocabulary for T5 (shared)
   for view, view_counts in counts.items():
     vocab = tokenizers.WordTokenizer.from_counts(view_counts, min_count=word_min_count)
     path = os.path.join(tok_dir, f"words_{view}.json")
@@ -72,24 +80,53 @@ def build_tokenizers(train: Sequence[alfred.Example], out_dir: str, spm_vocab_si
   return info
 
 
-def preprocess(alfred_root: str, split_file: str, out_dir: str, splits: Sequence[str] = alfred.SPLITS,
-               *, on_error: str = "skip", spm_vocab_size: int = 4000, word_min_count: int = 1,
-               features_root: str | None = None, show_progress: bool = True) -> dict:
+def preprocess(
+  alfred_root: str,
+  split_file: str,
+  out_dir: str,
+  splits: Sequence[str] = alfred.SPLITS,
+  *,
+  on_error: str = "skip",
+  spm_vocab_size: int = 4000,
+  word_min_count: int = 1,
+  features_root: str | None = None,
+  show_progress: bool = True,
+) -> dict:
   """Runs the whole preprocessing; returns the manifest (also written to ``out/manifest.json``)."""
   start = time.perf_counter()
-  progress = (lambda **kw: tqdm.tqdm(unit="traj", dynamic_ncols=True, **kw)) if show_progress else None
-  results, provenance = alfred.load_alfred(alfred_root, split_file, splits, on_error=on_error,
-                                           progress_factory=progress)
+  progress = (
+    (lambda **kw: tqdm.tqdm(unit="traj", dynamic_ncols=True, **kw)) if show_progress else None
+  )
+  results, provenance = alfred.load_alfred(
+    alfred_root, split_file, splits, on_error=on_error, progress_factory=progress
+  )
   if not results:
     raise alfred.AlfredError(alfred_root, "", f"none of the splits {list(splits)} is present")
-  return write_dataset(results, provenance, out_dir, spm_vocab_size=spm_vocab_size,
-                       word_min_count=word_min_count, features_root=features_root, on_error=on_error,
-                       show_progress=show_progress, load_s=time.perf_counter() - start)
+  return write_dataset(
+    results,
+    provenance,
+    out_dir,
+    spm_vocab_size=spm_vocab_size,
+    word_min_count=word_min_count,
+    features_root=features_root,
+    on_error=on_error,
+    show_progress=show_progress,
+    load_s=time.perf_counter() - start,
+  )
 
 
-def write_dataset(results: dict, provenance: dict, out_dir: str, *, spm_vocab_size: int = 4000,
-                  word_min_count: int = 1, features_root: str | None = None, on_error: str = "skip",
-                  show_progress: bool = True, load_s: float = 0.0) -> dict:
+def write_dataset(
+  results: dict,
+  provenance: dict,
+  out_dir: str,
+  *,
+  spm_vocab_size: int = 4000,
+  word_min_count: int = 1,
+  features_root: str | None = None,
+  on_error: str = "skip",
+  show_progress: bool = True,
+  load_s: float = 0.0,
+) -> dict:
   """Writes shards, tokenizers, frames and the manifest of already loaded splits (``load_alfred``'s output)."""
   start = time.perf_counter() - load_s
   os.makedirs(out_dir, exist_ok=True)
@@ -102,18 +139,23 @@ def write_dataset(results: dict, provenance: dict, out_dir: str, *, spm_vocab_si
     tok_info = build_tokenizers(results["train"].examples, out_dir, spm_vocab_size, word_min_count)
   frames = None
   if features_root:
-    from alfsum_jax.data import frames as frames_lib  # pylint: disable=import-outside-toplevel
-    frames = frames_lib.write_frames(features_root, results, out_dir, on_error=on_error,
-                                     show_progress=show_progress)
+    from alfsum_jax.data import frames as frames_lib
+
+    frames = frames_lib.write_frames(
+      features_root, results, out_dir, on_error=on_error, show_progress=show_progress
+    )
   manifest = {
-      "format": f"{shards.BUILDER_NAME}/{shards.VERSION}",
-      "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-      "provenance": provenance,
-      "splits": {s: r.counts() for s, r in results.items()},
-      "tokenizers": tok_info,
-      "frames": frames,
-      "timing_s": {"load": round(load_s, 2), "write_shards": round(write_s, 2),
-                   "total": round(time.perf_counter() - start, 2)},
+    "format": f"{shards.BUILDER_NAME}/{shards.VERSION}",
+    "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    "provenance": provenance,
+    "splits": {s: r.counts() for s, r in results.items()},
+    "tokenizers": tok_info,
+    "frames": frames,
+    "timing_s": {
+      "load": round(load_s, 2),
+      "write_shards": round(write_s, 2),
+      "total": round(time.perf_counter() - start, 2),
+    },
   }
   with open(os.path.join(out_dir, "manifest.json"), "w") as f:
     json.dump(manifest, f, indent=1)
@@ -121,11 +163,15 @@ def write_dataset(results: dict, provenance: dict, out_dir: str, *, spm_vocab_si
 
 
 def summary_table(manifest: dict) -> str:
-  rows = ["| split | trajectories | examples | dedup trajectories | dedup examples | rejected |",
-          "|---|---|---|---|---|---|"]
+  rows = [
+    "| split | trajectories | examples | dedup trajectories | dedup examples | rejected |",
+    "|---|---|---|---|---|---|",
+  ]
   for split, c in manifest["splits"].items():
-    rows.append(f"| {split} | {c['trajectories']} | {c['examples']} | {c['dedup_trajectories']} | "
-                f"{c['dedup_examples']} | {c['rejected_count']} |")
+    rows.append(
+      f"| {split} | {c['trajectories']} | {c['examples']} | {c['dedup_trajectories']} | "
+      f"{c['dedup_examples']} | {c['rejected_count']} |"
+    )
   return "\n".join(rows)
 
 
@@ -133,10 +179,17 @@ def main(argv):
   del argv
   f = flags.FLAGS
   try:
-    manifest = preprocess(f.alfred_root, f.split_file, f.out, f.splits, on_error=f.on_error,
-                          spm_vocab_size=f.spm_vocab_size, word_min_count=f.word_min_count,
-                          features_root=f.features)
-  except (alfred.AlfredError, features.FeatureError) as e:   # --on_error=fail: the path and field
+    manifest = preprocess(
+      f.alfred_root,
+      f.split_file,
+      f.out,
+      f.splits,
+      on_error=f.on_error,
+      spm_vocab_size=f.spm_vocab_size,
+      word_min_count=f.word_min_count,
+      features_root=f.features,
+    )
+  except (alfred.AlfredError, features.FeatureError) as e:  # --on_error=fail: the path and field
     print(f"error: {e}", file=sys.stderr)
     return 2
   print(summary_table(manifest))

@@ -16,10 +16,10 @@ Layout under the preprocessing output ``O``::
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import json
 import os
-from collections.abc import Sequence
 
 import numpy as np
 import tensorflow_datasets as tfds
@@ -29,13 +29,26 @@ from alfsum_jax.data import alfred
 BUILDER_NAME = "alfred_text"
 VERSION = "1.0.0"
 
-TEXT_FIELDS = ("example_id", "split", "task", "task_folder", "trial", "task_type",
-               "summary", "instructions", "pddl", "actions", "actions_compact", "pddl_params")
+TEXT_FIELDS = (
+  "example_id",
+  "split",
+  "task",
+  "task_folder",
+  "trial",
+  "task_type",
+  "summary",
+  "instructions",
+  "pddl",
+  "actions",
+  "actions_compact",
+  "pddl_params",
+)
 
 
 def _features() -> tfds.features.FeaturesDict:
   spec = {name: tfds.features.Text() for name in TEXT_FIELDS}
-  spec.update({
+  spec.update(
+    {
       "repeat_idx": np.int32,
       "scene": np.int32,
       "num_images": np.int32,
@@ -46,15 +59,21 @@ def _features() -> tfds.features.FeaturesDict:
       # Decoded, both are the same 1-D arrays (int32; text as bytes).
       "high_descs": tfds.features.Tensor(shape=(None,), dtype=np.object_),
       "frame_indices": tfds.features.Tensor(shape=(None,), dtype=np.int32),
-  })
+    }
+  )
   return tfds.features.FeaturesDict(spec)
 
 
 def example_record(example: alfred.Example) -> dict:
   record = {f.name: getattr(example, f.name) for f in dataclasses.fields(example)}
-  record.update(example_id=example.example_id, task_folder=example.task_folder,
-                trial=example.trial, pddl_params=json.dumps(example.pddl_params, sort_keys=True),
-                high_descs=list(example.high_descs), frame_indices=list(example.frame_indices))
+  record.update(
+    example_id=example.example_id,
+    task_folder=example.task_folder,
+    trial=example.trial,
+    pddl_params=json.dumps(example.pddl_params, sort_keys=True),
+    high_descs=list(example.high_descs),
+    frame_indices=list(example.frame_indices),
+  )
   return record
 
 
@@ -70,8 +89,12 @@ class AlfredText(tfds.core.GeneratorBasedBuilder):
 
   def _info(self) -> tfds.core.DatasetInfo:
     return tfds.core.DatasetInfo(
-        builder=self, description=__doc__, features=_features(),
-        homepage="https://askforalfred.com/", citation="Shridhar et al., ALFRED, CVPR 2020")
+      builder=self,
+      description=__doc__,
+      features=_features(),
+      homepage="https://askforalfred.com/",
+      citation="Shridhar et al., ALFRED, CVPR 2020",
+    )
 
   def _split_generators(self, dl_manager):
     del dl_manager
@@ -80,7 +103,9 @@ class AlfredText(tfds.core.GeneratorBasedBuilder):
   def _generate_examples(self, split: str = ""):
     for example in self._examples[split]:
       record = example_record(example)
-      record["high_descs"] = np.asarray([h.encode("utf-8") for h in record["high_descs"]], dtype=object)
+      record["high_descs"] = np.asarray(
+        [h.encode("utf-8") for h in record["high_descs"]], dtype=object
+      )
       record["frame_indices"] = np.asarray(record["frame_indices"], np.int32)
       yield example.example_id, record
 
@@ -89,8 +114,10 @@ def write_shards(examples: dict[str, Sequence[alfred.Example]], out_dir: str) ->
   """Writes every split as ArrayRecord; returns the builder's data directory."""
   builder = AlfredText(examples=examples, data_dir=out_dir, file_format="array_record")
   builder.download_and_prepare(
-      download_config=tfds.download.DownloadConfig(
-          manual_dir=out_dir, compute_stats=tfds.download.ComputeStatsMode.SKIP))
+    download_config=tfds.download.DownloadConfig(
+      manual_dir=out_dir, compute_stats=tfds.download.ComputeStatsMode.SKIP
+    )
+  )
   return builder.data_dir
 
 
@@ -111,10 +138,13 @@ class FieldSource:
   """
 
   def __init__(self, tfds_source, fields: tuple[str, ...]):
-    from tensorflow_datasets.proto import tf_example_pb2  # pylint: disable=import-outside-toplevel
+    from tensorflow_datasets.proto import tf_example_pb2
+
     unknown = [f for f in fields if f not in TEXT_FIELDS + SCALAR_INT_FIELDS]
     if unknown:
-      raise KeyError(f"not scalar record fields: {unknown} (have {TEXT_FIELDS + SCALAR_INT_FIELDS})")
+      raise KeyError(
+        f"not scalar record fields: {unknown} (have {TEXT_FIELDS + SCALAR_INT_FIELDS})"
+      )
     self._raw = tfds_source.data_source
     self._parse = tf_example_pb2.Example.FromString
     self._fields = tuple((f, f in TEXT_FIELDS) for f in fields)
@@ -124,8 +154,10 @@ class FieldSource:
 
   def __getitem__(self, index: int) -> dict:
     feature = self._parse(self._raw[index]).features.feature
-    return {name: (feature[name].bytes_list.value[0] if is_text else feature[name].int64_list.value[0])
-            for name, is_text in self._fields}
+    return {
+      name: (feature[name].bytes_list.value[0] if is_text else feature[name].int64_list.value[0])
+      for name, is_text in self._fields
+    }
 
 
 def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):
@@ -136,7 +168,9 @@ def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):
   """
   path = shard_dir(out_dir)
   if not os.path.isdir(path):
-    raise FileNotFoundError(f"{out_dir}: no shards at {path}; run python -m alfsum_jax.data.preprocess first")
+    raise FileNotFoundError(
+      f"{out_dir}: no shards at {path}; run python -m alfsum_jax.data.preprocess first"
+    )
   builder = tfds.builder_from_directory(path)
   if split not in builder.info.splits:
     raise KeyError(f"{path}: split {split!r} not preprocessed (have {sorted(builder.info.splits)})")
@@ -150,4 +184,6 @@ def read_manifest(out_dir: str) -> dict:
     with open(path) as f:
       return json.load(f)
   except FileNotFoundError:
-    raise FileNotFoundError(f"{path} not found: run python -m alfsum_jax.data.preprocess first") from None
+    raise FileNotFoundError(
+      f"{path} not found: run python -m alfsum_jax.data.preprocess first"
+    ) from None

@@ -17,25 +17,80 @@ import random
 
 from absl import app, flags
 
-OBJECTS = ("apple", "mug", "book", "cellphone", "egg", "potato", "tomato", "pen", "vase", "watch",
-           "candle", "bowl", "plate", "pencil", "keychain", "cup", "spatula", "lettuce")
-RECEPTACLES = ("countertop", "diningtable", "shelf", "desk", "sidetable", "cabinet", "drawer",
-               "sofa", "bed", "dresser", "coffeetable", "garbagecan")
-CAMEL = {"cellphone": "CellPhone", "diningtable": "DiningTable", "sidetable": "SideTable",
-         "countertop": "CounterTop", "coffeetable": "CoffeeTable", "garbagecan": "GarbageCan",
-         "keychain": "KeyChain", "desklamp": "DeskLamp", "sinkbasin": "SinkBasin"}
-TASK_TYPES = ("pick_and_place_simple", "look_at_obj_in_light", "pick_heat_then_place_in_recep",
-              "pick_cool_then_place_in_recep", "pick_clean_then_place_in_recep")
-_TREAT = {"pick_heat_then_place_in_recep": ("HeatObject", "microwave", "heated", "Heat"),
-          "pick_cool_then_place_in_recep": ("CoolObject", "fridge", "chilled", "Chill"),
-          "pick_clean_then_place_in_recep": ("CleanObject", "sinkbasin", "rinsed", "Rinse")}
+OBJECTS = (
+  "apple",
+  "mug",
+  "book",
+  "cellphone",
+  "egg",
+  "potato",
+  "tomato",
+  "pen",
+  "vase",
+  "watch",
+  "candle",
+  "bowl",
+  "plate",
+  "pencil",
+  "keychain",
+  "cup",
+  "spatula",
+  "lettuce",
+)
+RECEPTACLES = (
+  "countertop",
+  "diningtable",
+  "shelf",
+  "desk",
+  "sidetable",
+  "cabinet",
+  "drawer",
+  "sofa",
+  "bed",
+  "dresser",
+  "coffeetable",
+  "garbagecan",
+)
+CAMEL = {
+  "cellphone": "CellPhone",
+  "diningtable": "DiningTable",
+  "sidetable": "SideTable",
+  "countertop": "CounterTop",
+  "coffeetable": "CoffeeTable",
+  "garbagecan": "GarbageCan",
+  "keychain": "KeyChain",
+  "desklamp": "DeskLamp",
+  "sinkbasin": "SinkBasin",
+}
+TASK_TYPES = (
+  "pick_and_place_simple",
+  "look_at_obj_in_light",
+  "pick_heat_then_place_in_recep",
+  "pick_cool_then_place_in_recep",
+  "pick_clean_then_place_in_recep",
+)
+_TREAT = {
+  "pick_heat_then_place_in_recep": ("HeatObject", "microwave", "heated", "Heat"),
+  "pick_cool_then_place_in_recep": ("CoolObject", "fridge", "chilled", "Chill"),
+  "pick_clean_then_place_in_recep": ("CleanObject", "sinkbasin", "rinsed", "Rinse"),
+}
 
 SUMMARY_TEMPLATES = {
-    "pick_and_place_simple": ("Put a {o} on the {r}.", "Move the {o} to the {r}.", "Place a {o} on the {r}."),
-    "look_at_obj_in_light": ("Examine the {o} under the lamp.", "Look at a {o} in the light of the lamp.",
-                             "Pick up the {o} and turn on the lamp."),
-    "treated": ("Put a {adj} {o} on the {r}.", "{verb} the {o} and put it on the {r}.",
-                "Place a {adj} {o} on the {r}."),
+  "pick_and_place_simple": (
+    "Put a {o} on the {r}.",
+    "Move the {o} to the {r}.",
+    "Place a {o} on the {r}.",
+  ),
+  "look_at_obj_in_light": (
+    "Examine the {o} under the lamp.",
+    "Look at a {o} in the light of the lamp.",
+    "Pick up the {o} and turn on the lamp.",
+  ),
+  "treated": (
+    "Put a {adj} {o} on the {r}.",
+    "{verb} the {o} and put it on the {r}.",
+    "Place a {adj} {o} on the {r}.",
+  ),
 }
 
 
@@ -49,7 +104,9 @@ def _object_id(name: str, rng: random.Random) -> str:
 
 
 def _nav(rng: random.Random) -> list[dict]:
-  steps = [("RotateLeft" if rng.random() < 0.5 else "RotateRight", {})] if rng.random() < 0.7 else []
+  steps = (
+    [("RotateLeft" if rng.random() < 0.5 else "RotateRight", {})] if rng.random() < 0.7 else []
+  )
   steps += [("MoveAhead", {"moveMagnitude": 0.25})] * rng.randint(1, 6)
   if rng.random() < 0.4:
     steps.append(("LookDown", {}))
@@ -70,16 +127,35 @@ def _plan(task_type: str, obj: str, recep: str, start: str, rng: random.Random):
     action, appliance, _, _ = _TREAT[task_type]
     app_id = _object_id(appliance, rng)
     high += [("GotoLocation", [appliance]), (action, [obj])]
-    low += [_nav(rng), [
+    low += [
+      _nav(rng),
+      [
         {"action": "OpenObject", "objectId": app_id},
-        {"action": "PutObject", "objectId": obj_id, "receptacleObjectId": app_id, "forceAction": True},
+        {
+          "action": "PutObject",
+          "objectId": obj_id,
+          "receptacleObjectId": app_id,
+          "forceAction": True,
+        },
         {"action": "CloseObject", "objectId": app_id},
         {"action": "OpenObject", "objectId": app_id},
         {"action": "PickupObject", "objectId": obj_id},
-        {"action": "CloseObject", "objectId": app_id}]]
+        {"action": "CloseObject", "objectId": app_id},
+      ],
+    ]
   high += [("GotoLocation", [recep]), ("PutObject", [obj, recep])]
-  low += [_nav(rng), [{"action": "PutObject", "objectId": obj_id, "receptacleObjectId": recep_id,
-                       "forceAction": True, "placeStationary": True}]]
+  low += [
+    _nav(rng),
+    [
+      {
+        "action": "PutObject",
+        "objectId": obj_id,
+        "receptacleObjectId": recep_id,
+        "forceAction": True,
+        "placeStationary": True,
+      }
+    ],
+  ]
   return high, low
 
 
@@ -92,20 +168,30 @@ def _annotation(task_type, obj, recep, start, high, rng):
   descs = []
   for action, args in high:
     if action == "GotoLocation":
-      descs.append(rng.choice(("Go to the {}.", "Walk to the {}.", "Turn and go to the {}.")).format(args[0]))
+      descs.append(
+        rng.choice(("Go to the {}.", "Walk to the {}.", "Turn and go to the {}.")).format(args[0])
+      )
     elif action == "PickupObject":
-      descs.append(rng.choice(("Pick up the {}.", "Take the {} from the " + start + ".")).format(args[0]))
+      descs.append(
+        rng.choice(("Pick up the {}.", "Take the {} from the " + start + ".")).format(args[0])
+      )
     elif action == "PutObject":
       descs.append(rng.choice(("Put the {} on the {}.", "Place the {} on the {}.")).format(*args))
     elif action == "ToggleObject":
       descs.append("Turn on the lamp.")
     else:
       descs.append(f"{action.replace('Object', '').capitalize()} the {args[0]} in the {appliance}.")
-  return {"task_desc": summary, "high_descs": descs, "votes": [1, 1, 1], "assignment_id": "synthetic"}
+  return {
+    "task_desc": summary,
+    "high_descs": descs,
+    "votes": [1, 1, 1],
+    "assignment_id": "synthetic",
+  }
 
 
-def make_trajectory(index: int, seed: int, num_annotations: int = 3,
-                    plan_of: int | None = None) -> tuple[str, dict]:
+def make_trajectory(
+  index: int, seed: int, num_annotations: int = 3, plan_of: int | None = None
+) -> tuple[str, dict]:
   """``(task folder, traj_data dict)``; deterministic in ``(index, seed, plan_of)``.
 
   ``plan_of``: take the task (type, objects, scene), hence the high-level PDDL,
@@ -120,37 +206,59 @@ def make_trajectory(index: int, seed: int, num_annotations: int = 3,
   high, low_per_step = _plan(task_type, obj, recep, start, rng)
   high_pddl, low_actions, images = [], [], []
   for h, ((action, args), lows) in enumerate(zip(high, low_per_step)):
-    high_pddl.append({"discrete_action": {"action": action, "args": args}, "high_idx": h,
-                      "planner_action": {"action": action}})
+    high_pddl.append(
+      {
+        "discrete_action": {"action": action, "args": args},
+        "high_idx": h,
+        "planner_action": {"action": action},
+      }
+    )
     for api in lows:
       low_idx = len(low_actions)
-      low_actions.append({"api_action": api, "discrete_action": {"action": api["action"], "args": {}},
-                          "high_idx": h})
+      low_actions.append(
+        {"api_action": api, "discrete_action": {"action": api["action"], "args": {}}, "high_idx": h}
+      )
       for _ in range(rng.randint(1, 3)):
         images.append({"high_idx": h, "image_name": f"{len(images):09d}.png", "low_idx": low_idx})
-  high_pddl.append({"discrete_action": {"action": "NoOp", "args": []}, "high_idx": len(high),
-                    "planner_action": {"action": "End", "value": 1}})
+  high_pddl.append(
+    {
+      "discrete_action": {"action": "NoOp", "args": []},
+      "high_idx": len(high),
+      "planner_action": {"action": "End", "value": 1},
+    }
+  )
   images.append(dict(images[-1], image_name=f"{len(images):09d}.png"))
   anns = [_annotation(task_type, obj, recep, start, high, rng) for _ in range(num_annotations)]
   target = "DeskLamp" if task_type == "look_at_obj_in_light" else ""
   folder = f"{task_type}-{_camel(obj)}-None-{_camel(recep)}-{scene}"
   traj = {
-      "synthetic": True,
-      "task_id": f"synthetic_{seed}_{index:05d}",
-      "task_type": task_type,
-      "scene": {"scene_num": scene, "floor_plan": f"FloorPlan{scene}"},
-      "pddl_params": {"object_target": _camel(obj), "parent_target": "" if target else _camel(recep),
-                      "toggle_target": target, "mrecep_target": "", "object_sliced": False},
-      "plan": {"high_pddl": high_pddl, "low_actions": low_actions},
-      "images": images,
-      "turk_annotations": {"anns": anns},
+    "synthetic": True,
+    "task_id": f"synthetic_{seed}_{index:05d}",
+    "task_type": task_type,
+    "scene": {"scene_num": scene, "floor_plan": f"FloorPlan{scene}"},
+    "pddl_params": {
+      "object_target": _camel(obj),
+      "parent_target": "" if target else _camel(recep),
+      "toggle_target": target,
+      "mrecep_target": "",
+      "object_sliced": False,
+    },
+    "plan": {"high_pddl": high_pddl, "low_actions": low_actions},
+    "images": images,
+    "turk_annotations": {"anns": anns},
   }
   return folder, traj
 
 
-def write_synthetic_alfred(out_dir: str, *, num_train: int = 60, num_valid_seen: int = 12,
-                           num_valid_unseen: int = 12, seed: int = 0,
-                           num_annotations: int = 3) -> tuple[str, str]:
+def write_synthetic_alfred(
+  out_dir: str,
+  *,
+  num_train: int = 60,
+  num_valid_seen: int = 12,
+  num_valid_unseen: int = 12,
+  seed: int = 0,
+  num_annotations: int = 3,
+) -> tuple[str, str]:
   """Writes ``out/json_2.1.0/<split>/<task>/<trial>/traj_data.json`` and ``out/oct21.json``.
 
   Returns ``(alfred_root, split_file)``. Validation plans are drawn from the
@@ -159,7 +267,13 @@ def write_synthetic_alfred(out_dir: str, *, num_train: int = 60, num_valid_seen:
   the dedup has something to remove.
   """
   root = os.path.join(out_dir, "json_2.1.0")
-  split_entries = {"train": [], "valid_seen": [], "valid_unseen": [], "tests_seen": [], "tests_unseen": []}
+  split_entries = {
+    "train": [],
+    "valid_seen": [],
+    "valid_unseen": [],
+    "tests_seen": [],
+    "tests_unseen": [],
+  }
   sizes = {"train": num_train, "valid_seen": num_valid_seen, "valid_unseen": num_valid_unseen}
   index = 0
   for split, count in sizes.items():
@@ -191,8 +305,13 @@ def _define_flags() -> None:
 def main(argv):
   del argv
   f = flags.FLAGS
-  root, split_file = write_synthetic_alfred(f.out, num_train=f.num_train, num_valid_seen=f.num_valid,
-                                            num_valid_unseen=f.num_valid, seed=f.seed)
+  root, split_file = write_synthetic_alfred(
+    f.out,
+    num_train=f.num_train,
+    num_valid_seen=f.num_valid,
+    num_valid_unseen=f.num_valid,
+    seed=f.seed,
+  )
   print(f"wrote SYNTHETIC ALFRED data: {root} and {split_file}")
 
 

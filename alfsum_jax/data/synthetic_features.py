@@ -17,8 +17,8 @@ import hashlib
 import json
 import os
 
-import numpy as np
 from absl import app, flags
+import numpy as np
 
 from alfsum_jax.data import alfred, features
 
@@ -43,7 +43,8 @@ def trajectory_features(traj: alfred.Trajectory, seed: int, noise: float = 0.3) 
 
 def write_feature_files(alfred_root: str, out_root: str, seed: int = 0) -> int:
   """One ``<out>/<split>/<task>/feat_conv.pt`` per trajectory under ``alfred_root``; returns the count."""
-  import torch  # pylint: disable=import-outside-toplevel
+  import torch
+
   source = alfred.DirectorySource(alfred_root)
   count = 0
   for split in alfred.SPLITS:

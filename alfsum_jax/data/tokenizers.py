@@ -20,10 +20,10 @@ a path             a ``.model`` SentencePiece file or a words ``.json`` file
 from __future__ import annotations
 
 import collections
+from collections.abc import Iterable
 import json
 import os
 import re
-from collections.abc import Iterable
 
 PAD_ID, EOS_ID, UNK_ID = 0, 1, 2
 _SPECIALS = ("<pad>", "</s>", "<unk>")
@@ -51,15 +51,17 @@ class SentencePieceTokenizer:
   """A SentencePiece model used directly (fast; no transformers wrapper)."""
 
   def __init__(self, model_path: str):
-    import sentencepiece as spm  # pylint: disable=import-outside-toplevel
+    import sentencepiece as spm
+
     if not os.path.isfile(model_path):
       raise TokenizerError(f"{model_path}: SentencePiece model not found")
     self.path = model_path
     self._sp = spm.SentencePieceProcessor(model_file=model_path)
     if (self._sp.pad_id(), self._sp.eos_id(), self._sp.unk_id()) != (PAD_ID, EOS_ID, UNK_ID):
       raise TokenizerError(
-          f"{model_path}: expected pad/eos/unk ids 0/1/2 (T5 convention), got "
-          f"{self._sp.pad_id()}/{self._sp.eos_id()}/{self._sp.unk_id()}")
+        f"{model_path}: expected pad/eos/unk ids 0/1/2 (T5 convention), got "
+        f"{self._sp.pad_id()}/{self._sp.eos_id()}/{self._sp.unk_id()}"
+      )
     self.vocab_size = self._sp.get_piece_size()
 
   def encode(self, text: str) -> list[int]:
@@ -74,14 +76,25 @@ class SentencePieceTokenizer:
 
 def train_sentencepiece(texts: Iterable[str], out_path: str, vocab_size: int = 4000) -> str:
   """Trains a unigram model on ``texts`` (T5 ids: pad 0, eos 1, unk 2, no bos)."""
-  import sentencepiece as spm  # pylint: disable=import-outside-toplevel
+  import sentencepiece as spm
+
   os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
-  prefix = out_path[:-len(".model")] if out_path.endswith(".model") else out_path
+  prefix = out_path[: -len(".model")] if out_path.endswith(".model") else out_path
   spm.SentencePieceTrainer.train(
-      sentence_iterator=iter(texts), model_prefix=prefix, vocab_size=vocab_size,
-      model_type="unigram", character_coverage=1.0, pad_id=PAD_ID, eos_id=EOS_ID,
-      unk_id=UNK_ID, bos_id=-1, hard_vocab_limit=False, num_threads=os.cpu_count() or 1,
-      minloglevel=2, split_digits=True)
+    sentence_iterator=iter(texts),
+    model_prefix=prefix,
+    vocab_size=vocab_size,
+    model_type="unigram",
+    character_coverage=1.0,
+    pad_id=PAD_ID,
+    eos_id=EOS_ID,
+    unk_id=UNK_ID,
+    bos_id=-1,
+    hard_vocab_limit=False,
+    num_threads=os.cpu_count() or 1,
+    minloglevel=2,
+    split_digits=True,
+  )
   return prefix + ".model"
 
 
@@ -117,20 +130,23 @@ class WordTokenizer:
     self.vocab_size = len(self.words)
 
   @classmethod
-  def build(cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None) -> "WordTokenizer":
+  def build(
+    cls, texts: Iterable[str], min_count: int = 1, max_size: int | None = None
+  ) -> WordTokenizer:
     return cls.from_counts(count_words(texts), min_count, max_size)
 
   @classmethod
-  def from_counts(cls, counts: collections.Counter, min_count: int = 1,
-                  max_size: int | None = None) -> "WordTokenizer":
+  def from_counts(
+    cls, counts: collections.Counter, min_count: int = 1, max_size: int | None = None
+  ) -> WordTokenizer:
     """The vocabulary of ``count_words`` counts: by count, then alphabetically; rare words cut."""
     ranked = sorted((w for w, c in counts.items() if c >= min_count), key=lambda w: (-counts[w], w))
     if max_size is not None:
-      ranked = ranked[:max_size - len(_SPECIALS)]
+      ranked = ranked[: max_size - len(_SPECIALS)]
     return cls(list(_SPECIALS) + ranked)
 
   @classmethod
-  def load(cls, path: str) -> "WordTokenizer":
+  def load(cls, path: str) -> WordTokenizer:
     try:
       with open(path, encoding="utf-8") as f:
         data = json.load(f)
@@ -161,14 +177,16 @@ class HFTokenizer:
   """A transformers tokenizer (fast where available) from a directory or hub id."""
 
   def __init__(self, name_or_path: str, expected_vocab: int | None = None):
-    from transformers import AutoTokenizer  # pylint: disable=import-outside-toplevel
+    from transformers import AutoTokenizer
+
     local = os.path.isdir(name_or_path)
     try:
       tok = AutoTokenizer.from_pretrained(name_or_path, local_files_only=local or _offline())
     except (OSError, ValueError) as e:
       raise TokenizerError(
-          f"{name_or_path}: cannot load a tokenizer ({e}). Offline, pass a local directory "
-          "holding spiece.model or tokenizer.json (e.g. a saved t5-base checkpoint).") from None
+        f"{name_or_path}: cannot load a tokenizer ({e}). Offline, pass a local directory "
+        "holding spiece.model or tokenizer.json (e.g. a saved t5-base checkpoint)."
+      ) from None
     check_tokenizer(tok, name_or_path, expected_vocab)
     self.path = name_or_path
     self._tok = tok
@@ -188,8 +206,9 @@ def _offline() -> bool:
   return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes")
 
 
-def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, *,
-                    min_vocab: int = MIN_PLAUSIBLE_VOCAB):
+def check_tokenizer(
+  tokenizer, path, expected_vocab: int | None = None, *, min_vocab: int = MIN_PLAUSIBLE_VOCAB
+):
   """Refuses the offline placeholder and vocabularies that do not fit the model; returns it.
 
   ``T5Tokenizer.from_pretrained('t5-small')`` without a hub can hand back a
@@ -201,14 +220,16 @@ def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, *,
   size = len(tokenizer)
   if size < min_vocab:
     raise TokenizerError(
-        f"Tokenizer from {path} has only {size} tokens (< {min_vocab}): this looks like the offline "
-        "placeholder, not the real vocabulary. Pass a local directory that holds the checkpoint's spiece.model "
-        "or tokenizer.json.")
+      f"Tokenizer from {path} has only {size} tokens (< {min_vocab}): this looks like the offline "
+      "placeholder, not the real vocabulary. Pass a local directory that holds the checkpoint's spiece.model "
+      "or tokenizer.json."
+    )
   if expected_vocab is not None and not 0.9 * expected_vocab <= size <= expected_vocab:
     raise TokenizerError(
-        f"Tokenizer from {path} has {size} tokens but the model expects {expected_vocab} "
-        f"(its vocab_size is {expected_vocab}): they do not belong together (ids would be out of "
-        "range or the model unused).")
+      f"Tokenizer from {path} has {size} tokens but the model expects {expected_vocab} "
+      f"(its vocab_size is {expected_vocab}): they do not belong together (ids would be out of "
+      "range or the model unused)."
+    )
   ids = (tokenizer.pad_token_id, tokenizer.eos_token_id)
   if ids != (PAD_ID, EOS_ID):
     raise TokenizerError(f"{path}: expected pad/eos ids 0/1 (T5 convention), got {ids[0]}/{ids[1]}")
@@ -233,4 +254,6 @@ def load_tokenizer(spec: str, data_dir: str | None = None):
     return SentencePieceTokenizer(spec)
   if spec.endswith(".json"):
     return WordTokenizer.load(spec)
-  raise TokenizerError(f"unknown tokenizer spec {spec!r} (expected spm, words:<view>, hf:<path>, or a file)")
+  raise TokenizerError(
+    f"unknown tokenizer spec {spec!r} (expected spm, words:<view>, hf:<path>, or a file)"
+  )

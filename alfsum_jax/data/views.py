@@ -42,11 +42,13 @@ the frame sequence of a trajectory is those frames followed by the last image
 
 from __future__ import annotations
 
-import re
 from collections.abc import Sequence
+import re
 from typing import Any
 
-_CONTROL = re.compile(r"[\x00-\x08\x0e-\x1b\x7f-\x84\x86-\x9f]")  # control characters that \s does not cover
+_CONTROL = re.compile(
+  r"[\x00-\x08\x0e-\x1b\x7f-\x84\x86-\x9f]"
+)  # control characters that \s does not cover
 _WHITESPACE = re.compile(r"\s+")
 _SPACE_BEFORE_PUNCT = re.compile(r"\s+([.,;:!?])")
 _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
@@ -79,7 +81,9 @@ def normalize_text(text: str) -> str:
 
 def _require(container: Any, key: str, kind: type | tuple[type, ...], field: str) -> Any:
   if not isinstance(container, dict):
-    raise FieldError(field.rsplit(".", 1)[0] or field, f"expected an object, got {type(container).__name__}")
+    raise FieldError(
+      field.rsplit(".", 1)[0] or field, f"expected an object, got {type(container).__name__}"
+    )
   if key not in container:
     raise FieldError(field, "missing")
   value = container[key]

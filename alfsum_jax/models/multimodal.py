@@ -78,8 +78,9 @@ class MultimodalSeq2Seq(rnn.AttentionSeq2Seq):
       return ("image",)
     if self.config.attention == "both":
       return ("image", "text")
-    raise ValueError(f"RNNConfig.attention: expected 'image' or 'both', got "
-                     f"{self.config.attention!r}")
+    raise ValueError(
+      f"RNNConfig.attention: expected 'image' or 'both', got {self.config.attention!r}"
+    )
 
   def setup(self):
     super().setup()
@@ -88,10 +89,12 @@ class MultimodalSeq2Seq(rnn.AttentionSeq2Seq):
 
   def _encode(self, batch, deterministic):
     mask_BxF = batch["encoder_feature_mask"].astype(bool)
-    image_out, image_summary = self.frame_encoder(batch["encoder_features"], mask_BxF,
-                                                  deterministic=deterministic)
+    image_out, image_summary = self.frame_encoder(
+      batch["encoder_features"], mask_BxF, deterministic=deterministic
+    )
     text_out, text_summary, emb_BxLxE, mask_BxL = self.text_encoder(
-        batch["encoder_input_tokens"], deterministic=deterministic)
+      batch["encoder_input_tokens"], deterministic=deterministic
+    )
     summary_BxS = jnp.concatenate([image_summary, text_summary], axis=-1)
     if self.config.attention == "both":
       text_memory = jnp.concatenate([text_out, emb_BxLxE], axis=-1)
@@ -108,6 +111,7 @@ class MultimodalSeq2Seq(rnn.AttentionSeq2Seq):
 @dataclasses.dataclass(frozen=True)
 class T5MultimodalConfig:
   """A T5 plus the frame projector (conv stack as Appendix A, then Dense to d_model)."""
+
   t5: t5.T5Config
   conv_channels: tuple[int, ...] = (128, 32)
   dropout: float = 0.1
@@ -138,15 +142,17 @@ def pack_tokens_and_frames(text_BxLxD, text_mask_BxL, frames_BxFxD, frame_mask_B
   text_idx_BxP = jnp.broadcast_to(jnp.clip(pos_1xP, 0, length - 1), is_text_BxP.shape)
   text_BxPxD = _take_rows(text_BxLxD, text_idx_BxP)
   frame_BxPxD = _take_rows(frames_BxFxD, jnp.clip(pos_1xP - num_text_Bx1, 0, frames - 1))
-  joint_BxPxD = jnp.where(is_text_BxP[..., None], text_BxPxD,
-                          jnp.where(is_frame_BxP[..., None], frame_BxPxD, 0))
+  joint_BxPxD = jnp.where(
+    is_text_BxP[..., None], text_BxPxD, jnp.where(is_frame_BxP[..., None], frame_BxPxD, 0)
+  )
   return joint_BxPxD, is_text_BxP | is_frame_BxP
 
 
 class T5Multimodal(nn.Module):
   """Frames (+ source text) -> text with a T5 whose encoder reads projected frame features."""
+
   config: T5MultimodalConfig
-  beam_invariant_cache_keys: ClassVar[frozenset] = t5.T5.beam_invariant_cache_keys   # its T5's cache
+  beam_invariant_cache_keys: ClassVar[frozenset] = t5.T5.beam_invariant_cache_keys  # its T5's cache
   beam_shares_invariant_state: ClassVar[bool] = t5.T5.beam_shares_invariant_state
   beam_addressed_cache_keys: ClassVar[frozenset] = t5.T5.beam_addressed_cache_keys
 
@@ -157,15 +163,17 @@ class T5Multimodal(nn.Module):
   def setup(self):
     cfg = self.config
     self.t5 = t5.T5(cfg.t5)
-    self.frame_convs = rnn.FrameConvStack(cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum,
-                                          cfg.t5.dtype)
+    self.frame_convs = rnn.FrameConvStack(
+      cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum, cfg.t5.dtype
+    )
     self.frame_proj = nn.Dense(cfg.t5.d_model, dtype=cfg.t5.dtype)
     self.frame_dropout = nn.Dropout(cfg.dropout)
 
   def _encode(self, batch: dict, deterministic: bool) -> dict:
     frame_mask_BxF = batch["encoder_feature_mask"].astype(bool)
-    x_BxFxD = self.frame_convs(batch["encoder_features"], frame_mask_BxF,
-                               deterministic=deterministic)
+    x_BxFxD = self.frame_convs(
+      batch["encoder_features"], frame_mask_BxF, deterministic=deterministic
+    )
     x_BxFxD = self.frame_dropout(x_BxFxD, deterministic=deterministic)
     frames_BxFxD = self.frame_proj(x_BxFxD)
     if not self.config.use_text:
@@ -173,7 +181,8 @@ class T5Multimodal(nn.Module):
     tokens_BxL = batch["encoder_input_tokens"]
     text_BxLxD = self.t5.embed_tokens(tokens_BxL)
     joint_BxPxD, mask_BxP = pack_tokens_and_frames(
-        text_BxLxD, tokens_BxL != PAD_ID, frames_BxFxD.astype(text_BxLxD.dtype), frame_mask_BxF)
+      text_BxLxD, tokens_BxL != PAD_ID, frames_BxFxD.astype(text_BxLxD.dtype), frame_mask_BxF
+    )
     return self.t5.encode_embeds(joint_BxPxD, mask_BxP, deterministic=deterministic)
 
   def __call__(self, batch: dict, *, deterministic: bool) -> jax.Array:

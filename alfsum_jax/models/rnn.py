@@ -79,9 +79,9 @@ outside its scan.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 import dataclasses
 import functools
-from collections.abc import Callable, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -112,6 +112,7 @@ class RNNConfig:
   attends over the image memory (the paper) and feeds a text summary, 'both'
   attends over image and text memories.
   """
+
   vocab_size: int
   source_vocab_size: int | None = None
   conv_channels: tuple[int, ...] = (128, 32)
@@ -189,6 +190,7 @@ def declare_gru(module: nn.Module, input_dim: int, hidden: int) -> tuple[Array, 
 
 class GRUParams(nn.Module):
   """Holds one GRU direction's parameters (``w_ih, b_ih, w_hh, b_hh``, torch layout)."""
+
   hidden: int
 
   @nn.compact
@@ -201,13 +203,22 @@ def _gru_cell(gx_2xBx3H: Array, gh_2xBx3H: Array, h_2xBxH: Array, valid_B: Array
   return jnp.where(valid_B[None, :, None], gru_gates(gx_2xBx3H, gh_2xBx3H, h_2xBxH), h_2xBxH)
 
 
-def _gru_scan(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_TxB: Array, dtype: Any):
+def _gru_scan(
+  gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_TxB: Array, dtype: Any
+):
   """The recurrence of bidirectional_gru_layer -> (h_last, outputs, (h_prev, gh) of every step)."""
 
   def step(h_2xBxH, inputs):
     gx_2xBx3H, valid_B = inputs
-    gh_2xBx3H = jnp.einsum("dbh,dhg->dbg", h_2xBxH.astype(dtype), w_hh_2xHx3H.astype(dtype),
-                           preferred_element_type=jnp.float32) + b_hh_2x3H[:, None, :]
+    gh_2xBx3H = (
+      jnp.einsum(
+        "dbh,dhg->dbg",
+        h_2xBxH.astype(dtype),
+        w_hh_2xHx3H.astype(dtype),
+        preferred_element_type=jnp.float32,
+      )
+      + b_hh_2x3H[:, None, :]
+    )
     h_new_2xBxH = _gru_cell(gx_2xBx3H, gh_2xBx3H, h_2xBxH, valid_B)
     y_2xBxH = jnp.where(valid_B[None, :, None], h_new_2xBxH, 0.0)
     return h_new_2xBxH, (y_2xBxH, h_2xBxH, gh_2xBx3H)
@@ -215,7 +226,8 @@ def _gru_scan(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_Tx
   batch, hidden = gx_Tx2xBx3H.shape[2], w_hh_2xHx3H.shape[1]
   h0_2xBxH = jnp.zeros((2, batch, hidden), jnp.float32)
   h_last_2xBxH, (ys_Tx2xBxH, h_prev_Tx2xBxH, gh_Tx2xBx3H) = jax.lax.scan(
-      step, h0_2xBxH, (gx_Tx2xBx3H, valid_TxB))
+    step, h0_2xBxH, (gx_Tx2xBx3H, valid_TxB)
+  )
   return h_last_2xBxH, ys_Tx2xBxH, (h_prev_Tx2xBxH, gh_Tx2xBx3H)
 
 
@@ -239,32 +251,52 @@ def _gru_recurrence_fwd(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype):
 def _gru_recurrence_bwd(dtype, residuals, cotangents):
   gx_Tx2xBx3H, h_prev_Tx2xBxH, gh_Tx2xBx3H, w_hh_2xHx3H, valid_TxB = residuals
   dh_last_2xBxH, dys_Tx2xBxH = cotangents
-  w_hhT_2x3HxH = jnp.swapaxes(w_hh_2xHx3H, 1, 2).astype(dtype)   # once, not at every step
+  w_hhT_2x3HxH = jnp.swapaxes(w_hh_2xHx3H, 1, 2).astype(dtype)  # once, not at every step
 
   def step(dh_2xBxH, inputs):
     gx_2xBx3H, gh_2xBx3H, h_2xBxH, valid_B, dy_2xBxH = inputs
     dh_new_2xBxH = dh_2xBxH + jnp.where(valid_B[None, :, None], dy_2xBxH, 0.0)
-    _, cell_vjp = jax.vjp(lambda a, b, c: _gru_cell(a, b, c, valid_B), gx_2xBx3H, gh_2xBx3H, h_2xBxH)
+    _, cell_vjp = jax.vjp(
+      lambda a, b, c: _gru_cell(a, b, c, valid_B), gx_2xBx3H, gh_2xBx3H, h_2xBxH
+    )
     dgx_2xBx3H, dgh_2xBx3H, dh_prev_2xBxH = cell_vjp(dh_new_2xBxH)
     dh_prev_2xBxH = dh_prev_2xBxH + jnp.einsum(
-        "dbg,dgh->dbh", dgh_2xBx3H.astype(dtype), w_hhT_2x3HxH, preferred_element_type=jnp.float32)
+      "dbg,dgh->dbh", dgh_2xBx3H.astype(dtype), w_hhT_2x3HxH, preferred_element_type=jnp.float32
+    )
     return dh_prev_2xBxH, (dgx_2xBx3H, dgh_2xBx3H)
 
   _, (dgx_Tx2xBx3H, dgh_Tx2xBx3H) = jax.lax.scan(
-      step, dh_last_2xBxH, (gx_Tx2xBx3H, gh_Tx2xBx3H, h_prev_Tx2xBxH, valid_TxB, dys_Tx2xBxH), reverse=True)
+    step,
+    dh_last_2xBxH,
+    (gx_Tx2xBx3H, gh_Tx2xBx3H, h_prev_Tx2xBxH, valid_TxB, dys_Tx2xBxH),
+    reverse=True,
+  )
   # The weight gradient of all steps as one dot (contracting time and batch), not 2T rank-B updates.
-  dw_hh_2xHx3H = jnp.einsum("tdbh,tdbg->dhg", h_prev_Tx2xBxH.astype(dtype), dgh_Tx2xBx3H.astype(dtype),
-                            preferred_element_type=jnp.float32)
+  dw_hh_2xHx3H = jnp.einsum(
+    "tdbh,tdbg->dhg",
+    h_prev_Tx2xBxH.astype(dtype),
+    dgh_Tx2xBx3H.astype(dtype),
+    preferred_element_type=jnp.float32,
+  )
   db_hh_2x3H = jnp.sum(dgh_Tx2xBx3H, axis=(0, 2))
-  return (dgx_Tx2xBx3H.astype(gx_Tx2xBx3H.dtype), dw_hh_2xHx3H.astype(w_hh_2xHx3H.dtype),
-          db_hh_2x3H.astype(w_hh_2xHx3H.dtype), None)
+  return (
+    dgx_Tx2xBx3H.astype(gx_Tx2xBx3H.dtype),
+    dw_hh_2xHx3H.astype(w_hh_2xHx3H.dtype),
+    db_hh_2x3H.astype(w_hh_2xHx3H.dtype),
+    None,
+  )
 
 
 _gru_recurrence.defvjp(_gru_recurrence_fwd, _gru_recurrence_bwd)
 
 
-def gru_recurrence(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, valid_TxB: Array,
-                   dtype: Any = jnp.float32) -> tuple[Array, Array]:
+def gru_recurrence(
+  gx_Tx2xBx3H: Array,
+  w_hh_2xHx3H: Array,
+  b_hh_2x3H: Array,
+  valid_TxB: Array,
+  dtype: Any = jnp.float32,
+) -> tuple[Array, Array]:
   """Both directions' recurrence over precomputed input projections -> (h_last [2, B, H], ys [T, 2, B, H]).
 
   The forward pass is a ``lax.scan``. Its VJP is written out: plain autodiff
@@ -278,8 +310,9 @@ def gru_recurrence(gx_Tx2xBx3H: Array, w_hh_2xHx3H: Array, b_hh_2x3H: Array, val
   return _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.dtype(dtype))
 
 
-def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array],
-                            bwd: Sequence[Array], dtype: Any) -> tuple[Array, Array, Array]:
+def bidirectional_gru_layer(
+  xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array], bwd: Sequence[Array], dtype: Any
+) -> tuple[Array, Array, Array]:
   """Both directions of one GRU layer in a single scan over padded sequences.
 
   The backward direction reads each row reversed within its length, so both
@@ -291,24 +324,35 @@ def bidirectional_gru_layer(xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Arr
   w_ih, b_ih, w_hh, b_hh = (jnp.stack(pair) for pair in zip(fwd, bwd))
   length = xs_BxTxI.shape[1]
   xs_2xBxTxI = jnp.stack([xs_BxTxI, reverse_within_length(xs_BxTxI, lengths_B)])
-  gx_2xBxTx3H = jnp.einsum("dbti,dig->dbtg", xs_2xBxTxI.astype(dtype), w_ih.astype(dtype),
-                           preferred_element_type=jnp.float32) + b_ih[:, None, None, :]
+  gx_2xBxTx3H = (
+    jnp.einsum(
+      "dbti,dig->dbtg",
+      xs_2xBxTxI.astype(dtype),
+      w_ih.astype(dtype),
+      preferred_element_type=jnp.float32,
+    )
+    + b_ih[:, None, None, :]
+  )
   valid_TxB = prefix_mask(lengths_B, length).T
-  h_last_2xBxH, ys_Tx2xBxH = gru_recurrence(jnp.moveaxis(gx_2xBxTx3H, 2, 0), w_hh, b_hh, valid_TxB, dtype)
+  h_last_2xBxH, ys_Tx2xBxH = gru_recurrence(
+    jnp.moveaxis(gx_2xBxTx3H, 2, 0), w_hh, b_hh, valid_TxB, dtype
+  )
   ys_2xBxTxH = jnp.moveaxis(ys_Tx2xBxH, 0, 2)
   return ys_2xBxTxH[0], reverse_within_length(ys_2xBxTxH[1], lengths_B), h_last_2xBxH
 
 
 class BiGRU(nn.Module):
   """Stacked bidirectional GRU with dropout between layers (as ``torch.nn.GRU``)."""
+
   hidden: int
   num_layers: int
   dropout: float = 0.0
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, xs_BxTxI: Array, lengths_B: Array, *,
-               deterministic: bool) -> tuple[Array, Array]:
+  def __call__(
+    self, xs_BxTxI: Array, lengths_B: Array, *, deterministic: bool
+  ) -> tuple[Array, Array]:
     """Returns the top layer's outputs [B, T, 2H] and summary [B, 2H] (fwd last; bwd first)."""
     x = xs_BxTxI
     for layer in range(self.num_layers):
@@ -328,6 +372,7 @@ class MaskedBatchNorm(nn.Module):
   when the caller makes it mutable (``apply(..., mutable=['batch_stats'])``);
   in deterministic mode the running averages are used.
   """
+
   momentum: float = 0.99
   epsilon: float = 1e-5
 
@@ -341,8 +386,7 @@ class MaskedBatchNorm(nn.Module):
     if use_running_average:
       mean, var = ra_mean.value, ra_var.value
     else:
-      weight = mask_BxF.astype(jnp.float32).reshape(
-          mask_BxF.shape + (1,) * (x_BxFx___xC.ndim - 2))
+      weight = mask_BxF.astype(jnp.float32).reshape(mask_BxF.shape + (1,) * (x_BxFx___xC.ndim - 2))
       axes = tuple(range(x_BxFx___xC.ndim - 1))
       count = jnp.maximum(jnp.sum(weight) * np.prod(x_BxFx___xC.shape[2:-1]), 1.0)
       mean = jnp.sum(x_BxFx___xC * weight, axis=axes) / count
@@ -359,6 +403,7 @@ class FrameConvStack(nn.Module):
   Optional masked batch norm before each ReLU. Returns [B, F, H*W*C_last] in
   float32 (padded frames are zeroed so they cannot carry large values onwards).
   """
+
   conv_channels: tuple[int, ...]
   batch_norm: bool = False
   bn_momentum: float = 0.99
@@ -371,7 +416,8 @@ class FrameConvStack(nn.Module):
       x = nn.Dense(channels, dtype=self.dtype, name=f"conv{i + 1}")(x)
       if self.batch_norm:
         x = MaskedBatchNorm(self.bn_momentum, name=f"bn{i + 1}")(
-            x, mask_BxF, use_running_average=deterministic)
+          x, mask_BxF, use_running_average=deterministic
+        )
       x = nn.relu(x)
     x_BxFxD = x.reshape(x.shape[:2] + (-1,)).astype(jnp.float32)
     return x_BxFxD * mask_BxF[..., None]
@@ -379,22 +425,27 @@ class FrameConvStack(nn.Module):
 
 class FrameEncoder(nn.Module):
   """The image encoder: :class:`FrameConvStack`, dropout, BiGRU over the frames."""
+
   config: RNNConfig
 
   @nn.compact
-  def __call__(self, feats_BxFxHxWxC: Array, mask_BxF: Array, *,
-               deterministic: bool) -> tuple[Array, Array]:
+  def __call__(
+    self, feats_BxFxHxWxC: Array, mask_BxF: Array, *, deterministic: bool
+  ) -> tuple[Array, Array]:
     """Returns outputs [B, F, 2H] (zeros at padded frames) and summary [B, 2H]."""
     cfg = self.config
-    x_BxFxD = FrameConvStack(cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum, cfg.dtype,
-                             name="convs")(feats_BxFxHxWxC, mask_BxF, deterministic=deterministic)
+    x_BxFxD = FrameConvStack(
+      cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum, cfg.dtype, name="convs"
+    )(feats_BxFxHxWxC, mask_BxF, deterministic=deterministic)
     x_BxFxD = nn.Dropout(cfg.dropout)(x_BxFxD, deterministic=deterministic)
     return BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
-        x_BxFxD, lengths_from_mask(mask_BxF), deterministic=deterministic)
+      x_BxFxD, lengths_from_mask(mask_BxF), deterministic=deterministic
+    )
 
 
 class TextEncoder(nn.Module):
   """Token embedding + BiGRU over the source tokens; lengths from ``tokens != PAD``."""
+
   config: RNNConfig
 
   @nn.compact
@@ -406,7 +457,8 @@ class TextEncoder(nn.Module):
     emb_BxLxE = emb_BxLxE * mask_BxL[..., None]
     x_BxLxE = nn.Dropout(cfg.dropout)(emb_BxLxE, deterministic=deterministic)
     outputs, summary = BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
-        x_BxLxE, lengths_from_mask(mask_BxL), deterministic=deterministic)
+      x_BxLxE, lengths_from_mask(mask_BxL), deterministic=deterministic
+    )
     return outputs, summary, emb_BxLxE, mask_BxL
 
 
@@ -432,25 +484,28 @@ class AttentionGRUDecoder(nn.Module):
   computed for all steps at once outside the scan. Decoding one token is the
   same computation with T = 1, so cached steps equal teacher forcing exactly.
   """
+
   hidden: int
   input_dim: int
   dtype: Any = jnp.float32
 
   @nn.compact
-  def __call__(self, emb_BxTxE: Array, memories: Sequence[Memory], static_BxS: Array | None,
-               h0_BxH: Array) -> tuple[Array, Array]:
+  def __call__(
+    self, emb_BxTxE: Array, memories: Sequence[Memory], static_BxS: Array | None, h0_BxH: Array
+  ) -> tuple[Array, Array]:
     """Returns the last state [B, H] and features [B, T, H + input_dim]."""
     part_dims = [emb_BxTxE.shape[-1]] + [m["values"].shape[-1] for m in memories]
     part_dims += [] if static_BxS is None else [static_BxS.shape[-1]]
-    w_fuse = self.param("fuse_kernel", nn.initializers.lecun_normal(),
-                        (sum(part_dims), self.input_dim))
+    w_fuse = self.param(
+      "fuse_kernel", nn.initializers.lecun_normal(), (sum(part_dims), self.input_dim)
+    )
     b_fuse = self.param("fuse_bias", nn.initializers.zeros_init(), (self.input_dim,))
     w_ih, b_ih, w_hh, b_hh = declare_gru(self, self.input_dim, self.hidden)
     w_parts = jnp.split(w_fuse, np.cumsum(part_dims)[:-1], axis=0)
     pre_BxTxD = _mm(emb_BxTxE, w_parts[0], self.dtype) + b_fuse
     if static_BxS is not None:
       pre_BxTxD = pre_BxTxD + _mm(static_BxS, w_parts[-1], self.dtype)[:, None, :]
-    w_ctx = w_parts[1:1 + len(memories)]
+    w_ctx = w_parts[1 : 1 + len(memories)]
 
     def step(h_BxH, pre_BxD):
       for memory, w in zip(memories, w_ctx):
@@ -460,8 +515,9 @@ class AttentionGRUDecoder(nn.Module):
       h_BxH = gru_gates(gx_Bx3H, _mm(h_BxH, w_hh, self.dtype) + b_hh, h_BxH)
       return h_BxH, jnp.concatenate([h_BxH, x_BxD], axis=-1)
 
-    h_last, feats_TxBxF = jax.lax.scan(step, h0_BxH.astype(jnp.float32),
-                                       jnp.swapaxes(pre_BxTxD, 0, 1))
+    h_last, feats_TxBxF = jax.lax.scan(
+      step, h0_BxH.astype(jnp.float32), jnp.swapaxes(pre_BxTxD, 0, 1)
+    )
     return h_last, jnp.swapaxes(feats_TxBxF, 0, 1)
 
 
@@ -474,6 +530,7 @@ class AttentionSeq2Seq(nn.Module):
   ``encoded`` = {'memories': tuple of Memory (fixed order), 'static': [B, S]
   (optional), 'init_hidden': [B, H]}; the cache is {'hidden': [B, H]}.
   """
+
   config: RNNConfig
 
   @property
@@ -489,8 +546,7 @@ class AttentionSeq2Seq(nn.Module):
     self.embed_dropout = nn.Dropout(cfg.dropout)
     self.output_dropout = nn.Dropout(cfg.dropout)
     # One key projection per memory, in memory_names() order (params keys_0, keys_1, ...).
-    self.keys = [nn.Dense(cfg.hidden, use_bias=False, dtype=cfg.dtype)
-                 for _ in self.memory_names()]
+    self.keys = [nn.Dense(cfg.hidden, use_bias=False, dtype=cfg.dtype) for _ in self.memory_names()]
 
   def memory_names(self) -> tuple[str, ...]:
     raise NotImplementedError
@@ -498,20 +554,28 @@ class AttentionSeq2Seq(nn.Module):
   def _encode(self, batch: dict, deterministic: bool) -> dict:
     raise NotImplementedError
 
-  def _pack(self, values_masks: Sequence[tuple[Array, Array]], summary_BxS: Array,
-            static_BxS: Array | None = None) -> dict:
+  def _pack(
+    self,
+    values_masks: Sequence[tuple[Array, Array]],
+    summary_BxS: Array,
+    static_BxS: Array | None = None,
+  ) -> dict:
     """Projects memory keys once and computes the initial decoder state."""
     memories = tuple(
-        {"keys": proj(values).astype(jnp.float32), "values": values, "mask": mask.astype(bool)}
-        for proj, (values, mask) in zip(self.keys, values_masks))
-    encoded = {"memories": memories,
-               "init_hidden": jnp.tanh(self.bridge(summary_BxS).astype(jnp.float32))}
+      {"keys": proj(values).astype(jnp.float32), "values": values, "mask": mask.astype(bool)}
+      for proj, (values, mask) in zip(self.keys, values_masks)
+    )
+    encoded = {
+      "memories": memories,
+      "init_hidden": jnp.tanh(self.bridge(summary_BxS).astype(jnp.float32)),
+    }
     if static_BxS is not None:
       encoded["static"] = static_BxS
     return encoded
 
-  def _decode(self, encoded: dict, h0_BxH: Array, tokens_BxT: Array,
-              deterministic: bool) -> tuple[Array, Array]:
+  def _decode(
+    self, encoded: dict, h0_BxH: Array, tokens_BxT: Array, deterministic: bool
+  ) -> tuple[Array, Array]:
     emb = self.embed_dropout(self.decoder_embed(tokens_BxT), deterministic=deterministic)
     h_last, feats = self.decoder(emb, encoded["memories"], encoded.get("static"), h0_BxH)
     feats = self.output_dropout(feats, deterministic=deterministic)
@@ -519,8 +583,9 @@ class AttentionSeq2Seq(nn.Module):
 
   def __call__(self, batch: dict, *, deterministic: bool) -> Array:
     encoded = self._encode(batch, deterministic)
-    return self._decode(encoded, encoded["init_hidden"], batch["decoder_input_tokens"],
-                        deterministic)[1]
+    return self._decode(
+      encoded, encoded["init_hidden"], batch["decoder_input_tokens"], deterministic
+    )[1]
 
   def encode(self, batch: dict) -> dict:
     return self._encode(batch, True)
@@ -529,8 +594,9 @@ class AttentionSeq2Seq(nn.Module):
     del max_decode_len  # an RNN's cache does not grow
     return {"hidden": encoded["init_hidden"]}
 
-  def decode_step(self, encoded: dict, cache: dict, tokens_B: Array,
-                  step: Array) -> tuple[Array, dict]:
+  def decode_step(
+    self, encoded: dict, cache: dict, tokens_B: Array, step: Array
+  ) -> tuple[Array, dict]:
     del step  # the recurrence carries the position
     h_BxH, logits_Bx1xV = self._decode(encoded, cache["hidden"], tokens_B[:, None], True)
     return logits_Bx1xV[:, 0], {"hidden": h_BxH}
@@ -548,8 +614,9 @@ class FrameSeq2Seq(AttentionSeq2Seq):
 
   def _encode(self, batch, deterministic):
     mask_BxF = batch["encoder_feature_mask"].astype(bool)
-    outputs, summary = self.frame_encoder(batch["encoder_features"], mask_BxF,
-                                          deterministic=deterministic)
+    outputs, summary = self.frame_encoder(
+      batch["encoder_features"], mask_BxF, deterministic=deterministic
+    )
     return self._pack([(outputs, mask_BxF)], summary)
 
 
@@ -564,23 +631,32 @@ class TextSeq2Seq(AttentionSeq2Seq):
     self.text_encoder = TextEncoder(self.config)
 
   def _encode(self, batch, deterministic):
-    outputs, summary, _, mask_BxL = self.text_encoder(batch["encoder_input_tokens"],
-                                                      deterministic=deterministic)
+    outputs, summary, _, mask_BxL = self.text_encoder(
+      batch["encoder_input_tokens"], deterministic=deterministic
+    )
     return self._pack([(outputs, mask_BxL)], summary)
 
 
 # --------------------------------------------------------- parameter counts
 
 
-def shape_batch(*, batch: int = 1, frames: int = 2, height: int = 7, width: int = 7,
-                channels: int = 512, source_len: int = 2, target_len: int = 2) -> dict:
+def shape_batch(
+  *,
+  batch: int = 1,
+  frames: int = 2,
+  height: int = 7,
+  width: int = 7,
+  channels: int = 512,
+  source_len: int = 2,
+  target_len: int = 2,
+) -> dict:
   """Abstract batch (``jax.ShapeDtypeStruct``s) for ``jax.eval_shape`` of ``init``."""
   s = jax.ShapeDtypeStruct
   return {
-      "encoder_input_tokens": s((batch, source_len), jnp.int32),
-      "encoder_features": s((batch, frames, height, width, channels), jnp.float32),
-      "encoder_feature_mask": s((batch, frames), jnp.int32),
-      "decoder_input_tokens": s((batch, target_len), jnp.int32),
+    "encoder_input_tokens": s((batch, source_len), jnp.int32),
+    "encoder_features": s((batch, frames, height, width, channels), jnp.float32),
+    "encoder_feature_mask": s((batch, frames), jnp.int32),
+    "decoder_input_tokens": s((batch, target_len), jnp.int32),
   }
 
 
@@ -588,7 +664,8 @@ def param_count(model: nn.Module, batch: dict | None = None) -> int:
   """Parameter count from shapes only (``jax.eval_shape``; nothing is allocated)."""
   batch = shape_batch() if batch is None else batch
   variables = jax.eval_shape(
-      lambda b: model.init(jax.random.PRNGKey(0), b, deterministic=True), batch)
+    lambda b: model.init(jax.random.PRNGKey(0), b, deterministic=True), batch
+  )
   return count_params(variables)
 
 
