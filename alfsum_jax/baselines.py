@@ -19,10 +19,6 @@ from alfsum_jax import evaluation, metrics
 from alfsum_jax.data import pipeline, shards
 
 
-def _text(v) -> str:
-  return v.decode() if isinstance(v, bytes) else str(v)
-
-
 def _bag(text: str) -> collections.Counter:
   return collections.Counter(text.replace(",", " ").split())
 
@@ -34,15 +30,19 @@ def nearest_neighbour_rows(
   first: dict[str, tuple[collections.Counter, str]] = {}
   for i in range(len(train)):
     rec = train[i]
-    task = _text(rec["task"])
+    task = evaluation.text(rec["task"])
     if task not in first or rec["repeat_idx"] < first[task][2]:
-      first[task] = (_bag(_text(rec[source])), _text(rec[target]), rec["repeat_idx"])
+      first[task] = (
+        _bag(evaluation.text(rec[source])),
+        evaluation.text(rec[target]),
+        rec["repeat_idx"],
+      )
   candidates = [(bag, text) for bag, text, _ in first.values()]
   _, records = pipeline.eval_records(data_dir, split, dedup)
   cache: dict[str, str] = {}
   rows = []
   for rec in records:
-    query = _text(rec[source])
+    query = evaluation.text(rec[source])
     if query not in cache:
       q = _bag(query)
       best, best_score = "", -1.0
@@ -54,11 +54,11 @@ def nearest_neighbour_rows(
       cache[query] = best
     rows.append(
       {
-        "example_id": _text(rec["example_id"]),
-        "task": _text(rec["task"]),
+        "example_id": evaluation.text(rec["example_id"]),
+        "task": evaluation.text(rec["task"]),
         "repeat_idx": int(rec["repeat_idx"]),
         "input": query,
-        "reference": _text(rec[target]),
+        "reference": evaluation.text(rec[target]),
         "prediction": cache[query],
       }
     )
@@ -77,13 +77,8 @@ def main(argv):
   del argv
   f = flags.FLAGS
   rows, records = nearest_neighbour_rows(f.data_dir, f.source, f.target, f.split)
-  result = evaluation.score_rows(rows, records, f.target)
-  cols = lambda p: {k[len(p) + 1 :]: v for k, v in result.items() if k.startswith(p + "/")}
-  print(
-    metrics.paper_table(
-      cols("single"), cols("multi"), name=f"nearest train {f.source} -> {f.target}"
-    )
-  )
+  result = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, f.target))
+  print(metrics.protocol_table(result, name=f"nearest train {f.source} -> {f.target}"))
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 
 

@@ -19,23 +19,45 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+CHECKPOINTS = "checkpoints"  # <workdir>/checkpoints
+_ITEMS = ("state", "data", "config")
+
 
 class CheckpointError(RuntimeError):
   pass
 
 
+def checkpoint_dir(workdir: str) -> str:
+  return os.path.abspath(os.path.join(workdir, CHECKPOINTS))
+
+
 def make_manager(
-  workdir: str, *, keep: int = 3, async_save: bool = True, save_interval_steps: int = 1
+  workdir: str,
+  *,
+  keep: int = 3,
+  async_save: bool = True,
+  save_interval_steps: int = 1,
+  create: bool = True,
 ) -> ocp.CheckpointManager:
-  directory = os.path.abspath(os.path.join(workdir, "checkpoints"))
+  """The manager of ``<workdir>/checkpoints``; with ``create=False`` it must exist already."""
+  directory = checkpoint_dir(workdir)
+  if not create and not os.path.isdir(directory):
+    raise CheckpointError(f"{workdir}: no {CHECKPOINTS}/ folder (is it a trained run?)")
   options = ocp.CheckpointManagerOptions(
     max_to_keep=keep,
     save_interval_steps=save_interval_steps,
     enable_async_checkpointing=async_save,
-    create=True,
-    cleanup_tmp_directories=True,
+    create=create,
+    cleanup_tmp_directories=create,
   )
-  return ocp.CheckpointManager(directory, options=options, item_names=("state", "data", "config"))
+  return ocp.CheckpointManager(directory, options=options, item_names=_ITEMS)
+
+
+def latest_step(workdir: str) -> int | None:
+  """The newest complete checkpoint step of a workdir, or None; creates nothing."""
+  if not os.path.isdir(checkpoint_dir(workdir)):
+    return None
+  return make_manager(workdir, async_save=False, create=False).latest_step()
 
 
 def save(
@@ -78,39 +100,20 @@ def abstract_like(tree: Any, shardings: Any) -> Any:
   )
 
 
-def restore_params(checkpoint_dir: str, abstract_params: Any, step: int | None = None) -> Any:
+def restore_params(workdir: str, abstract_params: Any, step: int | None = None) -> Any:
   """Params only from another run's workdir (``init_from``), optimizer state ignored."""
-  manager = ocp.CheckpointManager(
-    os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
-    item_names=("state", "data", "config"),
-  )
+  manager = make_manager(workdir, async_save=False, create=False)
   step = manager.latest_step() if step is None else step
   if step is None:
-    raise CheckpointError(f"{checkpoint_dir}: no checkpoint found under checkpoints/")
-  restored = manager.restore(
-    step,
-    args=ocp.args.Composite(
-      state=ocp.args.PyTreeRestore(
-        item={"params": abstract_params},
-        restore_args=jax.tree.map(
-          lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), {"params": abstract_params}
-        ),
-        partial_restore=True,
-      )
-    ),
+    raise CheckpointError(f"{workdir}: no checkpoint found under {CHECKPOINTS}/")
+  restore_args = jax.tree.map(
+    lambda x: ocp.ArrayRestoreArgs(sharding=x.sharding), {"params": abstract_params}
   )
+  args = ocp.args.PyTreeRestore(
+    item={"params": abstract_params}, restore_args=restore_args, partial_restore=True
+  )
+  restored = manager.restore(step, args=ocp.args.Composite(state=args))
   return restored.state["params"]
-
-
-def read_config(checkpoint_dir: str) -> dict:
-  manager = ocp.CheckpointManager(
-    os.path.abspath(os.path.join(checkpoint_dir, "checkpoints")),
-    item_names=("state", "data", "config"),
-  )
-  step = manager.latest_step()
-  if step is None:
-    raise CheckpointError(f"{checkpoint_dir}: no checkpoint found")
-  return manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore())).config
 
 
 def config_to_json(config) -> dict:

@@ -1,12 +1,18 @@
-"""Shared config defaults and the ``key=value`` argument parser of the config files.
+"""Shared config defaults, the ``key=value`` argument parser of config files, and loading one.
 
 Config files in ``configs/`` define ``get_config(arg)``; ``arg`` is the text
 after ``:`` in ``--config configs/t5.py:input=pddl,target=summary,size=base``.
+:func:`load_config_file` gives what ``--config`` gives ``main``, for notebooks,
+tests and benchmarks. Checking a config's values is ``experiment.validate_config``.
 """
 
 from __future__ import annotations
 
+import importlib.util
+import os
+
 import ml_collections
+from ml_collections import config_dict
 
 VIEW_ALIASES = {
   "pddl": "pddl",
@@ -21,6 +27,10 @@ VIEW_ALIASES = {
 }
 
 
+_BOOLEANS = {"1": True, "true": True, "yes": True, "0": False, "false": False, "no": False}
+_T5_INT_FIELDS = ("d_model", "d_kv", "d_ff", "num_layers", "num_decoder_layers", "num_heads")
+
+
 def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
   """``"a=1,b=x,smoke"`` -> ConfigDict; keys must exist in ``defaults`` (typo -> error)."""
   out = ml_collections.ConfigDict(defaults)
@@ -32,7 +42,9 @@ def parse_arg(arg: str | None, **defaults) -> ml_collections.ConfigDict:
     if not value and isinstance(default, bool):
       out[key] = True
     elif isinstance(default, bool):
-      out[key] = value.lower() in ("1", "true", "yes")
+      if value.lower() not in _BOOLEANS:
+        raise ValueError(f"config argument {key}={value!r}: expected one of {sorted(_BOOLEANS)}")
+      out[key] = _BOOLEANS[value.lower()]
     elif isinstance(default, int):
       out[key] = int(value)
     elif isinstance(default, float):
@@ -56,18 +68,17 @@ def base_config() -> ml_collections.ConfigDict:
 
   c.model = ml_collections.ConfigDict()
   c.model.name = "t5"
+  c.model.kernels = "auto"  # 'cpu' / 'xla' kernels; auto: by the platform (alfsum_jax.backends)
+  # T5: a named size (models.t5.SIZES) or 'pretrained' (init_from's); a shape field set here
+  # overrides the size's (and must match a pretrained checkpoint).
   c.model.t5 = ml_collections.ConfigDict(
     dict(
-      preset="small",
-      d_model=0,
-      d_kv=0,
-      d_ff=0,
-      num_layers=0,
-      num_decoder_layers=0,
-      num_heads=0,
+      size="small",
+      **{k: config_dict.placeholder(int) for k in _T5_INT_FIELDS},
+      feed_forward_proj=config_dict.placeholder(str),
+      tie_word_embeddings=config_dict.placeholder(bool),
+      scale_decoder_outputs=config_dict.placeholder(bool),
       dropout_rate=0.1,
-      feed_forward_proj="relu",
-      tie_word_embeddings=True,
       dtype="float32",
       param_dtype="float32",
       scan_layers=False,
@@ -146,6 +157,19 @@ def base_config() -> ml_collections.ConfigDict:
   c.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1))
   c.peak_flops_per_device = 0.0  # e.g. 197e12 (v5e bf16), 989e12 (H100 bf16); 0: no MFU
 
+  # main --mode=compile (alfsum_jax.aot): a TPU topology such as v5e:2x4 ('' = this job's devices);
+  # vocabulary sizes where the tokenizers are not on this machine (0: the checkpoint's or 32128)
+  c.compile = ml_collections.ConfigDict(
+    dict(
+      topology="",
+      programs=("train", "eval", "decode"),
+      find_max_batch=False,
+      max_batch_limit=4096,
+      vocab_size=0,
+      source_vocab_size=0,
+    )
+  )
+
   # main --mode=eval / predict
   c.eval_split = "valid_seen"
   c.eval_dedup = True
@@ -155,7 +179,7 @@ def base_config() -> ml_collections.ConfigDict:
 
 def apply_smoke(c: ml_collections.ConfigDict) -> None:
   """Shrinks a config so that it runs in seconds on one CPU."""
-  c.model.t5.preset = "tiny"
+  c.model.t5.size = "tiny"
   c.model.rnn.update(
     dict(conv_channels=(8, 4), hidden=32, num_layers=1, embed_dim=32, decoder_input_dim=32)
   )
@@ -173,188 +197,21 @@ def apply_smoke(c: ml_collections.ConfigDict) -> None:
   c.decode.max_len = 24
 
 
-# ----------------------------------------------------------------------------- validation
+def load_config_file(path_and_arg: str) -> ml_collections.ConfigDict:
+  """``get_config(arg)`` of ``path[:arg]``, as ``--config path:arg`` gives it to main.
 
-
-class ConfigError(ValueError):
-  """Config values that cannot run, each named by its dotted key (``config.data.batch_size``)."""
-
-
-_MISSING = object()
-
-
-def _lookup(config, dotted: str):
-  node = config
-  for part in dotted.split("."):
-    try:
-      node = node[part]
-    except (KeyError, TypeError, AttributeError):
-      return _MISSING
-  return node
-
-
-def validate_config(
-  config: ml_collections.ConfigDict,
-  *,
-  device_count: int | None = None,
-  process_count: int | None = None,
-) -> None:
-  """Checks a config before anything is built or compiled; raises :class:`ConfigError`.
-
-  Catches what would otherwise fail late (at the first step, after compiling, or
-  at the first checkpoint) or silently: non-positive sizes and intervals, a batch
-  that does not split over the devices / processes / accumulation steps, bucket
-  lengths that do not increase, unknown views, models, presets, optimizers or
-  dtypes, a mesh that does not fit the devices. Model sizes of 0 mean "the
-  preset's value" (``model.t5.num_heads=0`` with ``preset=tiny`` is 4 heads).
-  Every problem is listed in one error. Keys a config does not have are skipped.
+  A relative ``path`` is read from the working directory, or else from the
+  repository this package is in (``configs/t5.py`` works from anywhere in a
+  checkout).
   """
-  import math
-
-  if device_count is None or process_count is None:
-    import jax
-
-    device_count = jax.device_count() if device_count is None else device_count
-    process_count = jax.process_count() if process_count is None else process_count
-  from alfsum_jax import optim
-  from alfsum_jax.data import pipeline
-  from alfsum_jax.models import registry
-
-  problems: list[str] = []
-
-  def bad(key, value, message):
-    problems.append(f"config.{key}={value!r}: {message}")
-
-  def int_at_least(key, low):
-    value = _lookup(config, key)
-    if value is _MISSING:
-      return None
-    if not isinstance(value, int) or isinstance(value, bool) or value < low:
-      bad(key, value, f"expected an integer >= {low}")
-      return None
-    return value
-
-  def number_in(key, low, high, *, low_open=False, high_open=True):
-    value = _lookup(config, key)
-    if value is _MISSING:
-      return
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    ok = (
-      ok
-      and (value > low if low_open else value >= low)
-      and (value < high if high_open else value <= high)
-    )
-    if not ok:
-      lo, hi = "(" if low_open else "[", ")" if high_open else "]"
-      bad(key, value, f"expected a finite number in {lo}{low}, {high}{hi}")
-
-  def one_of(key, allowed, *, allow_empty=False):
-    value = _lookup(config, key)
-    if value is _MISSING or (allow_empty and not value):
-      return
-    if value not in allowed:
-      bad(key, value, f"expected one of {sorted(allowed)}")
-
-  def buckets(key):
-    value = _lookup(config, key)
-    if value is _MISSING:
-      return
-    items = list(value) if isinstance(value, (list, tuple)) else None
-    if (
-      not items
-      or not all(isinstance(b, int) and not isinstance(b, bool) for b in items)
-      or items != sorted(set(items))
-      or items[0] < 2
-    ):
-      bad(key, value, "expected strictly increasing integer lengths >= 2, e.g. (32, 64, 128)")
-
-  for key in (
-    "num_train_steps",
-    "log_every",
-    "checkpoint_every",
-    "keep_checkpoints",
-    "accum_steps",
-  ):
-    int_at_least(key, 1)
-  for key in (
-    "eval_every",
-    "seed",
-    "data.length_grouping",
-    "data.read_threads",
-    "data.prefetch_batches",
-  ):
-    int_at_least(key, 0)
-  accum = int_at_least("accum_steps", 1) or 1
-  batch = int_at_least("data.batch_size", 1)
-  if batch is not None:
-    if batch % device_count:
-      bad(
-        "data.batch_size",
-        batch,
-        f"not divisible by the {device_count} devices (each holds an equal slice)",
-      )
-    if batch % process_count:
-      bad("data.batch_size", batch, f"not divisible by the {process_count} processes")
-    if batch % accum:
-      bad("data.batch_size", batch, f"not divisible by accum_steps={accum}")
-
-  name = _lookup(config, "model.name")
-  one_of("model.name", registry.MODELS)
-  buckets("data.target_buckets")
-  one_of("data.target_view", pipeline.TARGET_VIEWS)
-  if name in registry.USES_TEXT_SOURCE:
-    buckets("data.source_buckets")
-    one_of("data.source_view", pipeline.SOURCE_VIEWS)
-  else:
-    one_of("data.source_view", pipeline.SOURCE_VIEWS, allow_empty=True)
-  if name in registry.USES_FRAMES:
-    buckets("data.frame_buckets")
-    int_at_least("data.feature_channels", 1)
-
-  if isinstance(name, str) and name.startswith("t5"):
-    if not _lookup(config, "init_from"):  # a Hugging Face init_from brings its own shapes
-      one_of("model.t5.preset", registry.T5_PRESETS)
-    for key in ("d_model", "d_kv", "d_ff", "num_layers", "num_decoder_layers", "num_heads"):
-      int_at_least(f"model.t5.{key}", 0)  # 0: the preset's value
-    number_in("model.t5.dropout_rate", 0, 1)
-    for key in ("dtype", "param_dtype"):
-      one_of(f"model.t5.{key}", ("float32", "bfloat16", "float16"))
-  if name in ("rnn_text", "rnn_frames", "multimodal", "t5_multimodal"):
-    for key in ("hidden", "num_layers", "embed_dim", "decoder_input_dim"):
-      if name != "t5_multimodal":
-        int_at_least(f"model.rnn.{key}", 1)
-    channels = _lookup(config, "model.rnn.conv_channels")
-    if channels is not _MISSING and not (
-      isinstance(channels, (list, tuple))
-      and channels
-      and all(isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in channels)
-    ):
-      bad("model.rnn.conv_channels", channels, "expected a non-empty tuple of integers >= 1")
-    number_in("model.rnn.dropout", 0, 1)
-
-  one_of("optimizer.name", optim.OPTIMIZERS)
-  one_of("optimizer.schedule", optim.SCHEDULES)
-  number_in("optimizer.learning_rate", 0, math.inf, low_open=True)
-  int_at_least("optimizer.warmup_steps", 0)
-  number_in("optimizer.grad_clip", 0, math.inf)
-  int_at_least("decode.beam_size", 1)
-  int_at_least("decode.no_repeat_ngram", 0)
-
-  fsdp = int_at_least("mesh.fsdp", 1)
-  data = _lookup(config, "mesh.data")
-  if fsdp is not None and device_count % fsdp:
-    bad("mesh.fsdp", fsdp, f"does not divide the {device_count} devices")
-  elif (
-    fsdp is not None
-    and data is not _MISSING
-    and data != -1
-    and (not isinstance(data, int) or isinstance(data, bool) or data * fsdp != device_count)
-  ):
-    bad(
-      "mesh.data", data, f"mesh.data x mesh.fsdp must equal the {device_count} devices (or data=-1)"
-    )
-  if problems:
-    raise ConfigError(
-      f"invalid config ({len(problems)} problem{'s' * (len(problems) > 1)}):\n  "
-      + "\n  ".join(problems)
-    )
+  path, _, arg = path_and_arg.partition(":")
+  if not os.path.isfile(path):
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if os.path.isfile(os.path.join(repo, path)):
+      path = os.path.join(repo, path)
+    else:
+      raise FileNotFoundError(f"config file {path!r} not found")
+  spec = importlib.util.spec_from_file_location(f"config_{os.path.basename(path)[:-3]}", path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg or None)

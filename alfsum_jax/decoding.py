@@ -1,58 +1,90 @@
-"""Greedy and beam-search decoding as ``jax.lax.while_loop``s, for any model.
+r"""Greedy and beam-search decoding as ``jax.lax.while_loop``\ s, for any model.
 
-Both searches drive a generic
+Both searches drive ``step_fn(tokens_N, state, step) -> (logits_NxV, state)``:
+``tokens_N`` is each row's previous token (the start token at step 0), ``step``
+its traced int32 position, ``state`` any pytree. :func:`decode_batch` builds
+``step_fn`` and ``state`` from a model (:mod:`alfsum_jax.models.interface`) and
+lays the state out as the model's :class:`~alfsum_jax.models.interface.BeamLayout`
+says. With a static output buffer the loops jit once per shape and stop as soon
+as every row is done.
 
-    step_fn(tokens_B, state, step) -> (logits_BxV, state)
+Outputs are the generated tokens without the start token, EOS kept, ``pad_id``
+after it; rows that never emit EOS are cut at ``max_len``. Eval padding rows
+(``valid_B`` False) count as finished before the first step: they never keep the
+loop running and come back all ``pad_id``. ``no_repeat_ngram = n > 0`` gives a
+token that would repeat an n-gram of the generated tokens log-prob -inf (as
+transformers' ``no_repeat_ngram_size``, whose n-grams also include the start
+token).
 
-where ``tokens_B`` is the previous token of each row (the start token at step
-0), ``step`` the traced int32 position of that token, and ``state`` any pytree
-whose leaves are batch-leading (for models: the encoder output and the decoder
-cache, see :func:`decode_batch`). Being loops with a static output buffer, they
-jit once per (batch, max_len, beam) shape and stop as soon as every row is done.
-
-Repetition blocking (both): with ``no_repeat_ngram > 0`` a token that would
-complete an n-gram already present in the row's (hypothesis's) generated
-tokens gets log-prob -inf, as transformers' ``no_repeat_ngram_size``
-(whose n-grams also include the start token; here only generated tokens).
-
-Output convention (both): the generated tokens *excluding* the start token, EOS
-kept, ``pad_id`` after EOS; rows that never emit EOS are cut at ``max_len``.
-
-Padding rows of an eval batch (``valid_B`` False) count as finished before the
-first step, i.e. as if they had emitted EOS at once: they never keep the loop
-running and their output is all ``pad_id`` (beam scores 0).
-
-Beam search scoring (GNMT / T5 / t5x length penalty)
-    score = sum of token log-probs / ((5 + length) / 6) ** alpha
-    with ``length`` counting the generated tokens including EOS. A hypothesis is
-    finished when it emits EOS or reaches ``max_len`` tokens (then scored with
-    length ``max_len``, no EOS). Finished hypotheses are kept in their own
-    top-K set, separate from the K alive beams. As in fairseq (t5x admits the
-    best 2K instead), an EOS extension can finish only if it ranks among the K
-    best extensions of its step, i.e. only if it would have been kept as a beam;
-    with K = 1 and alpha = 0 beam search is then exactly greedy decoding.
-
-    Early stopping: a row is done when its K-th best finished score is at least
-    the best score any alive beam can still reach. Log-probs only fall as a
-    beam grows, and for alpha >= 0 the penalty is largest at ``max_len``, so
-    that bound is ``best_alive_logprob / lp(max_len)`` (for alpha < 0 the
-    current length's penalty is the larger one; we use the max of the two).
-    The rule is exact: stopping never changes the result.
+Beam search scores a hypothesis as ``sum log p / ((5 + length) / 6) ** alpha``
+(GNMT / t5x), ``length`` counting EOS. Finished hypotheses are a top-K set apart
+from the K alive beams; as in fairseq, an EOS extension finishes only if it is
+among the K best extensions of its step, so K = 1 with alpha = 0 is exactly
+greedy. A row stops when its K-th finished score reaches the best score an alive
+beam can still get (log-probs only fall, so the bound is exact).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+import dataclasses
+import functools
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 
-from alfsum_jax.models.interface import DECODER_START_ID, EOS_ID, PAD_ID
+from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
+from alfsum_jax.models.interface import BeamLayout, beam_layout
 
 StepFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, Any]]
+TopK = Callable[[jax.Array, int], tuple[jax.Array, jax.Array]]
 
 NEG_INF = -1.0e9  # finite, so sums and comparisons never produce NaN
+
+
+@dataclasses.dataclass(frozen=True)
+class DecodeSettings:
+  """How to decode: the one definition that eval, predict and pipeline read.
+
+  ``kernels`` is ``'cpu'`` (:func:`argmax_last`, :func:`top_k_last`) or ``'xla'``
+  (``jnp.argmax``, ``lax.top_k``); both give the same tokens.
+  """
+
+  max_len: int
+  beam_size: int = 1
+  length_penalty: float = 0.6
+  no_repeat_ngram: int = 0
+  kernels: str = "xla"
+
+  def __post_init__(self):
+    if self.max_len < 1 or self.beam_size < 1 or self.no_repeat_ngram < 0:
+      raise ValueError(f"decode settings out of range: {self}")
+    if self.kernels not in ("cpu", "xla"):
+      raise ValueError(f"decode kernels: expected 'cpu' or 'xla', got {self.kernels!r}")
+
+  @classmethod
+  def from_config(
+    cls, decode: ml_collections.ConfigDict, target_buckets, kernels: str, **overrides
+  ) -> DecodeSettings:
+    """The config's ``decode`` block; ``max_len`` 0 means the largest target bucket.
+
+    ``overrides`` with a value of None are ignored (an eval entry that does not
+    set a field keeps the run's setting).
+    """
+    values = {
+      "max_len": decode.get("max_len") or max(target_buckets),
+      "beam_size": decode.get("beam_size", 1),
+      "length_penalty": decode.get("length_penalty", 0.6),
+      "no_repeat_ngram": decode.get("no_repeat_ngram", 0),
+      "kernels": kernels,
+    }
+    values.update({k: v for k, v in overrides.items() if v is not None})
+    return cls(**values)
+
+  def as_dict(self) -> dict[str, Any]:
+    return dataclasses.asdict(self)
 
 
 def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:
@@ -91,8 +123,8 @@ def repeated_ngram_mask(seq_NxT: jax.Array, step: jax.Array, n: int, vocab_size:
 def argmax_last(x_NxV: jax.Array) -> jax.Array:
   """``jnp.argmax(x, -1)`` (int32, the first index of the maximum) as two plain reductions.
 
-  XLA:CPU runs argmax as one (value, index) variadic reduction, ~1.8x slower
-  here than a max followed by a min over the indices where it is reached.
+  The CPU kernel choice: XLA:CPU runs ``argmax`` as one variadic (value,
+  index) reduction, slower than two plain ones (docs/PERFORMANCE.md).
   A row with NaN (no index reaches the max) gives the last index.
   """
   vocab = x_NxV.shape[-1]
@@ -110,9 +142,8 @@ def top_k_last(x_NxM: jax.Array, k: int, chunk: int = 256) -> tuple[jax.Array, j
   chunks holding the k best elements are among the k chunks with the best
   maxima (chunk order = order of their best elements, ties to the lower
   chunk). top_k over those k chunks, kept in index order, then gives the
-  same values and indices as top_k over the row, ties included. On beam
-  search's [B, K*V] candidates (B=32, K=4, V=32128) this took 1.6 ms
-  against 11 ms for XLA:CPU's TopK over the whole rows.
+  same values and indices as top_k over the row, ties included. The CPU
+  kernel choice for beam search's [B, K*V] candidates (docs/PERFORMANCE.md).
   """
   rows, width = x_NxM.shape
   num_chunks = -(-width // chunk)
@@ -144,6 +175,7 @@ def greedy_decode(
   pad_id: int = PAD_ID,
   valid_B: jax.Array | None = None,
   no_repeat_ngram: int = 0,
+  argmax: Callable[[jax.Array], jax.Array] = argmax_last,
 ) -> jax.Array:
   """Argmax decoding; returns tokens_BxT (int32, T = max_len)."""
   tokens_BxT = jnp.full((batch_size, max_len), pad_id, dtype=jnp.int32)
@@ -160,7 +192,7 @@ def greedy_decode(
     if no_repeat_ngram:
       banned_BxV = repeated_ngram_mask(tokens_BxT, step, no_repeat_ngram, logits_BxV.shape[-1])
       logits_BxV = jnp.where(banned_BxV, NEG_INF, logits_BxV)
-    next_B = argmax_last(logits_BxV)
+    next_B = argmax(logits_BxV).astype(jnp.int32)
     next_B = jnp.where(finished_B, pad_id, next_B)
     tokens_BxT = tokens_BxT.at[:, step].set(next_B)
     finished_B = finished_B | (next_B == eos_id)
@@ -178,67 +210,15 @@ def length_penalty_factor(length: jax.Array | int, alpha: float) -> jax.Array:
   return ((5.0 + jnp.asarray(length, jnp.float32)) / 6.0) ** alpha
 
 
-def tile_beams(tree: Any, beam_size: int, keep: Callable[[tuple], bool] | None = None) -> Any:
-  """[B, ...] leaves -> [B*K, ...], row b*K + k being beam k of example b.
-
-  Leaves whose key path satisfies ``keep`` stay [B, ...] (state the model
-  shares across an example's beams, see models.interface).
-  """
-
-  def tile(path, x):
-    if keep is not None and keep(path):
-      return x
-    return jnp.repeat(x, beam_size, axis=0)
-
-  return jax.tree_util.tree_map_with_path(tile, tree)
+def tile_beams(tree: Any, beam_size: int) -> Any:
+  """[B, ...] leaves -> [B*K, ...], row b*K + k being beam k of example b."""
+  return jax.tree.map(lambda x: jnp.repeat(x, beam_size, axis=0), tree)
 
 
-def gather_beams(
-  tree: Any, beam_idx_BxK: jax.Array, invariant: Callable[[tuple], bool] | None = None
-) -> Any:
-  """Reorder [B*K, ...] leaves so that beam k of example b is old beam beam_idx[b, k].
-
-  Leaves whose key path satisfies ``invariant`` are returned as they are:
-  for state that is the same for every beam of an example (the encoder
-  output, cross-attention keys and values) the gather, which only moves
-  rows within an example, would copy it to itself.
-  """
-  batch_size, beam_size = beam_idx_BxK.shape
-  offsets_Bx1 = jnp.arange(batch_size, dtype=jnp.int32)[:, None] * beam_size
-  flat_idx = (offsets_Bx1 + beam_idx_BxK).reshape(-1)
-
-  def gather(path, x):
-    if invariant is not None and invariant(path):
-      return x
-    # In bounds by construction; the default mode='fill' adds a select over every element.
-    return x.at[flat_idx].get(mode="promise_in_bounds")
-
-  return jax.tree_util.tree_map_with_path(gather, tree)
-
-
-def cache_keys_state(module, attribute: str) -> Callable[[tuple], bool]:
-  """A key-path predicate: cache leaves under the keys the model lists in ``attribute``."""
-  cache_keys = frozenset(getattr(module, attribute, ()))
-
-  def under(path: tuple) -> bool:
-    keys = [getattr(p, "key", None) for p in path]
-    return keys[:1] == ["cache"] and any(k in cache_keys for k in keys)
-
-  return under
-
-
-def beam_invariant_state(module) -> Callable[[tuple], bool]:
-  """``invariant`` for decode_batch's {'encoded', 'cache'} state (see gather_beams).
-
-  ``encoded`` never changes while decoding; in ``cache``, the leaves under the
-  keys the model lists in ``beam_invariant_cache_keys`` (models.interface).
-  """
-  in_cache = cache_keys_state(module, "beam_invariant_cache_keys")
-
-  def invariant(path: tuple) -> bool:
-    return getattr(path[0], "key", None) == "encoded" or in_cache(path)
-
-  return invariant
+def gather_beams(tree: Any, flat_idx_N: jax.Array) -> Any:
+  """Rows ``flat_idx_N`` of every [B*K, ...] leaf (a beam takes its parent's state)."""
+  # In bounds by construction; the default mode='fill' adds a select over every element.
+  return jax.tree.map(lambda x: x.at[flat_idx_N].get(mode="promise_in_bounds"), tree)
 
 
 def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
@@ -247,7 +227,7 @@ def _take_BxK(x_BxN: jax.Array, idx_BxK: jax.Array) -> jax.Array:
   return jnp.take_along_axis(x_BxN, idx, axis=1)
 
 
-def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram=0):
+def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram, top_k):
   """All K*V one-token extensions, cut to the best 2K by log-prob.
 
   2K suffices: at most K of them (one per beam) end in EOS, so at least K
@@ -265,7 +245,7 @@ def _expand(alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram=
     alive_logp_BxK[:, :, None] + logp_BKxV.reshape(batch_size, beam_size, vocab_size)
   ).reshape(batch_size, beam_size * vocab_size)
   num_cand = min(2 * beam_size, beam_size * vocab_size)
-  cand_logp_BxC, flat_idx_BxC = top_k_last(cand_BxKV, num_cand)
+  cand_logp_BxC, flat_idx_BxC = top_k(cand_BxKV, num_cand)
   cand_beam_BxC = (flat_idx_BxC // vocab_size).astype(jnp.int32)
   cand_tok_BxC = (flat_idx_BxC % vocab_size).astype(jnp.int32)
   cand_seq_BxCxT = _take_BxK(alive_seq_BxKxT, cand_beam_BxC)
@@ -292,26 +272,17 @@ def beam_search(
   pad_id: int = PAD_ID,
   length_penalty: float = 0.6,
   valid_B: jax.Array | None = None,
-  invariant: Callable[[tuple], bool] | None = None,
-  share_invariant: bool = False,
-  addressed: Callable[[tuple], bool] | None = None,
+  reorder: Callable[[Any, jax.Array], Any] = gather_beams,
   no_repeat_ngram: int = 0,
+  top_k: TopK = top_k_last,
 ) -> tuple[jax.Array, jax.Array]:
   """Beam search; returns (tokens_BxKxT int32, scores_BxK float32), best first.
 
-  ``state`` leaves are [B, ...]; they are tiled to [B*K, ...] and gathered by
-  parent beam after every step. Scores are length-penalised log-probs (see
-  module doc) with alpha = ``length_penalty``; ``invariant`` marks state leaves
-  that are the same for all beams of an example (not gathered, see
-  :func:`gather_beams`), and with ``share_invariant`` those are not tiled
-  either (``step_fn`` gets them as [B, ...]); leaves that satisfy
-  ``addressed`` (only with sharing) are tiled but never reordered, the
-  model reading them through state it reorders itself (models.interface;
-  a model that declares such leaves reads them that way whenever its
-  state is shared, so sharing without passing them here is wrong for it:
-  ``decode_batch`` passes both from the model's declarations);
-  slots with no real hypothesis
-  (K larger than the number of possible sequences) get a score near NEG_INF.
+  ``state`` already holds what ``step_fn`` reads for the B*K rows (row
+  ``b * K + k`` is beam ``k`` of example ``b``); after every step
+  ``reorder(state, flat_idx_N)`` gives each beam its parent's state (default:
+  every leaf gathered by row). Slots with no real hypothesis (K larger than
+  the number of possible sequences) score near NEG_INF.
   """
   K, T = beam_size, max_len
   valid_B = _valid_or_all(valid_B, batch_size)
@@ -331,14 +302,7 @@ def beam_search(
   ).astype(jnp.float32)
   fin_seq_BxKxT = jnp.full((batch_size, K, T), pad_id, dtype=jnp.int32)
   prev_BK = jnp.full((batch_size * K,), start_id, dtype=jnp.int32)
-  if share_invariant and invariant is None:
-    raise ValueError("share_invariant needs `invariant` to say which state leaves are shared")
-  if addressed is not None and not share_invariant:
-    raise ValueError("`addressed` state is only read correctly with share_invariant=True")
-  state = tile_beams(state, K, invariant if share_invariant else None)
-  not_gathered = invariant
-  if addressed is not None:
-    not_gathered = lambda path: invariant(path) or addressed(path)
+  offsets_Bx1 = jnp.arange(batch_size, dtype=jnp.int32)[:, None] * K
 
   def row_done(alive_logp_BxK, fin_score_BxK):
     best_reachable_B = jnp.max(alive_logp_BxK, axis=1) / lp_max
@@ -352,7 +316,7 @@ def beam_search(
     step, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT, prev_BK, state = carry
     logits_BKxV, state = step_fn(prev_BK, state, step)
     cand_logp_BxC, cand_beam_BxC, cand_tok_BxC, cand_seq_BxCxT = _expand(
-      alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram
+      alive_logp_BxK, alive_seq_BxKxT, logits_BKxV, step, no_repeat_ngram, top_k
     )
 
     # Finished set: EOS candidates among the K best (or any candidate at the
@@ -371,7 +335,8 @@ def beam_search(
     # Alive set: the best K non-EOS candidates; the state follows its parents.
     alive_cand_BxC = jnp.where(cand_tok_BxC == eos_id, NEG_INF, cand_logp_BxC)
     alive_logp_BxK, alive_seq_BxKxT, pick_BxK = _top_k_merge(alive_cand_BxC, cand_seq_BxCxT, K)
-    state = gather_beams(state, _take_BxK(cand_beam_BxC, pick_BxK), not_gathered)
+    parent_BxK = _take_BxK(cand_beam_BxC, pick_BxK)
+    state = reorder(state, (offsets_Bx1 + parent_BxK).reshape(-1))
     prev_BK = _take_BxK(cand_tok_BxC, pick_BxK).reshape(-1)
     return (step + 1, alive_logp_BxK, alive_seq_BxKxT, fin_score_BxK, fin_seq_BxKxT, prev_BK, state)
 
@@ -393,57 +358,79 @@ def beam_search(
 # ----------------------------------------------------------------------- models
 
 
-def decode_batch(
-  module,
-  variables,
-  batch: dict,
-  *,
-  max_len: int,
-  beam_size: int = 1,
-  length_penalty: float = 0.6,
-  no_repeat_ngram: int = 0,
-) -> jax.Array:
-  """Decode a batch with a model implementing ``models.interface``.
+def _check_layout(layout: BeamLayout, cache: Any, module) -> None:
+  keys = layout.cache_keys
+  if keys is not None and (not isinstance(cache, Mapping) or set(cache) != keys):
+    found = sorted(cache) if isinstance(cache, Mapping) else type(cache).__name__
+    raise ValueError(
+      f"{type(module).__name__} declares beam layout {layout.name}, whose cache has the keys "
+      f"{sorted(keys)}; its init_cache returned {found}"
+    )
 
-  Encodes once, then drives ``decode_step`` with state = {'encoded', 'cache'}.
-  ``beam_size == 1`` is greedy; otherwise the best beam is returned. Padding
-  rows (``batch['example_valid']`` False) come back all PAD. Returns
-  tokens_BxT (int32, T = max_len). Jit with ``module``, ``max_len`` and
-  ``beam_size`` bound (e.g. by functools.partial).
+
+def _reorder_beams_part(state: dict, flat_idx_N: jax.Array) -> dict:
+  """Reorders only ``cache['beams']`` (SHARED / ADDRESSED layouts)."""
+  cache = dict(state["cache"], beams=gather_beams(state["cache"]["beams"], flat_idx_N))
+  return {"encoded": state["encoded"], "cache": cache}
+
+
+def decode_batch(
+  module, variables, batch: Mapping[str, Any], settings: DecodeSettings
+) -> jax.Array:
+  """Decodes a batch with a model of :mod:`alfsum_jax.models.interface` -> tokens_BxT.
+
+  Encodes once, lays the decoder state out as the model's ``beam_layout``
+  says, and runs greedy search (``beam_size`` 1) or beam search (the best
+  beam). Padding rows (``batch['example_valid']`` False) come back all PAD.
+  Jit it with ``module`` and ``settings`` bound (``functools.partial``).
   """
+  layout = beam_layout(module)
+  beams = settings.beam_size
+  cpu = settings.kernels == "cpu"
   encoded = module.apply(variables, batch, method=module.encode)
-  cache = module.apply(variables, encoded, max_len, method=module.init_cache)
-  batch_size = jax.tree_util.tree_leaves(encoded)[0].shape[0]
+  batch_size = jax.tree.leaves(encoded)[0].shape[0]
+  num_beams = 1 if layout is BeamLayout.TILED else beams
+  cache = module.apply(variables, encoded, settings.max_len, num_beams, method=module.init_cache)
+  _check_layout(layout, cache, module)
   valid_B = batch.get("example_valid")
 
-  def step_fn(tokens_B, state, step):
-    logits_BxV, cache = module.apply(
-      variables, state["encoded"], state["cache"], tokens_B, step, method=module.decode_step
+  def step_fn(tokens_N, state, step):
+    logits_NxV, cache = module.apply(
+      variables,
+      state["encoded"],
+      state["cache"],
+      tokens_N,
+      step,
+      num_beams,
+      method=module.decode_step,
     )
-    return logits_BxV, {"encoded": state["encoded"], "cache": cache}
+    return logits_NxV, {"encoded": state["encoded"], "cache": cache}
 
   state = {"encoded": encoded, "cache": cache}
-  if beam_size == 1:
+  if beams == 1:
     return greedy_decode(
       step_fn,
       state,
       batch_size=batch_size,
-      max_len=max_len,
+      max_len=settings.max_len,
       valid_B=valid_B,
-      no_repeat_ngram=no_repeat_ngram,
+      no_repeat_ngram=settings.no_repeat_ngram,
+      argmax=argmax_last if cpu else functools.partial(jnp.argmax, axis=-1),
     )
-  share = bool(getattr(module, "beam_shares_invariant_state", False))
+  if layout is BeamLayout.TILED:
+    state, reorder = tile_beams(state, beams), gather_beams
+  else:
+    reorder = _reorder_beams_part
   tokens_BxKxT, _ = beam_search(
     step_fn,
     state,
     batch_size=batch_size,
-    beam_size=beam_size,
-    max_len=max_len,
-    length_penalty=length_penalty,
+    beam_size=beams,
+    max_len=settings.max_len,
+    length_penalty=settings.length_penalty,
     valid_B=valid_B,
-    invariant=beam_invariant_state(module),
-    share_invariant=share,
-    addressed=cache_keys_state(module, "beam_addressed_cache_keys") if share else None,
-    no_repeat_ngram=no_repeat_ngram,
+    reorder=reorder,
+    no_repeat_ngram=settings.no_repeat_ngram,
+    top_k=top_k_last if cpu else jax.lax.top_k,
   )
   return tokens_BxKxT[:, 0]

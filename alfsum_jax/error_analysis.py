@@ -19,7 +19,7 @@ receptacle types and the words annotators use for them:
 Mentions are found by matching lexicon phrases (longest first) on lower-cased
 words; a generic word such as "table" or "lamp" maps to every type it can
 denote and counts as correct when the right type is among them. The flagger
-is checked against hand-labelled examples in ``tests/test_error_analysis.py``.
+is checked against hand-labelled examples in ``tests/unit/test_error_analysis.py``.
 """
 
 from __future__ import annotations
@@ -28,6 +28,10 @@ from collections.abc import Iterable, Sequence
 import dataclasses
 import json
 import re
+
+from absl import app, flags
+
+from alfsum_jax.data import shards
 
 # ALFRED type -> the words annotators use for it (each type's own name is added automatically).
 SYNONYMS: dict[str, tuple[str, ...]] = {
@@ -301,9 +305,11 @@ def analyze_rows(rows: Sequence[dict], records_by_id: dict[str, dict]) -> tuple[
   """Flags every prediction row (``example_id``, ``prediction``) against its record."""
   flagged = []
   for row in rows:
-    rec = records_by_id[row["example_id"]]
-    text = lambda k: rec[k].decode() if isinstance(rec[k], bytes) else rec[k]
-    gold = Gold.from_record(text("task_type"), text("pddl_params"), text("pddl"))
+    rec = {
+      k: v.decode() if isinstance(v, bytes) else v
+      for k, v in records_by_id[row["example_id"]].items()
+    }
+    gold = Gold.from_record(rec["task_type"], rec["pddl_params"], rec["pddl"])
     flagged.append({**row, "errors": flag(row["prediction"], gold)})
   return flagged, summarize([r["errors"] for r in flagged])
 
@@ -312,8 +318,6 @@ def analyze_file(
   predictions_path: str, data_dir: str, split: str = "valid_seen", *, on_references: bool = False
 ) -> dict:
   """Table-2 percentages for a ``main --mode=eval`` predictions JSONL (or its references)."""
-  from alfsum_jax.data import shards
-
   rows = []
   with open(predictions_path, encoding="utf-8") as f:
     for line_no, line in enumerate(f, 1):
@@ -345,21 +349,25 @@ def analyze_file(
   return analyze_rows(rows, records)[1]
 
 
-if __name__ == "__main__":
-  import argparse
+def _define_flags() -> None:
+  flags.DEFINE_string(
+    "predictions", None, "predictions_<split>[_dedup].jsonl written by main --mode=eval.",
+    required=True,
+  )  # fmt: skip
+  flags.DEFINE_string("data_dir", "data/alfred", "Preprocessed data (the split's records).")
+  flags.DEFINE_string("split", "valid_seen", "Split the predictions are of.")
+  flags.DEFINE_bool("references", False, "Flag the human references instead of the predictions.")
 
-  parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-  parser.add_argument(
-    "predictions", help="predictions_<split>[_dedup].jsonl written by main --mode=eval"
-  )
-  parser.add_argument("--data_dir", default="data/alfred")
-  parser.add_argument("--split", default="valid_seen")
-  parser.add_argument("--references", action="store_true", help="flag the human references instead")
-  args = parser.parse_args()
-  summary = analyze_file(args.predictions, args.data_dir, args.split, on_references=args.references)
+
+def main(argv):
+  del argv
+  f = flags.FLAGS
+  summary = analyze_file(f.predictions, f.data_dir, f.split, on_references=f.references)
   print("| no errors | action | object | place | extra | n |\n|---|---|---|---|---|---|")
-  print(
-    "| "
-    + " | ".join(f"{summary[k]:.1f}" for k in ("no_errors",) + tuple(ERROR_KINDS))
-    + f" | {summary['num_examples']} |"
-  )
+  cells = " | ".join(f"{summary[k]:.1f}" for k in ("no_errors",) + tuple(ERROR_KINDS))
+  print(f"| {cells} | {summary['num_examples']} |")
+
+
+if __name__ == "__main__":
+  _define_flags()
+  app.run(main)

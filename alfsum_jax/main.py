@@ -1,59 +1,65 @@
-r"""Entry point: ``python -m alfsum_jax.main --config configs/t5.py:... --workdir DIR``.
+r"""Entry point: ``python -m alfsum_jax.main --config configs/t5.py:... --workdir DIR [--mode=...]``.
 
-Modes: ``train`` (default), ``eval`` (a checkpoint on ``config.eval_split``
--> metrics JSON + predictions JSONL under ``workdir/eval``), ``predict``
-(``config.predict_input``: a traj_data.json, a text file or typed text ->
-printed output), ``pipeline`` (frames -> PDDL/actions -> text; see
-``alfsum_jax.pipeline_eval``). The logic lives in importable modules that a
-notebook can call the same way.
+Modes (:mod:`alfsum_jax.runner`): ``train`` (default); ``eval`` (a checkpoint on
+``config.eval_split`` -> metrics JSON and predictions JSONL under
+``workdir/eval``); ``predict`` (``config.predict_input`` -> printed text);
+``pipeline`` (frames -> PDDL/actions -> text); ``compile`` (the train, eval and
+decode programs compiled for ``config.compile.topology``, e.g. a TPU pod slice,
+without running them). ``--jax_distributed`` starts multi-host JAX first.
 """
 
+import sys
+
 from absl import app, flags, logging
+import jax
 from ml_collections import config_flags
 
-_CONFIG = config_flags.DEFINE_config_file(
-  "config", None, "Config file (configs/*.py[:arg]).", lock_config=True
-)
-_WORKDIR = flags.DEFINE_string(
-  "workdir", None, "Run folder: checkpoints, metrics, predictions.", required=True
-)
-_MODE = flags.DEFINE_enum("mode", "train", ["train", "eval", "predict", "pipeline"], "What to do.")
-_DISTRIBUTED = flags.DEFINE_bool(
-  "jax_distributed",
-  False,
-  "Call jax.distributed.initialize() (multi-host TPU/GPU, SLURM, or the "
-  "--coordinator_address/--num_processes/--process_id flags for CPU).",
-)
-_COORDINATOR = flags.DEFINE_string(
-  "coordinator_address", None, "host:port of process 0 (CPU multi-process)."
-)
-_NUM_PROCESSES = flags.DEFINE_integer(
-  "num_processes", None, "Number of processes (CPU multi-process)."
-)
-_PROCESS_ID = flags.DEFINE_integer("process_id", None, "This process's id (CPU multi-process).")
+from alfsum_jax import aot, runner
+
+
+def _define_flags() -> None:
+  config_flags.DEFINE_config_file(
+    "config", None, "Config file (configs/*.py[:arg]).", lock_config=True
+  )
+  flags.DEFINE_string("workdir", None, "Run folder: checkpoints, metrics, predictions.")
+  flags.DEFINE_enum("mode", "train", runner.MODES, "What to do.")
+  flags.DEFINE_bool(
+    "jax_distributed", False,
+    "Call jax.distributed.initialize() (TPU pods, SLURM, or the --coordinator_address / "
+    "--num_processes / --process_id flags for CPU processes).",
+  )  # fmt: skip
+  flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (CPU multi-process).")
+  flags.DEFINE_integer("num_processes", None, "Number of processes (CPU multi-process).")
+  flags.DEFINE_integer("process_id", None, "This process's id (CPU multi-process).")
 
 
 def main(argv):
   del argv
-  if not flags.FLAGS["verbosity"].present:  # orbax/tfds INFO lines drown the progress bar
+  f = flags.FLAGS
+  if not f["verbosity"].present:  # orbax / tfds INFO lines drown the progress bar
     logging.set_verbosity(logging.WARNING)
-  import jax
-
-  if _DISTRIBUTED.value:
+  if f.jax_distributed:
     kwargs = {}
-    if _COORDINATOR.value:  # explicit CPU processes: collectives over gloo
+    if f.coordinator_address:  # explicit CPU processes: collectives over gloo
       jax.config.update("jax_cpu_collectives_implementation", "gloo")
       kwargs = dict(
-        coordinator_address=_COORDINATOR.value,
-        num_processes=_NUM_PROCESSES.value,
-        process_id=_PROCESS_ID.value,
+        coordinator_address=f.coordinator_address,
+        num_processes=f.num_processes,
+        process_id=f.process_id,
       )
     jax.distributed.initialize(**kwargs)
-  from alfsum_jax import runner
-
-  runner.run(_MODE.value, _CONFIG.value, _WORKDIR.value)
+  try:
+    runner.run(f.mode, f.config, f.workdir)
+  except aot.CompileError as e:  # a topology or an install problem: one line says what to do
+    sys.exit(f"--mode=compile: {e}")
 
 
 if __name__ == "__main__":
-  flags.mark_flags_as_required(["config"])
+  args = sys.argv[1:]
+  if "--mode=compile" in args or (
+    "--mode" in args[:-1] and args[args.index("--mode") + 1] == "compile"
+  ):
+    aot.reexec_with_unlimited_stack("alfsum_jax.main", args)
+  _define_flags()
+  flags.mark_flags_as_required(["config", "workdir"])
   app.run(main)

@@ -56,17 +56,17 @@ Multiple references
     of precision / recall / F1 independently over the references (an upper
     bound, kept only for sensitivity checks).
 
-    :func:`group_by_trajectory` builds the multi-reference protocol from
-    per-annotation rows: one prediction per trajectory (the prediction of the
-    trajectory's *first* row, in input order; for a deterministic model fed the
-    same trajectory input they are all equal anyway) scored against every
-    annotation of that trajectory.
+    :func:`score_protocols` scores decoded rows in both protocols: per
+    annotation against its own reference (``single/*``), and one prediction per
+    trajectory (its *first* row's, in input order; for a deterministic model
+    fed the same trajectory input they are all equal anyway) against every
+    annotation of that trajectory (``multi/*``).
 """
 
 from __future__ import annotations
 
 import collections
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 import contextlib
 import math
 from typing import Any, NamedTuple
@@ -337,25 +337,43 @@ def compute_metrics(
   return metrics
 
 
-def group_by_trajectory(
-  ids: Sequence[Any], predictions: Sequence[str], references: Sequence[str]
-) -> tuple[list[Any], list[str], list[list[str]]]:
-  """Per-annotation rows -> (trajectory ids, one prediction each, all its references).
+def score_protocols(
+  rows: Sequence[Mapping[str, str]], references: Mapping[str, Sequence[str]]
+) -> dict[str, Any]:
+  """Both protocols over decoded rows, as ``single/*`` and ``multi/*`` fields.
 
-  Trajectories appear in order of first occurrence; the prediction kept is
-  the one of the trajectory's first row; references keep row order.
+  ``rows``: one per annotation, with ``task`` (the trajectory), ``prediction``
+  and ``reference``. ``references``: every annotation of each trajectory (also
+  those of rows left out, e.g. by an example cap), for ``multi/*``.
   """
-  if not len(ids) == len(predictions) == len(references):
-    raise ValueError("ids, predictions and references differ in length")
-  first_prediction: dict[Any, str] = {}
-  grouped_refs: dict[Any, list[str]] = {}
-  for traj_id, prediction, reference in zip(ids, predictions, references):
-    if traj_id not in first_prediction:
-      first_prediction[traj_id] = prediction
-      grouped_refs[traj_id] = []
-    grouped_refs[traj_id].append(reference)
-  traj_ids = list(first_prediction)
-  return (traj_ids, [first_prediction[t] for t in traj_ids], [grouped_refs[t] for t in traj_ids])
+  if not rows:
+    return {"num_examples": 0}
+  single = compute_metrics([r["prediction"] for r in rows], [r["reference"] for r in rows])
+  first: dict[str, str] = {}
+  for r in rows:
+    first.setdefault(r["task"], r["prediction"])
+  missing = [t for t in first if not references.get(t)]
+  if missing:
+    raise ValueError(f"no references for trajectory {missing[0]!r} ({len(missing)} in all)")
+  multi = compute_metrics(list(first.values()), [list(references[t]) for t in first])
+  out = {f"single/{k}": v for k, v in single.items()}
+  out.update({f"multi/{k}": v for k, v in multi.items()})
+  out["num_examples"] = len(rows)
+  out["num_trajectories"] = len(first)
+  return out
+
+
+def protocol_columns(result: Mapping[str, Any], protocol: str) -> dict[str, Any]:
+  """The ``protocol/*`` fields of a result without the prefix."""
+  prefix = protocol + "/"
+  return {k[len(prefix) :]: v for k, v in result.items() if k.startswith(prefix)}
+
+
+def protocol_table(result: Mapping[str, Any], name: str = "") -> str:
+  """:func:`paper_table` of a :func:`score_protocols` result."""
+  return paper_table(
+    protocol_columns(result, "single"), protocol_columns(result, "multi"), name=name
+  )
 
 
 def paper_columns(metrics: dict[str, Any]) -> dict[str, float]:

@@ -2,10 +2,9 @@
 
 ``main --mode=pipeline`` with ``configs/pipeline.py``: ``pipeline.frames_workdir``
 is a trained frames -> PDDL (or actions) run, ``pipeline.text_workdir`` a
-trained PDDL (or actions) -> summary/instructions run; each is rebuilt from
-the ``config.json`` it saved. Both stages are scored: the intermediate text
-against the gold PDDL/actions, the final text against the references, in both
-metric protocols. Predictions of both stages are written.
+trained PDDL (or actions) -> summary/instructions run, each rebuilt from the
+``config.json`` it saved. Both stages are scored in both protocols (the
+intermediate text against the gold PDDL/actions) and their predictions written.
 """
 
 from __future__ import annotations
@@ -16,7 +15,7 @@ import os
 import jax
 import ml_collections
 
-from alfsum_jax import evaluation, metrics, predict, sharding, train
+from alfsum_jax import evaluation, experiment, metrics, predict
 from alfsum_jax.data import pipeline
 
 
@@ -40,27 +39,14 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
       f"model reads {text_cfg.data.source_view!r}"
     )
 
-  exp1, variables1, _ = train.load_for_inference(frames_cfg, pcfg.frames_workdir)
-  ev1 = evaluation.Evaluator(
-    exp1, frames_cfg, sharding.batch_sharding(exp1.mesh), sharding.replicated(exp1.mesh)
-  )
-  stage1, rows1 = ev1.evaluate(
+  exp1, variables1, _ = experiment.load_for_inference(frames_cfg, pcfg.frames_workdir)
+  stage1, rows1 = evaluation.Evaluator(exp1).evaluate(
     variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples
   )
-
-  exp2, variables2, _ = train.load_for_inference(text_cfg, pcfg.text_workdir)
-  generated = [r["prediction"] for r in rows1]
-  outputs = predict.predict_texts(
-    exp2,
-    variables2,
-    generated,
-    max_len=text_cfg.decode.max_len or 64,
-    beam_size=text_cfg.decode.beam_size,
-    length_penalty=text_cfg.decode.length_penalty,
-    no_repeat_ngram=text_cfg.decode.get("no_repeat_ngram", 0),
-  )
+  exp2, variables2, _ = experiment.load_for_inference(text_cfg, pcfg.text_workdir)
+  outputs = predict.predict_texts(exp2, variables2, [r["prediction"] for r in rows1])
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
-  by_id = {evaluation._text(r["example_id"]): r for r in records}
+  by_id = {evaluation.text(r["example_id"]): r for r in records}
   target = text_cfg.data.target_view
   rows2 = [
     {
@@ -69,31 +55,19 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
       "repeat_idx": r["repeat_idx"],
       "input": r["prediction"],
       "gold_input": r["reference"],
-      "reference": evaluation._text(by_id[r["example_id"]][target]),
+      "reference": evaluation.text(by_id[r["example_id"]][target]),
       "prediction": out,
     }
     for r, out in zip(rows1, outputs)
   ]
-  final = evaluation.score_rows(rows2, records, target)
+  final = metrics.score_protocols(rows2, evaluation.references_by_trajectory(records, target))
   result = {"intermediate": stage1, "final": final, "split": split, "dedup": dedup}
   if jax.process_index() == 0:
     out_dir = os.path.join(workdir, "eval")
     name = f"pipeline_{split}{'_dedup' if dedup else ''}"
     evaluation.write_eval_outputs(out_dir, name + "_intermediate", stage1, rows1)
     evaluation.write_eval_outputs(out_dir, name, final, rows2)
-    cols = lambda res, p: {k[len(p) + 1 :]: v for k, v in res.items() if k.startswith(p + "/")}
-    print(
-      metrics.paper_table(
-        cols(stage1, "single"),
-        cols(stage1, "multi"),
-        name=f"frames -> {frames_cfg.data.target_view}",
-      )
-    )
-    print(
-      metrics.paper_table(
-        cols(final, "single"),
-        cols(final, "multi"),
-        name=f"generated {frames_cfg.data.target_view} -> {target}",
-      )
-    )
+    middle = frames_cfg.data.target_view
+    print(metrics.protocol_table(stage1, name=f"frames -> {middle}"))
+    print(metrics.protocol_table(final, name=f"generated {middle} -> {target}"))
   return result

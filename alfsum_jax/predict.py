@@ -8,8 +8,10 @@ import os
 import jax
 import numpy as np
 
-from alfsum_jax import decoding, steps
-from alfsum_jax.data import alfred, pipeline, tokenizers
+from alfsum_jax import decoding
+from alfsum_jax.contract import EOS_ID, model_inputs
+from alfsum_jax.data import alfred, pipeline
+from alfsum_jax.experiment import Experiment
 
 
 def source_text(path_or_text: str, view: str) -> str:
@@ -24,51 +26,46 @@ def source_text(path_or_text: str, view: str) -> str:
 
 
 def _element(index: int, ids: list[int]) -> dict:
-  eos = np.asarray([tokenizers.EOS_ID], np.int32)
   return {
     "index": index,
     "source": np.asarray(ids, np.int32),
     "source_truncated": False,
-    "target": eos,
+    "target": np.asarray([EOS_ID], np.int32),
     "target_truncated": False,
   }
 
 
-def predict_texts(
-  exp,
-  variables,
-  texts: list[str],
-  *,
-  max_len: int = 64,
-  beam_size: int = 1,
-  length_penalty: float = 0.6,
-  no_repeat_ngram: int = 0,
-) -> list[str]:
-  """Decodes one output per input text, in batches of the config's batch size.
+def predict_tokens(
+  exp: Experiment, variables, texts: list[str], settings: decoding.DecodeSettings | None = None
+) -> list[np.ndarray]:
+  """The generated token ids of each input text (EOS included), batch by batch.
 
-  ``variables``: ``{'params': ..., **model_state}`` as :func:`train.load_for_inference` returns.
+  ``variables``: ``{'params': ..., **model_state}`` (``experiment.load_for_inference``);
+  ``settings``: the experiment's decode settings unless given.
   """
   spec = exp.spec
   fn = jax.jit(
-    functools.partial(
-      decoding.decode_batch,
-      exp.module,
-      max_len=max_len,
-      beam_size=beam_size,
-      length_penalty=length_penalty,
-      no_repeat_ngram=no_repeat_ngram,
-    )
+    functools.partial(decoding.decode_batch, exp.module, settings=settings or exp.decode)
   )
   rows = spec.batch_size
   outputs = []
   for start in range(0, len(texts), rows):
     chunk = texts[start : start + rows]
     elements = [
-      _element(i, pipeline._with_eos(exp.source_tok.encode(t), spec.source_buckets[-1])[0])
+      _element(i, pipeline.with_eos(exp.source_tok.encode(t), spec.source_buckets[-1])[0])
       for i, t in enumerate(chunk)
     ]
     elements += [_element(-1, [])] * (rows - len(chunk))
-    batch = steps.model_inputs(pipeline.PadBatch(spec)(elements))
+    batch = model_inputs(pipeline.PadBatch(spec)(elements))
     tokens = np.asarray(fn(variables, batch))
-    outputs += [exp.target_tok.decode(row) for row in tokens[: len(chunk)]]
+    for row in tokens[: len(chunk)]:
+      ends = np.flatnonzero(row == EOS_ID)
+      outputs.append(row[: ends[0] + 1] if len(ends) else row)
   return outputs
+
+
+def predict_texts(
+  exp: Experiment, variables, texts: list[str], settings: decoding.DecodeSettings | None = None
+) -> list[str]:
+  """Decodes one output text per input text (see :func:`predict_tokens`)."""
+  return [exp.target_tok.decode(t) for t in predict_tokens(exp, variables, texts, settings)]

@@ -1,6 +1,7 @@
 """Device mesh and sharding rules: one code path from 1 CPU to a TPU pod.
 
-The mesh has two axes, ``data`` and ``fsdp``. Batches are split over both
+The mesh has two axes, ``data`` and ``fsdp`` (-1 on one of them: the devices the
+other leaves). Batches are split over both
 (every device holds a distinct slice of the global batch). Parameters and
 optimizer state are replicated, or with ``fsdp > 1`` each array's largest
 axis divisible by the ``fsdp`` size is sharded over it (ZeRO-3 style; XLA
@@ -19,13 +20,24 @@ import numpy as np
 BATCH_AXES = ("data", "fsdp")
 
 
+def resolve_mesh_shape(data: int, fsdp: int, n: int) -> tuple[int, int]:
+  """``(data, fsdp)`` for ``n`` devices; -1 on one axis takes the devices the other leaves.
+
+  ``fsdp=-1``: every device shards the parameters (``data`` 1 unless given).
+  """
+  if fsdp == -1:
+    fsdp = n // data if data not in (-1, 0) and n % data == 0 else n
+  if data == -1 and fsdp >= 1 and n % fsdp == 0:
+    data = n // fsdp
+  return data, fsdp
+
+
 def make_mesh(data: int = -1, fsdp: int = 1, devices=None) -> Mesh:
   devices = list(jax.devices() if devices is None else devices)
   n = len(devices)
+  data, fsdp = resolve_mesh_shape(data, fsdp, n)
   if fsdp < 1 or n % fsdp:
     raise ValueError(f"mesh.fsdp={fsdp} must divide the {n} devices")
-  if data == -1:
-    data = n // fsdp
   if data * fsdp != n:
     raise ValueError(f"mesh data={data} x fsdp={fsdp} != {n} devices")
   return Mesh(np.asarray(devices).reshape(data, fsdp), BATCH_AXES)

@@ -1,14 +1,11 @@
-"""The pure train and eval steps every model shares.
+"""The pure train and eval steps every model shares, and the train state.
 
 ``train_step(state, batch, rng) -> (state, metrics)`` knows a model only
-through ``module.apply(variables, batch, deterministic=...)`` returning
-logits (see :mod:`alfsum_jax.models.interface`), so T5, the RNN seq2seq and
-the multimodal models are trained by the same function, jitted once.
-
-Loss: token cross-entropy averaged over the real target tokens of the whole
-(global) batch, as the paper's PyTorch code does (``CrossEntropyLoss`` mean
-over non-pad tokens). Options: label smoothing, z-loss, and a constant
-``loss_normalizing_factor`` (t5x style) in place of the token count.
+through ``module.apply(variables, batch, deterministic=...)`` returning logits
+(:mod:`alfsum_jax.models.interface`). The loss is the token cross-entropy
+averaged over the real target tokens of the global batch (the paper's
+``CrossEntropyLoss`` over non-pad tokens), with optional label smoothing,
+z-loss and a constant ``loss_normalizing_factor`` (t5x's).
 """
 
 from __future__ import annotations
@@ -23,16 +20,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from alfsum_jax.contract import model_inputs
+
 Array = jax.Array
-MODEL_KEYS = (
-  "encoder_input_tokens",
-  "encoder_features",
-  "encoder_feature_mask",
-  "decoder_input_tokens",
-  "decoder_target_tokens",
-  "decoder_loss_weights",
-  "example_valid",
-)
 
 
 class TrainState(flax.struct.PyTreeNode):
@@ -52,11 +42,6 @@ class LossConfig:
   label_smoothing: float = 0.0
   z_loss: float = 0.0
   loss_normalizing_factor: float | None = None  # None: number of real target tokens
-
-
-def model_inputs(batch: Mapping[str, Any]) -> dict[str, Any]:
-  """The keys a model may read (host-side bookkeeping such as ids stays out)."""
-  return {k: v for k, v in batch.items() if k in MODEL_KEYS}
 
 
 def token_losses(

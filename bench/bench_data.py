@@ -16,7 +16,6 @@ Measures, on one process:
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -24,13 +23,13 @@ import sys
 import tempfile
 import time
 
+from absl import app, flags, logging
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from alfsum_jax.data import pipeline, preprocess, shards, tokenizers
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SHARED = os.path.join(os.path.dirname(REPO), "shared", "alfred")
-sys.path.insert(0, REPO)
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-from alfsum_jax.data import pipeline, preprocess, shards, tokenizers
 
 BATCH = 64
 VIEWS = ("pddl", "actions", "actions_compact")
@@ -90,27 +89,12 @@ def bench_tfds_decode(data_dir: str, *, n: int, runs: int) -> float:
   return rate
 
 
-def main(argv=None) -> int:
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument(
-    "--alfred_root",
-    default=os.path.join(SHARED, "json_2.1.0-train-valid_seen.tar.xz"),
-    help="json_2.1.0 folder or .tar.* archive (default: the shared archive)",
-  )
-  parser.add_argument("--split_file", default=os.path.join(SHARED, "oct21.json"))
-  parser.add_argument(
-    "--data_dir",
-    default=None,
-    help="existing preprocessing output to reuse (skips the preprocessing benchmark)",
-  )
-  parser.add_argument("--out_json", default=None, help="also write the results here")
-  parser.add_argument("--batches", type=int, default=40, help="batches per timed pipeline run")
-  parser.add_argument("--runs", type=int, default=5, help="timed runs (the median is reported)")
-  parser.add_argument("--warmup", type=int, default=10, help="warm-up batches")
-  args = parser.parse_args(argv)
-
+def main(argv) -> int:
+  del argv
+  if not flags.FLAGS["verbosity"].present:  # tfds' INFO lines would drown the tables
+    logging.set_verbosity(logging.WARNING)
+  os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the data's own tokenizers only: never the hub
+  args = flags.FLAGS
   results: dict = {
     "batch_size": BATCH,
     "cpu_count": os.cpu_count(),
@@ -202,5 +186,24 @@ def table(results: dict) -> str:
   return "\n".join(lines)
 
 
+def _define_flags() -> None:
+  flags.DEFINE_string(
+    "alfred_root",
+    os.path.join(SHARED, "json_2.1.0-train-valid_seen.tar.xz"),
+    "json_2.1.0 folder or .tar.* archive (default: the shared archive).",
+  )
+  flags.DEFINE_string("split_file", os.path.join(SHARED, "oct21.json"), "The split file.")
+  flags.DEFINE_string(
+    "data_dir",
+    None,
+    "Existing preprocessing output to reuse (skips the preprocessing benchmark).",
+  )
+  flags.DEFINE_string("out_json", None, "Also write the results here.")
+  flags.DEFINE_integer("batches", 40, "Batches per timed pipeline run.")
+  flags.DEFINE_integer("runs", 5, "Timed runs (the median is reported).")
+  flags.DEFINE_integer("warmup", 10, "Warm-up batches.")
+
+
 if __name__ == "__main__":
-  sys.exit(main())
+  _define_flags()
+  app.run(main)

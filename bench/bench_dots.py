@@ -17,10 +17,10 @@ numbers are GFLOP/s (2*N*I*O per dot) from the median time.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
+from absl import app, flags
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,14 +58,9 @@ def variants(n, i, o, dtype, out):
   return fns
 
 
-def main():
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument("--rounds", type=int, default=5)
-  parser.add_argument("--shapes", default="all")
-  parser.add_argument("--out_json", default="")
-  args = parser.parse_args()
+def main(argv):
+  del argv
+  args = common.main_flags()
   rows = []
   combos = [
     ("float32", jnp.float32, jnp.float32),
@@ -105,5 +100,14 @@ def main():
   common.write_json(args.out_json, payload)
 
 
+def _define_flags() -> None:
+  flags.DEFINE_integer("rounds", 5, "Timed rounds (every variant once per round).")
+  flags.DEFINE_string(
+    "shapes", "all", "Comma-separated parts of shape names to run (all: every shape)."
+  )
+  flags.DEFINE_string("out_json", "", "Also write the results here.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

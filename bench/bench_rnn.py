@@ -5,15 +5,18 @@ r"""The conv + BiGRU seq2seq train step (Appendix A sizes) vs a PyTorch implemen
 The PyTorch peer is the same architecture written for this benchmark with the
 idiomatic PyTorch pieces: ``nn.Conv2d`` 1x1 convs, ``nn.GRU(bidirectional=True,
 num_layers=3)`` over ``pack_padded_sequence``, an attention GRU decoder
-stepped in Python (``nn.GRUCell``), Adam. Same sizes, same batch.
+stepped in Python (``nn.GRUCell``), Adam. Same sizes, same batch. Ours is
+``rnn.FrameSeq2Seq`` with the CPU kernels (``RNNConfig.with_kernels('cpu')``:
+the GRU's written-out backward); GFLOP/s are analytic matmul FLOPs
+(``registry.train_step_flops``).
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
+from absl import app, flags
 import jax
 import numpy as np
 import optax
@@ -21,8 +24,9 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common
 
-from alfsum_jax import flops
-from alfsum_jax.models import rnn
+from alfsum_jax.models import registry, rnn
+
+FAMILY = "rnn_frames"  # alfsum_jax.models.registry: the frames -> text conv + BiGRU seq2seq
 
 
 def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> dict:
@@ -45,8 +49,13 @@ def make_batch(batch: int, frames: int, tgt: int, vocab: int, seed: int = 0) -> 
   }
 
 
+def model(vocab: int) -> rnn.FrameSeq2Seq:
+  """Appendix A's sizes, no dropout, the CPU kernels."""
+  return rnn.FrameSeq2Seq(rnn.RNNConfig(vocab_size=vocab, dropout=0.0).with_kernels("cpu"))
+
+
 def ours(batch: dict, vocab: int):
-  module = rnn.FrameSeq2Seq(rnn.RNNConfig(vocab_size=vocab, dropout=0.0))
+  module = model(vocab)
   run, holder = common.jax_train_runner(module, optax.adam(1e-4), batch)
   n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(holder["state"].params))
   return module, run, n_params
@@ -112,18 +121,9 @@ def theirs(batch: dict, vocab: int, threads: int):
   return run, n_params
 
 
-def main():
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument("--batch", type=int, default=8)
-  parser.add_argument("--frames", type=int, default=64)
-  parser.add_argument("--tgt", type=int, default=24)
-  parser.add_argument("--vocab", type=int, default=1383)  # the real summary word vocabulary
-  parser.add_argument("--rounds", type=int, default=5)
-  parser.add_argument("--threads", type=int, default=os.cpu_count())
-  parser.add_argument("--out_json", default="")
-  args = parser.parse_args()
+def main(argv):
+  del argv
+  args = common.main_flags()
   batch = make_batch(args.batch, args.frames, args.tgt, args.vocab)
   module, run_ours, n_ours = ours(batch, args.vocab)
   run_theirs, n_theirs = theirs(batch, args.vocab, args.threads)
@@ -134,7 +134,7 @@ def main():
     rounds=args.rounds,
   )
   shapes = {k: v.shape for k, v in batch.items()}
-  step_flops = flops.train_step_flops(module, shapes)
+  step_flops = registry.train_step_flops(registry.family(FAMILY), module, shapes)
   rows = [
     {
       "impl": "alfsum_jax" if k == "ours" else "PyTorch nn.GRU peer",
@@ -157,5 +157,16 @@ def main():
   common.write_json(args.out_json, payload)
 
 
+def _define_flags() -> None:
+  flags.DEFINE_integer("batch", 8, "Examples per batch.")
+  flags.DEFINE_integer("frames", 64, "Frames per example (the longest; others 1/2 to all of it).")
+  flags.DEFINE_integer("tgt", 24, "Target length.")
+  flags.DEFINE_integer("vocab", 1383, "Target vocabulary (1383: the real summary word vocabulary).")
+  flags.DEFINE_integer("rounds", 5, "Timed rounds (each implementation once per round).")
+  flags.DEFINE_integer("threads", os.cpu_count(), "PyTorch threads.")
+  flags.DEFINE_string("out_json", "", "Also write the results here.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

@@ -3,10 +3,11 @@ r"""T5 train step: alfsum_jax vs transformers + PyTorch, side by side, f32 and b
     python bench/bench_t5_train.py --out_json bench/results/t5_train.json
 
 T5-small shape (d_model 512, d_ff 2048, 6+6 layers, 8 heads, vocab 32128),
-batch 16, source 128, target 32, AdamW, dropout 0.1 in both. Ours in bf16 is
-bf16 compute with f32 params; theirs is ``torch.autocast('cpu', torch.bfloat16)``.
+batch 16, source 128, target 32, AdamW, dropout 0.1 in both. Ours is the T5
+with the CPU kernels (``T5Config.with_kernels('cpu')``); in bf16 it is bf16
+compute with f32 params; theirs is ``torch.autocast('cpu', torch.bfloat16)``.
 Both run alternately in one process after warm-up; the table gives medians,
-the ratio, and achieved GFLOP/s (analytic matmul FLOPs, alfsum_jax.flops)
+the ratio, and achieved GFLOP/s (analytic matmul FLOPs, ``t5.forward_flops``)
 against the measured matmul peak of this machine at that precision.
 
 The peak is an n^3 XLA matmul (bf16: bf16 operands, f32 result) timed inside
@@ -14,15 +15,17 @@ the same interleaved rounds as the train steps (``--peak_calls`` matmuls per
 round), so it sees the same machine load; its median is the reference of
 ``MFU vs XLA peak``. ``--variants`` adds ablations of ours to the same rounds,
 e.g. ``--variants "no fast ops:fast_matmul=0,fast_dropout=0;fast dropout only:fast_matmul=0"``
-(``name:field=value,...`` of ``T5Config``, ';'-separated; "ours" is always the default config).
+(``name:field=value,...`` of ``T5Config`` set on top of ours, ';'-separated; "ours" is
+always the CPU-kernel config).
 """
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import os
 import sys
 
+from absl import app, flags
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -31,10 +34,10 @@ import optax
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import common
 
-from alfsum_jax import flops
-from alfsum_jax.models import t5
+from alfsum_jax.models import registry, t5, t5_hf
 
-SHAPE = dict(vocab_size=32128, d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8)
+SIZE = "small"  # alfsum_jax.models.t5.SIZES
+VOCAB = 32128
 
 
 def matmul_fn(dtype: str, n: int = 2048, calls: int = 1):
@@ -76,49 +79,69 @@ def make_batch(batch: int, src: int, tgt: int, vocab: int, seed: int = 0) -> dic
   }
 
 
-def parse_variants(spec: str) -> dict[str, dict]:
-  """'name:field=value,field=value;name2:...' -> {name: {field: value}} (ints/bools/floats parsed)."""
+def parse_variants(spec: str) -> dict[str, dict[str, str]]:
+  """'name:field=value,field=value;name2:...' -> {name: {field: value text}}."""
   out = {}
   for item in filter(None, (x.strip() for x in spec.split(";"))):
     name, _, fields = item.partition(":")
     kv = {}
     for pair in filter(None, fields.split(",")):
       key, _, value = pair.partition("=")
-      kv[key.strip()] = {"0": False, "1": True, "false": False, "true": True}.get(
-        value.strip().lower(), value.strip()
-      )
+      kv[key.strip()] = value.strip()
     out[name.strip()] = kv
   return out
 
 
-def ours(dtype: str, batch: dict, scan: bool, remat: bool, **overrides):
-  cfg = t5.T5Config(
-    **SHAPE,
+_BOOLEANS = {"0": False, "1": True, "false": False, "true": True}
+
+
+def _typed(name: str, text: str, current):
+  """``text`` as a value of T5Config field ``name``, typed like its value ``current``."""
+  if isinstance(current, bool):
+    if text.lower() not in _BOOLEANS:
+      raise ValueError(f"variant field {name}={text!r}: expected one of {sorted(_BOOLEANS)}")
+    return _BOOLEANS[text.lower()]
+  if isinstance(current, int | float):
+    return type(current)(text)
+  return text  # str fields; dtypes are converted by T5Config
+
+
+def with_fields(cfg: t5.T5Config, fields: dict[str, str]) -> tuple[t5.T5Config, dict]:
+  """``cfg`` with the fields of a variant set -> (config, the typed values set)."""
+  known = {f.name for f in dataclasses.fields(cfg)}
+  unknown = sorted(set(fields) - known)
+  if unknown:
+    raise ValueError(f"variant fields {unknown} are not T5Config fields: {sorted(known)}")
+  typed = {k: _typed(k, v, getattr(cfg, k)) for k, v in fields.items()}
+  return dataclasses.replace(cfg, **typed), typed
+
+
+def ours_config(dtype: str, scan: bool, remat: bool) -> t5.T5Config:
+  """The benchmarked T5: T5-small's shape with the CPU kernels."""
+  return t5.T5Config.from_size(
+    SIZE,
+    vocab_size=VOCAB,
     dropout_rate=0.1,
     dtype=dtype,
     param_dtype="float32",
     scan_layers=scan,
     remat=remat,
-    **overrides,
-  )
+  ).with_kernels("cpu")
+
+
+def ours(cfg: t5.T5Config, batch: dict):
   run, _ = common.jax_train_runner(t5.T5(cfg), optax.adamw(1e-4), batch)
-  return cfg, run
+  return run
 
 
-def theirs(dtype: str, batch: dict, threads: int):
+def theirs(cfg: t5.T5Config, batch: dict, threads: int):
+  """transformers' T5 of the same architecture and dropout (``t5_hf.config_to_hf``)."""
   import torch
   import transformers
 
   torch.set_num_threads(threads)
   torch.manual_seed(0)
-  config = transformers.T5Config(
-    **SHAPE,
-    dropout_rate=0.1,
-    feed_forward_proj="relu",
-    decoder_start_token_id=0,
-    pad_token_id=0,
-    eos_token_id=1,
-  )
+  config = transformers.T5Config(**t5_hf.config_to_hf(cfg))
   model = transformers.T5ForConditionalGeneration(config).train()
   opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
   input_ids = torch.from_numpy(batch["encoder_input_tokens"]).long()
@@ -126,7 +149,7 @@ def theirs(dtype: str, batch: dict, threads: int):
   mask = torch.ones_like(input_ids)
 
   def run():
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bfloat16"):
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=cfg.dtype == jnp.bfloat16):
       loss = model(input_ids=input_ids, attention_mask=mask, labels=labels).loss
     loss.backward()
     opt.step()
@@ -136,46 +159,29 @@ def theirs(dtype: str, batch: dict, threads: int):
   return run
 
 
-def main():
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument("--batch", type=int, default=16)
-  parser.add_argument("--src", type=int, default=128)
-  parser.add_argument("--tgt", type=int, default=32)
-  parser.add_argument("--dtypes", default="float32,bfloat16")
-  parser.add_argument("--rounds", type=int, default=5)
-  parser.add_argument("--warmup", type=int, default=2)
-  parser.add_argument("--scan", action="store_true")
-  parser.add_argument("--remat", action="store_true")
-  parser.add_argument("--threads", type=int, default=os.cpu_count())
-  parser.add_argument("--variants", default="", help="extra configs of ours, see the module doc")
-  parser.add_argument("--no_torch", action="store_true", help="time only ours (and its variants)")
-  parser.add_argument(
-    "--peak_calls", type=int, default=4, help="n^3 matmuls per round for the peak"
-  )
-  parser.add_argument("--out_json", default="")
-  args = parser.parse_args()
-
-  batch = make_batch(args.batch, args.src, args.tgt, SHAPE["vocab_size"])
+def main(argv):
+  del argv
+  args = common.main_flags()
+  batch = make_batch(args.batch, args.src, args.tgt, VOCAB)
   tokens = args.batch * (args.src + args.tgt)
   rows, load = [], {}
   variants = {"ours": {}, **parse_variants(args.variants)}
   for dtype in args.dtypes.split(","):
-    fns, syncs = {}, {}
-    cfg = None
-    for name, overrides in variants.items():
-      cfg_v, fns[name] = ours(dtype, batch, args.scan, args.remat, **overrides)
-      cfg = cfg or cfg_v
-      syncs[name] = jax.block_until_ready
+    cfg = ours_config(dtype, args.scan, args.remat)
+    fns, syncs, fields = {}, {}, {}
+    for name, spec in variants.items():
+      cfg_v, fields[name] = with_fields(cfg, spec)
+      fns[name], syncs[name] = ours(cfg_v, batch), jax.block_until_ready
     if not args.no_torch:
-      fns["theirs"], syncs["theirs"] = theirs(dtype, batch, args.threads), (lambda _: None)
+      fns["theirs"], syncs["theirs"] = theirs(cfg, batch, args.threads), (lambda _: None)
     peak_run, peak_flop = matmul_fn(dtype, calls=args.peak_calls)
     fns["peak"], syncs["peak"] = peak_run, jax.block_until_ready
     load[f"{dtype} before"] = os.getloadavg()[0]
     times = common.interleaved(fns, syncs, warmup=args.warmup, rounds=args.rounds)
     load[f"{dtype} after"] = os.getloadavg()[0]
-    step_flops = 3 * flops.t5_forward_flops(cfg, args.batch, args.src, args.tgt)
+    step_flops = registry.TRAIN_FLOPS_PER_FORWARD * t5.forward_flops(
+      cfg, args.batch, args.src, args.tgt
+    )
     peak = peak_flop / times.pop("peak")["median_s"] / 1e9
     torch_peak = torch_matmul_peak(dtype) if not args.no_torch else float("nan")
     for name, t in times.items():
@@ -189,7 +195,7 @@ def main():
         {
           "impl": impl,
           "dtype": dtype,
-          "config": variants.get(name, {}),
+          "config": fields.get(name, {}),
           "step_s": t["median_s"],
           "tokens_per_s": tokens / t["median_s"],
           "GFLOP/s": gflops,
@@ -200,10 +206,9 @@ def main():
       )
     if "theirs" in times:
       for name in variants:
-        label = "ours" if name == "ours" else name
         rows.append(
           {
-            "impl": f"ratio {label}/theirs (tokens/s)",
+            "impl": f"ratio {name}/theirs (tokens/s)",
             "dtype": dtype,
             "tokens_per_s": times["theirs"]["median_s"] / times[name]["median_s"],
           }
@@ -231,5 +236,22 @@ def main():
   common.write_json(args.out_json, payload)
 
 
+def _define_flags() -> None:
+  flags.DEFINE_integer("batch", 16, "Batch size.")
+  flags.DEFINE_integer("src", 128, "Source length.")
+  flags.DEFINE_integer("tgt", 32, "Target length.")
+  flags.DEFINE_string("dtypes", "float32,bfloat16", "Compute dtypes, comma-separated.")
+  flags.DEFINE_integer("rounds", 5, "Timed rounds (each implementation once per round).")
+  flags.DEFINE_integer("warmup", 2, "Untimed calls of each implementation first.")
+  flags.DEFINE_bool("scan", False, "Ours with scan_layers.")
+  flags.DEFINE_bool("remat", False, "Ours with remat.")
+  flags.DEFINE_integer("threads", os.cpu_count(), "PyTorch threads.")
+  flags.DEFINE_string("variants", "", "Extra configs of ours, see the module doc.")
+  flags.DEFINE_bool("no_torch", False, "Time only ours (and its variants).")
+  flags.DEFINE_integer("peak_calls", 4, "n^3 matmuls per round for the peak.")
+  flags.DEFINE_string("out_json", "", "Also write the results here.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

@@ -1,4 +1,4 @@
-"""Shared helpers of the benchmarks: timing, tables, JSON, machine description."""
+"""Shared helpers of the benchmarks: timing, tables, JSON, machine description, flags."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
+import types
 
 
 def machine() -> dict:
@@ -23,9 +25,9 @@ def machine() -> dict:
           info["cpu"] = line.split(":", 1)[1].strip()
           break
     with open("/proc/cpuinfo") as f:
-      flags = next((l for l in f if l.startswith("flags")), "")
-    info["amx_bf16"] = "amx_bf16" in flags
-    info["avx512f"] = "avx512f" in flags
+      cpu_flags = next((line for line in f if line.startswith("flags")), "")
+    info["amx_bf16"] = "amx_bf16" in cpu_flags
+    info["avx512f"] = "avx512f" in cpu_flags
   except OSError:
     pass
   try:
@@ -33,6 +35,18 @@ def machine() -> dict:
   except OSError:
     pass
   return info
+
+
+def main_flags() -> types.SimpleNamespace:
+  """The absl flags the running script (``__main__``) defines, parsed, as attributes.
+
+  What a benchmark reads its settings from and records as ``args`` in its JSON:
+  only its own flags, not absl's or JAX's.
+  """
+  from absl import flags
+
+  defined = flags.FLAGS.get_flags_for_module(sys.argv[0])
+  return types.SimpleNamespace(**{flag.name: flag.value for flag in defined})
 
 
 def time_calls(

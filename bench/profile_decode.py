@@ -2,58 +2,35 @@ r"""Where a decode batch's time goes: per-HLO-op times of greedy / beam search.
 
     python bench/profile_decode.py --beams 1 --top 30 --out_json bench/results/profile_decode_greedy.json
 
-The same model, batch and fixed length as bench_decode.py (T5-small shape,
-batch 32, source 64, 32 new tokens, EOS suppressed). Warms the jitted
-``decoding.decode_batch`` up, traces ``--runs`` batches with jax.profiler and
-sums the XLA:CPU thunk events by HLO op, classified as in profile_t5_step.py.
-The ops inside the while loop run once per step, so their sums are over all
-steps of the batch.
+The same model, batch, kernels and fixed length as bench_decode.py (T5-small
+shape with the CPU kernels, batch 32, source 64, 32 new tokens, EOS
+suppressed). Warms the jitted ``decoding.decode_batch`` up, traces ``--runs``
+batches with jax.profiler and sums the XLA:CPU thunk events by HLO op,
+classified as in profile_t5_step.py. The ops inside the while loop run once
+per step, so their sums are over all steps of the batch.
 """
 
 from __future__ import annotations
 
-import argparse
-import functools
 import os
 import sys
 
+from absl import app, flags
 import jax
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import bench_decode
+import common
 import profile_t5_step as prof
 
-from alfsum_jax import decoding
-from alfsum_jax.models import t5
 
-
-def main():
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument("--beams", type=int, default=1)
-  parser.add_argument("--batch", type=int, default=32)
-  parser.add_argument("--src", type=int, default=64)
-  parser.add_argument("--new_tokens", type=int, default=32)
-  parser.add_argument("--runs", type=int, default=1)
-  parser.add_argument("--top", type=int, default=30)
-  parser.add_argument("--dump_hlo", default="")
-  parser.add_argument("--out_json", default="")
-  args = parser.parse_args()
-
-  cfg = t5.T5Config(**bench_decode.SHAPE, dropout_rate=0.0)
-  module = bench_decode.NoEOS(cfg)
-  batch = bench_decode.make_batch(args.batch, args.src, bench_decode.SHAPE["vocab_size"])
+def main(argv):
+  del argv
+  args = common.main_flags()
+  module = bench_decode.NoEOS(bench_decode.model_config())
+  batch = bench_decode.make_batch(args.batch, args.src, bench_decode.VOCAB)
   params = bench_decode.init_params(module, batch)
-  fn = jax.jit(
-    functools.partial(
-      decoding.decode_batch,
-      module,
-      max_len=args.new_tokens,
-      beam_size=args.beams,
-      length_penalty=0.0,
-    )
-  )
+  fn = bench_decode.decode_fn(module, args.new_tokens, args.beams)
   variables = {"params": params}
   hlo = fn.lower(variables, batch).compile().as_text()
   if args.dump_hlo:
@@ -69,5 +46,17 @@ def main():
   prof.report(args, wall, per_op, calls, ops, comps, "batch")
 
 
+def _define_flags() -> None:
+  flags.DEFINE_integer("beams", 1, "Beam size (1: greedy).")
+  flags.DEFINE_integer("batch", 32, "Sequences per batch.")
+  flags.DEFINE_integer("src", 64, "Source length.")
+  flags.DEFINE_integer("new_tokens", 32, "Tokens generated per sequence (EOS suppressed).")
+  flags.DEFINE_integer("runs", 1, "Traced batches.")
+  flags.DEFINE_integer("top", 30, "Rows of the per-op-group table.")
+  flags.DEFINE_string("dump_hlo", "", "Also write the compiled HLO here.")
+  flags.DEFINE_string("out_json", "", "Also write the results here.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

@@ -2,7 +2,8 @@ r"""Where a T5 train step's time goes: per-HLO-op times from a jax.profiler trac
 
     python bench/profile_t5_step.py --dtype bfloat16 --top 40 --out_json bench/results/profile_bf16.json
 
-Builds the same step as bench_t5_train.py (T5-small shape, AdamW, dropout 0.1),
+Builds the same step as bench_t5_train.py (T5-small shape with the CPU kernels,
+AdamW, dropout 0.1),
 warms it up, traces ``--steps`` steps and sums the XLA:CPU thunk events by HLO
 op name. Each op is classified (dot / fusion / copy / rng / ...) from the
 compiled HLO, and dots are listed with their operand shapes, dtypes and
@@ -11,13 +12,13 @@ contracting dimensions, so the slow layouts show up by name.
 
 from __future__ import annotations
 
-import argparse
 import collections
 import os
 import re
 import sys
 import tempfile
 
+from absl import app, flags
 import jax
 import optax
 
@@ -153,7 +154,10 @@ def summarize(per_op, calls, ops: dict, comps: dict, top: int):
 
 
 def report(args, wall: float, per_op, calls, ops: dict, comps: dict, unit: str) -> None:
-  """Prints the per-kind and per-op-group tables of one profile and writes them to ``args.out_json``."""
+  """Prints the per-kind and per-op-group tables of one profile and writes them to ``args.out_json``.
+
+  ``args``: the profiling script's flags (:func:`common.main_flags`), recorded in the JSON.
+  """
   kinds, grows = summarize(per_op, calls, ops, comps, args.top)
   print(
     f"wall {wall:.3f} s/{unit}; sum of op events {sum(per_op.values()) / 1e9:.3f} s "
@@ -174,26 +178,11 @@ def report(args, wall: float, per_op, calls, ops: dict, comps: dict, unit: str) 
   )
 
 
-def main():
-  parser = argparse.ArgumentParser(
-    description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-  )
-  parser.add_argument("--dtype", default="float32")
-  parser.add_argument("--batch", type=int, default=16)
-  parser.add_argument("--src", type=int, default=128)
-  parser.add_argument("--tgt", type=int, default=32)
-  parser.add_argument("--steps", type=int, default=1)
-  parser.add_argument("--top", type=int, default=40)
-  parser.add_argument("--dump_hlo", default="")
-  parser.add_argument("--out_json", default="")
-  args = parser.parse_args()
-
-  batch = bench_t5_train.make_batch(
-    args.batch, args.src, args.tgt, bench_t5_train.SHAPE["vocab_size"]
-  )
-  cfg = t5.T5Config(
-    **bench_t5_train.SHAPE, dropout_rate=0.1, dtype=args.dtype, param_dtype="float32"
-  )
+def main(argv):
+  del argv
+  args = common.main_flags()
+  batch = bench_t5_train.make_batch(args.batch, args.src, args.tgt, bench_t5_train.VOCAB)
+  cfg = bench_t5_train.ours_config(args.dtype, scan=False, remat=False)
   module, tx = t5.T5(cfg), optax.adamw(1e-4)
   state = steps.init_state(module, tx, batch, jax.random.PRNGKey(0))
   step = jax.jit(steps.make_train_step(module, tx), donate_argnums=0)
@@ -241,5 +230,17 @@ def main():
   common.write_json(args.out_json, payload)
 
 
+def _define_flags() -> None:
+  flags.DEFINE_string("dtype", "float32", "Compute dtype (parameters stay float32).")
+  flags.DEFINE_integer("batch", 16, "Batch size.")
+  flags.DEFINE_integer("src", 128, "Source length.")
+  flags.DEFINE_integer("tgt", 32, "Target length.")
+  flags.DEFINE_integer("steps", 1, "Traced train steps.")
+  flags.DEFINE_integer("top", 40, "Rows of the per-op and per-op-group tables.")
+  flags.DEFINE_string("dump_hlo", "", "Also write the compiled HLO here.")
+  flags.DEFINE_string("out_json", "", "Also write the results here.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

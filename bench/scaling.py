@@ -12,7 +12,7 @@ must give the same losses. Throughput comes from each run's ``metrics.jsonl``
 (compilation) are left out. Fake devices share the same CPU cores: the table is
 a correctness check of the sharding, not a speedup measurement.
 
-Analytic: FLOPs per example from :mod:`alfsum_jax.flops`, parameter and
+Analytic: FLOPs per example from ``alfsum_jax.models.t5.forward_flops``, parameter and
 optimizer memory (with and without FSDP, using :mod:`alfsum_jax.sharding`'s
 rule), an activation-memory estimate, the largest batch that fits, and the time
 per epoch at an assumed MFU, for t5-base on TPU v4-8 / v5e-8 and 1-8 H100s.
@@ -23,14 +23,14 @@ This file is also the config of the measured runs (``--config bench/scaling.py:s
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 import tempfile
 import time
+
+from absl import app, flags, logging
 
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EPOCH_EXAMPLES = 21_023  # ALFRED train annotations (the official split file)
@@ -46,12 +46,8 @@ def get_config(arg=None):
   from alfsum_jax import config_lib
 
   a = config_lib.parse_arg(arg, data_dir="data/synthetic", steps=12, batch=16)
-  spec = importlib.util.spec_from_file_location(
-    "configs_t5", os.path.join(REPO_ROOT, "configs", "t5.py")
-  )
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  c = module.get_config(f"smoke,data_dir={a.data_dir}")
+  t5_config = os.path.join(REPO_ROOT, "configs", "t5.py")
+  c = config_lib.load_config_file(f"{t5_config}:smoke,data_dir={a.data_dir}")
   c.data.batch_size = a.batch
   c.num_train_steps = a.steps
   c.log_every = 1
@@ -180,9 +176,9 @@ WORKSPACE = 1 * GiB  # compiler scratch, collectives' buffers, fragmentation
 
 
 def t5_base_config():
-  from alfsum_jax.models import registry, t5
+  from alfsum_jax.models import t5
 
-  return t5.T5Config(vocab_size=32128, **registry.T5_PRESETS["base"])
+  return t5.T5Config.from_size("base", vocab_size=32128)
 
 
 def param_bytes_per_device(cfg, fsdp: int) -> tuple[int, float]:
@@ -226,7 +222,7 @@ def activation_bytes(cfg, src: int, tgt: int, remat: bool = False) -> float:
 
 
 def analytic_tables(mfu: float, global_batch: int) -> str:
-  from alfsum_jax import flops
+  from alfsum_jax.models import registry, t5
 
   cfg = t5_base_config()
   count, replicated = param_bytes_per_device(cfg, 1)
@@ -242,7 +238,7 @@ def analytic_tables(mfu: float, global_batch: int) -> str:
   ]
   per_shape = {}
   for name, s, t in SHAPES:
-    fl = flops.TRAIN_MULTIPLIER * flops.t5_forward_flops(cfg, 1, s, t)
+    fl = registry.TRAIN_FLOPS_PER_FORWARD * t5.forward_flops(cfg, 1, s, t)
     act, act_remat = activation_bytes(cfg, s, t), activation_bytes(cfg, s, t, remat=True)
     per_shape[name] = (fl, act, act_remat)
     out.append(
@@ -283,25 +279,11 @@ def analytic_tables(mfu: float, global_batch: int) -> str:
 # ----------------------------------------------------------------------------- main
 
 
-def main() -> None:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument(
-    "--data_dir", default="", help="preprocessed data; default: a synthetic set made in --out"
-  )
-  parser.add_argument("--devices", default="1,2,4,8", help="fake CPU device counts, one run each")
-  parser.add_argument(
-    "--processes", type=int, default=2, help="also N processes x 1 device (0: skip)"
-  )
-  parser.add_argument("--steps", type=int, default=12)
-  parser.add_argument("--warmup", type=int, default=2, help="first steps left out of the rates")
-  parser.add_argument("--batch", type=int, default=16, help="global batch, the same in every run")
-  parser.add_argument("--out", default="", help="workdirs (default: a temporary folder)")
-  parser.add_argument("--analytic_only", action="store_true")
-  parser.add_argument("--mfu", type=float, default=0.35, help="assumed model FLOPs utilisation")
-  parser.add_argument(
-    "--global_batch", type=int, default=128, help="for steps per epoch in the plan"
-  )
-  args = parser.parse_args()
+def main(argv) -> None:
+  del argv
+  if not flags.FLAGS["verbosity"].present:  # tfds' INFO lines would drown the tables
+    logging.set_verbosity(logging.WARNING)
+  args = flags.FLAGS
   sys.path.insert(0, REPO_ROOT)
   if not args.analytic_only:
     out = args.out or tempfile.mkdtemp(prefix="alfsum_scaling_")
@@ -330,5 +312,19 @@ def main() -> None:
   print(analytic_tables(args.mfu, args.global_batch))
 
 
+def _define_flags() -> None:
+  flags.DEFINE_string("data_dir", "", "Preprocessed data; default: a synthetic set made in --out.")
+  flags.DEFINE_string("devices", "1,2,4,8", "Fake CPU device counts, one run each.")
+  flags.DEFINE_integer("processes", 2, "Also N processes x 1 device (0: skip).")
+  flags.DEFINE_integer("steps", 12, "Train steps of each run.")
+  flags.DEFINE_integer("warmup", 2, "First steps left out of the rates.")
+  flags.DEFINE_integer("batch", 16, "Global batch, the same in every run.")
+  flags.DEFINE_string("out", "", "Workdirs (default: a temporary folder).")
+  flags.DEFINE_bool("analytic_only", False, "Only the analytic t5-base plan.")
+  flags.DEFINE_float("mfu", 0.35, "Assumed model FLOPs utilisation.")
+  flags.DEFINE_integer("global_batch", 128, "For steps per epoch in the plan.")
+
+
 if __name__ == "__main__":
-  main()
+  _define_flags()
+  app.run(main)

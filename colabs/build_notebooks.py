@@ -12,10 +12,10 @@ diff of its code.
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 
+from absl import app, flags
 import nbformat
 from nbformat import v4
 
@@ -25,7 +25,7 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 SETUP = r'''# Setup. On Colab: clone the repository and install it (a minute). Locally (a checkout installed
 # with `pip install -e .`): nothing to install, the checkout is used as it is.
-import importlib.util, os, pathlib, subprocess, sys
+import os, pathlib, subprocess, sys
 
 IN_COLAB = "google.colab" in sys.modules
 if IN_COLAB:
@@ -47,12 +47,12 @@ assert (REPO / "configs").is_dir(), f"{REPO} is not an alfsum_jax checkout (no c
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(CACHE_DIR))   # re-runs skip compiling
 
 
+from alfsum_jax import config_lib
+
+
 def load_config(path, arg=""):
-  """``get_config(arg)`` of a config file, as ``--config path:arg`` gives it to main."""
-  spec = importlib.util.spec_from_file_location("config_" + pathlib.Path(path).stem, REPO / path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg or None)
+  """``get_config(arg)`` of a config file of the checkout, as ``--config path:arg`` gives it to main."""
+  return config_lib.load_config_file(f"{REPO / path}:{arg}")
 
 
 print(f"python: {sys.executable}\nalfsum_jax: {alfsum_jax.__file__}\n"
@@ -347,15 +347,15 @@ SUMMARIZE = [
 
 Load a trained model and summarize what a robot did:
 
-- a run of this project: `train.load_for_inference(config, WORKDIR)` restores the last checkpoint
+- a run of this project: `experiment.load_for_inference(config, WORKDIR)` restores the last checkpoint
   (`quickstart.ipynb` writes one to `runs/colab_quickstart`);
 - or a Hugging Face T5 directory (e.g. a fine-tuned t5-base saved with `save_pretrained`, with its
   `spiece.model` / `tokenizer.json`): `configs/t5.py:init_from=DIR`, which loads it with
   `t5_hf.from_pretrained` and its own tokenizer.
 
 The input is an ALFRED `traj_data.json` (its PDDL plan or low-level actions, whichever view the model
-reads) or a log typed in that view. Decoding is `alfsum_jax.predict.predict_texts` (greedy, or beam
-search with `BEAM_SIZE > 1`).""",
+reads) or a log typed in that view. Decoding is `alfsum_jax.predict.predict_texts` with the run's
+decode settings (greedy, or beam search with `BEAM_SIZE > 1`).""",
   ),
   (
     "parameters",
@@ -372,15 +372,15 @@ BEAM_SIZE = int(os.environ.get("ALFSUM_BEAM_SIZE", 1))
   ("code", SETUP),
   (
     "code",
-    r"""from alfsum_jax import train
+    r"""from alfsum_jax import experiment
 
 if HF_T5_DIR:   # a pretrained / fine-tuned Hugging Face T5 and its tokenizer, through t5_hf.from_pretrained
   config = load_config("configs/t5.py", f"input=pddl,target=summary,init_from={HF_T5_DIR}")
-  exp = train.build_experiment(config)   # reads the checkpoint with t5_hf.from_pretrained
+  exp = experiment.build(config)   # reads the checkpoint with t5_hf.from_pretrained
   variables, step = {"params": exp.pretrained_params}, "(Hugging Face checkpoint)"
 else:
   config = load_config(CONFIG_FILE, CONFIG_ARG)
-  exp, variables, step = train.load_for_inference(config, WORKDIR)   # {'params': ..., **model state}
+  exp, variables, step = experiment.load_for_inference(config, WORKDIR)   # {'params': ..., **model state}
 n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
 print(f"{type(exp.module).__name__} with {n_params:,} parameters, step {step}: "
       f"{exp.spec.source_view} -> {exp.spec.target_view}")""",
@@ -415,8 +415,7 @@ print(f"{TRAJECTORY}\n  pddl:    {episode.pddl}\n  actions: {episode.actions_com
 }
 typed = TYPED_LOG or EXAMPLE_LOGS.get(exp.spec.source_view, EXAMPLE_LOGS["pddl"])
 inputs = [source, predict.source_text(typed, exp.spec.source_view)]
-outputs = predict.predict_texts(exp, variables, inputs, max_len=config.decode.max_len or 64, beam_size=BEAM_SIZE,
-                                length_penalty=config.decode.length_penalty)
+outputs = predict.predict_texts(exp, variables, inputs, exp.decode_settings(beam_size=BEAM_SIZE))
 for name, text, output in zip(("trajectory", "typed log"), inputs, outputs):
   print(f"{name}\n  input ({exp.spec.source_view}): {text}\n  {exp.spec.target_view}: {output}\n")""",
   ),
@@ -450,15 +449,13 @@ def build(name: str) -> nbformat.NotebookNode:
   return nb
 
 
-def main() -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-  parser.add_argument("--check", action="store_true", help="compare instead of writing")
-  args = parser.parse_args()
+def main(argv) -> None:
+  del argv
   stale = []
   for name in NOTEBOOKS:
     path = os.path.join(HERE, name)
     text = nbformat.writes(build(name)) + "\n"
-    if args.check:
+    if flags.FLAGS.check:
       with open(path) as f:
         if f.read() != text:
           stale.append(name)
@@ -467,11 +464,9 @@ def main() -> int:
         f.write(text)
       print(f"wrote {path}")
   if stale:
-    print(
-      f"out of date (run python colabs/build_notebooks.py): {', '.join(stale)}", file=sys.stderr
-    )
-  return 1 if stale else 0
+    sys.exit(f"out of date (run python colabs/build_notebooks.py): {', '.join(stale)}")
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  flags.DEFINE_bool("check", False, "Compare the notebooks with this file instead of writing them.")
+  app.run(main)

@@ -27,7 +27,7 @@ def get_config(arg=None):
   c.data.target_view = config_lib.view(a.target)
   if c.model.name == "t5_multimodal":
     c.data.source_tokenizer = c.data.target_tokenizer = "spm"
-    c.model.t5.preset = "cpu_small"
+    c.model.t5.size = "cpu_small"
   else:
     c.data.target_tokenizer = f"words:{c.data.target_view}"
     c.data.source_tokenizer = f"words:{source}" if source else ""

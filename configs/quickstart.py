@@ -14,7 +14,7 @@ def get_config(arg=None):
   c = config_lib.base_config()
   c.model.name = "t5"
   c.model.t5.update(
-    dict(preset="tiny", d_model=128, d_ff=256, d_kv=32, num_layers=2, dropout_rate=0.0)
+    dict(size="tiny", d_model=128, d_ff=256, d_kv=32, num_layers=2, dropout_rate=0.0)
   )
   c.data.data_dir = a.data_dir
   c.data.source_view, c.data.target_view = "pddl", "summary"

@@ -4,9 +4,11 @@ r"""T5 from high-level PDDL or low-level actions to summaries or instructions (T
       --config configs/t5.py:input=pddl,target=summary,size=base \
       --config.init_from=/path/to/t5-base --config.data.data_dir=data/alfred
 
-``size``: a preset (tiny, cpu_small, small, base, large). With ``init_from`` a
-Hugging Face checkpoint, its own shapes win and its tokenizer is used
-(``hf:<dir>``) unless ``tokenizer=`` says otherwise. ``smoke``: seconds on CPU.
+``size``: a named T5 size (``alfsum_jax.models.t5.SIZES``: tiny, cpu_small,
+small, base, large, xl); with ``init_from`` (a Hugging Face T5 directory or hub
+id such as ``t5-base``) the default is the checkpoint's own shape and its
+tokenizer (``hf:<init_from>``) unless ``tokenizer=`` says otherwise. ``smoke``:
+seconds on CPU.
 """
 
 from alfsum_jax import config_lib
@@ -17,7 +19,7 @@ def get_config(arg=None):
     arg,
     input="pddl",
     target="summary",
-    size="small",
+    size="",
     smoke=False,
     init_from="",
     tokenizer="",
@@ -25,7 +27,7 @@ def get_config(arg=None):
   )
   c = config_lib.base_config()
   c.model.name = "t5"
-  c.model.t5.preset = a.size
+  c.model.t5.size = a.size or ("pretrained" if a.init_from else "small")
   c.init_from = a.init_from
   c.data.data_dir = a.data_dir
   c.data.source_view = config_lib.view(a.input)
@@ -36,9 +38,7 @@ def get_config(arg=None):
   instructions = c.data.target_view == "instructions"
   c.data.source_buckets = (128, 256, 512, 768) if long_input else (32, 64, 128)
   c.data.target_buckets = (64, 128, 192) if instructions else (16, 32, 48)
-  # Batches of similar lengths (sorted in windows of 16 batches): on ALFRED 0.70 of the padded
-  # tokens are real against 0.40 for random batches (instructions, actions inputs).
-  c.data.length_grouping = 16
+  c.data.length_grouping = 16  # batches of similar lengths (docs/PERFORMANCE.md)
   if a.init_from:  # fine-tuning a pretrained t5-base as the paper does
     c.optimizer.update(dict(name="adamw", learning_rate=3e-4, warmup_steps=100, weight_decay=0.0))
   if a.smoke:

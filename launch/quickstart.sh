@@ -3,6 +3,7 @@
 # Run from the repository root after installing (see README.md). A few CPU minutes.
 set -euo pipefail
 export HF_HUB_OFFLINE=1
+export JAX_PLATFORMS=${JAX_PLATFORMS:-cpu}   # a CPU run, also where libtpu is installed
 raw=${RAW:-data/synthetic_raw}
 out=${OUT:-data/synthetic}
 workdir=${WORKDIR:-runs/quickstart}

@@ -16,6 +16,12 @@ import os
 import pathlib
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# The tests run on the CPU even where libtpu is installed (the TPU tests compile for topologies,
+# which works with this set, and nothing probes for a TPU chip or prints its warnings).
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Compiling for TPU topologies loads libtpu, which otherwise admits one process per host (the
+# pytest-xdist workers, and any --mode=compile running beside the tests); there is no TPU here.
+os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
 # One persistent XLA compilation cache for the whole session, subprocesses included: many tests
 # compile the same tiny models, and a cached executable is the same program (bitwise results).
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # .ci/run sets one for all pytest-xdist workers
@@ -25,7 +31,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # .ci/run sets one for all py
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # The suite is bound by XLA:CPU compile time (a tiny T5 train step: 20-60 s here). LLVM's expensive
 # passes buy runtime speed that these tiny programs do not need; without them the same tests
-# took 30% less time (measured on tests/test_visual_rows.py::test_images_to_text: 269 s -> 191 s).
+# took 30% less time (measured on the visual-row tests: 269 s -> 191 s).
 # Dots and convolutions run in the same runtime libraries either way. ALFSUM_TEST_FULL_XLA_OPT=1
 # keeps XLA's defaults. Tests that give a subprocess its own XLA_FLAGS prepend ALFSUM_TEST_XLA_FLAGS.
 TEST_XLA_FLAGS = (
@@ -38,7 +44,7 @@ if TEST_XLA_FLAGS and TEST_XLA_FLAGS not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = f"{TEST_XLA_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
-import pytest
+import pytest  # noqa: E402  (after the environment above, before JAX is imported)
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 ALFRED_SHARED = REPO_ROOT.parent / "shared" / "alfred"
@@ -46,17 +52,18 @@ ALFRED_ARCHIVE = "json_2.1.0-train-valid_seen.tar.xz"
 ALFRED_SPLIT_FILE = "oct21.json"
 
 
-# The longest test files, longest first (as seen in CI runs). ``pytest -n 2 --dist loadfile`` hands whole
-# files to the two workers in collection order, so starting with these keeps one worker from
+# The longest test files, longest first (as seen in CI runs). ``pytest -n 2 --dist loadfile`` hands
+# whole files to the two workers in collection order, so starting with these keeps one worker from
 # being left alone with a long file at the end (longest-first scheduling).
 LONG_FILES = (
   "test_visual_rows.py",
   "test_reliability_train.py",
-  "test_t5.py",
-  "test_data_real.py",
   "test_train.py",
-  "test_notebooks.py",
+  "test_data_real.py",
   "test_multiprocess.py",
+  "test_notebooks.py",
+  "test_t5.py",
+  "test_rnn_models.py",
   "test_steps.py",
 )
 
@@ -65,10 +72,10 @@ def pytest_collection_modifyitems(items):
   for item in items:
     if "alfred_shared" in getattr(item, "fixturenames", ()):
       item.add_marker(pytest.mark.real_data)
+    if "integration" in item.path.parts:
+      item.add_marker(pytest.mark.integration)
   rank = {name: i for i, name in enumerate(LONG_FILES)}
-  items.sort(
-    key=lambda item: rank.get(item.path.name, len(LONG_FILES))
-  )  # stable: order within a file kept
+  items.sort(key=lambda item: rank.get(item.path.name, len(LONG_FILES)))  # stable within a file
 
 
 # ----------------------------------------------------------------------------- real ALFRED data

@@ -9,27 +9,18 @@ stored as float16 to halve shard size.
 imported only when a ``.pt`` file is read or written, and files are always
 loaded with ``weights_only=True`` so a tampered pickle cannot run code.
 
-Also here: :func:`write_synthetic_features` (a real-format ``feat_conv.pt``
-for tests) and :func:`make_learnable_batch`, synthetic frames whose target text
-is a deterministic function of the features, for tests that check a model
-learns.
+Also here: :func:`write_synthetic_features`, a real-format ``feat_conv.pt``
+for synthetic trajectories.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 import os
-from typing import Any
 
 import numpy as np
 
-from alfsum_jax.data import views
-from alfsum_jax.models.interface import EOS_ID, PAD_ID
-
 FEAT_FILE = "feat_conv.pt"
 FEAT_SHAPE_CHW = (512, 7, 7)
-# Ids of synthetic "object" tokens start after PAD=0, EOS=1, UNK=2.
-FIRST_OBJECT_ID = 3
 
 
 class FeatureError(ValueError):
@@ -79,41 +70,6 @@ def load_feat_conv(path: str) -> np.ndarray:
   return feats_NxCxHxW
 
 
-def _action_frame_indices(images: Any, num_low_actions: int, path: str) -> tuple[int, ...]:
-  try:
-    return views.frame_indices(images, num_low_actions)
-  except views.FieldError as e:
-    raise FeatureError(path, e.field, e.reason) from e
-
-
-def select_action_frames(
-  feats_NxCxHxW: np.ndarray, images: Sequence[dict], num_low_actions: int, path: str
-) -> np.ndarray:
-  """One frame per low-level action plus the stop frame: float16 ``[A+1, 7, 7, 512]`` NHWC.
-
-  ALFRED's convention: features with exactly ``num_low_actions + 1`` frames
-  (the 'modeling quickstart' release, filler frames already removed) are taken
-  as they are. Otherwise there is one feature frame per entry of
-  ``traj_data['images']``, and action ``i`` keeps the FIRST image whose
-  ``low_idx == i`` (later ones are filler: smooth rotations, etc.); the last
-  frame is the stop frame. ``path`` only names the file in errors.
-  """
-  num_frames = feats_NxCxHxW.shape[0]
-  if num_frames == num_low_actions + 1:
-    keep = np.arange(num_frames)
-  elif num_frames != len(images):
-    raise FeatureError(
-      path,
-      "num_frames",
-      f"{num_frames} feature frames, but the trajectory has {len(images)} images "
-      f"and {num_low_actions} low-level actions (expected {len(images)} or "
-      f"{num_low_actions + 1})",
-    )
-  else:
-    keep = np.asarray(_action_frame_indices(list(images), num_low_actions, path))
-  return np.transpose(feats_NxCxHxW[keep], (0, 2, 3, 1)).astype(np.float16)
-
-
 def write_synthetic_features(
   traj_dir: str,
   num_frames: int,
@@ -133,59 +89,3 @@ def write_synthetic_features(
   feats = np.maximum(rng.normal(size=(num_frames, *shape_chw)), 0.0).astype(np.float32)
   torch.save(torch.from_numpy(feats), path)
   return path
-
-
-def object_prototypes(num_objects: int, channels: int, seed: int) -> np.ndarray:
-  """``[num_objects, channels]`` non-negative unit directions, one per synthetic object."""
-  rng = np.random.default_rng(seed)
-  protos = np.abs(rng.normal(size=(num_objects, channels)))
-  return (protos / np.linalg.norm(protos, axis=1, keepdims=True)).astype(np.float32)
-
-
-def make_learnable_batch(
-  num_examples: int,
-  *,
-  num_objects: int = 5,
-  min_frames: int = 2,
-  max_frames: int = 5,
-  channels: int = 512,
-  height: int = 7,
-  width: int = 7,
-  noise: float = 0.05,
-  scale: float = 3.0,
-  seed: int = 0,
-) -> dict[str, np.ndarray]:
-  """A padded model batch whose target text is a function of the frame features.
-
-  Each example has ``min_frames..max_frames`` frames; frame ``f`` shows one
-  object ``o_f`` (its prototype direction times ``scale`` at every spatial
-  position, plus noise). The target is the object ids ``[3 + o_1, ..., 3 + o_F,
-  EOS]``, and ``encoder_input_tokens`` holds the same ids (without EOS) so
-  text and multimodal models see a learnable source too. Padding frames are
-  zeros with mask 0; padding tokens are 0.
-  """
-  rng = np.random.default_rng(seed)
-  protos_KxC = object_prototypes(num_objects, channels, seed + 1)
-  lengths = rng.integers(min_frames, max_frames + 1, size=num_examples)
-  feats = np.zeros((num_examples, max_frames, height, width, channels), np.float32)
-  mask = np.zeros((num_examples, max_frames), np.int32)
-  source = np.zeros((num_examples, max_frames), np.int32)
-  targets = np.zeros((num_examples, max_frames + 1), np.int32)
-  for n, length in enumerate(lengths):
-    objects = rng.integers(0, num_objects, size=length)
-    frames = scale * protos_KxC[objects][:, None, None, :]
-    frames = frames + noise * rng.normal(size=(length, height, width, channels))
-    feats[n, :length] = np.maximum(frames, 0.0)
-    mask[n, :length] = 1
-    source[n, :length] = FIRST_OBJECT_ID + objects
-    targets[n, :length] = FIRST_OBJECT_ID + objects
-    targets[n, length] = EOS_ID
-  inputs = np.concatenate([np.full((num_examples, 1), PAD_ID, np.int32), targets[:, :-1]], axis=1)
-  return {
-    "encoder_input_tokens": source,
-    "encoder_features": feats,
-    "encoder_feature_mask": mask,
-    "decoder_input_tokens": inputs,
-    "decoder_target_tokens": targets,
-    "decoder_loss_weights": (targets != PAD_ID).astype(np.float32),
-  }

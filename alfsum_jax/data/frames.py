@@ -24,6 +24,7 @@ import json
 import os
 from typing import Any
 
+from array_record.python import array_record_module
 import numpy as np
 import tqdm
 
@@ -37,7 +38,14 @@ def frames_dir(out_dir: str) -> str:
 
 
 def select_frames(feats_NxCxHxW: np.ndarray, example, path: str) -> np.ndarray:
-  """The per-action frames of an example's trajectory (see ``features.select_action_frames``)."""
+  """One frame per low-level action plus the stop frame: float16 ``[A+1, 7, 7, 512]`` NHWC.
+
+  ALFRED's convention: features with exactly ``num_low_actions + 1`` frames
+  (filler frames already removed) are taken as they are; otherwise there is
+  one feature frame per entry of ``traj_data['images']`` and action ``i`` keeps
+  the first image whose ``low_idx == i`` (``example.frame_indices``).
+  ``path`` names the file in errors.
+  """
   num_frames, actions = feats_NxCxHxW.shape[0], example.num_low_actions
   if num_frames == actions + 1:
     keep = np.arange(num_frames)
@@ -62,8 +70,6 @@ def write_frames(
   show_progress: bool = True,
 ) -> dict:
   """Writes the frames of every trajectory of ``results`` (split -> SplitResult); returns counts."""
-  from array_record.python import array_record_module
-
   os.makedirs(frames_dir(out_dir), exist_ok=True)
   summary = {}
   for split, result in results.items():

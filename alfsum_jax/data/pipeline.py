@@ -37,7 +37,8 @@ from typing import Any
 import grain
 import numpy as np
 
-from alfsum_jax.data import shards, tokenizers
+from alfsum_jax.contract import EOS_ID
+from alfsum_jax.data import frames, shards
 
 SOURCE_VIEWS = ("pddl", "actions", "actions_compact", "summary", "instructions")
 TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
@@ -54,14 +55,10 @@ class PipelineSpec:
   batch_size: int = 32  # global batch; each process takes batch_size / process_count
   dedup_eval: bool = True  # evaluate on the paper's deduplicated validation subset
   frame_buckets: tuple[int, ...] = ()  # frame models: frame sequence lengths; () = no frames
-  length_grouping: int = (
-    0  # > 0: batches of similar lengths, sorted in windows of this many batches
-  )
-  # Train batches made ahead in background threads (grain ReadOptions). grain's own default, 16
-  # threads and 500 elements, means 500 *batches* here: gigabytes of frame features, and threads
-  # that take the CPU and the GIL from tracing / compiling the first step. One thread overlaps the
-  # host work with the step; more only contend for the GIL (ALFRED train, batch 64, pddl:
-  # 0 threads 11.3k examples/s, 1 thread 9.3k, 2 threads 6.1k, 16 threads x 500 5.2k). 0: synchronous.
+  length_grouping: int = 0  # > 0: batches of similar lengths, sorted in windows of this many
+  # Train batches made ahead by background threads (grain ReadOptions; 0 threads: synchronous).
+  # grain's defaults (16 threads, 500 elements) would hold 500 whole batches and take the GIL
+  # from compiling the first step; docs/PERFORMANCE.md has the measurements behind 1 and 4.
   read_threads: int = 1
   prefetch_batches: int = 4
 
@@ -99,10 +96,10 @@ def _bucket(length: int, buckets: Sequence[int]) -> int:
   return buckets[-1]
 
 
-def _with_eos(ids: Sequence[int], max_len: int) -> tuple[list[int], bool]:
+def with_eos(ids: Sequence[int], max_len: int) -> tuple[list[int], bool]:
   ids = list(ids)
   truncated = len(ids) + 1 > max_len
-  return ids[: max_len - 1] + [tokenizers.EOS_ID], truncated
+  return ids[: max_len - 1] + [EOS_ID], truncated
 
 
 class Tokenize(grain.transforms.Map):
@@ -114,7 +111,7 @@ class Tokenize(grain.transforms.Map):
   def map(self, element: tuple[int, dict | None]) -> dict[str, Any]:
     index, record = element
     if record is None:  # eval padding that keeps every process's batch count equal
-      eos = np.asarray([tokenizers.EOS_ID], np.int32)
+      eos = np.asarray([EOS_ID], np.int32)
       out = {"index": -1, "target": eos, "target_truncated": False}
       if self.spec.source_view is not None:
         out.update(source=eos, source_truncated=False)
@@ -124,12 +121,12 @@ class Tokenize(grain.transforms.Map):
     out = {"index": index}
     if self.spec.frame_buckets:
       out.update(task=record["task"], num_frames=int(record["num_low_actions"]) + 1)
-    target, out["target_truncated"] = _with_eos(
+    target, out["target_truncated"] = with_eos(
       self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1]
     )
     out["target"] = np.asarray(target, np.int32)
     if self.spec.source_view is not None:
-      source, out["source_truncated"] = _with_eos(
+      source, out["source_truncated"] = with_eos(
         self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1]
       )
       out["source"] = np.asarray(source, np.int32)
@@ -214,8 +211,6 @@ def _with_frames(
   """Frame models: only the examples whose trajectory has frames (the rest are in the manifest)."""
   if not spec.frame_buckets:
     return indices
-  from alfsum_jax.data import frames
-
   store = frames.FrameStore(data_dir, split)
   return [i for i in indices if source[i]["task"].decode() in store]
 

@@ -26,7 +26,7 @@ import time
 from absl import app, flags
 import tqdm
 
-from alfsum_jax.data import alfred, features, shards, tokenizers
+from alfsum_jax.data import alfred, features, frames, shards, tokenizers
 
 WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
 
@@ -137,11 +137,9 @@ def write_dataset(
   tok_info = {}
   if "train" in results:
     tok_info = build_tokenizers(results["train"].examples, out_dir, spm_vocab_size, word_min_count)
-  frames = None
+  frames_summary = None
   if features_root:
-    from alfsum_jax.data import frames as frames_lib
-
-    frames = frames_lib.write_frames(
+    frames_summary = frames.write_frames(
       features_root, results, out_dir, on_error=on_error, show_progress=show_progress
     )
   manifest = {
@@ -150,7 +148,7 @@ def write_dataset(
     "provenance": provenance,
     "splits": {s: r.counts() for s, r in results.items()},
     "tokenizers": tok_info,
-    "frames": frames,
+    "frames": frames_summary,
     "timing_s": {
       "load": round(load_s, 2),
       "write_shards": round(write_s, 2),

@@ -23,6 +23,7 @@ import os
 
 import numpy as np
 import tensorflow_datasets as tfds
+from tensorflow_datasets.proto import tf_example_pb2
 
 from alfsum_jax.data import alfred
 
@@ -131,15 +132,13 @@ SCALAR_INT_FIELDS = ("repeat_idx", "scene", "num_images", "num_low_actions", "pd
 class FieldSource:
   """Random access to a few scalar fields of each record, without full decoding.
 
-  TFDS's numpy decoding of a whole record runs at a few thousand records/s
-  here; parsing the stored ``tf.train.Example`` and reading only the fields a
-  pipeline needs is ~50x faster. Values are exactly TFDS's: text as bytes,
-  ints as Python ints (bools as 0/1).
+  Parsing the stored ``tf.train.Example`` and reading only the fields a
+  pipeline needs is much faster than TFDS's decoding of whole records
+  (docs/PERFORMANCE.md). Values are exactly TFDS's: text as bytes, ints as
+  Python ints (bools as 0/1).
   """
 
   def __init__(self, tfds_source, fields: tuple[str, ...]):
-    from tensorflow_datasets.proto import tf_example_pb2
-
     unknown = [f for f in fields if f not in TEXT_FIELDS + SCALAR_INT_FIELDS]
     if unknown:
       raise KeyError(

@@ -2,7 +2,7 @@
 
 All three share one small interface (``encode(text) -> list[int]`` without EOS,
 ``decode(ids) -> str`` stopping at EOS, ``vocab_size``) and the id
-conventions of :mod:`alfsum_jax.models.interface`: PAD = 0, EOS = 1, UNK = 2.
+conventions of :mod:`alfsum_jax.contract`: PAD = 0, EOS = 1, UNK = 2.
 
 Specs accepted by :func:`load_tokenizer`:
 
@@ -25,7 +25,10 @@ import json
 import os
 import re
 
-PAD_ID, EOS_ID, UNK_ID = 0, 1, 2
+import sentencepiece as spm
+
+from alfsum_jax.contract import EOS_ID, PAD_ID, UNK_ID
+
 _SPECIALS = ("<pad>", "</s>", "<unk>")
 MIN_PLAUSIBLE_VOCAB = 1000
 _WORD_RE = re.compile(r"[A-Za-z0-9]+(?:'[A-Za-z]+)?|[^\sA-Za-z0-9]")
@@ -51,8 +54,6 @@ class SentencePieceTokenizer:
   """A SentencePiece model used directly (fast; no transformers wrapper)."""
 
   def __init__(self, model_path: str):
-    import sentencepiece as spm
-
     if not os.path.isfile(model_path):
       raise TokenizerError(f"{model_path}: SentencePiece model not found")
     self.path = model_path
@@ -76,8 +77,6 @@ class SentencePieceTokenizer:
 
 def train_sentencepiece(texts: Iterable[str], out_path: str, vocab_size: int = 4000) -> str:
   """Trains a unigram model on ``texts`` (T5 ids: pad 0, eos 1, unk 2, no bos)."""
-  import sentencepiece as spm
-
   os.makedirs(os.path.dirname(out_path) or ".", exist_ok=True)
   prefix = out_path[: -len(".model")] if out_path.endswith(".model") else out_path
   spm.SentencePieceTrainer.train(

@@ -1,36 +1,12 @@
-"""Projection and dropout ops whose forward *and* backward run in XLA:CPU's fast forms.
+"""CPU kernels: projections, batched matmuls and dropout whose backward stays in XLA:CPU's fast forms.
 
-Why these exist (measured on the AVX-512 / AMX-BF16 CPU, ``bench/bench_dots.py``
-and ``bench/profile_t5_step.py``; numbers in ``docs/PERFORMANCE.md``):
-
-* XLA:CPU runs a dot fast only when both operands are bf16 **and** the result is
-  float32 (``preferred_element_type=float32``): ~4-5x an f32 dot. A bf16 x bf16
-  -> bf16 dot, which is what ``flax.linen.Dense(dtype=bfloat16)`` emits, is
-  rewritten by XLA into an f32 dot between converts: no faster than float32.
-* Autodiff of ``x @ W`` gives the weight gradient as ``x^T @ dy``, a dot that
-  contracts both operands' leading (row) dimension. In bf16 that form is not on
-  the fast path (~5x slower than the forward). In f32 XLA lays the operand out
-  transposed instead, and often transposes the *large* one, fused into the
-  element-wise op that produced it (the ReLU/dropout backward of the MLP): a
-  slow strided loop. In the T5-small f32 step those fused transposes took a
-  quarter of the time.
-* jax's default threefry PRNG, which ``flax.linen.Dropout`` uses, costs ~50 ns
-  per element on this CPU; dropout masks for one T5-small step (~60M elements)
-  took ~7-9% of the step.
-
-:func:`dense` is ``x @ W`` with a ``jax.custom_vjp`` whose three dots (forward,
-input gradient, weight gradient) are all "row-major lhs" dots, with bf16
-operands and f32 accumulation when the compute dtype is 16-bit. The weight
-gradient contracts over tokens, so one operand needs a transpose: the smaller
-one is transposed explicitly (a plain copy, kept out of fusions by an
-``optimization_barrier`` so XLA can neither fold it back into the dot nor fuse it
-into a producer). In float32 the forward is the very same ``dot_general`` as
-``nn.Dense`` (bitwise equal outputs); gradients are the same sums.
-
-:func:`dropout` draws its Bernoulli mask from a counter-based integer hash of
-the element index, seeded by two threefry words of the given key: one fused
-element-wise loop instead of a threefry loop per element. Different keys give
-independent-looking masks; the keep probability is exact to 2**-32.
+Used when ``model.kernels`` resolves to ``cpu`` (:mod:`alfsum_jax.backends`).
+:func:`dense` / :func:`bmm` are ``x @ W`` with custom VJPs whose three dots are
+all row-major-lhs dots (16-bit operands accumulate in float32), the one needed
+transpose made explicitly on the smaller operand; float32 forwards are the same
+``dot_general`` as ``nn.Dense``. :func:`dropout` draws its mask from a counter
+hash of the element index (same distribution as threefry, another stream).
+Why each exists, with the measurements, is in docs/PERFORMANCE.md.
 """
 
 from __future__ import annotations
@@ -63,7 +39,7 @@ def explicit_transpose(a: Array) -> Array:
   f32). An ``optimization_barrier`` does not stop it (XLA:CPU expands the
   barriers first), but a transpose of the [n, d, 1] view does: XLA emits a
   plain copy and the dot keeps its row-major bf16 operands.
-  ``tests/test_fast_ops.py`` checks this in the compiled HLO.
+  ``tests/unit/test_fast_ops.py`` checks this in the compiled HLO.
   """
   n, d = a.shape
   return jnp.transpose(a.reshape(n, d, 1), (1, 0, 2)).reshape(d, n)
@@ -97,9 +73,7 @@ def weight_grad_plan(n: int, d_in: int, d_out: int, itemsize: int, kernel_transp
   one operand transposed, and a result in the other orientation than the
   kernel needs one (f32) weight-sized transpose more. Picks the fewer bytes,
   counting the result transpose four times: XLA fuses it into the optimizer
-  update, where it becomes a strided read of several weight-sized arrays
-  (measured: the 'dy' plan for T5's [2048, 512] ``wo`` cost ~10 ms a layer
-  more than transposing the [2048, 2048] input).
+  update, where it becomes a strided read of several weight-sized arrays.
   """
   result_cost = 4 * d_in * d_out * 4
   cost_x = n * d_in * itemsize + (result_cost if kernel_transposed else 0)
@@ -258,9 +232,8 @@ def add_broadcast(x: Array, bias: Array) -> Array:
   """``x + bias`` with ``bias`` [1, ...] broadcast over ``x``'s leading axis.
 
   Same forward as ``+``; the bias gradient (a sum over the leading axis) is
-  taken as ``ones[1, B] @ g[B, -1]``: XLA:CPU's reduction over a leading axis
-  ran ~20x slower than this dot (the relative-position-bias gradient of the
-  T5 encoder cost ~0.1 s a step).
+  taken as ``ones[1, B] @ g[B, -1]``, a dot, where XLA:CPU's reduction over a
+  leading axis is slow (the relative-position-bias gradient of T5's encoder).
   """
   return x + bias
 

@@ -1,70 +1,65 @@
-"""The one interface every alfsum_jax model implements.
+"""The interface every alfsum_jax model implements, and its beam-cache layouts.
 
-The shared train/eval steps (``alfsum_jax.steps``) and the decoding module
-(``alfsum_jax.decoding``) know models only through this interface, so T5, the
-conv + BiGRU seq2seq and the multimodal models are trained and decoded by the
-same jitted functions.
+Models are ``flax.linen`` modules read through ``module.apply(variables, ...,
+method=...)``; batches follow :mod:`alfsum_jax.contract`.
 
-Batches are dicts of arrays (names follow t5x's feature converters):
-
-  encoder_input_tokens   int32 [B, L]       text source tokens, 0 = padding
-  encoder_features       float [B, F, 7, 7, 512]  frame features (NHWC per frame)
-  encoder_feature_mask   bool/int [B, F]    1 for a real frame
-  decoder_input_tokens   int32 [B, T]       targets shifted right, starting with 0
-  decoder_target_tokens  int32 [B, T]       targets, ending with EOS (1), 0 = padding
-  decoder_loss_weights   float [B, T]       1.0 on real target tokens
-  example_valid          bool  [B]          False on eval padding rows (optional)
-
-Text-only models ignore the feature keys; frame-only models ignore the text
-source. Token id conventions for every vocabulary: PAD = 0 (also the decoder
-start token), EOS = 1, UNK = 2.
-
-A model is a ``flax.linen.Module`` with these methods (called through
-``module.apply(variables, ..., method=...)``):
-
-``__call__(batch, *, deterministic: bool) -> logits_BxTxV`` (float32)
-    Teacher-forced logits for ``batch['decoder_input_tokens']``. Dropout RNG
-    is the ``'dropout'`` collection when ``deterministic`` is False.
-
+``__call__(batch, *, deterministic) -> logits_BxTxV`` (float32)
+    Teacher-forced logits for ``batch['decoder_input_tokens']``; dropout draws
+    from the ``'dropout'`` RNG when ``deterministic`` is False.
 ``encode(batch) -> encoded``
-    Runs the encoder(s) once (deterministic). ``encoded`` is a pytree whose
-    leaves all have the batch as their leading axis (beam search tiles and
-    gathers along axis 0).
-
-``init_cache(encoded, max_decode_len: int) -> cache``
-    A pytree of arrays, batch-leading, holding whatever incremental decoding
-    needs (key/value caches, RNN hidden states). Pure: no mutable collections.
-
-``decode_step(encoded, cache, tokens_B, step) -> (logits_BxV, cache)``
-    Feeds one decoder input token per row (``step`` is the 0-based position of
-    that token, a traced int32 scalar) and returns float32 logits for the next
-    token plus the updated cache. A step of cached decoding must equal the
-    same position of the teacher-forced ``__call__``.
-
-Optional: ``beam_invariant_cache_keys`` (a class attribute, a set of cache
-dict keys). Cache leaves under one of these keys depend only on the encoder
-input, so every beam of an example holds the same values and beam search does
-not reorder them (T5: the cross-attention keys and values). Default: none.
-``encoded`` is never reordered: ``decode_step`` cannot change it.
-
-Optional: ``beam_shares_invariant_state = True`` (a class attribute). Beam
-search then does not tile ``encoded`` and the beam-invariant cache leaves K
-times either: ``decode_step`` gets them with one row per example ([B, ...])
-while ``tokens_B`` and the other cache leaves have one row per beam
-([B*K, ...], rows b*K .. b*K+K-1 being example b's beams), and broadcasts
-them itself. Default False (everything tiled to B*K rows).
-
-Optional, with sharing only: ``beam_addressed_cache_keys`` (a set of cache dict
-keys). Leaves under these keys have one row per beam but beam search never
-reorders them: the model keeps, in other (reordered) cache leaves, which row
-holds each position of a beam's history, and reads them through that (T5:
-the self-attention K/V, addressed by ``cache['origin']``). Default: none.
-
-Every vocabulary's size is exposed as the module attribute or config value
-``vocab_size`` so the loss knows the logits width.
+    The encoder(s), once, deterministic: a pytree of batch-leading arrays.
+``init_cache(encoded, max_decode_len, num_beams) -> cache``
+    The incremental-decoding state, laid out as the model's ``beam_layout``
+    says (below) for ``num_beams`` hypotheses per example.
+``decode_step(encoded, cache, tokens_N, step, num_beams) -> (logits_NxV, cache)``
+    One decoder input token per row at position ``step`` (a traced int32);
+    float32 logits for the next token and the updated cache. A cached step
+    equals the same position of ``__call__``.
+``beam_layout`` (attribute or property, default :attr:`BeamLayout.TILED`)
+    How ``encoded`` and ``cache`` hold beams. The decoder derives everything
+    else from it, so no combination of settings can be inconsistent.
+``vocab_size``
+    The width of the logits.
 """
 
-PAD_ID = 0
-EOS_ID = 1
-UNK_ID = 2
-DECODER_START_ID = PAD_ID
+from __future__ import annotations
+
+import enum
+
+
+class BeamLayout(enum.Enum):
+  """Where a model keeps the state of the beams of one example.
+
+  ``TILED``
+      Rows are independent: ``init_cache`` and ``decode_step`` get
+      ``num_beams=1`` and beam search repeats ``encoded`` and the cache once per
+      beam and reorders all of it after every step (t5x and flax do this).
+  ``SHARED``
+      ``encoded`` and ``cache['shared']`` keep one row per example (state that
+      depends on the source only, e.g. cross-attention keys and values);
+      ``cache['beams']`` has ``num_beams`` rows per example (row ``b * K + k`` is
+      beam ``k`` of example ``b``) and is reordered after every step.
+  ``ADDRESSED``
+      As ``SHARED``, plus ``cache['addressed']``: one row per beam that is
+      never reordered. The model records in ``cache['beams']`` which row holds
+      each position of a beam's history and reads through that record, so a
+      step reorders a few integers instead of a key/value cache.
+  """
+
+  TILED = "tiled"
+  SHARED = "shared"
+  ADDRESSED = "addressed"
+
+  @property
+  def cache_keys(self) -> frozenset[str] | None:
+    """The top-level keys the cache must have (None: any pytree)."""
+    return {
+      BeamLayout.TILED: None,
+      BeamLayout.SHARED: frozenset({"shared", "beams"}),
+      BeamLayout.ADDRESSED: frozenset({"shared", "beams", "addressed"}),
+    }[self]
+
+
+def beam_layout(module) -> BeamLayout:
+  """The layout a model declares (``TILED`` when it declares none)."""
+  return BeamLayout(getattr(module, "beam_layout", BeamLayout.TILED))

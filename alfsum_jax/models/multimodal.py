@@ -1,71 +1,24 @@
 """Multimodal models: frames + text (PDDL or actions) -> text.
 
-:class:`MultimodalSeq2Seq` (Appendix A, "Multimodal Image and text to text")
----------------------------------------------------------------------------
-The image encoder of :class:`~alfsum_jax.models.rnn.FrameSeq2Seq` plus a text
-encoder (``Embed(V_src, 512)`` + 3-layer BiGRU 512) over
-``encoder_input_tokens``, and the same attention-GRU decoder, whose fuse layer
-becomes Linear(3072 -> 512). Our reading of 3072::
-
-    3072 = token embedding (512) + image attention context (1024)
-           + text representation (1536 = BiGRU part 1024 + embedding part 512)
-
-The paper attends over the image memory only and "concatenates the resulting
-vector representation" of the text with the image representations, so with
-``attention='image'`` (default) the text representation is a per-example
-summary fed at every step: ``[fwd state at the last token; bwd state at the
-first token; mean of the real tokens' embeddings]``. With ``attention='both'``
-it is instead an attention context over the text memory ``[BiGRU output_j;
-embedding_j]`` (its own key projection 1536 -> 512), so the fuse layer keeps
-3072 inputs. The initial decoder state is ``tanh(Linear(2048 -> 512))`` of the
-image and text summaries. The output layer is Linear(1024 -> V) over
-``[h_t; x_t]`` as in the image model.
-
-Parameter count at paper sizes ('image' attention), output vocabulary V,
-source vocabulary V_src::
-
-    frame encoder (convs + BiGRU)            15,915,168
-    text BiGRU (first layer sees 512)        12,601,344
-    image keys 1024 -> 512                      524,288
-    bridge Linear(2048, 512)                  1,049,088
-    Linear(3072, 512)                         1,573,376
-    GRU(512, 512)                             1,575,936
-    text embedding                                512 V_src
-    decoder embedding + output               1,537 V
-    total                                    33,239,200 + 512 V_src + 1,537 V
-
-The paper's 43,133,948 leaves 9,894,748 = 512 V_src + 1,537 V. One shared
-vocabulary size (V = V_src) gives V = 4,829.06: V = 4,829 yields 43,133,821
-(127 fewer). Keeping the image model's V = 4,646 gives V_src = 5,378.6
-(V_src = 5,379: 202 more). As for the image model, the step in V is so small
-that some V always lands within a few hundred parameters: the closeness is
-not evidence for this reading, only consistency with it.
-
-:class:`T5Multimodal` (beyond the paper)
-----------------------------------------
-Frames through the conv stack, flattened and projected by a Dense to the T5
-``d_model``, concatenated along the sequence axis after T5's token
-embeddings of ``encoder_input_tokens``; the T5 encoder runs on that joint
-sequence with the joint mask (``T5.encode_embeds``), and the T5 decoder is
-used unchanged (``encoded`` and the cache are T5's). Each row is packed as
-``[real tokens; real frames; padding]`` so that T5's relative positions
-between tokens and frames do not depend on how much padding the batch has.
-With ``use_text=False`` the encoder sees the frames only (the paper's
-"CNN features sized to feed a T5" experiment). Pretrained T5 weights go
-under ``params['t5']``.
+:class:`MultimodalSeq2Seq` is the paper's (Appendix A): the frame encoder of
+:class:`~alfsum_jax.models.rnn.FrameSeq2Seq` beside a text BiGRU, concatenated
+into one attention-GRU decoder. :class:`T5Multimodal` goes beyond the paper:
+projected frame features and T5's token embeddings share one T5 encoder (as
+scenic's vid2seq concatenates visual and text encodings). docs/MODELS.md gives
+the reading of the paper's sizes.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from alfsum_jax.contract import PAD_ID
 from alfsum_jax.models import rnn, t5
-from alfsum_jax.models.interface import PAD_ID
+from alfsum_jax.models.interface import BeamLayout
 
 Array = jax.Array
 
@@ -152,9 +105,10 @@ class T5Multimodal(nn.Module):
   """Frames (+ source text) -> text with a T5 whose encoder reads projected frame features."""
 
   config: T5MultimodalConfig
-  beam_invariant_cache_keys: ClassVar[frozenset] = t5.T5.beam_invariant_cache_keys  # its T5's cache
-  beam_shares_invariant_state: ClassVar[bool] = t5.T5.beam_shares_invariant_state
-  beam_addressed_cache_keys: ClassVar[frozenset] = t5.T5.beam_addressed_cache_keys
+
+  @property
+  def beam_layout(self) -> BeamLayout:  # the decoder is its T5's
+    return BeamLayout(self.config.t5.beam_layout)
 
   @property
   def vocab_size(self) -> int:
@@ -192,8 +146,10 @@ class T5Multimodal(nn.Module):
   def encode(self, batch: dict) -> dict:
     return self._encode(batch, True)
 
-  def init_cache(self, encoded: dict, max_decode_len: int) -> dict:
-    return self.t5.init_cache(encoded, max_decode_len)
+  def init_cache(self, encoded: dict, max_decode_len: int, num_beams: int = 1) -> dict:
+    return self.t5.init_cache(encoded, max_decode_len, num_beams)
 
-  def decode_step(self, encoded: dict, cache: dict, tokens_B: jax.Array, step: jax.Array):
-    return self.t5.decode_step(encoded, cache, tokens_B, step)
+  def decode_step(
+    self, encoded: dict, cache: dict, tokens_N: jax.Array, step: jax.Array, num_beams: int = 1
+  ):
+    return self.t5.decode_step(encoded, cache, tokens_N, step, num_beams)

@@ -1,114 +1,183 @@
-"""Builds the model a config names, with the vocabulary sizes of its tokenizers.
+"""One table of model families: what each reads, how it is built from a config, its FLOPs.
 
-``config.model.name``:
+``config.model.name`` picks a :class:`Family`:
 
 ``t5``             text -> text T5 (source and target share one vocabulary)
-``rnn_text``       embedding + 3-layer BiGRU encoder, attention GRU decoder
+``rnn_text``       embedding + BiGRU encoder, attention GRU decoder
 ``rnn_frames``     Appendix A: 1x1 convs + BiGRU over frame features
 ``multimodal``     Appendix A: frames + text BiGRUs, concatenated
 ``t5_multimodal``  projected frames and text embeddings into one T5 encoder
+
+T5 sizes are :data:`alfsum_jax.models.t5.SIZES`; a config names one in
+``model.t5.size`` (or ``'pretrained'``: the shapes of ``init_from``) and may
+override single fields, which a pretrained checkpoint must then match.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 import dataclasses
+from typing import Any
 
 import flax.linen as nn
 import jax.numpy as jnp
 import ml_collections
 
-from alfsum_jax.models import t5 as t5_lib
+from alfsum_jax.models import multimodal, rnn, t5
 
-MODELS = ("t5", "rnn_text", "rnn_frames", "multimodal", "t5_multimodal")
-USES_FRAMES = ("rnn_frames", "multimodal", "t5_multimodal")
-USES_TEXT_SOURCE = ("t5", "rnn_text", "multimodal", "t5_multimodal")
-
-# T5 shapes. 'small'/'base'/'large' are the public checkpoints' (v1.0);
-# 'cpu_small' is a from-scratch size that trains usefully on a 2-core CPU.
-T5_PRESETS = {
-  "tiny": dict(d_model=64, d_kv=16, d_ff=128, num_layers=2, num_heads=4),
-  "cpu_small": dict(d_model=256, d_kv=32, d_ff=1024, num_layers=3, num_heads=8),
-  "small": dict(d_model=512, d_kv=64, d_ff=2048, num_layers=6, num_heads=8),
-  "base": dict(d_model=768, d_kv=64, d_ff=3072, num_layers=12, num_heads=12),
-  "large": dict(d_model=1024, d_kv=64, d_ff=4096, num_layers=24, num_heads=16),
-}
+PRETRAINED = "pretrained"  # model.t5.size: the shapes of the init_from checkpoint
 
 
-def _dtype(name: str):
-  return jnp.dtype(name)
+@dataclasses.dataclass(frozen=True)
+class Family:
+  """A model family: its inputs, builder and analytic FLOP count.
+
+  ``build(config, target_vocab, source_vocab, pretrained, kernels)`` returns the
+  flax module of an experiment config; ``pretrained`` is the :class:`~alfsum_jax.models.t5.T5Config` of an
+  ``init_from`` checkpoint (T5 families) or None. ``forward_flops(module, shapes)``
+  counts the matmul FLOPs of one forward pass on a batch of those array shapes.
+  """
+
+  name: str
+  reads_text: bool
+  reads_frames: bool
+  build: Callable[..., nn.Module]
+  forward_flops: Callable[[nn.Module, Mapping[str, tuple]], float]
+  uses_t5: bool = False
+  text_optional: bool = False  # frames alone when data.source_view is empty
 
 
-def t5_config(cfg: ml_collections.ConfigDict, vocab_size: int) -> t5_lib.T5Config:
-  """A from-scratch T5 config: the preset, then explicit overrides from ``cfg``."""
-  if cfg.preset not in T5_PRESETS:
-    raise ValueError(f"model.t5.preset: expected one of {sorted(T5_PRESETS)}, got {cfg.preset!r}")
-  sizes = dict(T5_PRESETS[cfg.preset])
-  for key in ("d_model", "d_kv", "d_ff", "num_layers", "num_decoder_layers", "num_heads"):
-    if cfg.get(key):
-      sizes[key] = cfg[key]
-  return t5_lib.T5Config(
-    vocab_size=vocab_size,
+class ConfigMismatchError(ValueError):
+  """The configured model sizes disagree with a pretrained checkpoint."""
+
+
+# ------------------------------------------------------------------------------ T5
+
+
+def t5_config(
+  cfg: ml_collections.ConfigDict, vocab_size: int, pretrained: t5.T5Config | None, kernels: str
+) -> t5.T5Config:
+  """The T5Config of ``config.model.t5``: a named size (or the checkpoint's) plus overrides."""
+  size = cfg.get("size") or cfg.get("preset")  # 'preset' + zeros: configs saved before 2026-12-16
+  # None: not set; 0: a size left unset by those old configs. False is a setting (False == 0).
+  overrides = {
+    k: v for k in t5.SHAPE_FIELDS if (v := cfg.get(k)) is not None and (v is False or v != 0)
+  }
+  numerics = dict(
     dropout_rate=cfg.dropout_rate,
-    feed_forward_proj=cfg.feed_forward_proj,
-    tie_word_embeddings=cfg.tie_word_embeddings,
-    scale_decoder_outputs=cfg.tie_word_embeddings,
-    dtype=_dtype(cfg.dtype),
-    param_dtype=_dtype(cfg.param_dtype),
+    dtype=jnp.dtype(cfg.dtype),
+    param_dtype=jnp.dtype(cfg.param_dtype),
     scan_layers=cfg.scan_layers,
     remat=cfg.remat,
-    **sizes,
+  )
+  if pretrained is not None:
+    if size not in (PRETRAINED, None, ""):
+      named = t5.SIZES.get(size, {})
+      overrides = {**named, **overrides}
+    wrong = {
+      k: (v, getattr(pretrained, k)) for k, v in overrides.items() if getattr(pretrained, k) != v
+    }
+    if wrong:
+      listed = ", ".join(f"model.t5.{k}={v!r} (checkpoint: {c!r})" for k, (v, c) in wrong.items())
+      raise ConfigMismatchError(
+        f"init_from's T5 does not have the configured shape: {listed}. "
+        f"Set model.t5.size='{PRETRAINED}' and drop the overrides to take the checkpoint's."
+      )
+    config = dataclasses.replace(pretrained, **numerics)
+  else:
+    if size == PRETRAINED:
+      raise ConfigMismatchError(f"model.t5.size='{PRETRAINED}' needs init_from (a T5 checkpoint)")
+    config = t5.T5Config.from_size(size, vocab_size=vocab_size, **overrides, **numerics)
+  return config.with_kernels(kernels)
+
+
+def _build_t5(config, target_vocab, source_vocab, pretrained, kernels):
+  del source_vocab  # one shared vocabulary
+  return t5.T5(t5_config(config.model.t5, target_vocab, pretrained, kernels))
+
+
+def _build_t5_multimodal(config, target_vocab, source_vocab, pretrained, kernels):
+  del source_vocab
+  return multimodal.T5Multimodal(
+    multimodal.T5MultimodalConfig(
+      t5=t5_config(config.model.t5, target_vocab, pretrained, kernels),
+      conv_channels=tuple(config.model.rnn.conv_channels),
+      dropout=config.model.rnn.dropout,
+      use_text=bool(config.data.source_view),
+    )
   )
 
 
-def t5_runtime_overrides(cfg: ml_collections.ConfigDict) -> dict:
-  """What a config may change on a pretrained T5: numerics and layout, not shapes."""
-  return dict(
-    dtype=_dtype(cfg.dtype),
-    param_dtype=_dtype(cfg.param_dtype),
-    scan_layers=cfg.scan_layers,
-    remat=cfg.remat,
-    dropout_rate=cfg.dropout_rate,
-  )
+def _t5_flops(module, shapes) -> float:
+  batch, tgt = shapes["decoder_input_tokens"]
+  src = shapes.get("encoder_input_tokens", (batch, 0))[1]
+  frames = shapes.get("encoder_features", (batch, 0))[1]
+  cfg = module.config.t5 if isinstance(module, multimodal.T5Multimodal) else module.config
+  return t5.forward_flops(cfg, batch, src + frames, tgt)
 
 
-def rnn_config(cfg: ml_collections.ConfigDict, vocab_size: int, source_vocab_size: int | None):
-  from alfsum_jax.models import rnn
+# ----------------------------------------------------------------------------- RNN
 
+
+def rnn_config(
+  cfg: ml_collections.ConfigDict, vocab_size: int, source_vocab_size: int | None, kernels: str
+) -> rnn.RNNConfig:
   fields = {f.name for f in dataclasses.fields(rnn.RNNConfig)}
   kwargs = {
-    k: (tuple(v) if isinstance(v, (list, tuple)) else v) for k, v in cfg.items() if k in fields
+    k: (tuple(v) if isinstance(v, list | tuple) else v) for k, v in cfg.items() if k in fields
   }
   if "dtype" in kwargs:
-    kwargs["dtype"] = _dtype(kwargs["dtype"])
-  return rnn.RNNConfig(vocab_size=vocab_size, source_vocab_size=source_vocab_size, **kwargs)
+    kwargs["dtype"] = jnp.dtype(kwargs["dtype"])
+  config = rnn.RNNConfig(vocab_size=vocab_size, source_vocab_size=source_vocab_size, **kwargs)
+  return config.with_kernels(kernels)
 
 
-def build_model(
-  config: ml_collections.ConfigDict,
-  target_vocab: int,
-  source_vocab: int | None = None,
-  t5_cfg: t5_lib.T5Config | None = None,
-) -> nn.Module:
-  """The flax module of ``config.model.name`` (``t5_cfg``: from a pretrained checkpoint)."""
-  name = config.model.name
-  if name not in MODELS:
+def _rnn_builder(cls):
+  def build(config, target_vocab, source_vocab, pretrained, kernels):
+    del pretrained
+    return cls(rnn_config(config.model.rnn, target_vocab, source_vocab, kernels))
+
+  return build
+
+
+def _rnn_flops(module, shapes) -> float:
+  batch, tgt = shapes["decoder_input_tokens"]
+  src = shapes.get("encoder_input_tokens", (batch, 0))[1]
+  frames = shapes.get("encoder_features", (batch, 0))[1]
+  return rnn.forward_flops(module.config, batch, src, tgt, frames, text=src > 0, image=frames > 0)
+
+
+# --------------------------------------------------------------------------- table
+
+FAMILIES: dict[str, Family] = {
+  f.name: f
+  for f in (
+    Family("t5", True, False, _build_t5, _t5_flops, uses_t5=True),
+    Family("rnn_text", True, False, _rnn_builder(rnn.TextSeq2Seq), _rnn_flops),
+    Family("rnn_frames", False, True, _rnn_builder(rnn.FrameSeq2Seq), _rnn_flops),
+    Family("multimodal", True, True, _rnn_builder(multimodal.MultimodalSeq2Seq), _rnn_flops),
+    Family(
+      "t5_multimodal",
+      True,
+      True,
+      _build_t5_multimodal,
+      _t5_flops,
+      uses_t5=True,
+      text_optional=True,
+    ),  # fmt: skip
+  )
+}
+MODELS = tuple(FAMILIES)
+TRAIN_FLOPS_PER_FORWARD = 3  # forward + two matmuls per weight in the backward
+
+
+def family(name: str) -> Family:
+  if name not in FAMILIES:
     raise ValueError(f"model.name: expected one of {MODELS}, got {name!r}")
-  if name == "t5":
-    return t5_lib.T5(t5_cfg or t5_config(config.model.t5, target_vocab))
-  from alfsum_jax.models import multimodal, rnn
+  return FAMILIES[name]
 
-  if name == "t5_multimodal":
-    return multimodal.T5Multimodal(
-      multimodal.T5MultimodalConfig(
-        t5=t5_cfg or t5_config(config.model.t5, target_vocab),
-        conv_channels=tuple(config.model.rnn.conv_channels),
-        dropout=config.model.rnn.dropout,
-        use_text=bool(config.data.source_view),
-      )
-    )
-  rcfg = rnn_config(config.model.rnn, target_vocab, source_vocab)
-  if name == "rnn_text":
-    return rnn.TextSeq2Seq(rcfg)
-  if name == "rnn_frames":
-    return rnn.FrameSeq2Seq(rcfg)
-  return multimodal.MultimodalSeq2Seq(rcfg)
+
+def train_step_flops(fam: Family, module: nn.Module, shapes: Mapping[str, Any]) -> float:
+  """Matmul FLOPs of one train step on a (global) batch of these shapes (MFU convention)."""
+  shapes = {k: tuple(v) for k, v in shapes.items()}
+  return TRAIN_FLOPS_PER_FORWARD * fam.forward_flops(module, shapes)

@@ -1,85 +1,16 @@
-"""Conv + BiGRU seq2seq with attention (the paper's Appendix A), and its text-only twin.
+"""The paper's conv + BiGRU seq2seq with an attention GRU decoder (Appendix A), and its text twin.
 
-Reading of Appendix A ("Image to text CNN + RNN")
--------------------------------------------------
-Encoder, per frame: 1x1 conv 512->128, ReLU, 1x1 conv 128->32, ReLU (masked
-batch norm before each ReLU as an option), flatten to 32*7*7 = 1568, then a
-3-layer bidirectional GRU (hidden 512) over the frames, giving 1024-d outputs.
-
-Decoder step t (query = previous decoder state ``h_{t-1}``, Bahdanau order):
-
-    ctx_t = attention(h_{t-1}, encoder outputs)                      # 1024
-    x_t   = tanh(Linear(1536 -> 512)([embed(y_{t-1}) (512); ctx_t]))  # "Linear (1536, 512)"
-    h_t   = GRU(512 -> 512)(x_t, h_{t-1})                            # "GRU (hidden 512)"
-    logits_t = Linear(1024 -> V)([h_t (512); x_t (512)])              # "Linear (1024, vocab)"
-
-So 1536 = token embedding (512) + bidirectional context (1024), and the
-output layer sees the new state and the fused input of the step (which carries
-the embedding and the context), 512 + 512 = 1024. Attention is Luong's
-"general" score ``h_{t-1}^T W_k m_j`` with ``W_k: 1024 -> 512`` (no bias),
-applied to the memory once in :meth:`encode`; padded frames are masked out.
-The initial decoder state is ``tanh(Linear(1024 -> 512)([fwd state at the
-last real frame; bwd state at the first frame]))`` of the top encoder layer.
-
-GRUs use PyTorch's parameter layout (``w_ih``, ``w_hh`` and both bias vectors
-``b_ih``, ``b_hh``, gate order r, z, n), so parameter counts are those of
-``torch.nn.GRU``, which the paper's numbers presumably come from, and torch
-weights could be imported one to one.
-
-Padding: each GRU direction runs over the valid prefix only. The forward scan
-holds its state on padded steps; the backward direction reverses each row
-*within its length* (:func:`reverse_within_length`), scans forward, and
-reverses back, so it starts at each row's last real frame (checked against
-``torch.nn.GRU`` on packed sequences in the tests). Outputs at padded
-positions are zeros and are masked out of the attention, so padding frames or
-tokens never change any logit.
-
-Parameter count at paper sizes (see :func:`param_count`)
---------------------------------------------------------
-With output vocabulary V (and, for :class:`TextSeq2Seq`, source vocabulary
-V_src), counted with :func:`count_params` on ``jax.eval_shape`` shapes::
-
-    convs            65,664 + 4,128                =     69,792
-    BiGRU (3 x 512)  6,395,904 + 2 * 4,724,736      = 15,845,376
-    attention W_k    1024 * 512                     =    524,288
-    bridge           1024 * 512 + 512               =    524,800
-    Linear(1536,512)                                =    786,944
-    GRU(512, 512)                                   =  1,575,936
-    embedding + output   512 V + 1025 V             =      1,537 V
-    FrameSeq2Seq total                              = 19,327,136 + 1,537 V
-
-The paper's 26,467,579 gives V = 4,645.70: V = 4,646 yields 26,468,038 (459
-more, 0.002 %), V = 4,645 yields 26,466,501 (1,078 fewer). No integer V is
-exact under this reading (nor with batch norm on, +320 parameters: V =
-4,645.49). Closeness proves little: the count moves in steps of 1,537 per
-vocabulary word, so every reading lands within 769 of the target for some V.
-What the listed sizes do pin is 18,278,048 parameters (convs, BiGRU,
-Linear(1536,512), GRU); the attention form, the initial-state bridge and the
-embedding/output sizes are our choices and trade against V.
-
-For scale, word vocabularies of the ALFRED train split (21,023 annotations;
-this project's ``split_words``, cased, + PAD/EOS/UNK) are: summaries 1,383,
-instructions 2,271, PDDL 92, actions 101. With V = 1,383 (frames -> summary)
-this reading has 21,452,807 parameters, 5,014,772 fewer than the paper. So
-either the paper's vocabulary was larger than a train word vocabulary, or its
-model holds ~5M parameters the appendix does not list (a 3-layer decoder GRU
-would add 3,151,872 and give V = 2,595.04). We could not find a natural
-variant (attention Luong/Bahdanau with or without biases, bridge or not,
-batch norm, output bias) that makes V an integer.
-
-:class:`TextSeq2Seq` replaces the frame encoder with ``Embed(V_src, 512)`` +
-BiGRU whose first layer sees 512 inputs: 16,013,312 + 512 V_src + 1,537 V
-(the paper reports no count for it).
-
-Efficiency: both directions of a layer run in one ``lax.scan`` (stacked
-weights), the input projections of all steps are one matmul before the scan,
-and the decoder's embedding part of the fuse layer is computed for all steps
-outside its scan.
+:class:`FrameSeq2Seq` reads frame features (1x1 convs, then a 3-layer BiGRU over
+the frames); :class:`TextSeq2Seq` reads source tokens through an embedding and
+the same BiGRU. Both share the attention-GRU decoder. GRUs use PyTorch's
+parameter layout and gate order (r, z, n), and each direction runs over the
+valid prefix of a row only, so padding never changes a logit. docs/MODELS.md
+gives the reading of Appendix A and the parameter counts.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 import dataclasses
 import functools
 from typing import Any
@@ -89,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from alfsum_jax.models.interface import PAD_ID
+from alfsum_jax.contract import PAD_ID
 
 Array = jax.Array
 # A memory the decoder attends to: keys [B, M, H], values [B, M, C], mask [B, M].
@@ -110,7 +41,8 @@ class RNNConfig:
   ``source_vocab_size`` is the text encoder's vocabulary (None: same as
   ``vocab_size``). ``attention`` is read by the multimodal model only: 'image'
   attends over the image memory (the paper) and feeds a text summary, 'both'
-  attends over image and text memories.
+  attends over image and text memories. ``custom_gru_vjp`` is a kernel choice
+  (:meth:`with_kernels`): the same gradients either way.
   """
 
   vocab_size: int
@@ -125,6 +57,13 @@ class RNNConfig:
   bn_momentum: float = 0.99
   attention: str = "image"
   dtype: Any = jnp.float32
+  custom_gru_vjp: bool = True
+
+  def with_kernels(self, kernels: str) -> RNNConfig:
+    """This config with the kernels of ``'cpu'`` or ``'xla'`` (:mod:`alfsum_jax.backends`)."""
+    if kernels not in ("cpu", "xla"):
+      raise ValueError(f"kernels: expected 'cpu' or 'xla', got {kernels!r}")
+    return dataclasses.replace(self, custom_gru_vjp=True)
 
   @property
   def src_vocab_size(self) -> int:
@@ -231,12 +170,6 @@ def _gru_scan(
   return h_last_2xBxH, ys_Tx2xBxH, (h_prev_Tx2xBxH, gh_Tx2xBx3H)
 
 
-def gru_recurrence_reference(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype=jnp.float32):
-  """``gru_recurrence`` differentiated by plain autodiff of the scan (for tests)."""
-  h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype)
-  return h_last, ys
-
-
 @functools.partial(jax.custom_vjp, nondiff_argnums=(4,))
 def _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype):
   h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, dtype)
@@ -296,22 +229,29 @@ def gru_recurrence(
   b_hh_2x3H: Array,
   valid_TxB: Array,
   dtype: Any = jnp.float32,
+  custom_vjp: bool = True,
 ) -> tuple[Array, Array]:
   """Both directions' recurrence over precomputed input projections -> (h_last [2, B, H], ys [T, 2, B, H]).
 
-  The forward pass is a ``lax.scan``. Its VJP is written out: plain autodiff
-  of the scan accumulates the recurrent weight gradient step by step (a
-  rank-B update of the whole [H, 3H] gradient per step, plus a transposed-
-  operand dot for the state gradient: together two thirds of the BiGRU train
-  step on CPU). The custom backward scan only carries the state gradient,
-  using the transposed weight made once, and the weight gradient is one
-  dot over all steps afterwards.
+  The forward pass is a ``lax.scan``. With ``custom_vjp`` the backward is
+  written out: the reverse scan carries only the state gradient (the
+  transposed recurrent weight made once), and the recurrent weight gradient
+  is one dot over all steps afterwards instead of an update per step.
+  Without it, plain autodiff of the scan; both give the same gradients.
   """
+  if not custom_vjp:
+    h_last, ys, _ = _gru_scan(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.dtype(dtype))
+    return h_last, ys
   return _gru_recurrence(gx_Tx2xBx3H, w_hh_2xHx3H, b_hh_2x3H, valid_TxB, jnp.dtype(dtype))
 
 
 def bidirectional_gru_layer(
-  xs_BxTxI: Array, lengths_B: Array, fwd: Sequence[Array], bwd: Sequence[Array], dtype: Any
+  xs_BxTxI: Array,
+  lengths_B: Array,
+  fwd: Sequence[Array],
+  bwd: Sequence[Array],
+  dtype: Any,
+  custom_vjp: bool = True,
 ) -> tuple[Array, Array, Array]:
   """Both directions of one GRU layer in a single scan over padded sequences.
 
@@ -335,7 +275,7 @@ def bidirectional_gru_layer(
   )
   valid_TxB = prefix_mask(lengths_B, length).T
   h_last_2xBxH, ys_Tx2xBxH = gru_recurrence(
-    jnp.moveaxis(gx_2xBxTx3H, 2, 0), w_hh, b_hh, valid_TxB, dtype
+    jnp.moveaxis(gx_2xBxTx3H, 2, 0), w_hh, b_hh, valid_TxB, dtype, custom_vjp
   )
   ys_2xBxTxH = jnp.moveaxis(ys_Tx2xBxH, 0, 2)
   return ys_2xBxTxH[0], reverse_within_length(ys_2xBxTxH[1], lengths_B), h_last_2xBxH
@@ -348,6 +288,7 @@ class BiGRU(nn.Module):
   num_layers: int
   dropout: float = 0.0
   dtype: Any = jnp.float32
+  custom_vjp: bool = True
 
   @nn.compact
   def __call__(
@@ -360,7 +301,9 @@ class BiGRU(nn.Module):
         x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
       fwd = GRUParams(self.hidden, name=f"l{layer}_fwd")(x.shape[-1])
       bwd = GRUParams(self.hidden, name=f"l{layer}_bwd")(x.shape[-1])
-      out_fwd, out_bwd, h_last_2xBxH = bidirectional_gru_layer(x, lengths_B, fwd, bwd, self.dtype)
+      out_fwd, out_bwd, h_last_2xBxH = bidirectional_gru_layer(
+        x, lengths_B, fwd, bwd, self.dtype, self.custom_vjp
+      )
       x = jnp.concatenate([out_fwd, out_bwd], axis=-1)
     return x, jnp.concatenate([h_last_2xBxH[0], h_last_2xBxH[1]], axis=-1)
 
@@ -438,9 +381,9 @@ class FrameEncoder(nn.Module):
       cfg.conv_channels, cfg.batch_norm, cfg.bn_momentum, cfg.dtype, name="convs"
     )(feats_BxFxHxWxC, mask_BxF, deterministic=deterministic)
     x_BxFxD = nn.Dropout(cfg.dropout)(x_BxFxD, deterministic=deterministic)
-    return BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
-      x_BxFxD, lengths_from_mask(mask_BxF), deterministic=deterministic
-    )
+    return BiGRU(
+      cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, cfg.custom_gru_vjp, name="bigru"
+    )(x_BxFxD, lengths_from_mask(mask_BxF), deterministic=deterministic)
 
 
 class TextEncoder(nn.Module):
@@ -456,9 +399,9 @@ class TextEncoder(nn.Module):
     emb_BxLxE = nn.Embed(cfg.src_vocab_size, cfg.embed_dim, name="embed")(tokens_BxL)
     emb_BxLxE = emb_BxLxE * mask_BxL[..., None]
     x_BxLxE = nn.Dropout(cfg.dropout)(emb_BxLxE, deterministic=deterministic)
-    outputs, summary = BiGRU(cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, name="bigru")(
-      x_BxLxE, lengths_from_mask(mask_BxL), deterministic=deterministic
-    )
+    outputs, summary = BiGRU(
+      cfg.hidden, cfg.num_layers, cfg.dropout, cfg.dtype, cfg.custom_gru_vjp, name="bigru"
+    )(x_BxLxE, lengths_from_mask(mask_BxL), deterministic=deterministic)
     return outputs, summary, emb_BxLxE, mask_BxL
 
 
@@ -590,14 +533,14 @@ class AttentionSeq2Seq(nn.Module):
   def encode(self, batch: dict) -> dict:
     return self._encode(batch, True)
 
-  def init_cache(self, encoded: dict, max_decode_len: int) -> dict:
-    del max_decode_len  # an RNN's cache does not grow
+  def init_cache(self, encoded: dict, max_decode_len: int, num_beams: int = 1) -> dict:
+    del max_decode_len, num_beams  # an RNN's cache does not grow; beams are tiled rows
     return {"hidden": encoded["init_hidden"]}
 
   def decode_step(
-    self, encoded: dict, cache: dict, tokens_B: Array, step: Array
+    self, encoded: dict, cache: dict, tokens_B: Array, step: Array, num_beams: int = 1
   ) -> tuple[Array, dict]:
-    del step  # the recurrence carries the position
+    del step, num_beams  # the recurrence carries the position
     h_BxH, logits_Bx1xV = self._decode(encoded, cache["hidden"], tokens_B[:, None], True)
     return logits_Bx1xV[:, 0], {"hidden": h_BxH}
 
@@ -669,13 +612,41 @@ def param_count(model: nn.Module, batch: dict | None = None) -> int:
   return count_params(variables)
 
 
-def vocab_for_count(count_of_vocab: Callable[[int], int], target: int) -> tuple[float, int, int]:
-  """Solves ``count(V) = target`` for a count affine in V.
+# ------------------------------------------------------------------- FLOPs
 
-  Returns (exact real V, nearest integer V, that V's count minus target).
+
+def _gru_stack_flops(steps: int, input_dim: int, hidden: int, layers: int) -> float:
+  total, dim = 0.0, input_dim
+  for _ in range(layers):
+    total += 2 * steps * 3 * hidden * (dim + hidden)  # two directions
+    dim = 2 * hidden
+  return total
+
+
+def forward_flops(
+  cfg: RNNConfig, batch: int, src: int, tgt: int, frames: int, *, text: bool, image: bool
+) -> float:
+  """Matmul FLOPs (2 per multiply-add) of one teacher-forced forward pass, padding included.
+
+  ``text`` / ``image``: which encoders the model has (frames x 7 x 7 x 512 features).
   """
-  base = count_of_vocab(1000)
-  slope = count_of_vocab(1001) - base
-  v_real = 1000 + (target - base) / slope
-  v_int = int(round(v_real))
-  return v_real, v_int, count_of_vocab(v_int) - target
+  h = cfg.hidden
+  total = 0.0
+  if image:
+    c_in, spatial = 512, 49
+    for c in cfg.conv_channels:
+      total += frames * spatial * c_in * c
+      c_in = c
+    total += _gru_stack_flops(frames, c_in * spatial, h, cfg.num_layers)
+  if text:
+    total += _gru_stack_flops(src, cfg.embed_dim, h, cfg.num_layers)
+  memory = frames if image else src
+  fuse_in = cfg.embed_dim + 2 * h * (2 if text and image else 1)
+  per_step = (
+    fuse_in * cfg.decoder_input_dim
+    + 3 * h * (cfg.decoder_input_dim + h)
+    + 2 * memory * 2 * h
+    + (h + cfg.decoder_input_dim) * cfg.vocab_size
+  )
+  total += memory * 2 * h * h + tgt * per_step  # attention keys once, then each decoder step
+  return 2.0 * batch * total

@@ -1,16 +1,12 @@
-"""Hugging Face T5 checkpoints in and out of ``alfsum_jax.models.t5``.
+"""Hugging Face T5 checkpoints in and out of :mod:`alfsum_jax.models.t5`: config and weight names.
 
-``from_pretrained`` reads a directory with ``config.json`` and
-``model.safetensors`` (single or sharded via ``model.safetensors.index.json``)
-or ``pytorch_model.bin`` (read with ``torch.load(weights_only=True)``, so a
-pickle cannot run code). Key accounting is strict: every stored tensor must
-be used or be a known duplicate, and every parameter must be filled with the
-right shape; otherwise one error lists all offending names.
-
-``save_pretrained`` writes ``config.json`` + ``model.safetensors`` that
-``transformers.T5ForConditionalGeneration.from_pretrained`` loads with the
-same outputs. ``load_tokenizer`` / ``check_tokenizer`` guard against the tiny
-placeholder vocabulary an offline ``from_pretrained('t5-small')`` can return.
+``from_pretrained`` reads a directory (or a hub id, resolved as transformers
+does) holding ``config.json`` and ``model.safetensors`` (single or sharded) or
+``pytorch_model.bin`` (``torch.load(weights_only=True)``: no pickle runs code).
+Every stored tensor must be used or be a known duplicate, and every parameter
+filled with the right shape; otherwise one error lists all offenders.
+``save_pretrained`` writes what ``T5ForConditionalGeneration.from_pretrained``
+loads with the same outputs.
 """
 
 from __future__ import annotations
@@ -25,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
 from alfsum_jax.models.t5 import T5Config, param_shapes
 
 SAFETENSORS = "model.safetensors"
@@ -48,20 +45,75 @@ class CheckpointMismatchError(ValueError):
 
 
 # --------------------------------------------------------------------------
+# config.json <-> T5Config
+# --------------------------------------------------------------------------
+
+_HF_FIELDS = (
+  "vocab_size", "d_model", "d_kv", "d_ff", "num_layers", "num_heads",
+  "relative_attention_num_buckets", "relative_attention_max_distance",
+  "dropout_rate", "layer_norm_epsilon", "feed_forward_proj",
+)  # fmt: skip
+
+
+def config_from_hf(hf: Mapping[str, Any], **overrides) -> T5Config:
+  """A :class:`T5Config` from a Hugging Face ``config.json`` dict (``overrides`` win).
+
+  ``scale_decoder_outputs`` follows transformers 5.x: the stored key wins,
+  otherwise it is ``tie_word_embeddings is not False`` (older configs used
+  ``tie_word_embeddings: false`` to mark v1.1). ``tie_word_embeddings`` is
+  the config's word only; :func:`from_pretrained` overrides it with what the
+  weights say.
+  """
+  defaults = T5Config()
+  if "scale_decoder_outputs" in hf:
+    scale = bool(hf["scale_decoder_outputs"])
+  else:
+    scale = hf.get("tie_word_embeddings", None) is not False
+  kwargs = {name: hf.get(name, getattr(defaults, name)) for name in _HF_FIELDS}
+  kwargs["num_decoder_layers"] = hf.get("num_decoder_layers") or kwargs["num_layers"]
+  kwargs["tie_word_embeddings"] = bool(hf.get("tie_word_embeddings", True))
+  kwargs["scale_decoder_outputs"] = scale
+  kwargs.update(overrides)
+  return T5Config(**kwargs)
+
+
+def config_to_hf(cfg: T5Config) -> dict[str, Any]:
+  """The ``config.json`` dict transformers (4.x and 5.x) reads back the same way."""
+  return {
+    "architectures": ["T5ForConditionalGeneration"],
+    "model_type": "t5",
+    **{name: getattr(cfg, name) for name in _HF_FIELDS},
+    "num_decoder_layers": cfg.num_decoder_layers,
+    "initializer_factor": 1.0,
+    "dense_act_fn": cfg.dense_act_fn,
+    "is_gated_act": cfg.is_gated,
+    "tie_word_embeddings": cfg.tie_word_embeddings,
+    "scale_decoder_outputs": cfg.scale_decoder_outputs,
+    "is_encoder_decoder": True,
+    "use_cache": True,
+    "pad_token_id": PAD_ID,
+    "eos_token_id": EOS_ID,
+    "decoder_start_token_id": DECODER_START_ID,
+    "dtype": jnp.dtype(cfg.param_dtype).name,
+  }
+
+
+# --------------------------------------------------------------------------
 # Locating and reading checkpoints
 # --------------------------------------------------------------------------
 
 
 def resolve_checkpoint_dir(path_or_hub_id: str | os.PathLike) -> Path:
-  """A local directory as is; a hub id via ``huggingface_hub.snapshot_download``.
+  """A local directory as it is; anything else is a hub id (``t5-base``, ``google/flan-t5-base``).
 
-  Offline (``HF_HUB_OFFLINE=1`` or no network) only an already-cached
-  snapshot is used; otherwise this fails with what to do instead.
+  Hub ids go through ``huggingface_hub.snapshot_download`` (its cache), as
+  transformers resolves them; offline (``HF_HUB_OFFLINE=1``) only an already
+  cached snapshot is used. Nothing is created under the given name.
   """
   path = Path(path_or_hub_id).expanduser()
   if path.is_dir():
     return path
-  if path.exists() or str(path_or_hub_id).startswith((".", "/", "~")):
+  if path.exists():
     raise FileNotFoundError(f"{path} is not a checkpoint directory")
   return _download(str(path_or_hub_id))
 
@@ -76,13 +128,62 @@ def _download(repo_id: str) -> Path:
         repo_id, allow_patterns=_SNAPSHOT_PATTERNS, local_files_only=offline
       )
     )
-  except Exception as err:  # offline, no network, unknown repo, ...
-    why = "HF_HUB_OFFLINE is set" if offline else "the hub could not be reached"
+  except Exception as err:  # offline, no network, unknown repo, invalid id, ...
+    why = (
+      "HF_HUB_OFFLINE is set" if offline else "the hub could not be reached or has no such model"
+    )
     raise OSError(
-      f"Cannot fetch {repo_id!r} from the Hugging Face hub ({why}: {type(err).__name__}: {err}). "
-      f"Copy the checkpoint directory (config.json, model.safetensors or pytorch_model.bin, "
-      f"spiece.model / tokenizer.json) to this machine and pass its local path instead."
+      f"{repo_id!r} is neither a local directory nor a Hugging Face hub id that could be reached "
+      f"({why}: {type(err).__name__}). Copy the checkpoint directory (config.json, "
+      f"model.safetensors or pytorch_model.bin, spiece.model) to this machine and pass its path."
     ) from err
+
+
+def pretrained_config(path_or_hub_id: str | os.PathLike, **overrides) -> T5Config:
+  """The :class:`T5Config` of a checkpoint without loading its weights.
+
+  ``config.json`` gives the shape; tying follows the weights as in
+  :func:`from_pretrained` (transformers 5.x writes ``tie_word_embeddings: true``
+  also for an untied v1.1): safetensors headers tell whether an ``lm_head`` is
+  stored, and only then are it and the embedding read to compare them.
+  """
+  ckpt_dir = resolve_checkpoint_dir(path_or_hub_id)
+  try:
+    hf_config = json.loads((ckpt_dir / CONFIG).read_text())
+  except (OSError, ValueError) as err:
+    raise FileNotFoundError(f"{ckpt_dir / CONFIG}: not a readable T5 config.json ({err})") from None
+  tied = _safetensors_tied(ckpt_dir)
+  if tied is not None:
+    overrides = {"tie_word_embeddings": tied, **overrides}
+  return config_from_hf(hf_config, **overrides)
+
+
+def _safetensors_tied(ckpt_dir: Path) -> bool | None:
+  """Whether a safetensors checkpoint is tied (no distinct ``lm_head``); None for other formats."""
+  from safetensors import safe_open
+
+  if (ckpt_dir / SAFETENSORS).exists():
+    files = [ckpt_dir / SAFETENSORS]
+  elif (ckpt_dir / SAFETENSORS_INDEX).exists():
+    files = _index_shards(ckpt_dir, SAFETENSORS_INDEX)
+  else:
+    return None
+  where = {}
+  for file in files:
+    with safe_open(str(file), "flax") as f:
+      where.update({name: file for name in f.keys()})
+  if _LM_HEAD not in where:
+    return True
+  shared = next((n for n in (_SHARED,) + _EMBED_DUPLICATES if n in where), None)
+  if shared is None:
+    return False
+
+  def read(name):
+    with safe_open(str(where[name]), "flax") as f:
+      return np.asarray(f.get_tensor(name))
+
+  a, b = read(shared), read(_LM_HEAD)
+  return a.shape == b.shape and np.array_equal(a, b)
 
 
 def load_state_dict(ckpt_dir: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -318,7 +419,7 @@ def from_pretrained(
     "param_dtype": param_dtype,
     **config_overrides,
   }
-  cfg = T5Config.from_hf_dict(hf_config, **overrides)
+  cfg = config_from_hf(hf_config, **overrides)
   if not cfg.tie_word_embeddings and _LM_HEAD not in tensors:
     # Untying a tied checkpoint on request: the head starts as the embedding.
     tensors[_LM_HEAD] = _shared_tensor(tensors)
@@ -363,30 +464,7 @@ def save_pretrained(cfg: T5Config, params: Mapping, out_dir: str | os.PathLike) 
 
   out_dir = Path(out_dir)
   out_dir.mkdir(parents=True, exist_ok=True)
-  hf_config = dict(cfg.to_hf_dict(), dtype="float32")
+  hf_config = dict(config_to_hf(cfg), dtype="float32")
   (out_dir / CONFIG).write_text(json.dumps(hf_config, indent=2, sort_keys=True) + "\n")
   save_file(params_to_hf(cfg, params), str(out_dir / SAFETENSORS), metadata={"format": "pt"})
   return out_dir
-
-
-# --------------------------------------------------------------------------
-# Tokenizer
-# --------------------------------------------------------------------------
-
-
-def check_tokenizer(tokenizer, path, expected_vocab: int | None = None, **kwargs):
-  """See :func:`alfsum_jax.data.tokenizers.check_tokenizer` (the one implementation)."""
-  from alfsum_jax.data import tokenizers  # tokenizers are the data layer's; imported lazily
-
-  return tokenizers.check_tokenizer(tokenizer, path, expected_vocab, **kwargs)
-
-
-def load_tokenizer(path: str | os.PathLike, expected_vocab: int | None = None, **kwargs):
-  """The checkpoint's own tokenizer (``spiece.model`` or ``tokenizer.json``), local files only."""
-  from transformers import AutoTokenizer
-
-  ckpt_dir = resolve_checkpoint_dir(path)
-  if not any((ckpt_dir / name).exists() for name in ("spiece.model", "tokenizer.json")):
-    raise FileNotFoundError(f"No spiece.model or tokenizer.json in {ckpt_dir}")
-  tokenizer = AutoTokenizer.from_pretrained(str(ckpt_dir), local_files_only=True, **kwargs)
-  return check_tokenizer(tokenizer, ckpt_dir, expected_vocab)

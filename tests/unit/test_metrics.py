@@ -290,14 +290,77 @@ def test_bootstrap_is_seeded_and_leaves_global_rng_alone():
   assert m1["rouge1_recall_low"] <= m1["rouge1_recall"] <= m1["rouge1_recall_high"]
 
 
-def test_group_by_trajectory_keeps_first_prediction_and_all_references():
-  ids = ["a", "a", "b", "a", "b"]
-  preds = ["p1", "p2", "p3", "p4", "p5"]
-  refs = ["r1", "r2", "r3", "r4", "r5"]
-  traj, p, r = M.group_by_trajectory(ids, preds, refs)
-  assert traj == ["a", "b"]
-  assert p == ["p1", "p3"]
-  assert r == [["r1", "r2", "r4"], ["r3", "r5"]]
+# Per-annotation rows of two trajectories, interleaved. Trajectory "a" has a fourth annotation,
+# "the cat sat on the mat", whose row was left out (e.g. by an example cap).
+PROTOCOL_ROWS = [
+  {"task": "a", "prediction": "the cat sat on the mat", "reference": "the cat sat on the red mat"},
+  {"task": "a", "prediction": "a dog", "reference": "the cat on the mat"},
+  {"task": "b", "prediction": "put the mug on the table", "reference": "put a mug on a table"},
+  {"task": "a", "prediction": "open the fridge", "reference": "a cat"},
+]
+PROTOCOL_REFERENCES = {
+  "a": ["the cat sat on the red mat", "the cat on the mat", "a cat", "the cat sat on the mat"],
+  "b": ["put a mug on a table", "put the mug on the table"],
+  "c": ["never predicted"],
+}
+# multi/*, grouped by hand: each trajectory's first prediction against all its annotations.
+MULTI_PREDICTIONS = ["the cat sat on the mat", "put the mug on the table"]
+MULTI_REFERENCES = [PROTOCOL_REFERENCES["a"], PROTOCOL_REFERENCES["b"]]
+
+
+def test_score_protocols_single_is_per_annotation():
+  result = M.score_protocols(PROTOCOL_ROWS, PROTOCOL_REFERENCES)
+  # R-1 recall per row: 6/7 (red missing); 'a dog' vs 5 tokens: 0; put, mug, on, table of 6: 4/6;
+  # 'open the fridge' vs 'a cat': 0
+  assert result["single/rouge1_recall"] == pytest.approx((6 / 7 + 0 + 4 / 6 + 0) / 4)
+  single = M.compute_metrics(
+    [r["prediction"] for r in PROTOCOL_ROWS], [r["reference"] for r in PROTOCOL_ROWS]
+  )
+  assert M.protocol_columns(result, "single") == single
+  assert result["single/num_examples"] == result["single/num_references"] == 4
+  assert result["num_examples"] == 4 and result["num_trajectories"] == 2
+
+
+def test_score_protocols_multi_takes_first_prediction_and_every_reference():
+  result = M.score_protocols(PROTOCOL_ROWS, PROTOCOL_REFERENCES)
+  # a's first prediction is its left-out annotation, b's is its second: every n-gram matches and
+  # both are at least as long as their shortest reference (BP 1).
+  assert result["multi/bleu"] == pytest.approx(1.0)
+  assert result["multi/rouge1_recall"] == pytest.approx(1.0)
+  assert result["multi/rougeL_f1"] == pytest.approx(1.0)
+  assert M.protocol_columns(result, "multi") == M.compute_metrics(
+    MULTI_PREDICTIONS, MULTI_REFERENCES
+  )
+  assert result["multi/num_examples"] == 2 and result["multi/num_references"] == 6
+  # With only the rows' own references the best F of a's prediction is against 'the cat sat on
+  # the red mat' (F 12/13 beats 10/11 of 'the cat on the mat'): R-1 R 6/7; b's is 4/6.
+  own = M.score_protocols(
+    PROTOCOL_ROWS, {t: [r["reference"] for r in PROTOCOL_ROWS if r["task"] == t] for t in "ab"}
+  )
+  assert own["multi/rouge1_recall"] == pytest.approx((6 / 7 + 4 / 6) / 2)
+  assert own["multi/num_references"] == 4
+
+
+def test_score_protocols_errors_and_empty_rows():
+  assert M.score_protocols([], PROTOCOL_REFERENCES) == {"num_examples": 0}
+  with pytest.raises(ValueError, match=r"no references for trajectory 'b' \(1 in all\)"):
+    M.score_protocols(PROTOCOL_ROWS, {"a": PROTOCOL_REFERENCES["a"]})
+  with pytest.raises(ValueError, match=r"no references for trajectory 'a' \(2 in all\)"):
+    M.score_protocols(PROTOCOL_ROWS, {"a": [], "b": []})
+
+
+def test_protocol_table_is_the_paper_table_of_both_protocols():
+  result = M.score_protocols(PROTOCOL_ROWS, PROTOCOL_REFERENCES)
+  single = M.compute_metrics(
+    [r["prediction"] for r in PROTOCOL_ROWS], [r["reference"] for r in PROTOCOL_ROWS]
+  )
+  multi = M.compute_metrics(MULTI_PREDICTIONS, MULTI_REFERENCES)
+  table = M.protocol_table(result, name="toy")
+  assert table == M.paper_table(single, multi, name="toy")
+  assert "| toy | multi-reference (per trajectory) | 1.000 | " in table.splitlines()[3]
+  assert M.protocol_columns(
+    {"single/bleu": 0.5, "multi/bleu": 0.7, "num_examples": 3}, "multi"
+  ) == {"bleu": 0.7}
 
 
 def test_paper_table_formats_five_columns():

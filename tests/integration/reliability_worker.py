@@ -1,4 +1,4 @@
-"""Child side of tests/test_reliability_train.py: training processes that the test kills with SIGKILL.
+"""Child side of tests/integration/test_reliability_train.py: training processes that the test kills with SIGKILL.
 
 Every restart of a plain ``python -m alfsum_jax.main`` pays the imports again (seconds of CPU
 on a small machine), so most training processes are forked from a ``multiprocessing`` fork
@@ -19,7 +19,7 @@ import sys
 
 PRELOAD = ["alfsum_jax.train", "alfsum_jax.runner", "reliability_worker"]
 
-CONFIG_FILE = '''"""Written by tests/reliability_worker.py: the crash tests' training config."""
+CONFIG_FILE = '''"""Written by tests/integration/reliability_worker.py: the crash tests' training config."""
 import importlib.util
 import ml_collections
 
@@ -70,12 +70,9 @@ def write_config(
 
 def load_config(path: str):
   """``get_config()`` of a config file, as ``--config path`` gives it."""
-  import importlib.util
+  from alfsum_jax import config_lib
 
-  spec = importlib.util.spec_from_file_location(f"crash_config_{abs(hash(path))}", path)
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config()
+  return config_lib.load_config_file(path)
 
 
 def compilation_cache_env(cache_dir: str) -> dict:

@@ -44,10 +44,11 @@ import jax
 import numpy as np
 import pytest
 import reliability_worker as worker
+import support
 
-from alfsum_jax import checkpointing, metric_writers, optim, train
+from alfsum_jax import checkpointing, experiment, metric_writers, train
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = str(support.REPO_ROOT)
 NUM_STEPS = 24
 NUM_KILLS = 10
 SEED = 20240607
@@ -115,11 +116,8 @@ class Launch:
     config_path = config_path or setup["config"]
     if cli:
       # The environment of the fork server's children (the pytest process's, XLA_FLAGS included).
-      env = dict(
-        os.environ,
-        HF_HUB_OFFLINE="1",
-        JAX_PLATFORMS="cpu",
-        **worker.compilation_cache_env(setup["cache"]),
+      env = support.subprocess_env(
+        JAX_PLATFORMS="cpu", **worker.compilation_cache_env(setup["cache"])
       )
       self.log = open(log_path, "a")
       self.proc = subprocess.Popen(
@@ -172,10 +170,10 @@ def read_log(path) -> str:
 def restore_final(config_path: str, workdir) -> tuple[int, object, dict]:
   """(step, state as numpy, data iterator state) of the latest checkpoint, restored as train.py does."""
   config = worker.load_config(config_path)
-  exp = train.build_experiment(config)
-  tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
-  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))
-  manager = checkpointing.make_manager(str(workdir), async_save=False)
+  exp = experiment.build(config)
+  tx, _ = exp.optimizer()
+  _, abstract, shardings = exp.state_setup(tx, jax.random.PRNGKey(0))
+  manager = checkpointing.make_manager(str(workdir), async_save=False, create=False)
   step, state, data = checkpointing.restore(
     manager, checkpointing.abstract_like(abstract, shardings)
   )
@@ -465,21 +463,21 @@ def _config(crash_setup):
 
 
 def test_full_disk_fails_at_start(crash_setup, tmp_path, monkeypatch):
-  monkeypatch.setattr(train, "build_experiment", _must_not_build)
+  monkeypatch.setattr(train.experiment, "build", _must_not_build)
   with tmpfs(tmp_path / "small", "size=1m") as mount:
     with pytest.raises(OSError, match=r"workdir .* has only 1\.0 MiB free; need >= 50 MiB"):
       train.train_and_evaluate(_config(crash_setup), str(mount / "run"))
 
 
 def test_read_only_workdir_fails_at_start(crash_setup, tmp_path, monkeypatch):
-  monkeypatch.setattr(train, "build_experiment", _must_not_build)
+  monkeypatch.setattr(train.experiment, "build", _must_not_build)
   with tmpfs(tmp_path / "ro", "size=64m,ro") as mount:
     with pytest.raises(OSError, match=r"workdir .* is not writable: Read-only file system"):
       train.train_and_evaluate(_config(crash_setup), str(mount / "run"))
 
 
 def test_workdir_under_a_regular_file_fails_at_start(crash_setup, tmp_path, monkeypatch):
-  monkeypatch.setattr(train, "build_experiment", _must_not_build)
+  monkeypatch.setattr(train.experiment, "build", _must_not_build)
   blocker = tmp_path / "a_file"
   blocker.write_text("not a folder")
   with pytest.raises(OSError, match=r"workdir .* is not writable: Not a directory"):

@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 
+from alfsum_jax.contract import EOS_ID, PAD_ID, UNK_ID
 from alfsum_jax.data import alfred, pipeline, preprocess, shards, synthetic, tokenizers, views
 from alfsum_jax.data.alfred import AlfredError
 from alfsum_jax.data.views import FieldError
@@ -831,7 +832,7 @@ def test_batches_padded_to_smallest_bucket_with_correct_masks(synthetic_data, sp
       widths.add((tokens_key, tokens.shape[1]))
       for row, index in zip(tokens, batch["example_index"]):
         text = full[int(index)][view].decode()
-        assert _row_tokens(row) == spm.encode(text) + [tokenizers.EOS_ID]
+        assert _row_tokens(row) == spm.encode(text) + [EOS_ID]
     target = batch["decoder_target_tokens"]
     np.testing.assert_array_equal(batch["decoder_loss_weights"], (target != 0).astype(np.float32))
     assert batch["decoder_loss_weights"].dtype == np.float32
@@ -857,7 +858,7 @@ def test_truncation_keeps_eos_and_is_counted(synthetic_data, spm):
       for row, index, flag in zip(batch[key], batch["example_index"], batch[flag_key]):
         ids = spm.encode(full[int(index)][view].decode())
         assert bool(flag) == (len(ids) + 1 > limit)
-        assert _row_tokens(row) == ids[: limit - 1] + [tokenizers.EOS_ID]
+        assert _row_tokens(row) == ids[: limit - 1] + [EOS_ID]
         flags.append(bool(flag))
   assert any(flags)
 
@@ -905,7 +906,7 @@ def test_eval_covers_every_example_once_and_pads(synthetic_data, spm, dedup, pro
   for b in rows:
     text_rows = b["decoder_target_tokens"][b["example_valid"]]
     for row, i in zip(text_rows, b["example_index"][b["example_valid"]]):
-      assert _row_tokens(row) == spm.encode(full[int(i)]["summary"].decode()) + [tokenizers.EOS_ID]
+      assert _row_tokens(row) == spm.encode(full[int(i)]["summary"].decode()) + [EOS_ID]
 
 
 def test_eval_max_examples_takes_a_prefix(synthetic_data, spm):
@@ -1012,10 +1013,10 @@ def test_word_tokenizer_round_trips_every_view(synthetic_data, synthetic_alfred)
     for example in results["train"].examples[:40]:
       text = getattr(example, view)
       ids = tok.encode(text)
-      assert tokenizers.UNK_ID not in ids and min(ids) > tokenizers.EOS_ID
+      assert UNK_ID not in ids and min(ids) > EOS_ID
       assert tok.decode(ids) == text
-      assert tok.decode(ids + [tokenizers.EOS_ID] + ids) == text  # stops at EOS
-      assert tok.decode(ids + [tokenizers.PAD_ID] * 3) == text
+      assert tok.decode(ids + [EOS_ID] + ids) == text  # stops at EOS
+      assert tok.decode(ids + [PAD_ID] * 3) == text
 
 
 def test_word_tokenizer_unknown_words_save_load(tmp_path):
@@ -1025,7 +1026,7 @@ def test_word_tokenizer_unknown_words_save_load(tmp_path):
   assert tok.words[:3] == ["<pad>", "</s>", "<unk>"]
   assert tok.words[3:6] == ["the", ".", "Put"]  # by count (4, 2, 2), then by string
   ids = tok.encode("Put the zebra on the shelf.")
-  assert ids[2] == tokenizers.UNK_ID and ids.count(tokenizers.UNK_ID) == 1
+  assert ids[2] == UNK_ID and ids.count(UNK_ID) == 1
   assert tok.decode(ids) == "Put the <unk> on the shelf."
   assert tok.encode_batch(["the mug", "shelf"]) == [tok.encode("the mug"), tok.encode("shelf")]
   path = str(tmp_path / "w" / "words.json")
@@ -1050,9 +1051,9 @@ def test_sentencepiece_round_trip_and_ids(synthetic_data, synthetic_alfred, spm)
   batch = spm.encode_batch(texts)
   for text, ids in zip(texts, batch):
     assert ids == spm.encode(text)
-    assert all(i > tokenizers.UNK_ID for i in ids)
+    assert all(i > UNK_ID for i in ids)
     assert spm.decode(ids) == text
-    assert spm.decode(ids + [tokenizers.EOS_ID, 5, 6]) == text
+    assert spm.decode(ids + [EOS_ID, 5, 6]) == text
   with pytest.raises(tokenizers.TokenizerError, match="not found"):
     tokenizers.load_tokenizer(str(synthetic_data.data_dir) + "/nope.model")
   with pytest.raises(tokenizers.TokenizerError, match="pass data_dir"):
@@ -1102,7 +1103,7 @@ def test_check_tokenizer_accepts_a_plausible_vocabulary(tmp_path):
   ids = tok.encode("w5 w17 w1100")
   assert ids == [8, 20, 1103]
   assert tok.encode_batch(["w5", "w6 w7"]) == [[8], [9, 10]]
-  assert tok.decode(ids + [tokenizers.EOS_ID, 30]) == "w5 w17 w1100"
+  assert tok.decode(ids + [EOS_ID, 30]) == "w5 w17 w1100"
 
 
 # ----------------------------------------------------------------------------- length-grouped batches

@@ -5,6 +5,7 @@ form of the compiled dots (and, for dropout, the random stream) may differ.
 """
 
 import dataclasses
+import functools
 import re
 
 import jax
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 
 from alfsum_jax.models import fast_ops
-from alfsum_jax.models.t5 import T5, T5Config, init_params
+from alfsum_jax.models.t5 import T5, T5Config, param_shapes
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -29,10 +30,24 @@ def _plain_dense(x, kernel, kernel_transposed):
   return jnp.einsum("...i,oi->...o" if kernel_transposed else "...i,io->...o", x, kernel)
 
 
-@pytest.mark.parametrize("kernel_transposed", [False, True])
-@pytest.mark.parametrize("shape", [(3, 5, 16, 8), (2, 7, 8, 40)], ids=["wide_in", "wide_out"])
-def test_dense_float32_forward_bitwise_and_grads_match_autodiff(kernel_transposed, shape):
+def _grads(fn, *args):
+  """jax.grad of fn over all of ``args``, jitted (one program, not one per op)."""
+  return jax.jit(jax.grad(fn, tuple(range(len(args)))))(*args)
+
+
+# (shape [B, T, I, O], kernel_transposed, weight-gradient plan): the four backward forms.
+DENSE_CASES = [
+  ((3, 5, 16, 8), False, "x"),
+  ((3, 5, 16, 8), True, "dy"),
+  ((3, 8, 64, 4), False, "dy"),  # many tokens, wide input: dy^T x, then transposed
+  ((3, 8, 4, 64), True, "x"),  # many tokens, wide output, kernel [O, I]: x^T dy, transposed
+]
+
+
+@pytest.mark.parametrize(("shape", "kernel_transposed", "plan"), DENSE_CASES)
+def test_dense_float32_forward_bitwise_and_grads_match_autodiff(shape, kernel_transposed, plan):
   b, t, d_in, d_out = shape
+  assert fast_ops.weight_grad_plan(b * t, d_in, d_out, 4, kernel_transposed) == plan
   x = _rand((b, t, d_in), 0)
   kernel = _rand((d_out, d_in) if kernel_transposed else (d_in, d_out), 1)
   cot = _rand((b, t, d_out), 2)
@@ -44,10 +59,10 @@ def test_dense_float32_forward_bitwise_and_grads_match_autodiff(kernel_transpose
   def loss(fn):
     return lambda x, k: jnp.sum(fn(x, k) * cot)
 
-  g_ours = jax.grad(
-    loss(lambda x, k: fast_ops.dense(x, k, kernel_transposed=kernel_transposed)), (0, 1)
-  )(x, kernel)
-  g_ref = jax.grad(loss(lambda x, k: _plain_dense(x, k, kernel_transposed)), (0, 1))(x, kernel)
+  g_ours = _grads(
+    loss(lambda x, k: fast_ops.dense(x, k, kernel_transposed=kernel_transposed)), x, kernel
+  )
+  g_ref = _grads(loss(lambda x, k: _plain_dense(x, k, kernel_transposed)), x, kernel)
   for a, r in zip(g_ours, g_ref):
     assert a.shape == r.shape and a.dtype == r.dtype
     np.testing.assert_allclose(np.asarray(a), np.asarray(r), rtol=1e-5, atol=1e-5)
@@ -73,10 +88,10 @@ def test_dense_bfloat16_accumulates_in_float32_and_returns_param_dtype_grads():
   )
   assert ours.dtype == F32
   np.testing.assert_array_equal(np.asarray(ours), np.asarray(ref))
-  gx, gk = jax.grad(
-    lambda x, k: jnp.sum(fast_ops.dense(x, k, dtype=BF16, out_dtype=F32) ** 2), (0, 1)
-  )(x, kernel)
-  rx, rk = jax.grad(lambda x, k: jnp.sum(_plain_dense(x, k, False) ** 2), (0, 1))(x, kernel)
+  gx, gk = _grads(
+    lambda x, k: jnp.sum(fast_ops.dense(x, k, dtype=BF16, out_dtype=F32) ** 2), x, kernel
+  )
+  rx, rk = _grads(lambda x, k: jnp.sum(_plain_dense(x, k, False) ** 2), x, kernel)
   assert gx.dtype == F32 and gk.dtype == F32  # f32 master params get f32 grads
   # bf16 operands: ~3 significant digits.
   np.testing.assert_allclose(
@@ -133,10 +148,8 @@ def test_bmm_matches_matmul_and_its_autodiff(transpose_b):
     rtol=1e-6,
     atol=1e-6,
   )
-  g = jax.grad(lambda a, b: jnp.sum(fast_ops.bmm(a, b, transpose_b=transpose_b) * cot), (0, 1))(
-    a, b
-  )
-  r = jax.grad(lambda a, b: jnp.sum(ref(a, b) * cot), (0, 1))(a, b)
+  g = _grads(lambda a, b: jnp.sum(fast_ops.bmm(a, b, transpose_b=transpose_b) * cot), a, b)
+  r = _grads(lambda a, b: jnp.sum(ref(a, b) * cot), a, b)
   for x, y in zip(g, r):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
@@ -146,8 +159,8 @@ def test_add_broadcast_gradient_sums_the_leading_axis():
   bias = _rand((1, 3, 4, 6), 11)
   cot = _rand((5, 3, 4, 6), 12)
   np.testing.assert_array_equal(np.asarray(fast_ops.add_broadcast(x, bias)), np.asarray(x + bias))
-  g = jax.grad(lambda x, b: jnp.sum(fast_ops.add_broadcast(x, b) * cot), (0, 1))(x, bias)
-  r = jax.grad(lambda x, b: jnp.sum((x + b) * cot), (0, 1))(x, bias)
+  g = _grads(lambda x, b: jnp.sum(fast_ops.add_broadcast(x, b) * cot), x, bias)
+  r = _grads(lambda x, b: jnp.sum((x + b) * cot), x, bias)
   for a, e in zip(g, r):
     assert a.shape == e.shape
     np.testing.assert_allclose(np.asarray(a), np.asarray(e), rtol=1e-5, atol=1e-5)
@@ -192,13 +205,14 @@ def test_dropout_edge_rates():
   assert fast_ops.keep_threshold(0.5) == 2**31
 
 
+# One layer per stack: the fast paths are per layer, and compile time grows with depth.
 TINY = dict(
   vocab_size=64,
   d_model=32,
   d_kv=8,
   d_ff=48,
-  num_layers=2,
-  num_decoder_layers=2,
+  num_layers=1,
+  num_decoder_layers=1,
   num_heads=4,
   dropout_rate=0.0,
 )
@@ -213,32 +227,47 @@ def _batch(seed=0):
   }
 
 
-@pytest.mark.parametrize("ffn", ["relu", "gated-gelu"])
-@pytest.mark.parametrize("tied", [True, False])
-def test_t5_fast_matmul_equals_plain_path_logits_and_grads(ffn, tied):
-  plain_cfg = T5Config(
-    **TINY, feed_forward_proj=ffn, tie_word_embeddings=tied, fast_matmul=False, fast_dropout=False
-  )
+def _random_params(cfg, seed=0):
+  """Normal parameters, std fan_in**-0.5 (norm scales 1), drawn with numpy: no compiled init."""
+  rng = np.random.default_rng(seed)
+
+  def draw(s):
+    if len(s.shape) == 1:
+      return jnp.ones(s.shape, s.dtype)
+    return jnp.asarray(rng.normal(scale=s.shape[0] ** -0.5, size=s.shape), s.dtype)
+
+  return jax.tree.map(draw, param_shapes(cfg))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _losses_and_grads(cfgs, params, batch):
+  """value_and_grad of the token cross-entropy under each config (one program)."""
+
+  def loss(cfg, p):
+    logits = T5(cfg).apply({"params": p}, batch, deterministic=True)
+    logp = jax.nn.log_softmax(logits)
+    return -jnp.mean(jnp.take_along_axis(logp, batch["decoder_target_tokens"][..., None], -1))
+
+  return [jax.value_and_grad(functools.partial(loss, cfg))(params) for cfg in cfgs]
+
+
+def test_t5_fast_matmul_equals_plain_path_logits_and_grads():
+  """Every fast_ops path of T5 in one model: grouped q/k/v, k/v and wi_0/wi_1 matmuls
+  (gated), single projections (q of cross-attention, o, wo), the head-major attention
+  bmm and bias add, and the tied embedding as output layer (kernel_transposed). The
+  untied LM head is a plain fast_ops.dense (test_t5.py checks its logits)."""
+  plain_cfg = T5Config(**TINY, feed_forward_proj="gated-gelu", tie_word_embeddings=True)
+  assert not plain_cfg.fast_matmul  # the default: XLA's plain kernels
   fast_cfg = dataclasses.replace(plain_cfg, fast_matmul=True)
-  params = init_params(plain_cfg, jax.random.PRNGKey(0))
   # Same parameter tree either way (checkpoints are interchangeable).
-  fast_params = init_params(fast_cfg, jax.random.PRNGKey(0))
-  assert jax.tree.structure(params) == jax.tree.structure(fast_params)
+  assert jax.tree.structure(param_shapes(plain_cfg)) == jax.tree.structure(param_shapes(fast_cfg))
+  params = _random_params(plain_cfg)
   batch = _batch()
-
-  def loss(cfg):
-    def f(p):
-      logits = T5(cfg).apply({"params": p}, batch, deterministic=True)
-      logp = jax.nn.log_softmax(logits)
-      return -jnp.mean(jnp.take_along_axis(logp, batch["decoder_target_tokens"][..., None], -1))
-
-    return f
-
-  l_plain, g_plain = jax.value_and_grad(loss(plain_cfg))(params)
-  l_fast, g_fast = jax.value_and_grad(loss(fast_cfg))(params)
+  (l_plain, g_plain), (l_fast, g_fast) = _losses_and_grads((plain_cfg, fast_cfg), params, batch)
   np.testing.assert_allclose(float(l_fast), float(l_plain), rtol=1e-6)
   for path, a in jax.tree_util.tree_leaves_with_path(g_fast):
     b = _get(g_plain, path)
+    assert float(jnp.max(jnp.abs(b))) > 0, jax.tree_util.keystr(path)
     np.testing.assert_allclose(
       np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path)
     )
@@ -251,21 +280,22 @@ def _get(tree, path):
 
 
 def test_t5_fast_dropout_is_a_dropout():
-  cfg = T5Config(**{**TINY, "dropout_rate": 0.3})
-  assert cfg.fast_dropout
-  params = init_params(cfg, jax.random.PRNGKey(0))
+  cfg = T5Config(**{**TINY, "dropout_rate": 0.3}, fast_dropout=True)
+  assert cfg.with_kernels("cpu").fast_dropout and not cfg.with_kernels("xla").fast_dropout
+  params = _random_params(cfg)
   batch = _batch()
   model = T5(cfg)
-  det = model.apply({"params": params}, batch, deterministic=True)
-  a = model.apply(
-    {"params": params}, batch, deterministic=False, rngs={"dropout": jax.random.PRNGKey(1)}
-  )
-  a2 = model.apply(
-    {"params": params}, batch, deterministic=False, rngs={"dropout": jax.random.PRNGKey(1)}
-  )
-  b = model.apply(
-    {"params": params}, batch, deterministic=False, rngs={"dropout": jax.random.PRNGKey(2)}
-  )
+  variables = {"params": params}
+
+  @jax.jit
+  def run(keys):
+    train = jax.vmap(
+      lambda k: model.apply(variables, batch, deterministic=False, rngs={"dropout": k})
+    )(keys)
+    return model.apply(variables, batch, deterministic=True), train
+
+  key = jax.random.PRNGKey
+  det, (a, a2, b) = run(jnp.stack([key(1), key(1), key(2)]))
   np.testing.assert_array_equal(np.asarray(a), np.asarray(a2))
   assert not np.allclose(np.asarray(a), np.asarray(b))
   assert not np.allclose(np.asarray(a), np.asarray(det))

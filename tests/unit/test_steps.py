@@ -1,28 +1,13 @@
-"""The shared train/eval steps, the optimizers and schedules, the FLOP count, and sharding.
+"""The shared train/eval steps, the optimizers and schedules, and the FLOP count.
 
 Hand computations (numpy loops over tiny logits, closed-form schedules) and
-XLA's own FLOP count are the references, never the code under test. The
-multi-device test runs this file as a script in subprocesses, because the
-fake-device flag (``--xla_force_host_platform_device_count``) must be set
-before JAX initialises:
-
-    XLA_FLAGS=--xla_force_host_platform_device_count=8 python tests/test_steps.py multidevice --meshes 8x1,4x2
-
-No matmul-precision flag is set: CPU float32 dots are float32 (the losses come
-out identical with ``jax_default_matmul_precision=highest``); the 1e-5 slack is
-for the different summation order of the cross-device reductions.
+XLA's own FLOP count are the references, never the code under test. One device
+against eight (data parallel and FSDP) is tests/integration/test_sharding.py.
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
-import json
 import math
-import os
-import subprocess
-import sys
-import time
 
 import flax.linen as nn
 import jax
@@ -30,26 +15,19 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+import support
 
-from alfsum_jax import config_lib, flops, optim, sharding, steps
-from alfsum_jax.models import registry, t5
+from alfsum_jax import config_lib, optim, steps
+from alfsum_jax.models import registry, rnn, t5
 
-STEPS = 5  # train steps compared across device counts
 GLOBAL_BATCH = 16
-VOCAB = 512  # the embedding is big enough (512 x 64) to be FSDP-sharded
+VOCAB = 512
 TOL = 1e-5
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
-
-# ----------------------------------------------------------------------------- shared setup
-# (module level, used by the tests and by the subprocess helper)
 
 
 def tiny_t5_config(dropout_rate: float = 0.1, vocab_size: int = VOCAB):
-  """``configs/t5.py:smoke``'s T5 (the 'tiny' preset), with d_ff 256 so that the MLP kernels
-  (64 x 256 = 2**14 entries) are large enough for ``sharding.param_spec`` to shard them too."""
-  sizes = dict(registry.T5_PRESETS["tiny"], d_ff=256)
-  return t5.T5Config(vocab_size=vocab_size, dropout_rate=dropout_rate, **sizes)
+  """``configs/t5.py:smoke``'s T5 (the 'tiny' size)."""
+  return t5.T5Config.from_size("tiny", vocab_size=vocab_size, dropout_rate=dropout_rate)
 
 
 def make_batches(
@@ -92,58 +70,6 @@ def base_optimizer_config(**overrides):
   cfg = config_lib.base_config().optimizer
   cfg.update(overrides)
   return cfg
-
-
-def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) -> dict:
-  """``num_steps`` train steps of the tiny T5 on a (data, fsdp) mesh, jitted as train.py does."""
-  # Gated GELU, not ReLU: with a kinked activation a pre-activation within
-  # rounding of 0 can flip between reduction orders, and Adam turns that flip
-  # into a full-size update difference within a few steps (measured: 1e-4 in
-  # an MLP kernel after 3 steps, 4e-4 relative in the grad norm after 5), which
-  # would hide the rounding-level agreement this comparison is about.
-  module = t5.T5(dataclasses.replace(tiny_t5_config(), feed_forward_proj="gated-gelu"))
-  tx, lr_fn = optim.make_optimizer(base_optimizer_config(warmup_steps=2, learning_rate=3e-3), 20)
-  mesh = sharding.make_mesh(mesh_data, mesh_fsdp, devices=jax.devices()[: mesh_data * mesh_fsdp])
-  batches = make_batches(num_steps)
-  rng = jax.random.PRNGKey(0)
-
-  def init_fn(rng):
-    return steps.init_state(module, tx, batches[0], rng)
-
-  abstract = jax.eval_shape(init_fn, rng)
-  state_shardings = sharding.state_shardings(abstract, mesh)
-  batch_sharding, repl = sharding.batch_sharding(mesh), sharding.replicated(mesh)
-  state = jax.jit(init_fn, out_shardings=state_shardings)(rng)
-  train_step = jax.jit(
-    steps.make_train_step(module, tx, learning_rate_fn=lr_fn),
-    in_shardings=(state_shardings, batch_sharding, repl),
-    out_shardings=(state_shardings, repl),
-    donate_argnums=0,
-  )
-  sharded_leaves = [
-    jax.tree_util.keystr(path)
-    for path, s in jax.tree_util.tree_leaves_with_path(state_shardings.params)
-    if "fsdp" in tuple(s.spec)
-  ]
-  losses, grad_norms = [], []
-  for batch in batches:
-    state, metrics = train_step(state, sharding.global_batch(batch, mesh), jax.random.PRNGKey(1))
-    metrics = jax.device_get(metrics)
-    losses.append(float(metrics["loss"]))
-    grad_norms.append(float(metrics["grad_norm"]))
-  embedding = state.params["shared"]["embedding"]
-  return {
-    "mesh": {"data": mesh_data, "fsdp": mesh_fsdp},
-    "devices": len(mesh.devices.flat),
-    "losses": losses,
-    "grad_norms": grad_norms,
-    "sharded_param_leaves": sharded_leaves,
-    "embedding_devices": len(embedding.sharding.device_set),
-    "embedding_shard_shape": list(embedding.addressable_shards[0].data.shape),
-    "param_abs_sum": float(
-      sum(np.abs(np.asarray(x, np.float64)).sum() for x in jax.tree.leaves(state.params))
-    ),
-  }
 
 
 # ---- loss: a numpy hand computation over tiny logits
@@ -321,73 +247,6 @@ def test_accumulation_rejects_an_indivisible_batch(tiny_t5_no_dropout):
     )
 
 
-# ---- 1 device vs 8 fake CPU devices (data parallel and FSDP)
-
-
-def _start_helper(device_count: int, meshes: str) -> subprocess.Popen:
-  env = dict(
-    os.environ,
-    JAX_PLATFORMS="cpu",
-    HF_HUB_OFFLINE="1",
-    XLA_FLAGS=f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} --xla_force_host_platform_device_count={device_count}",
-  )
-  env["PYTHONPATH"] = os.pathsep.join(filter(None, [REPO_ROOT, env.get("PYTHONPATH")]))
-  return subprocess.Popen(
-    [sys.executable, os.path.abspath(__file__), "multidevice", "--meshes", meshes],
-    env=env,
-    cwd=REPO_ROOT,
-    stdout=subprocess.PIPE,
-    stderr=subprocess.PIPE,
-    text=True,
-  )
-
-
-def _helper_result(proc: subprocess.Popen, device_count: int) -> dict:
-  stdout, stderr = proc.communicate(timeout=900)
-  assert proc.returncode == 0, (
-    f"helper failed ({proc.returncode}):\n{stdout[-3000:]}\n{stderr[-5000:]}"
-  )
-  [line] = [l for l in stdout.splitlines() if l.startswith("RESULT ")]
-  result = json.loads(line[len("RESULT ") :])
-  assert result["device_count"] == device_count
-  return result
-
-
-def test_one_device_and_eight_devices_give_the_same_losses():
-  start = time.perf_counter()
-  # The same helper script twice, concurrently: 1 CPU device, and 8 fake ones (two meshes).
-  procs = {1: _start_helper(1, "1x1"), 8: _start_helper(8, "8x1,4x2")}
-  try:
-    [single] = _helper_result(procs[1], 1)["runs"]
-    data_parallel, fsdp = _helper_result(procs[8], 8)["runs"]
-  finally:
-    for proc in procs.values():
-      if proc.poll() is None:
-        proc.kill()
-        proc.wait()
-  elapsed = time.perf_counter() - start
-  assert data_parallel["devices"] == fsdp["devices"] == 8 and single["devices"] == 1
-  # FSDP really shards: the embedding is split over the 2 fsdp devices of each data row.
-  assert not data_parallel["sharded_param_leaves"]
-  assert "['shared']['embedding']" in fsdp["sharded_param_leaves"]
-  assert any("mlp" in leaf for leaf in fsdp["sharded_param_leaves"]), fsdp["sharded_param_leaves"]
-  assert fsdp["embedding_shard_shape"] == [VOCAB // 2, 64]
-  assert single["losses"][-1] < single["losses"][0]  # it trains
-  report = {}
-  for name, run in (("data=8", data_parallel), ("data=4,fsdp=2", fsdp)):
-    loss_diff = float(np.max(np.abs(np.subtract(run["losses"], single["losses"]))))
-    report[name] = loss_diff
-    assert loss_diff < TOL, f"{name}: losses {run['losses']} vs 1 device {single['losses']}"
-    np.testing.assert_allclose(run["grad_norms"], single["grad_norms"], rtol=1e-4, err_msg=name)
-    np.testing.assert_allclose(
-      run["param_abs_sum"], single["param_abs_sum"], rtol=1e-5, err_msg=name
-    )
-  print(
-    f"\n1 vs 8 devices, {STEPS} steps, max |loss diff|: {report}; losses {single['losses']}; "
-    f"{elapsed:.1f} s"
-  )
-
-
 # ---- optimizers and schedules
 
 
@@ -487,7 +346,7 @@ def test_unknown_optimizer_and_schedule_raise():
 
 def _xla_flops(fn, *args) -> float:
   analysis = jax.jit(fn).lower(*args).compile().cost_analysis()
-  if isinstance(analysis, (list, tuple)):
+  if isinstance(analysis, list | tuple):
     analysis = analysis[0] if analysis else None
   if not analysis or "flops" not in analysis:
     pytest.skip("XLA's cost_analysis() gives no 'flops' on this backend")
@@ -537,10 +396,12 @@ def test_t5_flops_match_xla_cost_analysis(case):
     "params"
   ]
   xla = _xla_flops(lambda p, b: module.apply({"params": p}, b, deterministic=True), params, batch)
-  ours = flops.t5_forward_flops(cfg, batch_size, src, tgt)
+  ours = t5.forward_flops(cfg, batch_size, src, tgt)
   # The analytic count has only the matmuls; XLA also counts the element-wise work.
   assert (1 - tol) * xla <= ours <= 1.001 * xla, f"{case}: analytic {ours:.4g} vs XLA {xla:.4g}"
-  step_flops = flops.train_step_flops(module, {k: v.shape for k, v in batch.items()})
+  step_flops = registry.train_step_flops(
+    registry.family("t5"), module, {k: v.shape for k, v in batch.items()}
+  )
   assert step_flops == 3 * ours
   if case == "matmul_heavy":
     tx = optax.sgd(0.1)
@@ -551,30 +412,11 @@ def test_t5_flops_match_xla_cost_analysis(case):
     )
 
 
-# ----------------------------------------------------------------------------- the subprocess helper
-
-
-def _main(argv: list[str]) -> None:
-  parser = argparse.ArgumentParser()
-  parser.add_argument("what", choices=["multidevice"])
-  parser.add_argument("--meshes", default="1x1", help="comma-separated DATAxFSDP meshes")
-  args = parser.parse_args(argv)
-  out = [run_sharded_steps(*map(int, m.split("x"))) for m in args.meshes.split(",")]
-  print("RESULT " + json.dumps({"device_count": jax.device_count(), "runs": out}))
-
-
-if __name__ == "__main__":
-  _main(sys.argv[1:])
-
-
 # ---- model state (batch norm statistics) through the shared step
 
 
 def test_batch_norm_statistics_are_carried_by_the_shared_step():
-  from alfsum_jax.data import features
-  from alfsum_jax.models import rnn
-
-  batch = features.make_learnable_batch(8, channels=16, seed=0)
+  batch = support.make_learnable_batch(8, channels=16, height=2, width=2, seed=0)
   cfg = rnn.RNNConfig(
     vocab_size=16,
     conv_channels=(8, 4),

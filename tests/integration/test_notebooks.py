@@ -18,12 +18,13 @@ import time
 
 import nbformat
 import pytest
+import support
 
 nbclient = pytest.importorskip(
   "nbclient", reason="nbclient is in the 'test' extra: pip install -e '.[test]'"
 )
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = str(support.REPO_ROOT)
 COLABS = os.path.join(REPO_ROOT, "colabs")
 ORDER = ("quickstart.ipynb", "explore_alfred.ipynb", "summarize.ipynb")
 TINY = {

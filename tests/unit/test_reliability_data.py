@@ -28,9 +28,13 @@ read (it is rejected, "Permission denied", when the tests run as another user).
 **Feature files** (``preprocess --features``): ``FEATURE_CORPUS``, including pickles whose
 ``__reduce__`` would create a marker file: the marker must not appear.
 
-**Configs**: unknown keys and wrong types through ``python -m alfsum_jax.main`` (subprocesses), and
-impossible values, which ``config_lib.validate_config`` names before the workdir is created or
-anything is compiled.
+**Configs**: impossible values, which ``experiment.validate_config`` names before the workdir is
+created or anything is compiled, and the ``key=value`` arguments of config files
+(``config_lib.parse_arg``).
+
+Everything here runs in this process; the same inputs through the command lines
+(``python -m alfsum_jax.data.preprocess`` / ``alfsum_jax.main``) are in
+tests/integration/test_cli_errors.py.
 """
 
 from __future__ import annotations
@@ -44,17 +48,17 @@ import os
 import pathlib
 import pickle
 import re
-import subprocess
-import sys
 import tarfile
 import time
 
+import ml_collections
 import numpy as np
 import pytest
 
+from alfsum_jax import config_lib, experiment
 from alfsum_jax.data import alfred, features, frames, preprocess, shards, views
+from alfsum_jax.models import registry, t5
 
-REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
 NUM_REAL = 4
 TRAJ = alfred.TRAJ_FILE
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
@@ -1216,43 +1220,6 @@ def test_fail_stops_at_the_first_of_two_bad_files_and_writes_no_manifest(corpus,
   assert not (out / "manifest.json").exists()
 
 
-def test_fail_on_the_command_line(corpus, tmp_path):
-  split_file, _ = _fail_split_file(corpus, tmp_path, "low_idx_negative", "no_plan")
-  out = tmp_path / "out"
-  proc = subprocess.run(
-    [
-      sys.executable,
-      "-m",
-      "alfsum_jax.data.preprocess",
-      "--alfred_root",
-      str(corpus.ctx.root),
-      "--split_file",
-      split_file,
-      "--out",
-      str(out),
-      "--splits",
-      "train",
-      "--on_error",
-      "fail",
-      "--spm_vocab_size",
-      "0",
-    ],
-    cwd=REPO_ROOT,
-    env=dict(os.environ, HF_HUB_OFFLINE="1"),
-    capture_output=True,
-    text=True,
-    timeout=300,
-    check=False,
-  )
-  assert proc.returncode == 2, proc.stderr[-3000:]
-  path = corpus.path("train", corpus.by_variant["low_idx_negative"][0][0])
-  assert f"error: {path}: field 'images[5].low_idx': -1 out of range" in proc.stderr, proc.stderr[
-    -3000:
-  ]
-  assert "Traceback" not in proc.stderr
-  assert not (out / "manifest.json").exists()
-
-
 # ============================================================================= feature files
 
 
@@ -1617,95 +1584,9 @@ def test_feature_files_fail_stops_at_the_first_bad_file(feature_corpus, tmp_path
 # ============================================================================= configs
 
 
-def _main(
-  *args: str, env_extra: dict | None = None, timeout: int = 300
-) -> subprocess.CompletedProcess:
-  env = dict(
-    os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu", JAX_LOG_COMPILES="1", **(env_extra or {})
-  )
-  return subprocess.run(
-    [sys.executable, "-m", "alfsum_jax.main", *args],
-    cwd=REPO_ROOT,
-    env=env,
-    capture_output=True,
-    text=True,
-    timeout=timeout,
-    check=False,
-  )
-
-
-FLAG_ERRORS = {  # override -> what stderr must say (config_flags rejects these while parsing flags)
-  "--config.data.batch_sise=4": ["batch_sise", 'Did you mean "batch_size"'],
-  "--config.modle.name=t5": ["modle", 'Did you mean "model"'],
-  "--config.optimizer.learnig_rate=1e-3": ["learnig_rate", 'Did you mean "learning_rate"'],
-  "--config.num_train_steps=abc": ["--config.num_train_steps=abc", "invalid literal for int()"],
-  "--config.data.batch_size=2.5": ["--config.data.batch_size=2.5", "invalid literal for int()"],
-  "--config.optimizer.learning_rate=fast": [
-    "--config.optimizer.learning_rate=fast",
-    "could not convert",
-  ],
-  "--config.async_checkpoints=maybe": ["--config.async_checkpoints=maybe", "Non-boolean argument"],
-}
-
-
-@pytest.mark.parametrize("override", sorted(FLAG_ERRORS))
-def test_unknown_key_or_wrong_type_on_the_command_line(override, tmp_path):
-  workdir = tmp_path / "never"
-  start = time.perf_counter()
-  proc = _main("--config", "configs/t5.py:smoke", override, "--workdir", str(workdir))
-  assert proc.returncode != 0
-  for text in FLAG_ERRORS[override]:
-    assert text in proc.stderr, proc.stderr[-2000:]
-  assert not workdir.exists()
-  assert "Compiling" not in proc.stderr
-  print(f"\n{override}: rejected in {time.perf_counter() - start:.1f} s")
-
-
-def test_impossible_sizes_on_the_command_line_fail_before_compiling(tmp_path):
-  """One run, several impossible values: one error names them all; nothing compiled or created."""
-  workdir = tmp_path / "never"
-  proc = _main(
-    "--config",
-    "configs/t5.py:smoke",
-    "--workdir",
-    str(workdir),
-    "--config.data.batch_size=3",
-    "--config.model.t5.num_heads=-4",
-    "--config.data.source_buckets=(64,32)",
-    "--config.data.source_view=pdl",
-    "--config.checkpoint_every=0",
-    env_extra={
-      "XLA_FLAGS": f"{os.environ.get('ALFSUM_TEST_XLA_FLAGS', '')} "
-      "--xla_force_host_platform_device_count=2"
-    },
-  )
-  assert proc.returncode != 0
-  tail = proc.stderr[-3000:]
-  assert "ConfigError: invalid config (5 problems)" in tail, tail
-  for text in (
-    "config.data.batch_size=3: not divisible by the 2 devices",
-    "config.model.t5.num_heads=-4",
-    "config.data.source_buckets=(64, 32): expected strictly increasing",
-    "config.data.source_view='pdl': expected one of",
-    "config.checkpoint_every=0: expected an integer >= 1",
-  ):
-    assert text in tail, tail
-  assert "Compiling" not in proc.stderr
-  assert not workdir.exists()
-
-
 def _smoke_config():
-  import importlib.util
-
-  from alfsum_jax import config_lib
-
-  spec = importlib.util.spec_from_file_location(
-    "t5_config_for_validation", REPO_ROOT / "configs" / "t5.py"
-  )
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  config = module.get_config("smoke")
-  config_lib.validate_config(config)  # the baseline is valid
+  config = config_lib.load_config_file("configs/t5.py:smoke")
+  experiment.validate_config(config)  # the baseline is valid
   return config
 
 
@@ -1713,15 +1594,16 @@ def impossible_values(devices: int) -> dict:
   """dotted key -> (value, what the error must say), for a run on ``devices`` devices."""
   return {
     "data.batch_size": (0, "config.data.batch_size=0: expected an integer >= 1"),
-    "model.t5.num_heads": (-1, "config.model.t5.num_heads=-1: expected an integer >= 0"),
-    "model.t5.d_model": (-64, "config.model.t5.d_model=-64: expected an integer >= 0"),
-    "model.t5.preset": ("huge", "config.model.t5.preset='huge': expected one of"),
+    "model.t5.num_heads": (-1, "config.model.t5.num_heads=-1: expected an integer >= 1"),
+    "model.t5.d_model": (-64, "config.model.t5.d_model=-64: expected an integer >= 1"),
+    "model.t5.size": ("huge", "config.model.t5.size='huge': expected one of"),
     "model.t5.dropout_rate": (
       1.5,
       "config.model.t5.dropout_rate=1.5: expected a finite number in [0, 1)",
     ),
     "model.t5.dtype": ("float8", "config.model.t5.dtype='float8': expected one of"),
     "model.name": ("gpt", "config.model.name='gpt': expected one of"),
+    "model.kernels": ("gpu", "config.model.kernels='gpu': expected one of"),
     "data.source_buckets": (
       (64, 64),
       "config.data.source_buckets=(64, 64): expected strictly increasing",
@@ -1778,7 +1660,7 @@ def _must_not_run(*args, **kwargs):
 def test_impossible_value_is_named_before_anything_is_built(key, tmp_path, monkeypatch):
   import jax
 
-  from alfsum_jax import config_lib, train
+  from alfsum_jax import train
 
   config = _smoke_config()
   value, fragment = impossible_values(jax.device_count())[key]
@@ -1786,34 +1668,132 @@ def test_impossible_value_is_named_before_anything_is_built(key, tmp_path, monke
   for name in ("jit", "eval_shape"):
     monkeypatch.setattr(train.jax, name, _must_not_run)
   monkeypatch.setattr(train, "check_workdir", _must_not_run)
+  monkeypatch.setattr(train.experiment, "build", _must_not_run)
   workdir = tmp_path / "never"
-  with pytest.raises(config_lib.ConfigError) as info:
+  with pytest.raises(experiment.ConfigError) as info:
     train.train_and_evaluate(config, str(workdir))
   assert fragment in str(info.value), str(info.value)
   assert not workdir.exists()
 
 
-def test_batch_not_divisible_by_the_device_count(monkeypatch):
-  from alfsum_jax import config_lib
-
-  config = _smoke_config()  # batch 8
-  config_lib.validate_config(config, device_count=4, process_count=2)
-  with pytest.raises(config_lib.ConfigError, match=r"batch_size=8: not divisible by the 3 devices"):
-    config_lib.validate_config(config, device_count=3, process_count=1)
-  with pytest.raises(
-    config_lib.ConfigError, match=r"batch_size=8: not divisible by the 3 processes"
-  ):
-    config_lib.validate_config(config, device_count=24, process_count=3)
-
-
-def test_zero_model_sizes_mean_the_preset():
-  """``num_heads=0`` (and the other sizes) is the documented 'take the preset' value, not an error."""
-  from alfsum_jax import config_lib
-  from alfsum_jax.models import registry
-
+def test_several_impossible_values_are_named_in_one_error():
   config = _smoke_config()
-  config.model.t5.num_heads = 0
-  config_lib.validate_config(config)
-  assert (
-    registry.t5_config(config.model.t5, 100).num_heads == registry.T5_PRESETS["tiny"]["num_heads"]
+  for key in ("data.batch_size", "model.t5.num_heads", "optimizer.name"):
+    _set_key(config, key, impossible_values(1)[key][0])
+  with pytest.raises(experiment.ConfigError, match=r"invalid config \(3 problems\)") as info:
+    experiment.validate_config(config, device_count=1, process_count=1)
+  for key in ("data.batch_size", "model.t5.num_heads", "optimizer.name"):
+    assert impossible_values(1)[key][1] in str(info.value)
+
+
+def test_batch_not_divisible_by_the_device_count():
+  config = _smoke_config()  # batch 8
+  experiment.validate_config(config, device_count=4, process_count=2)
+  with pytest.raises(experiment.ConfigError, match=r"batch_size=8: not divisible by the 3 devices"):
+    experiment.validate_config(config, device_count=3, process_count=1)
+  with pytest.raises(
+    experiment.ConfigError, match=r"batch_size=8: not divisible by the 3 processes"
+  ):
+    experiment.validate_config(config, device_count=24, process_count=3)
+
+
+def test_pretrained_size_needs_init_from():
+  config = _smoke_config()
+  config.model.t5.size = registry.PRETRAINED
+  with pytest.raises(
+    experiment.ConfigError,
+    match="config.model.t5.size='pretrained': takes the shapes of init_from, which is not set",
+  ):
+    experiment.validate_config(config, device_count=1, process_count=1)
+
+
+def test_unset_model_sizes_mean_the_named_size():
+  """Shape fields are None unless overridden: None takes ``model.t5.size``'s value."""
+  config = _smoke_config()
+  cfg = config.model.t5
+  assert cfg.size == "tiny"
+  assert all(cfg[k] is None for k in t5.SHAPE_FIELDS)
+  tiny = t5.SIZES["tiny"]
+  built = registry.t5_config(cfg, 100, None, "xla")
+  assert (built.d_model, built.num_heads, built.d_ff) == (
+    tiny["d_model"],
+    tiny["num_heads"],
+    tiny["d_ff"],
   )
+  assert built.vocab_size == 100 and built.dropout_rate == cfg.dropout_rate
+  cfg.num_heads = 2  # an override replaces that field only
+  experiment.validate_config(config, device_count=1, process_count=1)
+  built = registry.t5_config(cfg, 100, None, "xla")
+  assert (built.num_heads, built.d_model) == (2, tiny["d_model"])
+
+
+def test_configs_saved_with_a_preset_and_zero_sizes_still_build():
+  """A run's config from before ``model.t5.size`` (``preset``; a size of 0 is the preset's) builds
+  the T5 that the same settings give now."""
+  saved = ml_collections.ConfigDict(
+    dict(
+      preset="tiny",
+      d_model=0,
+      d_kv=0,
+      d_ff=0,
+      num_layers=0,
+      num_decoder_layers=0,
+      num_heads=2,
+      dropout_rate=0.1,
+      feed_forward_proj="relu",
+      tie_word_embeddings=True,
+      dtype="float32",
+      param_dtype="float32",
+      scan_layers=False,
+      remat=False,
+    )
+  )
+  config = _smoke_config()
+  config.model.t5.num_heads = 2
+  now = registry.t5_config(config.model.t5, 100, None, "xla")
+  assert registry.t5_config(saved, 100, None, "xla") == now
+  assert (now.num_heads, now.d_model) == (2, t5.SIZES["tiny"]["d_model"])
+
+
+@pytest.mark.parametrize(
+  "arg, expected",
+  [
+    ("", False),
+    ("smoke", True),
+    ("smoke=1", True),
+    ("smoke=Yes", True),
+    ("smoke=TRUE", True),
+    ("smoke=0", False),
+    ("smoke=no", False),
+    ("smoke=False", False),
+  ],
+)
+def test_parse_arg_booleans(arg, expected):
+  assert config_lib.parse_arg(arg, smoke=False, size="small").smoke is expected
+
+
+@pytest.mark.parametrize("value", ["ture", "2", "on", "y", "none"])
+def test_parse_arg_rejects_a_boolean_that_is_no_boolean(value):
+  expected = f"config argument smoke='{value}': expected one of ['0', '1', 'false', 'no', 'true',"
+  with pytest.raises(ValueError, match=re.escape(expected)):
+    config_lib.parse_arg(f"smoke={value}", smoke=False)
+
+
+def test_parse_arg_rejects_unknown_keys_and_wrong_numbers():
+  with pytest.raises(KeyError, match="config argument 'smok' unknown"):
+    config_lib.parse_arg("smok", smoke=False)
+  with pytest.raises(ValueError, match="invalid literal for int"):
+    config_lib.parse_arg("steps=1e3", steps=10)
+  args = config_lib.parse_arg("steps=30,lr=0.5,name=x", steps=10, lr=1.0, name="")
+  assert (args.steps, args.lr, args.name) == (30, 0.5, "x")
+
+
+def test_load_config_file_gives_what_config_gives_main(tmp_path, monkeypatch):
+  monkeypatch.chdir(tmp_path)  # a relative path is also found in the checkout
+  config = config_lib.load_config_file("configs/t5.py:smoke")
+  assert config.model.t5.size == "tiny" and config.data.batch_size == 8
+  assert config_lib.load_config_file("configs/t5.py").model.t5.size == "small"
+  with pytest.raises(ValueError, match="smoke='ture'"):
+    config_lib.load_config_file("configs/t5.py:smoke=ture")
+  with pytest.raises(FileNotFoundError, match="configs/nope.py"):
+    config_lib.load_config_file("configs/nope.py:smoke")

@@ -25,10 +25,11 @@ import time
 
 import numpy as np
 import pytest
+import support
 
 from alfsum_jax.data import pipeline, tokenizers
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = str(support.REPO_ROOT)
 LAUNCH_DIR = os.path.join(REPO_ROOT, "launch")
 STEPS = 4
 COMPARED = (
@@ -155,8 +156,14 @@ def two_runs(synthetic_data, tmp_path_factory):
 
 
 def test_two_processes_really_ran_with_one_device_each(two_runs):
-  assert "mesh {'data': 2, 'fsdp': 1}; 2 cpu device(s), 2 process(es)" in two_runs["multi_out"]
-  assert "mesh {'data': 2, 'fsdp': 1}; 2 cpu device(s), 1 process(es)" in two_runs["single_out"]
+  assert (
+    "mesh {'data': 2, 'fsdp': 1}; 2 cpu device(s) (cpu kernels), 2 process(es)"
+    in two_runs["multi_out"]
+  )
+  assert (
+    "mesh {'data': 2, 'fsdp': 1}; 2 cpu device(s) (cpu kernels), 1 process(es)"
+    in two_runs["single_out"]
+  )
   logs = sorted(glob.glob(str(two_runs["root"] / "process_*.log")))
   assert [os.path.basename(p) for p in logs] == ["process_0.log", "process_1.log"]
   with open(logs[1]) as f:

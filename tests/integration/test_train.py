@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import glob
-import importlib.util
 import io
 import json
 import math
@@ -28,11 +27,20 @@ import jax
 import ml_collections
 import numpy as np
 import pytest
+import support
 
-from alfsum_jax import checkpointing, metric_writers, optim, runner, sharding, train
+from alfsum_jax import (
+  checkpointing,
+  config_lib,
+  experiment,
+  metric_writers,
+  runner,
+  sharding,
+  train,
+)
 from alfsum_jax.data import pipeline
 
-REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO_ROOT = str(support.REPO_ROOT)
 N = 3  # steps before the restart; the uninterrupted run has 2N
 METRIC_FIELDS = [
   f"{protocol}/{name}"
@@ -50,16 +58,6 @@ METRIC_FIELDS = [
 _GLOBAL_BATCH = sharding.global_batch
 
 
-def load_config(arg: str = "", path: str = "configs/t5.py") -> ml_collections.ConfigDict:
-  """``get_config(arg)`` of a config file, as ``--config path:arg`` gives it (unlocked)."""
-  spec = importlib.util.spec_from_file_location(
-    f"config_{abs(hash(path))}", os.path.join(REPO_ROOT, path)
-  )
-  module = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(module)
-  return module.get_config(arg or None)
-
-
 def synthetic_config(data_dir: str, **overrides) -> ml_collections.ConfigDict:
   """The smoke config, no periodic eval, a constant schedule (after warmup).
 
@@ -67,7 +65,7 @@ def synthetic_config(data_dir: str, **overrides) -> ml_collections.ConfigDict:
   then a restart with 2N would not be the same function as 2N steps. The
   crash test below restarts with the same ``num_train_steps`` instead.
   """
-  c = load_config(f"smoke,data_dir={data_dir}")
+  c = config_lib.load_config_file(f"configs/t5.py:smoke,data_dir={data_dir}")
   c.progress_bar = False
   c.optimizer.schedule = "constant"
   c.evals = ml_collections.ConfigDict()
@@ -122,7 +120,8 @@ def run_train(
       if recorder is not None:
         mp.setattr(train.sharding, "global_batch", recorder)
       for name, value in patches.items():
-        mp.setattr(train, name, value)
+        owner, _, attr = name.rpartition(".")
+        mp.setattr(getattr(train, owner) if owner else train, attr, value)
       with contextlib.redirect_stdout(out):
         result = train.train_and_evaluate(config, workdir)
   finally:
@@ -132,10 +131,10 @@ def run_train(
 
 def restore_state(config, workdir: str, step: int | None = None):
   """``(step, state as numpy, data iterator state)`` of a checkpoint, restored as train.py does."""
-  exp = train.build_experiment(config)
-  tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
-  _, abstract, shardings = train._state_and_shardings(exp, tx, jax.random.PRNGKey(0))
-  manager = checkpointing.make_manager(workdir, async_save=False)
+  exp = experiment.build(config)
+  tx, _ = exp.optimizer()
+  _, abstract, shardings = exp.state_setup(tx, jax.random.PRNGKey(0))
+  manager = checkpointing.make_manager(workdir, async_save=False, create=False)
   step, state, data = checkpointing.restore(
     manager, checkpointing.abstract_like(abstract, shardings), step
   )
@@ -143,7 +142,7 @@ def restore_state(config, workdir: str, step: int | None = None):
 
 
 def checkpoint_steps(workdir: str) -> list[int]:
-  return list(checkpointing.make_manager(workdir, async_save=False).all_steps())
+  return list(checkpointing.make_manager(workdir, async_save=False, create=False).all_steps())
 
 
 def assert_trees_equal(a, b, what: str):
@@ -312,7 +311,7 @@ def test_workdir_under_a_file_fails_at_start(synthetic_data, tmp_path):
   config = synthetic_config(synthetic_data.data_dir)
   for workdir in (blocker / "run", blocker):  # a path under a file; a file as the workdir
     with pytest.raises(OSError, match=r"workdir .* is not writable"):
-      run_train(config, str(workdir), build_experiment=_must_not_build)
+      run_train(config, str(workdir), **{"experiment.build": _must_not_build})
 
 
 def test_full_disk_fails_at_start(synthetic_data, tmp_path, monkeypatch):
@@ -324,7 +323,7 @@ def test_full_disk_fails_at_start(synthetic_data, tmp_path, monkeypatch):
     run_train(
       synthetic_config(synthetic_data.data_dir),
       str(tmp_path / "run"),
-      build_experiment=_must_not_build,
+      **{"experiment.build": _must_not_build},
     )
 
 
@@ -339,20 +338,20 @@ def test_init_from_loads_params_only(resume_runs, synthetic_data, tmp_path):
     dict(split="valid_seen", dedup=True, max_examples=8)
   )
   captured = {}
-  train_restore = train._restore_params_from_run
+  initial_state = train._initial_state
 
-  def capture(path, state, shardings):
-    state = train_restore(path, state, shardings)
+  def capture(*args):
+    state, origin = initial_state(*args)
     captured["state"] = jax.device_get(state)  # before the first step donates it
-    return state
+    return state, origin
 
   workdir = str(tmp_path / "init_from")
-  result, output = run_train(config, workdir, _restore_params_from_run=capture)
+  result, output = run_train(config, workdir, _initial_state=capture)
   assert f"init_from {source} (params of another run)" in output
   start = captured["state"]
   assert int(start.step) == 0
   assert_trees_equal(start.params, source_state.params, "init_from params")
-  tx, _ = optim.make_optimizer(config.optimizer, config.num_train_steps)
+  tx, _ = experiment.build(config).optimizer()
   assert_trees_equal(
     start.opt_state, jax.device_get(tx.init(start.params)), "init_from optimizer state (fresh)"
   )
@@ -397,7 +396,7 @@ def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_ru
   missing = [k for k in METRIC_FIELDS if k not in written]
   assert not missing, f"metrics JSON lacks {missing}"
   for key in METRIC_FIELDS:
-    assert isinstance(written[key], (int, float)) and math.isfinite(written[key]), key
+    assert isinstance(written[key], int | float) and math.isfinite(written[key]), key
     if key.split("/")[-1] in (
       "rouge1_recall",
       "rouge2_recall",
@@ -463,58 +462,11 @@ def test_predict_mode_without_input_says_what_to_set(resume_runs):
     runner.run_predict(config, resume_runs["full"]["workdir"])
 
 
-# ----------------------------------------------------------------------------- configs
-
-
-class _FakeExp:
-  """What ``train.dummy_batch`` reads of an experiment."""
-
-  def __init__(self, config):
-    self.config = config
-    self.spec = pipeline.PipelineSpec(
-      config.data.source_view,
-      config.data.target_view,
-      tuple(config.data.source_buckets),
-      tuple(config.data.target_buckets),
-    )
-
-
-@pytest.mark.parametrize("source", ["pddl", "actions"])
-@pytest.mark.parametrize("target", ["summary", "instructions"])
-def test_t5_config_rows_build(source, target):
-  from alfsum_jax.models import registry
-
-  config = load_config(f"input={source},target={target}")
-  assert (config.data.source_view, config.data.target_view) == (source, target)
-  assert config.model.name == "t5" and config.model.t5.preset == "small"
-  assert max(config.data.source_buckets) == (768 if source == "actions" else 128)
-  assert max(config.data.target_buckets) == (192 if target == "instructions" else 48)
-  module = registry.build_model(config, 32128)
-  shapes = jax.eval_shape(
-    lambda: module.init(
-      jax.random.PRNGKey(0), train.dummy_batch(_FakeExp(config), 1), deterministic=True
-    )
-  )
-  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
-  assert 60_000_000 < n_params < 61_000_000, n_params  # t5-small: 60.5M
-  smoke = load_config(f"input={source},target={target},smoke")
-  assert smoke.model.t5.preset == "tiny" and smoke.num_train_steps < 10
-
-
-def test_quickstart_config_builds():
-  config = load_config("", "configs/quickstart.py")
-  assert config.data.data_dir == "data/synthetic" and config.model.t5.preset == "tiny"
-
-
-def test_unknown_config_argument_raises():
-  with pytest.raises(KeyError, match="'inptu' unknown"):
-    load_config("inptu=pddl")
-  with pytest.raises(KeyError, match="unknown text view 'pdl'"):
-    load_config("input=pdl")
+# ----------------------------------------------------------------------------- command line
 
 
 def _main(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
-  env = dict(os.environ, HF_HUB_OFFLINE="1", JAX_PLATFORMS="cpu")
+  env = support.subprocess_env(JAX_PLATFORMS="cpu")
   return subprocess.run(
     [sys.executable, "-m", "alfsum_jax.main", *args],
     cwd=REPO_ROOT,

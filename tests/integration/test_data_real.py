@@ -16,6 +16,7 @@ import grain
 import numpy as np
 import pytest
 
+from alfsum_jax.contract import EOS_ID, UNK_ID
 from alfsum_jax.data import alfred, pipeline, shards, tokenizers
 
 pytestmark = pytest.mark.real_data
@@ -602,10 +603,10 @@ def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_load
     texts |= {e.summary, e.instructions, e.pddl, e.actions, e.actions_compact}
   texts = sorted(texts)
   for text, ids in zip(texts, tok.encode_batch(texts)):
-    assert tokenizers.UNK_ID not in ids, text
+    assert UNK_ID not in ids, text
     assert tok.decode(ids) == text
   ids = tok.encode("Put an egg in the microwave.")
-  assert tok.decode(ids + [tokenizers.EOS_ID] + ids) == "Put an egg in the microwave."
+  assert tok.decode(ids + [EOS_ID] + ids) == "Put an egg in the microwave."
   assert (
     len(tok.encode("GotoLocation countertop, PickupObject butterknife")) < 20
   )  # the vocabulary fits the views

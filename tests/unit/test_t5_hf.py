@@ -1,5 +1,12 @@
-"""Hugging Face checkpoints in and out: formats, strict key accounting, export, tokenizer."""
+"""Hugging Face checkpoints in and out: formats, strict key accounting, export.
 
+Our logits come from one jitted forward per model configuration (all batches
+have the same shapes); random parameters are drawn with numpy on
+``param_shapes`` (no compiled initialiser). Tokenizer checks live with the
+data layer (alfsum_jax/data/tokenizers.py).
+"""
+
+import functools
 import json
 import os
 import pickle
@@ -15,7 +22,7 @@ from safetensors.torch import load_file as torch_load_safetensors  # noqa: E402
 from safetensors.torch import save_file as torch_save_safetensors  # noqa: E402
 
 from alfsum_jax.models import t5_hf  # noqa: E402
-from alfsum_jax.models.t5 import T5, T5Config, init_params  # noqa: E402
+from alfsum_jax.models.t5 import T5, T5Config, param_shapes  # noqa: E402
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -84,8 +91,13 @@ def torch_logits(model, b):
     ).logits.numpy()
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _forward(model, variables, b):
+  return model.apply(variables, b, deterministic=True)
+
+
 def our_logits(cfg, params, b):
-  return np.asarray(T5(cfg).apply({"params": params}, b, deterministic=True))
+  return np.asarray(_forward(T5(cfg), {"params": params}, b))
 
 
 def max_abs(a, b):
@@ -237,7 +249,7 @@ def test_missing_checkpoint_and_offline_hub_id(tmp_path, monkeypatch):
   with pytest.raises(FileNotFoundError, match="No weights"):
     t5_hf.load_state_dict(tmp_path)
   monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-  with pytest.raises(OSError, match="pass its local path") as err:
+  with pytest.raises(OSError, match="pass its path") as err:
     t5_hf.from_pretrained("alfsum-tests/no-such-t5-checkpoint")
   assert "HF_HUB_OFFLINE" in str(err.value)
 
@@ -260,11 +272,15 @@ def _random_params(family, scan_layers):
     tie_word_embeddings=family == "v1.0",
     scale_decoder_outputs=family == "v1.0",
   )
-  return cfg, init_params(cfg, jax.random.PRNGKey(3))
+  rng = np.random.default_rng(3)
+  return cfg, jax.tree.map(
+    lambda s: jnp.asarray(rng.normal(scale=0.2, size=s.shape), s.dtype), param_shapes(cfg)
+  )
 
 
-@pytest.mark.parametrize("scan_layers", [False, True])
-@pytest.mark.parametrize("family", sorted(FAMILIES))
+# The scan layout's names are the loop's (test_scan_layout_is_the_stacked_loop_layout): one
+# family with each.
+@pytest.mark.parametrize(("family", "scan_layers"), [("v1.0", False), ("v1.1", True)])
 def test_export_round_trip(family, scan_layers, tmp_path):
   """Our params -> save_pretrained -> transformers: same logits; and back to us: same params."""
   cfg, params = _random_params(family, scan_layers)
@@ -292,38 +308,3 @@ def test_save_then_load_hf_checkpoint_is_lossless(ckpt, tmp_path):
     np.testing.assert_array_equal(v.numpy(), original[k].numpy())
   reloaded = transformers.T5ForConditionalGeneration.from_pretrained(tmp_path).eval()
   np.testing.assert_array_equal(torch_logits(reloaded, batch(2)), torch_logits(model, batch(2)))
-
-
-# --------------------------------------------------------------- tokenizer
-
-
-def _write_tokenizer(out_dir, n_pieces):
-  from tokenizers import Tokenizer, models, pre_tokenizers
-
-  vocab = [("<pad>", 0.0), ("</s>", 0.0), ("<unk>", 0.0)]
-  vocab += [(f"\u2581w{i}", -1.0 - i / n_pieces) for i in range(n_pieces)]
-  backend = Tokenizer(models.Unigram(vocab, unk_id=2))
-  backend.pre_tokenizer = pre_tokenizers.Metaspace()
-  tok = transformers.T5TokenizerFast(
-    tokenizer_object=backend, eos_token="</s>", unk_token="<unk>", pad_token="<pad>", extra_ids=0
-  )
-  tok.save_pretrained(out_dir)
-  return out_dir
-
-
-def test_load_tokenizer_and_checks(tmp_path):
-  good = _write_tokenizer(tmp_path / "good", 1200)
-  tok = t5_hf.load_tokenizer(good, expected_vocab=1216)
-  assert len(tok) == 1203
-  assert tok("w3 w7").input_ids == [6, 10, 1]
-  with pytest.raises(ValueError, match="vocab_size is 4000"):
-    t5_hf.load_tokenizer(good, expected_vocab=4000)
-  with pytest.raises(ValueError, match="vocab_size is 1000"):
-    t5_hf.check_tokenizer(tok, good, expected_vocab=1000)  # ids would overflow the embedding
-
-  tiny = _write_tokenizer(tmp_path / "tiny", 97)
-  with pytest.raises(ValueError, match="placeholder") as err:
-    t5_hf.load_tokenizer(tiny)
-  assert str(tiny) in str(err.value)
-  with pytest.raises(FileNotFoundError, match="spiece.model or tokenizer.json"):
-    t5_hf.load_tokenizer(tmp_path)

@@ -1,14 +1,21 @@
-"""Greedy / beam search on toy step functions, checked against numpy references."""
+"""Greedy / beam search on toy step functions, checked against numpy references.
+
+Beam search takes its state laid out for the B*K rows: the generic-search tests
+tile it themselves (``D.tile_beams``). ``decode_batch`` runs on toy flax models
+of the model interface in the TILED and SHARED layouts.
+"""
 
 import functools
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 import pytest
 
 from alfsum_jax import decoding as D
+from alfsum_jax.models.interface import BeamLayout
 
 EOS = 1
 PRIME = 101  # size of the toy model's hashed-prefix table
@@ -90,13 +97,23 @@ def padded(seq, max_len):
   return seq + [0] * (max_len - len(seq))
 
 
+def run_greedy(step_fn, state, **kwargs):
+  """``D.greedy_decode`` as one compiled program (run eagerly, every op around the loop is one)."""
+  return jax.jit(lambda s: D.greedy_decode(step_fn, s, **kwargs))(state)
+
+
+def run_beam_search(step_fn, state, **kwargs):
+  """``D.beam_search`` as one compiled program."""
+  return jax.jit(lambda s: D.beam_search(step_fn, s, **kwargs))(state)
+
+
 # ---------------------------------------------------------------------- greedy
 
 
 def test_greedy_matches_numpy_loop_and_pads_after_eos():
   table, step_fn = make_hash_model(vocab_size=6, seed=1, eos_bias=1.0)
   h0 = np.arange(12) * 7
-  tokens = D.greedy_decode(step_fn, init_state(h0), batch_size=12, max_len=8)
+  tokens = run_greedy(step_fn, init_state(h0), batch_size=12, max_len=8)
   expected = np_greedy(table, h0, 8)
   np.testing.assert_array_equal(np.asarray(tokens), expected)
   assert tokens.dtype == jnp.int32 and tokens.shape == (12, 8)
@@ -109,7 +126,7 @@ def test_greedy_matches_numpy_loop_and_pads_after_eos():
 
 def test_greedy_respects_max_len_without_eos():
   _, step_fn = make_hash_model(vocab_size=5, seed=2, eos_bias=-100.0, pad_bias=-100.0)
-  tokens = np.asarray(D.greedy_decode(step_fn, init_state([3, 4]), batch_size=2, max_len=5))
+  tokens = np.asarray(run_greedy(step_fn, init_state([3, 4]), batch_size=2, max_len=5))
   assert tokens.shape == (2, 5)
   assert (tokens != EOS).all() and (tokens != 0).all()
 
@@ -134,9 +151,7 @@ def test_greedy_stops_when_all_rows_finished_and_invalid_rows_do_not_delay():
   calls = []
   valid = jnp.array([True, False, True])
   state = {"never_eos": jnp.array([False, True, False])}
-  tokens = D.greedy_decode(
-    count_calls(step_fn, calls), state, batch_size=3, max_len=6, valid_B=valid
-  )
+  tokens = run_greedy(count_calls(step_fn, calls), state, batch_size=3, max_len=6, valid_B=valid)
   tokens = np.asarray(jax.block_until_ready(tokens))
   np.testing.assert_array_equal(tokens, [[1, 0, 0, 0, 0, 0], [0] * 6, [1, 0, 0, 0, 0, 0]])
   assert calls == [0]
@@ -157,51 +172,16 @@ def test_tile_and_gather_beams():
   tree = {"a": jnp.array([[10], [20]]), "b": jnp.array([1, 2])}
   tiled = D.tile_beams(tree, 3)
   np.testing.assert_array_equal(tiled["b"], [1, 1, 1, 2, 2, 2])
-  tree = {"x": jnp.arange(6) * 10}  # B=2, K=3
-  gathered = D.gather_beams(tree, jnp.array([[2, 0, 0], [1, 1, 2]]))
+  np.testing.assert_array_equal(tiled["a"][:, 0], [10, 10, 10, 20, 20, 20])
+  tree = {"x": jnp.arange(6) * 10, "y": jnp.arange(12).reshape(6, 2)}  # B=2, K=3
+  # beam k of example b takes parent row offsets[b] + parent: flat indices into the B*K rows
+  gathered = D.gather_beams(tree, jnp.array([2, 0, 0, 4, 4, 5]))
   np.testing.assert_array_equal(gathered["x"], [20, 0, 0, 40, 40, 50])
-  state = {
-    "encoded": {"h": jnp.arange(6)},
-    "cache": {"cross_k": jnp.arange(6), "self_k": jnp.arange(6)},
-  }
-
-  class Declares:
-    beam_invariant_cache_keys = frozenset({"cross_k"})
-
-  gathered = D.gather_beams(
-    state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(Declares())
-  )
-  np.testing.assert_array_equal(gathered["encoded"]["h"], np.arange(6))  # left as it is
-  np.testing.assert_array_equal(gathered["cache"]["cross_k"], np.arange(6))
-  np.testing.assert_array_equal(gathered["cache"]["self_k"], [2, 0, 0, 4, 4, 5])
-  # a model that declares nothing (the RNN seq2seq): only ``encoded`` is left as it is
-  gathered = D.gather_beams(
-    state, jnp.array([[2, 0, 0], [1, 1, 2]]), D.beam_invariant_state(object())
-  )
-  np.testing.assert_array_equal(gathered["encoded"]["h"], np.arange(6))
-  np.testing.assert_array_equal(gathered["cache"]["cross_k"], [2, 0, 0, 4, 4, 5])
+  np.testing.assert_array_equal(gathered["y"][:, 0], [4, 0, 0, 8, 8, 10])
 
 
-def test_tile_beams_keeps_shared_leaves():
-  state = {
-    "encoded": {"h": jnp.arange(2)},
-    "cache": {"cross_k": jnp.arange(2), "self_k": jnp.arange(2)},
-  }
-
-  class Declares:
-    beam_invariant_cache_keys = frozenset({"cross_k"})
-
-  tiled = D.tile_beams(state, 3, D.beam_invariant_state(Declares()))
-  np.testing.assert_array_equal(tiled["encoded"]["h"], [0, 1])
-  np.testing.assert_array_equal(tiled["cache"]["cross_k"], [0, 1])
-  np.testing.assert_array_equal(tiled["cache"]["self_k"], [0, 0, 0, 1, 1, 1])
-  with pytest.raises(ValueError, match="share_invariant needs"):
-    D.beam_search(
-      lambda t, s, i: (None, s), state, batch_size=2, beam_size=3, max_len=2, share_invariant=True
-    )
-
-
-@pytest.mark.parametrize("width", [9, 300, 2048, 32128, 4 * 32128 + 5])
+# 9: top_k itself (too few chunks); 2048: whole chunks; 4 * 32128 + 5: a padded last chunk.
+@pytest.mark.parametrize("width", [9, 2048, 4 * 32128 + 5])
 @pytest.mark.parametrize("k", [1, 2, 8])
 def test_top_k_last_equals_lax_top_k_ties_included(width, k):
   rng = np.random.default_rng(width + k)
@@ -238,8 +218,13 @@ def test_large_beam_equals_exhaustive_search(alpha):
   vocab_size, max_len, beam = 4, 3, 32  # 40 sequences in all; nothing pruned
   table, step_fn = make_hash_model(vocab_size, seed=4)
   h0 = [5, 17]
-  tokens, scores = D.beam_search(
-    step_fn, init_state(h0), batch_size=2, beam_size=beam, max_len=max_len, length_penalty=alpha
+  tokens, scores = run_beam_search(
+    step_fn,
+    D.tile_beams(init_state(h0), beam),
+    batch_size=2,
+    beam_size=beam,
+    max_len=max_len,
+    length_penalty=alpha,
   )
   tokens, scores = np.asarray(tokens), np.asarray(scores)
   assert tokens.shape == (2, beam, max_len) and scores.shape == (2, beam)
@@ -254,8 +239,13 @@ def test_small_beam_scores_are_consistent_with_model():
   vocab_size, max_len, beam, alpha = 7, 6, 3, 0.6
   table, step_fn = make_hash_model(vocab_size, seed=5, eos_bias=1.0)
   h0 = [3, 8, 40]
-  tokens, scores = D.beam_search(
-    step_fn, init_state(h0), batch_size=3, beam_size=beam, max_len=max_len, length_penalty=alpha
+  tokens, scores = run_beam_search(
+    step_fn,
+    D.tile_beams(init_state(h0), beam),
+    batch_size=3,
+    beam_size=beam,
+    max_len=max_len,
+    length_penalty=alpha,
   )
   tokens, scores = np.asarray(tokens), np.asarray(scores)
   for b, h0_b in enumerate(h0):
@@ -279,8 +269,13 @@ def test_beam_size_one_without_length_penalty_equals_greedy():
   # (greedy's choice), and with alpha=0 no worse alive beam can overtake it.
   table, step_fn = make_hash_model(vocab_size=6, seed=6, eos_bias=1.0)
   h0 = np.arange(16) * 5
-  tokens, _ = D.beam_search(
-    step_fn, init_state(h0), batch_size=16, beam_size=1, max_len=7, length_penalty=0.0
+  tokens, _ = run_beam_search(
+    step_fn,
+    D.tile_beams(init_state(h0), 1),
+    batch_size=16,
+    beam_size=1,
+    max_len=7,
+    length_penalty=0.0,
   )
   expected = np_greedy(table, h0, 7)
   assert (expected == EOS).any(axis=1).sum() >= 4, "most rows should end with EOS"
@@ -297,9 +292,9 @@ def test_beam_early_stop_and_invalid_rows():
     return jnp.broadcast_to(logits, (tokens_B.shape[0], 5)), state
 
   calls = []
-  tokens, scores = D.beam_search(
+  tokens, scores = run_beam_search(
     count_calls(step_fn, calls),
-    {"x": jnp.zeros((2, 3))},
+    {"x": jnp.zeros((2 * 2, 3))},
     batch_size=2,
     beam_size=2,
     max_len=10,
@@ -316,7 +311,9 @@ def test_beam_early_stop_and_invalid_rows():
 def test_beam_respects_max_len_and_jits():
   table, step_fn = make_hash_model(vocab_size=5, seed=7, eos_bias=-100.0, pad_bias=-100.0)
   # only tokens 2, 3, 4 are plausible: K = 3**3 keeps every plausible prefix
-  fn = jax.jit(lambda s: D.beam_search(step_fn, s, batch_size=2, beam_size=27, max_len=4))
+  fn = jax.jit(
+    lambda s: D.beam_search(step_fn, D.tile_beams(s, 27), batch_size=2, beam_size=27, max_len=4)
+  )
   tokens, scores = fn(init_state([2, 9]))
   tokens = np.asarray(tokens)[:, :3]
   assert tokens.shape == (2, 3, 4)
@@ -330,7 +327,11 @@ def test_beam_respects_max_len_and_jits():
 
 
 class TinyGRU(nn.Module):
-  """Embedding + GRU decoder implementing models.interface (for tests)."""
+  """Embedding + GRU decoder implementing models.interface in the TILED layout (for tests).
+
+  The source summary ``h0`` starts the state; its projection ``ctx`` (source-only state, like
+  T5's cross-attention keys and values) is added to every step's output.
+  """
 
   vocab_size: int = 9
   hidden: int = 16
@@ -338,6 +339,7 @@ class TinyGRU(nn.Module):
   def setup(self):
     self.embed = nn.Embed(self.vocab_size, self.hidden)
     self.cell = nn.GRUCell(features=self.hidden)
+    self.ctx = nn.Dense(self.hidden)
     self.out = nn.Dense(self.vocab_size)
 
   def encode(self, batch):
@@ -346,44 +348,98 @@ class TinyGRU(nn.Module):
     summed_BxH = (self.embed(tokens_BxL) * mask_BxLx1).sum(1)
     return {"h0": jnp.tanh(summed_BxH / jnp.maximum(mask_BxLx1.sum(1), 1))}
 
-  def init_cache(self, encoded, max_decode_len):
-    return {"h": encoded["h0"]}
+  def step(self, h_NxH, ctx_NxH, tokens_N):
+    h_NxH, y_NxH = self.cell(h_NxH, self.embed(tokens_N))
+    return h_NxH, self.out(y_NxH + ctx_NxH).astype(jnp.float32)
 
-  def decode_step(self, encoded, cache, tokens_B, step):
-    h_BxH, y_BxH = self.cell(cache["h"], self.embed(tokens_B))
-    return self.out(y_BxH).astype(jnp.float32), {"h": h_BxH}
+  def init_cache(self, encoded, max_decode_len, num_beams=1):
+    del max_decode_len, num_beams  # one row per hypothesis: beam search tiles it
+    return {"h": encoded["h0"], "ctx": self.ctx(encoded["h0"])}
+
+  def decode_step(self, encoded, cache, tokens_N, step, num_beams=1):
+    del encoded, step, num_beams
+    h_NxH, logits_NxV = self.step(cache["h"], cache["ctx"], tokens_N)
+    return logits_NxV, {"h": h_NxH, "ctx": cache["ctx"]}
 
   def __call__(self, batch, *, deterministic=True):
     h_BxH = self.encode(batch)["h0"]
+    ctx_BxH = self.ctx(h_BxH)
     logits = []
     for t in range(batch["decoder_input_tokens"].shape[1]):
-      h_BxH, y_BxH = self.cell(h_BxH, self.embed(batch["decoder_input_tokens"][:, t]))
-      logits.append(self.out(y_BxH))
-    return jnp.stack(logits, axis=1).astype(jnp.float32)
+      h_BxH, logits_BxV = self.step(h_BxH, ctx_BxH, batch["decoder_input_tokens"][:, t])
+      logits.append(logits_BxV)
+    return jnp.stack(logits, axis=1)
+
+
+class SharedTinyGRU(TinyGRU):
+  """The same model (same parameters) in the SHARED layout: ``ctx`` once per example."""
+
+  beam_layout = BeamLayout.SHARED
+
+  def init_cache(self, encoded, max_decode_len, num_beams=1):
+    del max_decode_len
+    return {
+      "shared": {"ctx": self.ctx(encoded["h0"])},
+      "beams": {"h": jnp.repeat(encoded["h0"], num_beams, axis=0)},
+    }
+
+  def decode_step(self, encoded, cache, tokens_N, step, num_beams=1):
+    del encoded, step
+    ctx_NxH = jnp.repeat(cache["shared"]["ctx"], num_beams, axis=0)
+    h_NxH, logits_NxV = self.step(cache["beams"]["h"], ctx_NxH, tokens_N)
+    return logits_NxV, {"shared": cache["shared"], "beams": {"h": h_NxH}}
+
+
+class MislaidTinyGRU(TinyGRU):
+  """Declares SHARED but returns the TILED cache."""
+
+  beam_layout = BeamLayout.SHARED
+
+
+class HalfAddressedTinyGRU(SharedTinyGRU):
+  """Declares ADDRESSED but has no cache['addressed']."""
+
+  beam_layout = BeamLayout.ADDRESSED
+
+
+decode = jax.jit(D.decode_batch, static_argnums=(0, 3))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def decode_cases(cases, variables, batch):
+  """``decode_batch`` of every (module, settings) in ``cases``, as one program."""
+  return [D.decode_batch(m, variables, batch, settings) for m, settings in cases]
+
+
+def _tiny_batch(vocab_size, rows=6):
+  rng = np.random.default_rng(0)
+  return {
+    "encoder_input_tokens": jnp.asarray(rng.integers(2, vocab_size, size=(rows, 5)), jnp.int32),
+    "decoder_input_tokens": jnp.zeros((rows, 8), jnp.int32),
+    "example_valid": jnp.array([True] * (rows - 1) + [False]),
+  }
+
+
+def _tiny_variables(module, batch, seed=1, eos_bias=0.3):
+  variables = jax.jit(lambda b: module.init(jax.random.PRNGKey(seed), b))(batch)
+  # push EOS up a little so some rows stop before max_len (tree_map copies the dicts)
+  variables = jax.tree_util.tree_map(lambda x: x, variables)
+  bias = variables["params"]["out"]["bias"]
+  variables["params"]["out"]["bias"] = bias.at[EOS].add(eos_bias)
+  return variables
 
 
 @pytest.fixture(scope="module")
 def tiny_model():
   module = TinyGRU()
-  rng = np.random.default_rng(0)
-  batch = {
-    "encoder_input_tokens": jnp.asarray(rng.integers(2, 9, size=(6, 5)), jnp.int32),
-    "decoder_input_tokens": jnp.zeros((6, 8), jnp.int32),
-    "example_valid": jnp.array([True] * 5 + [False]),
-  }
-  variables = module.init(jax.random.PRNGKey(0), batch)
-  # push EOS up a little so some rows stop before max_len (tree_map copies the dicts)
-  variables = jax.tree_util.tree_map(lambda x: x, variables)
-  bias = variables["params"]["out"]["bias"]
-  variables["params"]["out"]["bias"] = bias.at[EOS].add(0.3)
-  return module, variables, batch
+  batch = _tiny_batch(module.vocab_size)
+  return module, _tiny_variables(module, batch), batch
 
 
 def test_decode_batch_greedy_equals_teacher_forced_argmax(tiny_model):
   module, variables, batch = tiny_model
   max_len = 8
-  decode = jax.jit(functools.partial(D.decode_batch, module, max_len=max_len, beam_size=1))
-  tokens = np.asarray(decode(variables, batch))
+  tokens = np.asarray(decode(module, variables, batch, D.DecodeSettings(max_len=max_len)))
   assert tokens.shape == (6, max_len) and (tokens[5] == 0).all()
   # feed greedy's own outputs back, shifted right behind the start token
   fed = dict(
@@ -392,26 +448,89 @@ def test_decode_batch_greedy_equals_teacher_forced_argmax(tiny_model):
       np.concatenate([np.zeros((6, 1), np.int32), tokens[:, :-1]], axis=1)
     ),
   )
-  argmax = np.asarray(module.apply(variables, fed, deterministic=True).argmax(-1))
+  argmax = np.asarray(jax.jit(lambda v, b: module.apply(v, b).argmax(-1))(variables, fed))
+  ends = []
   for row in range(5):
     end = list(tokens[row]).index(EOS) + 1 if EOS in tokens[row] else max_len
     np.testing.assert_array_equal(tokens[row, :end], argmax[row, :end])
     assert (tokens[row, end:] == 0).all()
+    ends.append(end)
+  assert min(ends) < max_len == max(ends), "some rows stop at EOS, some run to max_len"
+  assert len(np.unique(tokens[:5])) > 4, "degenerate output"
 
 
-def test_decode_batch_beam_jits_and_beam_one_is_greedy(tiny_model):
-  module, variables, batch = tiny_model
-  greedy = D.decode_batch(module, variables, batch, max_len=8)
-  beam1 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=1))(
-    variables, batch
+def test_decode_batch_shared_layout_equals_tiled(tiny_model):
+  """SHARED keeps the source state once per example and reorders only cache['beams']:
+  the same greedy and beam-search tokens as tiling and reordering everything."""
+  module, _, batch = tiny_model
+  # Weights whose best beams are long and varied (with the louder EOS of the other tests
+  # they are mostly [x, EOS], which a missing reorder would not change).
+  variables = _tiny_variables(module, batch, seed=3, eos_bias=0.0)
+  shared = SharedTinyGRU()
+  assert D.beam_layout(module) is BeamLayout.TILED  # declares none
+  assert D.beam_layout(shared) is BeamLayout.SHARED
+  greedy_settings, beam_settings = D.DecodeSettings(max_len=8), D.DecodeSettings(8, beam_size=3)
+  cases = tuple((m, st) for m in (module, shared) for st in (greedy_settings, beam_settings))
+  tiled_greedy, tiled_beam, shared_greedy, shared_beam = decode_cases(cases, variables, batch)
+  for want, got in ((tiled_greedy, shared_greedy), (tiled_beam, shared_beam)):
+    want = np.asarray(want)
+    assert want.shape == (6, 8) and want.dtype == np.int32 and (want[5] == 0).all()
+    np.testing.assert_array_equal(np.asarray(got), want)
+  assert (np.asarray(tiled_beam) != np.asarray(tiled_greedy)).any()  # a different search
+  assert len(np.unique(np.asarray(tiled_beam)[:5])) > 4, "degenerate beams"
+
+
+@pytest.mark.parametrize(
+  "module", [MislaidTinyGRU(), HalfAddressedTinyGRU()], ids=["shared", "addressed"]
+)
+def test_decode_batch_rejects_a_cache_unlike_its_declared_layout(tiny_model, module):
+  _, variables, batch = tiny_model
+  layout = module.beam_layout
+  with pytest.raises(ValueError, match=f"declares beam layout {layout.name}") as err:
+    decode(module, variables, batch, D.DecodeSettings(max_len=8, beam_size=2))
+  assert str(sorted(layout.cache_keys)) in str(err.value)  # the keys it needs
+  found = "['ctx', 'h']" if layout is BeamLayout.SHARED else "['beams', 'shared']"
+  assert f"returned {found}" in str(err.value)  # and what it got
+
+
+def test_cpu_and_xla_kernels_decode_the_same_tokens():
+  """Beam search with top_k_last (its chunked path: K * V = 2800 > 2K chunks of 256) and with
+  lax.top_k picks the same tokens. (Greedy: argmax_last is exact against np.argmax above; the
+  'xla' greedy is test_decode_batch_greedy_equals_teacher_forced_argmax, the 'cpu' one
+  test_t5.py's test_greedy_matches_generate.)"""
+  module = TinyGRU(vocab_size=700)
+  batch = _tiny_batch(module.vocab_size)
+  variables = _tiny_variables(module, batch)
+  cases = tuple((module, D.DecodeSettings(8, 4, kernels=k)) for k in ("cpu", "xla"))
+  cpu, xla = (np.asarray(x) for x in decode_cases(cases, variables, batch))
+  np.testing.assert_array_equal(cpu, xla)
+  assert len(np.unique(cpu[:5])) > 5, "degenerate output"
+
+
+def test_decode_settings_from_config():
+  block = ml_collections.ConfigDict(
+    dict(beam_size=1, length_penalty=0.6, max_len=0, no_repeat_ngram=0)
   )
-  np.testing.assert_array_equal(np.asarray(greedy), np.asarray(beam1))
-  beam4 = jax.jit(functools.partial(D.decode_batch, module, max_len=8, beam_size=4))(
-    variables, batch
+  # max_len 0: the largest target bucket
+  assert D.DecodeSettings.from_config(block, (16, 48, 32), "cpu") == D.DecodeSettings(
+    max_len=48, beam_size=1, length_penalty=0.6, no_repeat_ngram=0, kernels="cpu"
   )
-  beam4 = np.asarray(beam4)
-  assert beam4.shape == (6, 8) and beam4.dtype == np.int32
-  assert (beam4[5] == 0).all()
+  block.update(dict(max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3))
+  settings = D.DecodeSettings.from_config(block, (16, 48), "xla")
+  assert settings.as_dict() == dict(
+    max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla"
+  )
+  # overrides win; None leaves the config's value
+  settings = D.DecodeSettings.from_config(block, (16, 48), "xla", beam_size=2, max_len=None)
+  assert (settings.beam_size, settings.max_len) == (2, 20)
+  # a block that sets nothing: the defaults
+  assert D.DecodeSettings.from_config(ml_collections.ConfigDict(), (8,), "xla") == (
+    D.DecodeSettings(max_len=8)
+  )
+  with pytest.raises(ValueError, match="decode kernels"):
+    D.DecodeSettings.from_config(block, (16,), "gpu")
+  with pytest.raises(ValueError, match="out of range"):
+    D.DecodeSettings(max_len=8, beam_size=0)
 
 
 # ----------------------------------------------------------------- repeated n-grams
@@ -422,11 +541,12 @@ def _ngrams(seq, n):
 
 
 def test_repeated_ngram_mask_matches_a_python_reference():
+  ngram_mask = jax.jit(D.repeated_ngram_mask, static_argnums=(2, 3))
   rng = np.random.default_rng(0)
   for n in (1, 2, 3):
     seq = rng.integers(3, 7, (5, 12)).astype(np.int32)
     for step in range(12):
-      mask = np.asarray(D.repeated_ngram_mask(jnp.asarray(seq), jnp.int32(step), n, 9))
+      mask = np.asarray(ngram_mask(jnp.asarray(seq), jnp.int32(step), n, 9))
       for r in range(5):
         done = seq[r, :step].tolist()
         expected = set()
@@ -451,11 +571,11 @@ def _looping_step_fn(vocab=8):
 @pytest.mark.parametrize("n", [1, 2, 3])
 def test_no_repeat_ngram_greedy_and_beam_never_repeat(n):
   step_fn = _looping_step_fn()
-  plain = D.greedy_decode(step_fn, {}, batch_size=2, max_len=9)
+  plain = run_greedy(step_fn, {}, batch_size=2, max_len=9)
   assert np.all(np.asarray(plain) == 3)  # the loop the option exists for
   for out in (
-    D.greedy_decode(step_fn, {}, batch_size=2, max_len=9, no_repeat_ngram=n),
-    D.beam_search(step_fn, {}, batch_size=2, beam_size=3, max_len=9, no_repeat_ngram=n)[0][:, 0],
+    run_greedy(step_fn, {}, batch_size=2, max_len=9, no_repeat_ngram=n),
+    run_beam_search(step_fn, {}, batch_size=2, beam_size=3, max_len=9, no_repeat_ngram=n)[0][:, 0],
   ):
     for row in np.asarray(out).tolist():
       grams = _ngrams([t for t in row if t > 2], n)

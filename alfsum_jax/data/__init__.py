@@ -1,0 +1,1 @@
+"""ALFRED data: episodes -> text views and frame features -> shards -> grain batches."""

@@ -1,0 +1,183 @@
+r"""The compiled TPU tables of docs/SCALING.md: ``--mode=compile`` over models x topologies x strategies.
+
+    ulimit -s unlimited   # libtpu's compiler needs it for rematerialised scans
+    python bench/tpu_compile_tables.py --out bench/results/tpu_compile [--only base_pddl_v5e8,...]
+
+Each entry is one ``alfsum_jax.aot.run`` (the same as ``python -m alfsum_jax.main
+--mode=compile`` with that config); its JSON and Markdown go to ``--out/<entry>/compile/``
+and an entry whose JSON exists is not compiled again. ``--tables`` prints the
+collected Markdown of every finished entry.
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+import time
+
+from absl import app, flags
+
+from alfsum_jax import aot, config_lib
+
+_BF16_SCAN = {"model.t5.dtype": "bfloat16", "model.t5.scan_layers": True}
+_FSDP = {"mesh.data": -1, "mesh.fsdp": -1}
+_REMAT = {"model.t5.remat": True}
+_SUMMARY_WORDS = 1383  # words in ALFRED train summaries (the RNN models' target vocabulary)
+_PDDL_WORDS = 92
+
+# name -> (config file:arg, topology, overrides, compile options)
+ENTRIES = {
+  "base_pddl_v5e8": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v5e:2x4",
+    _BF16_SCAN,
+    {"find_max_batch": True},
+  ),
+  "base_actions_v5e8": (
+    "configs/t5.py:size=base,input=actions,target=summary",
+    "v5e:2x4",
+    _BF16_SCAN,
+    {"find_max_batch": True},
+  ),
+  "base_pddl_inst_v5e8": (
+    "configs/t5.py:size=base,input=pddl,target=instructions",
+    "v5e:2x4",
+    _BF16_SCAN,
+    {},
+  ),
+  "base_pddl_v4_8": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v4:2x2x1",
+    _BF16_SCAN,
+    {"find_max_batch": True},
+  ),
+  "base_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    {"programs": ("train",)},
+  ),
+  "large_pddl_v5e8_dp": (
+    "configs/t5.py:size=large,input=pddl,target=summary",
+    "v5e:2x4",
+    _BF16_SCAN,
+    {"programs": ("train",)},
+  ),
+  "large_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=large,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    {},
+  ),
+  "large_pddl_v5e8_fsdp_remat": (
+    "configs/t5.py:size=large,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP, **_REMAT},
+    {"programs": ("train",), "find_max_batch": True},
+  ),
+  "large_actions_v5e8_fsdp": (
+    "configs/t5.py:size=large,input=actions,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    {"programs": ("train",)},
+  ),
+  "xl_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    {"programs": ("train",)},
+  ),
+  "xl_pddl_v5e8_fsdp_remat": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP, **_REMAT},
+    {},
+  ),
+  "xl_pddl_v5e256_dp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, "data.batch_size": 256},
+    {"programs": ("train",)},
+  ),
+  "xl_pddl_v5e256_fsdp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, "data.batch_size": 256},
+    {"programs": ("train",)},
+  ),
+  "xl_pddl_v5e256_fsdp_remat": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
+    {"find_max_batch": True},
+  ),
+  "xl_actions_v5e256_fsdp_remat": (
+    "configs/t5.py:size=xl,input=actions,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
+    {"programs": ("train",)},
+  ),
+  "frames_summary_v5e8": (
+    "configs/frames.py:input=images,target=summary",
+    "v5e:2x4",
+    {"model.rnn.dtype": "bfloat16"},
+    {"vocab_size": _SUMMARY_WORDS},
+  ),
+  "multimodal_pddl_summary_v5e8": (
+    "configs/frames.py:input=pddl,target=summary",
+    "v5e:2x4",
+    {"model.rnn.dtype": "bfloat16"},
+    {"vocab_size": _SUMMARY_WORDS, "source_vocab_size": _PDDL_WORDS},
+  ),
+}
+
+
+def config_of(name: str):
+  path_arg, topology, overrides, compile_options = ENTRIES[name]
+  config = config_lib.load_config_file(path_arg)
+  config.data.data_dir = "/nonexistent"  # vocabulary sizes from the config: no data needed
+  for key, value in overrides.items():
+    node = config
+    *parents, leaf = key.split(".")
+    for p in parents:
+      node = node[p]
+    node[leaf] = value
+  config.compile.topology = topology
+  config.compile.update(compile_options)
+  return config
+
+
+def main(argv):
+  del argv
+  f = flags.FLAGS
+  if f.tables:
+    for path in sorted(glob.glob(os.path.join(f.out, "*", "compile", "*.md"))):
+      print(f"#### {path.split(os.sep)[-3]}\n")
+      with open(path) as fh:
+        print(fh.read())
+    return
+  if not aot.stack_is_unlimited():
+    raise SystemExit("run under `ulimit -s unlimited` (libtpu compiles rematerialised scans)")
+  names = f.only.split(",") if f.only else list(ENTRIES)
+  for name in names:
+    workdir = os.path.join(f.out, name)
+    if glob.glob(os.path.join(workdir, "compile", "*.json")):
+      print(f"{name}: done before")
+      continue
+    start = time.perf_counter()
+    try:
+      aot.run(config_of(name), workdir)
+    except Exception as e:  # one failed entry must not stop the others; it is recorded
+      os.makedirs(workdir, exist_ok=True)
+      with open(os.path.join(workdir, "error.json"), "w") as fh:
+        json.dump({"entry": name, "error": f"{type(e).__name__}: {e}"}, fh, indent=1)
+      print(f"{name}: FAILED {type(e).__name__}: {e}")
+    print(f"{name}: {time.perf_counter() - start:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+  flags.DEFINE_string("out", "bench/results/tpu_compile", "Folder of the entries' outputs.")
+  flags.DEFINE_string("only", "", "Comma-separated entry names (default: all).")
+  flags.DEFINE_bool("tables", False, "Print the finished entries' Markdown tables and exit.")
+  app.run(main)

@@ -1,0 +1,88 @@
+"""Helpers shared by the test tiers (not fixtures: those are in conftest.py)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import numpy as np
+
+from alfsum_jax.contract import EOS_ID, PAD_ID
+
+REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
+FIRST_OBJECT_ID = 3  # ids of synthetic "object" tokens start after PAD=0, EOS=1, UNK=2
+
+
+def subprocess_env(**extra: str) -> dict[str, str]:
+  """This process's environment for a child Python: the checkout importable, offline, the
+  session's XLA cache and test XLA flags (conftest.py sets them)."""
+  env = dict(os.environ, HF_HUB_OFFLINE="1", **extra)
+  env["PYTHONPATH"] = os.pathsep.join(
+    p for p in (str(REPO_ROOT), str(REPO_ROOT / "tests"), os.environ.get("PYTHONPATH")) if p
+  )
+  return env
+
+
+def object_prototypes(num_objects: int, channels: int, seed: int) -> np.ndarray:
+  """``[num_objects, channels]`` non-negative unit directions, one per synthetic object."""
+  rng = np.random.default_rng(seed)
+  protos = np.abs(rng.normal(size=(num_objects, channels)))
+  return (protos / np.linalg.norm(protos, axis=1, keepdims=True)).astype(np.float32)
+
+
+def make_learnable_batch(
+  num_examples: int,
+  *,
+  num_objects: int = 5,
+  min_frames: int = 2,
+  max_frames: int = 5,
+  channels: int = 512,
+  height: int = 7,
+  width: int = 7,
+  noise: float = 0.05,
+  scale: float = 3.0,
+  seed: int = 0,
+) -> dict[str, np.ndarray]:
+  """A padded model batch whose target text is a function of the frame features.
+
+  Each example has ``min_frames..max_frames`` frames; frame ``f`` shows one
+  object ``o_f`` (its prototype direction times ``scale`` at every spatial
+  position, plus noise). The target is ``[3 + o_1, ..., 3 + o_F, EOS]``, and
+  ``encoder_input_tokens`` holds the same ids (without EOS) so text and
+  multimodal models see a learnable source too. Padding frames are zeros with
+  mask 0; padding tokens are 0.
+  """
+  rng = np.random.default_rng(seed)
+  protos_KxC = object_prototypes(num_objects, channels, seed + 1)
+  lengths = rng.integers(min_frames, max_frames + 1, size=num_examples)
+  feats = np.zeros((num_examples, max_frames, height, width, channels), np.float32)
+  mask = np.zeros((num_examples, max_frames), np.int32)
+  source = np.zeros((num_examples, max_frames), np.int32)
+  targets = np.zeros((num_examples, max_frames + 1), np.int32)
+  for n, length in enumerate(lengths):
+    objects = rng.integers(0, num_objects, size=length)
+    frames = scale * protos_KxC[objects][:, None, None, :]
+    frames = frames + noise * rng.normal(size=(length, height, width, channels))
+    feats[n, :length] = np.maximum(frames, 0.0)
+    mask[n, :length] = 1
+    source[n, :length] = FIRST_OBJECT_ID + objects
+    targets[n, :length] = FIRST_OBJECT_ID + objects
+    targets[n, length] = EOS_ID
+  inputs = np.concatenate([np.full((num_examples, 1), PAD_ID, np.int32), targets[:, :-1]], axis=1)
+  return {
+    "encoder_input_tokens": source,
+    "encoder_features": feats,
+    "encoder_feature_mask": mask,
+    "decoder_input_tokens": inputs,
+    "decoder_target_tokens": targets,
+    "decoder_loss_weights": (targets != PAD_ID).astype(np.float32),
+  }
+
+
+def vocab_for_count(count_of_vocab, target: int) -> tuple[float, int, int]:
+  """Solves ``count(V) = target`` for a count affine in V: (real V, nearest int V, its gap)."""
+  base = count_of_vocab(1000)
+  slope = count_of_vocab(1001) - base
+  v_real = 1000 + (target - base) / slope
+  v_int = int(round(v_real))
+  return v_real, v_int, count_of_vocab(v_int) - target
