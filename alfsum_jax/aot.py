@@ -21,6 +21,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import resource
 import sys
 import time
@@ -120,6 +121,21 @@ def _memory(compiled) -> dict[str, int]:
   return out
 
 
+def _first_line(message: str) -> str:
+  return message.strip().splitlines()[0][:300]
+
+
+_GIGS = re.compile(r"required for [^(]*\(([0-9.]+)G\)")
+
+
+def _oom_memory(message: str) -> dict[str, int]:
+  """What a RESOURCE_EXHAUSTED compile error says the program needed (temporaries, GiB)."""
+  match = _GIGS.search(message)
+  needed = int(float(match.group(1)) * GiB) if match else 0
+  keys = ("argument", "output", "temp", "alias", "generated_code")
+  return dict(dict.fromkeys(keys, 0), temp=needed, total=needed)
+
+
 def _cost(compiled) -> dict[str, float]:
   analysis = compiled.cost_analysis()
   if isinstance(analysis, list | tuple):
@@ -154,18 +170,25 @@ class Program:
   bytes: float = 0.0
   cost_source: str = "XLA"
   sharded_params: list[str] = dataclasses.field(default_factory=list)  # over the fsdp axis
+  out_of_memory: str = ""  # XLA's refusal, when the program cannot fit the chip
 
   def __post_init__(self):
     self.flops = self.flops or self.xla_flops
     self.bytes = self.bytes or self.xla_bytes
 
+  @property
+  def fits(self) -> bool:
+    return not self.out_of_memory
+
   def roofline(self, chip: Chip | None) -> dict[str, Any]:
     if chip is None:
       return {}
+    if self.out_of_memory:
+      return {"fits": False, "hbm_fraction": self.memory["total"] / chip.hbm_bytes}
     compute_s = max(self.flops, self.analytic_flops) / chip.peak_bf16_flops
     memory_s = self.bytes / chip.hbm_bytes_per_s
     return {
-      "fits": self.memory["total"] <= chip.hbm_bytes,
+      "fits": True,
       "hbm_fraction": self.memory["total"] / chip.hbm_bytes,
       "compute_s": compute_s,
       "memory_s": memory_s,
@@ -206,8 +229,20 @@ class Compiler:
     }
 
   def _finish(self, name, rows, batch, lowered_fn, analytic_global: float) -> Program:
+    chips = len(self.exp.mesh.devices.flat)
+    shapes = {k: list(v.shape) for k, v in batch.items()}
     start = time.perf_counter()
-    compiled = lowered_fn().compile()
+    try:
+      compiled = lowered_fn().compile()
+    except jax.errors.JaxRuntimeError as e:
+      if "RESOURCE_EXHAUSTED" not in str(e):
+        raise
+      # XLA refuses a program that cannot fit: the error says how much it needed.
+      return Program(
+        name=name, global_batch=rows, shapes=shapes, memory=_oom_memory(str(e)), xla_flops=0.0,
+        xla_bytes=0.0, analytic_flops=analytic_global / chips,
+        compile_s=round(time.perf_counter() - start, 1), out_of_memory=_first_line(str(e)),
+      )  # fmt: skip
     elapsed = time.perf_counter() - start
     cost = _cost(compiled)
     params = compiled.input_shardings[0][0]
@@ -217,11 +252,10 @@ class Compiler:
       for path, s in jax.tree_util.tree_leaves_with_path(params)
       if "fsdp" in jax.tree.leaves(tuple(s.spec))
     ]
-    chips = len(self.exp.mesh.devices.flat)
     return Program(
       name=name,
       global_batch=rows,
-      shapes={k: list(v.shape) for k, v in batch.items()},
+      shapes=shapes,
       memory=_memory(compiled),
       xla_flops=cost["flops"],
       xla_bytes=cost["bytes"],
@@ -266,6 +300,8 @@ class Compiler:
   def with_layer_costs(self, program: Program) -> Program:
     """``program`` with flops / bytes per layer extrapolated (scanned T5 train / eval only)."""
     t5_cfg = self.t5_config()
+    if not program.fits:
+      return program
     if program.name == "decode" or t5_cfg is None:
       program.cost_source = "XLA (loop bodies counted once)"
       return program
@@ -292,12 +328,15 @@ class Compiler:
     program.cost_source = f"XLA, unscanned 1- and 2-layer compiles extrapolated to {depth} layers"
     return program
 
-  def max_train_batch(self, hbm_bytes: int, start: int, limit: int) -> tuple[int, list[Program]]:
-    """The largest global batch (a multiple of the chips) whose train step fits, by compiling.
+  def max_train_batch(
+    self, hbm_bytes: int, start: int, limit: int
+  ) -> tuple[int, int, list[Program]]:
+    """``(fits, refused, tried)``: a global train batch that fits and a larger one XLA refuses.
 
-    Memory is close to ``a + b * batch``: two compiles give a prediction, and
-    compiles around it pin the answer (a fit at ``n`` and none at ``n + unit``,
-    or ``limit``). Returns 0 if even one row per chip does not fit.
+    Batches are multiples of the chips (times ``accum_steps``). Memory is close
+    to ``a + b * batch``: two compiles predict the largest batch, and compiles
+    around the prediction bracket it to within an eighth (``refused`` is 0 when
+    ``limit`` fits). ``fits`` is 0 if even one row per chip does not.
     """
     unit = len(self.exp.mesh.devices.flat) * self.exp.config.accum_steps
     limit = max(unit, limit // unit * unit)
@@ -306,34 +345,38 @@ class Compiler:
     def fits(n: int) -> bool:
       if n not in tried:
         tried[n] = self.train(n)
-      return tried[n].memory["total"] <= hbm_bytes
+      return tried[n].fits and tried[n].memory["total"] <= hbm_bytes
 
-    def result(n: int):
-      return n, [tried[k] for k in sorted(tried)]
+    def result(lo: int, hi: int):
+      return lo, hi, [tried[k] for k in sorted(tried)]
 
-    lo = min(limit, max(unit, start // unit * unit))
+    def round_down(n: float) -> int:
+      return max(unit, int(n) // unit * unit)
+
+    lo = min(limit, round_down(start))
     while not fits(lo):  # halve until something fits
       if lo == unit:
-        return result(0)
-      lo = max(unit, lo // 2 // unit * unit)
+        return result(0, unit)
+      lo = round_down(lo // 2)
     if lo == limit:
-      return result(lo)
+      return result(lo, 0)
     hi = min(limit, 2 * lo)
     if fits(hi):
       a, b = tried[lo].memory["total"], tried[hi].memory["total"]
       slope = (b - a) / (hi - lo)
-      guess = limit if slope <= 0 else int(hi + (hbm_bytes - b) / slope) // unit * unit
-      lo, step = hi, unit
-      candidate = min(limit, max(hi, guess))
-      while candidate < limit and fits(candidate):  # then step up from the prediction
-        lo, candidate, step = candidate, min(limit, candidate + step), 2 * step
-      if fits(candidate):
-        return result(candidate)
-      hi = candidate
-    while hi - lo > unit:  # lo fits, hi does not
-      mid = (lo + hi) // 2 // unit * unit
+      target = 0.96 * hbm_bytes  # XLA keeps some HBM for itself (v5e: 15.75 of 16 GiB usable)
+      guess = limit if slope <= 0 else min(limit, max(hi, round_down(hi + (target - b) / slope)))
+      lo = hi
+      while fits(guess):  # the prediction fits: step up until something is refused
+        lo = guess
+        if guess == limit:
+          return result(lo, 0)
+        guess = min(limit, round_down(guess * 1.125) + unit)
+      hi = guess
+    while hi - lo > max(unit, round_down(lo / 8)):  # lo fits, hi is refused
+      mid = round_down((lo + hi) / 2)
       lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-    return result(lo)
+    return result(lo, hi)
 
 
 def _table(report: dict) -> str:
@@ -353,13 +396,13 @@ def _table(report: dict) -> str:
     m, r = p["memory"], p.get("roofline") or {}
     fit = ("FITS" if r["fits"] else "DOES NOT FIT") + f" ({r['hbm_fraction']:.0%})" if r else "-"
     analytic = f"{p['analytic_flops'] / 1e12:.3f}" if p["analytic_flops"] else "-"
-    roof = f"{r['step_s'] * 1e3:.1f} | {r['bound']}" if r else "- | -"
+    roof = f"{r['step_s'] * 1e3:.1f} | {r['bound']}" if r.get("step_s") else "- | -"
     lines.append(
       f"| {p['name']} | {p['global_batch']} | {m['argument'] / GiB:.2f} | {m['output'] / GiB:.2f} "
       f"| {m['temp'] / GiB:.2f} | {m['total'] / GiB:.2f} | {fit} | {p['flops'] / 1e12:.3f} | "
       f"{analytic} | {p['bytes'] / 1e9:.1f} | {roof} | {p['compile_s']} |"
     )
-    notes.append(f"{p['name']}: {p['cost_source']}")
+    notes.append(f"{p['name']}: {p['out_of_memory'] or p['cost_source']}")
   lines.append("")
   lines.append("Per chip. FLOPs and bytes: " + "; ".join(notes) + ".")
   if chip:
@@ -370,11 +413,14 @@ def _table(report: dict) -> str:
     )
   if report.get("max_train_batch") is not None:
     tried = ", ".join(
-      f"{t['global_batch']}: {t['total_bytes'] / GiB:.2f} GiB" for t in report["batch_search"]
+      f"{t['global_batch']}: {t['total_bytes'] / GiB:.2f} GiB" + ("" if t["fits"] else " (refused)")
+      for t in report["batch_search"]
     )
+    refused = report.get("refused_train_batch")
+    bound = f", {refused} does not" if refused else " (the search limit)"
     lines.append(
-      f"Largest global train batch that fits, by compiling: **{report['max_train_batch']}** "
-      f"(peak per chip of each batch tried: {tried})."
+      f"Global train batch that fits, by compiling: **{report['max_train_batch']}**{bound} "
+      f"(per chip, each batch tried: {tried})."
     )
   if report.get("epoch_s"):
     lines.append(
@@ -413,14 +459,16 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
     "jax": jax.__version__,
   }
   if ccfg.find_max_batch and chip is not None:
-    best, tried = compiler.max_train_batch(chip.hbm_bytes, rows, ccfg.max_batch_limit)
+    best, refused, tried = compiler.max_train_batch(chip.hbm_bytes, rows, ccfg.max_batch_limit)
     report["max_train_batch"] = best
+    report["refused_train_batch"] = refused
     report["batch_search"] = [
-      {"global_batch": p.global_batch, "total_bytes": p.memory["total"]} for p in tried
+      {"global_batch": p.global_batch, "total_bytes": p.memory["total"], "fits": p.fits}
+      for p in tried
     ]
   report["programs"] = [dict(dataclasses.asdict(p), roofline=p.roofline(chip)) for p in programs]
   train_prog = next((p for p in report["programs"] if p["name"] == "train"), None)
-  if train_prog and train_prog["roofline"]:
+  if train_prog and train_prog["roofline"].get("step_s"):
     report["epoch_examples"] = ALFRED_TRAIN_EXAMPLES
     steps = math.ceil(ALFRED_TRAIN_EXAMPLES / rows)
     report["epoch_s"] = steps * train_prog["roofline"]["step_s"]

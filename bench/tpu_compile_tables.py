@@ -27,96 +27,67 @@ _SUMMARY_WORDS = 1383  # words in ALFRED train summaries (the RNN models' target
 _PDDL_WORDS = 92
 
 # name -> (config file:arg, topology, overrides, compile options)
-ENTRIES = {
+_TRAIN = {"programs": ("train",)}
+ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
   "base_pddl_v5e8": (
     "configs/t5.py:size=base,input=pddl,target=summary",
     "v5e:2x4",
     _BF16_SCAN,
     {"find_max_batch": True},
   ),
-  "base_actions_v5e8": (
-    "configs/t5.py:size=base,input=actions,target=summary",
-    "v5e:2x4",
-    _BF16_SCAN,
-    {"find_max_batch": True},
-  ),
-  "base_pddl_inst_v5e8": (
-    "configs/t5.py:size=base,input=pddl,target=instructions",
-    "v5e:2x4",
-    _BF16_SCAN,
+  "xl_pddl_v5e256_fsdp_remat": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
     {},
-  ),
-  "base_pddl_v4_8": (
-    "configs/t5.py:size=base,input=pddl,target=summary",
-    "v4:2x2x1",
-    _BF16_SCAN,
-    {"find_max_batch": True},
-  ),
-  "base_pddl_v5e8_fsdp": (
-    "configs/t5.py:size=base,input=pddl,target=summary",
-    "v5e:2x4",
-    {**_BF16_SCAN, **_FSDP},
-    {"programs": ("train",)},
   ),
   "large_pddl_v5e8_dp": (
     "configs/t5.py:size=large,input=pddl,target=summary",
     "v5e:2x4",
     _BF16_SCAN,
-    {"programs": ("train",)},
+    _TRAIN,
   ),
   "large_pddl_v5e8_fsdp": (
     "configs/t5.py:size=large,input=pddl,target=summary",
     "v5e:2x4",
     {**_BF16_SCAN, **_FSDP},
-    {},
-  ),
-  "large_pddl_v5e8_fsdp_remat": (
-    "configs/t5.py:size=large,input=pddl,target=summary",
-    "v5e:2x4",
-    {**_BF16_SCAN, **_FSDP, **_REMAT},
-    {"programs": ("train",), "find_max_batch": True},
-  ),
-  "large_actions_v5e8_fsdp": (
-    "configs/t5.py:size=large,input=actions,target=summary",
-    "v5e:2x4",
-    {**_BF16_SCAN, **_FSDP},
-    {"programs": ("train",)},
-  ),
-  "xl_pddl_v5e8_fsdp": (
-    "configs/t5.py:size=xl,input=pddl,target=summary",
-    "v5e:2x4",
-    {**_BF16_SCAN, **_FSDP},
-    {"programs": ("train",)},
+    _TRAIN,
   ),
   "xl_pddl_v5e8_fsdp_remat": (
     "configs/t5.py:size=xl,input=pddl,target=summary",
     "v5e:2x4",
     {**_BF16_SCAN, **_FSDP, **_REMAT},
-    {},
+    _TRAIN,
   ),
   "xl_pddl_v5e256_dp": (
     "configs/t5.py:size=xl,input=pddl,target=summary",
     "v5e:16x16",
     {**_BF16_SCAN, "data.batch_size": 256},
-    {"programs": ("train",)},
+    _TRAIN,
   ),
   "xl_pddl_v5e256_fsdp": (
     "configs/t5.py:size=xl,input=pddl,target=summary",
     "v5e:16x16",
     {**_BF16_SCAN, **_FSDP, "data.batch_size": 256},
-    {"programs": ("train",)},
+    _TRAIN,
   ),
-  "xl_pddl_v5e256_fsdp_remat": (
-    "configs/t5.py:size=xl,input=pddl,target=summary",
-    "v5e:16x16",
-    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
-    {"find_max_batch": True},
+  "base_pddl_v4_8": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v4:2x2x1",
+    _BF16_SCAN,
+    _TRAIN,
   ),
-  "xl_actions_v5e256_fsdp_remat": (
-    "configs/t5.py:size=xl,input=actions,target=summary",
-    "v5e:16x16",
-    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
-    {"programs": ("train",)},
+  "base_actions_v5e8": (
+    "configs/t5.py:size=base,input=actions,target=summary",
+    "v5e:2x4",
+    _BF16_SCAN,
+    {"programs": ("train",), "find_max_batch": True},
+  ),
+  "multimodal_pddl_summary_v5e8": (
+    "configs/frames.py:input=pddl,target=summary",
+    "v5e:2x4",
+    {"model.rnn.dtype": "bfloat16"},
+    {"vocab_size": _SUMMARY_WORDS, "source_vocab_size": _PDDL_WORDS, **_TRAIN},
   ),
   "frames_summary_v5e8": (
     "configs/frames.py:input=images,target=summary",
@@ -124,11 +95,41 @@ ENTRIES = {
     {"model.rnn.dtype": "bfloat16"},
     {"vocab_size": _SUMMARY_WORDS},
   ),
-  "multimodal_pddl_summary_v5e8": (
-    "configs/frames.py:input=pddl,target=summary",
+  "large_pddl_v5e8_fsdp_remat": (
+    "configs/t5.py:size=large,input=pddl,target=summary",
     "v5e:2x4",
-    {"model.rnn.dtype": "bfloat16"},
-    {"vocab_size": _SUMMARY_WORDS, "source_vocab_size": _PDDL_WORDS},
+    {**_BF16_SCAN, **_FSDP, **_REMAT},
+    _TRAIN,
+  ),
+  "large_actions_v5e8_fsdp": (
+    "configs/t5.py:size=large,input=actions,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    _TRAIN,
+  ),
+  "xl_actions_v5e256_fsdp_remat": (
+    "configs/t5.py:size=xl,input=actions,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
+    _TRAIN,
+  ),
+  "base_pddl_inst_v5e8": (
+    "configs/t5.py:size=base,input=pddl,target=instructions",
+    "v5e:2x4",
+    _BF16_SCAN,
+    _TRAIN,
+  ),
+  "base_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    _TRAIN,
+  ),
+  "xl_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    _TRAIN,
   ),
 }
 
