@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
+from alfsum_jax import backends
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
 from alfsum_jax.models.interface import BeamLayout, beam_layout
 
@@ -48,8 +49,9 @@ NEG_INF = -1.0e9  # finite, so sums and comparisons never produce NaN
 class DecodeSettings:
   """How to decode: the one definition that eval, predict and pipeline read.
 
-  ``kernels`` is ``'cpu'`` (:func:`argmax_last`, :func:`top_k_last`) or ``'xla'``
-  (``jnp.argmax``, ``lax.top_k``); both give the same tokens.
+  ``kernels`` names a kernel set (:data:`alfsum_jax.backends.KERNEL_SETS`): it
+  picks :func:`top_k_last` or ``lax.top_k``, :func:`argmax_last` or
+  ``jnp.argmax``; all give the same tokens.
   """
 
   max_len: int
@@ -61,8 +63,7 @@ class DecodeSettings:
   def __post_init__(self):
     if self.max_len < 1 or self.beam_size < 1 or self.no_repeat_ngram < 0:
       raise ValueError(f"decode settings out of range: {self}")
-    if self.kernels not in ("cpu", "xla"):
-      raise ValueError(f"decode kernels: expected 'cpu' or 'xla', got {self.kernels!r}")
+    backends.kernel_set(self.kernels)  # validates
 
   @classmethod
   def from_config(
@@ -386,7 +387,7 @@ def decode_batch(
   """
   layout = beam_layout(module)
   beams = settings.beam_size
-  cpu = settings.kernels == "cpu"
+  chosen = backends.kernel_set(settings.kernels)
   encoded = module.apply(variables, batch, method=module.encode)
   batch_size = jax.tree.leaves(encoded)[0].shape[0]
   num_beams = 1 if layout is BeamLayout.TILED else beams
@@ -415,7 +416,7 @@ def decode_batch(
       max_len=settings.max_len,
       valid_B=valid_B,
       no_repeat_ngram=settings.no_repeat_ngram,
-      argmax=argmax_last if cpu else functools.partial(jnp.argmax, axis=-1),
+      argmax=argmax_last if chosen["two_pass_argmax"] else functools.partial(jnp.argmax, axis=-1),
     )
   if layout is BeamLayout.TILED:
     state, reorder = tile_beams(state, beams), gather_beams
@@ -431,6 +432,6 @@ def decode_batch(
     valid_B=valid_B,
     reorder=reorder,
     no_repeat_ngram=settings.no_repeat_ngram,
-    top_k=top_k_last if cpu else jax.lax.top_k,
+    top_k=top_k_last if chosen["chunked_top_k"] else jax.lax.top_k,
   )
   return tokens_BxKxT[:, 0]

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from alfsum_jax import backends
 from alfsum_jax.contract import PAD_ID
 
 Array = jax.Array
@@ -60,10 +61,8 @@ class RNNConfig:
   custom_gru_vjp: bool = True
 
   def with_kernels(self, kernels: str) -> RNNConfig:
-    """This config with the kernels of ``'cpu'`` or ``'xla'`` (:mod:`alfsum_jax.backends`)."""
-    if kernels not in ("cpu", "xla"):
-      raise ValueError(f"kernels: expected 'cpu' or 'xla', got {kernels!r}")
-    return dataclasses.replace(self, custom_gru_vjp=True)
+    """This config with a kernel set's choice (:data:`alfsum_jax.backends.KERNEL_SETS`)."""
+    return dataclasses.replace(self, custom_gru_vjp=backends.kernel_set(kernels)["custom_gru_vjp"])
 
   @property
   def src_vocab_size(self) -> int:

@@ -19,6 +19,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from alfsum_jax import backends
 from alfsum_jax.contract import PAD_ID
 from alfsum_jax.models import fast_ops
 from alfsum_jax.models.interface import BeamLayout
@@ -115,12 +116,14 @@ class T5Config:
     return cls(**{**SIZES[size], **fields})
 
   def with_kernels(self, kernels: str) -> T5Config:
-    """This config with the kernels of ``'cpu'`` or ``'xla'`` (:mod:`alfsum_jax.backends`)."""
-    if kernels == "cpu":
-      return dataclasses.replace(self, fast_matmul=True, fast_dropout=True, beam_layout="addressed")
-    if kernels == "xla":
-      return dataclasses.replace(self, fast_matmul=False, fast_dropout=False, beam_layout="tiled")
-    raise ValueError(f"kernels: expected 'cpu' or 'xla', got {kernels!r}")
+    """This config with a kernel set's choices (:data:`alfsum_jax.backends.KERNEL_SETS`)."""
+    chosen = backends.kernel_set(kernels)
+    return dataclasses.replace(
+      self,
+      fast_matmul=chosen["fast_matmul"],
+      fast_dropout=chosen["fast_dropout"],
+      beam_layout=chosen["beam_layout"],
+    )
 
   @property
   def is_gated(self) -> bool:

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
+import support
 
 from alfsum_jax import aot, config_lib
 
@@ -39,7 +42,7 @@ def _config(path_arg: str, **overrides):
 def test_tiny_t5_train_eval_and_decode_compile_for_v5e(tmp_path):
   report = aot.run(_config("configs/t5.py:smoke"), str(tmp_path))
   assert report["device_kind"] == "TPU v5 lite" and report["chips"] == 4
-  assert report["mesh"] == {"data": 4, "fsdp": 1} and report["kernels"] == "xla"
+  assert report["mesh"] == {"data": 4, "fsdp": 1} and report["kernels"] == "tpu"
   by_name = {p["name"]: p for p in report["programs"]}
   assert set(by_name) == {"train", "eval", "decode"}
   for p in by_name.values():
@@ -93,3 +96,17 @@ def test_without_libtpu_the_error_says_what_to_install(monkeypatch):
   with pytest.raises(aot.CompileError, match=r"needs libtpu: pip install -e '\.\[tpu\]'"):
     aot.topology_devices(TOPOLOGY)
   assert os.environ.get("JAX_PLATFORMS") == "cpu"  # conftest: the tests themselves run on CPU
+
+
+def test_the_command_line_says_a_wrong_topology_in_one_line(tmp_path):
+  workdir = tmp_path / "never"
+  proc = subprocess.run(
+    [sys.executable, "-m", "alfsum_jax.main", "--mode=compile", "--config", "configs/t5.py:smoke",
+     "--config.compile.topology=v9:2x2", "--workdir", str(workdir)],
+    cwd=support.REPO_ROOT, env=support.subprocess_env(), capture_output=True, text=True,
+    timeout=300, check=False,
+  )  # fmt: skip
+  assert proc.returncode == 1, proc.stderr[-2000:]
+  last = proc.stderr.strip().splitlines()[-1]
+  assert last.startswith("--mode=compile: topology 'v9:2x2' is not one libtpu knows"), last
+  assert "Traceback" not in proc.stderr and not workdir.exists()

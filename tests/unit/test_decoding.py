@@ -501,9 +501,10 @@ def test_cpu_and_xla_kernels_decode_the_same_tokens():
   module = TinyGRU(vocab_size=700)
   batch = _tiny_batch(module.vocab_size)
   variables = _tiny_variables(module, batch)
-  cases = tuple((module, D.DecodeSettings(8, 4, kernels=k)) for k in ("cpu", "xla"))
-  cpu, xla = (np.asarray(x) for x in decode_cases(cases, variables, batch))
+  cases = tuple((module, D.DecodeSettings(8, 4, kernels=k)) for k in ("cpu", "tpu", "xla"))
+  cpu, tpu, xla = (np.asarray(x) for x in decode_cases(cases, variables, batch))
   np.testing.assert_array_equal(cpu, xla)
+  np.testing.assert_array_equal(tpu, xla)
   assert len(np.unique(cpu[:5])) > 5, "degenerate output"
 
 
@@ -527,7 +528,7 @@ def test_decode_settings_from_config():
   assert D.DecodeSettings.from_config(ml_collections.ConfigDict(), (8,), "xla") == (
     D.DecodeSettings(max_len=8)
   )
-  with pytest.raises(ValueError, match="decode kernels"):
+  with pytest.raises(ValueError, match="kernels: expected one of"):
     D.DecodeSettings.from_config(block, (16,), "gpu")
   with pytest.raises(ValueError, match="out of range"):
     D.DecodeSettings(max_len=8, beam_size=0)

@@ -91,7 +91,10 @@ def test_kernels_follow_the_platform_unless_set():
   exp = experiment.build(config, load_tokenizers=False)
   assert exp.kernels == "xla" and not exp.module.config.fast_matmul
   assert exp.module.config.beam_layout == "tiled"
-  assert backends.resolve_kernels("auto", "tpu") == backends.resolve_kernels("auto", "gpu") == "xla"
+  assert backends.resolve_kernels("auto", "tpu") == "tpu"
+  assert backends.resolve_kernels("auto", "gpu") == "xla"  # nothing measured there: plain forms
+  tpu = t5.T5Config().with_kernels("tpu")
+  assert not tpu.fast_matmul and tpu.fast_dropout and tpu.beam_layout == "addressed"
   config.model.kernels = "fast"
   with pytest.raises(experiment.ConfigError, match=r"config.model.kernels='fast'"):
     experiment.build(config, load_tokenizers=False)

@@ -518,9 +518,10 @@ def test_gru_recurrence_custom_vjp_equals_autodiff_of_the_scan():
 
 def test_gru_kernel_choice_is_a_config_switch():
   cfg = tiny_config(custom_gru_vjp=False)
-  assert cfg.with_kernels("cpu").custom_gru_vjp and cfg.with_kernels("xla").custom_gru_vjp
+  assert cfg.with_kernels("cpu").custom_gru_vjp and cfg.with_kernels("tpu").custom_gru_vjp
+  assert not cfg.with_kernels("xla").custom_gru_vjp
   with pytest.raises(ValueError, match="kernels"):
-    cfg.with_kernels("tpu")
+    cfg.with_kernels("gpu")
   # The switch reaches both encoders' BiGRUs (and changes no parameter).
   model = multimodal.MultimodalSeq2Seq(cfg)
   bigrus = []

@@ -769,7 +769,7 @@ def test_param_shapes_and_config_round_trip():
   with pytest.raises(ValueError, match="feed_forward_proj"):
     T5Config(feed_forward_proj="gated-gelu-tanh")
   with pytest.raises(ValueError, match="kernels"):
-    cfg.with_kernels("tpu")
+    cfg.with_kernels("gpu")
   assert cfg.with_kernels("cpu").with_kernels("xla") == cfg
   assert T5(cfg).vocab_size == 50
 
