@@ -180,11 +180,8 @@ def build(
   if kind == "hf" and not fam.uses_t5:
     raise ConfigError(f"init_from={config.init_from!r} is a T5 checkpoint; {fam.name} is no T5")
   pretrained_cfg = pretrained_params = None
-  if kind == "hf":
-    if load_weights:
-      pretrained_cfg, pretrained_params = t5_hf.from_pretrained(config.init_from)
-    else:
-      pretrained_cfg = t5_hf.pretrained_config(config.init_from)
+  if kind == "hf":  # its shape first: the model's layout (scanned or not) decides the params'
+    pretrained_cfg = t5_hf.pretrained_config(config.init_from)
   source_tok, target_tok, target_vocab, source_vocab = _vocab_sizes(
     config, fam, load_tokenizers, pretrained_cfg
   )
@@ -195,9 +192,11 @@ def build(
         f"init_from={config.init_from!r}: model vocabulary {pretrained_cfg.vocab_size} < "
         f"the tokenizer's {target_vocab} (data.target_tokenizer={data.target_tokenizer!r})"
       )
-    if pretrained_params is not None:  # loaded as float32, kept in the configured dtype
+    if load_weights:  # in the model's own layout and parameter dtype
       t5_cfg = module.config if isinstance(module.config, t5.T5Config) else module.config.t5
-      pretrained_params = jax.tree.map(lambda x: x.astype(t5_cfg.param_dtype), pretrained_params)
+      _, pretrained_params = t5_hf.from_pretrained(
+        config.init_from, scan_layers=t5_cfg.scan_layers, param_dtype=t5_cfg.param_dtype
+      )
   spec = pipeline.PipelineSpec(
     source_view=data.source_view if reads_text(fam, config) else None,
     target_view=data.target_view,

@@ -6,7 +6,7 @@ r"""The paper's model size end to end on this CPU: a t5-base-shaped checkpoint i
    weights: no pretrained weights are reachable offline) saved with
    ``save_pretrained``.
 2. ``python -m alfsum_jax.main`` fine-tunes it through ``init_from=<that dir>``
-   (``configs/t5.py:init_from=...,size=base``: bf16 compute, f32 params) on real
+   (``configs/t5.py:init_from=...,size=base``: bf16 compute, f32 params, scanned layers) on real
    ALFRED PDDL -> summary for a few steps, with a final eval on valid_seen.
 3. ``--mode=eval`` on the run.
 4. The trained params go back out with ``t5_hf.save_pretrained``; transformers
@@ -82,6 +82,8 @@ def main(argv):
     "--config", f"configs/t5.py:{arg}", "--workdir", os.path.join(f.work, "run"),
     "--config.progress_bar=False", f"--config.data.batch_size={f.batch}",
     "--config.evals.valid_seen.max_examples=16", "--config.log_every=1",
+    # one bucket per input, so that every step runs the same compiled program
+    "--config.data.source_buckets=(128,)", "--config.data.target_buckets=(48,)",
   ]  # fmt: skip
   wall, peak, out = _child(
     [sys.executable, "-m", "alfsum_jax.main", *common, f"--config.num_train_steps={f.steps}",
@@ -137,8 +139,8 @@ def main(argv):
   for name, wall, peak in rows:
     print(f"| {name} | {wall:.1f} | {'' if peak is None else f'{peak:.2f}'} |")
   print(
-    f"\ntrain: {len(step_s)} steps of {f.batch} examples, step time median "
-    f"{np.median(step_s):.2f} s (first, with compile: {step_s[0]:.1f} s); loss "
+    f"\ntrain: {len(step_s)} steps of {f.batch} examples, step time median of steps 2-"
+    f"{len(step_s)} {np.median(step_s[1:]):.2f} s (first, with compile: {step_s[0]:.1f} s); loss "
     f"{losses[0]:.3f} -> {losses[-1]:.3f}; checkpoint step {step}\n"
     f"eval: {eval_metrics['num_examples']} examples, loss {eval_metrics['loss']:.3f}, "
     f"R-L F1 {eval_metrics['single/rougeL_f1']:.3f}\n"

@@ -20,7 +20,14 @@ from absl import app, flags
 
 from alfsum_jax import aot, config_lib
 
-_BF16_SCAN = {"model.t5.dtype": "bfloat16", "model.t5.scan_layers": True}
+# Every entry says its strategy in full (configs/t5.py's sizes bring defaults of their own).
+_BF16_SCAN = {
+  "model.t5.dtype": "bfloat16",
+  "model.t5.scan_layers": True,
+  "model.t5.remat": False,
+  "mesh.data": -1,
+  "mesh.fsdp": 1,
+}
 _FSDP = {"mesh.data": -1, "mesh.fsdp": -1}
 _REMAT = {"model.t5.remat": True}
 _SUMMARY_WORDS = 1383  # words in ALFRED train summaries (the RNN models' target vocabulary)

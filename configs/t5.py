@@ -13,6 +13,15 @@ seconds on CPU.
 
 from alfsum_jax import config_lib
 
+# Sizes for accelerators: bf16 compute over f32 parameters and optimizer state, scanned layers
+# (one layer compiled). large and xl also shard parameters and optimizer state over every device
+# (FSDP), and xl rematerialises each layer: what a v5e-8 fits at the default batch (docs/SCALING.md).
+ACCELERATOR_SIZES = {
+  "base": (dict(dtype="bfloat16", scan_layers=True), dict()),
+  "large": (dict(dtype="bfloat16", scan_layers=True), dict(fsdp=-1)),
+  "xl": (dict(dtype="bfloat16", scan_layers=True, remat=True), dict(fsdp=-1)),
+}
+
 
 def get_config(arg=None):
   a = config_lib.parse_arg(
@@ -28,6 +37,10 @@ def get_config(arg=None):
   c = config_lib.base_config()
   c.model.name = "t5"
   c.model.t5.size = a.size or ("pretrained" if a.init_from else "small")
+  if a.size in ACCELERATOR_SIZES:
+    t5_fields, mesh_fields = ACCELERATOR_SIZES[a.size]
+    c.model.t5.update(t5_fields)
+    c.mesh.update(mesh_fields)
   c.init_from = a.init_from
   c.data.data_dir = a.data_dir
   c.data.source_view = config_lib.view(a.input)

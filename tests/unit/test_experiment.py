@@ -211,6 +211,16 @@ def test_init_from_a_hugging_face_t5_takes_its_shape(tiny_hf_t5):
   assert shapes_only.pretrained_params is None and shapes_only.module.config == got
 
 
+def test_a_pretrained_t5_is_loaded_in_the_layout_the_config_asks_for(tiny_hf_t5):
+  config = load(f"init_from={tiny_hf_t5},tokenizer=spm")
+  config.model.t5.update(dict(scan_layers=True, param_dtype="bfloat16"))
+  exp = experiment.build(config, load_tokenizers=False)
+  _, abstract, _ = exp.state_setup(exp.optimizer()[0], jax.random.PRNGKey(0))
+  want = jax.tree.map(lambda x: (x.shape, x.dtype), abstract.params)
+  assert jax.tree.map(lambda x: (x.shape, x.dtype), exp.pretrained_params) == want
+  assert exp.pretrained_params["encoder"]["layers"]["mlp"]["wi"]["kernel"].shape[0] == 2  # stacked
+
+
 def test_configured_sizes_must_match_a_pretrained_checkpoint(tiny_hf_t5):
   config = load(f"init_from={tiny_hf_t5},tokenizer=spm,size=small")
   with pytest.raises(
