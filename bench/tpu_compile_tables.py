@@ -145,12 +145,7 @@ def config_of(name: str):
   path_arg, topology, overrides, compile_options = ENTRIES[name]
   config = config_lib.load_config_file(path_arg)
   config.data.data_dir = "/nonexistent"  # vocabulary sizes from the config: no data needed
-  for key, value in overrides.items():
-    node = config
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = value
+  config.update_from_flattened_dict(overrides)
   config.compile.topology = topology
   config.compile.update(compile_options)
   return config

@@ -72,3 +72,23 @@ def pack(folder: str, out_path: str) -> str:
   with tarfile.open(out_path, "w:xz", preset=0) as tar:
     tar.add(folder, arcname=os.path.basename(folder.rstrip("/")))
   return out_path
+
+
+def first_listed_trajectories(archive: str, split_file: str, count: int, split: str = "train"):
+  """``[(task, raw traj_data.json bytes)]`` of the first ``count`` trajectories of ``split`` in
+  the archive that the split file lists (archive order)."""
+  with open(split_file) as f:
+    listed = {e["task"] for e in json.load(f)[split]}
+  out = []
+  with tarfile.open(archive, "r|xz") as tar:
+    for member in tar:
+      parts = member.name.split("/")  # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
+      if (
+        len(parts) == 5 and parts[1] == split and parts[-1] == "traj_data.json" and member.isfile()
+      ):
+        task = "/".join(parts[2:4])
+        if task in listed:
+          out.append((task, tar.extractfile(member).read()))
+          if len(out) == count:
+            break
+  return out

@@ -7,6 +7,7 @@ import pathlib
 
 import numpy as np
 
+from alfsum_jax import config_lib
 from alfsum_jax.contract import EOS_ID, PAD_ID
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -86,3 +87,56 @@ def vocab_for_count(count_of_vocab, target: int) -> tuple[float, int, int]:
   v_real = 1000 + (target - base) / slope
   v_int = int(round(v_real))
   return v_real, v_int, count_of_vocab(v_int) - target
+
+
+def make_batches(
+  num: int,
+  rows: int = 16,
+  src: int = 24,
+  tgt: int = 12,
+  vocab: int = 512,
+  seed: int = 0,
+  padding_rows: int = 2,
+) -> list[dict[str, np.ndarray]]:
+  """Model batches (alfsum_jax.contract's keys) of random lengths; the last rows are eval-style
+  padding (``example_valid`` False, zero loss weight)."""
+  rng = np.random.default_rng(seed)
+  out = []
+  for _ in range(num):
+    enc = np.zeros((rows, src), np.int32)
+    target = np.zeros((rows, tgt), np.int32)
+    for r in range(rows):
+      n_src, n_tgt = rng.integers(3, src + 1), rng.integers(2, tgt + 1)
+      enc[r, : n_src - 1] = rng.integers(3, vocab, n_src - 1)
+      enc[r, n_src - 1] = 1
+      target[r, : n_tgt - 1] = rng.integers(3, vocab, n_tgt - 1)
+      target[r, n_tgt - 1] = 1
+    valid = np.ones(rows, bool)
+    valid[rows - padding_rows :] = False
+    out.append(
+      {
+        "encoder_input_tokens": enc,
+        "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
+        "decoder_target_tokens": target,
+        "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
+        "example_valid": valid,
+      }
+    )
+  return out
+
+
+def optimizer_config(**overrides):
+  """The base config's optimizer block with some fields replaced."""
+  cfg = config_lib.base_config().optimizer
+  cfg.update(overrides)
+  return cfg
+
+
+def legacy_t5_block(**fields) -> dict:
+  """``model.t5`` as runs saved it before sizes had names: ``preset`` and 0 for "the preset's"."""
+  block = dict(
+    preset="tiny", d_model=0, d_kv=0, d_ff=0, num_layers=0, num_decoder_layers=0, num_heads=0,
+    dropout_rate=0.1, feed_forward_proj="relu", tie_word_embeddings=True, dtype="float32",
+    param_dtype="float32", scan_layers=False, remat=False,
+  )  # fmt: skip
+  return {**block, **fields}

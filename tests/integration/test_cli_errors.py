@@ -12,9 +12,9 @@ import json
 import os
 import subprocess
 import sys
-import tarfile
 import time
 
+from alfred_sample import first_listed_trajectories
 import pytest
 import support
 
@@ -44,18 +44,10 @@ def corrupted_root(alfred_shared, tmp_path_factory):
   """Unmodified copies of the first two train trajectories that the split file lists, then one
   with ``images[5].low_idx = -1`` and one without ``plan``; the split file lists them in that
   order. Returns ``(alfred root, split file, path of the low_idx file)``."""
-  with open(alfred_shared.split_file) as f:
-    listed = {e["task"] for e in json.load(f)["train"]}
-  reals = []
-  with tarfile.open(alfred_shared.archive, "r|xz") as tar:
-    for member in tar:
-      parts = member.name.split("/")  # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
-      if len(parts) == 5 and parts[1] == "train" and parts[-1] == TRAJ and member.isfile():
-        task = "/".join(parts[2:4])
-        if task in listed:
-          reals.append((task, json.loads(tar.extractfile(member).read())))
-          if len(reals) == 2:
-            break
+  reals = [
+    (task, json.loads(raw))
+    for task, raw in first_listed_trajectories(alfred_shared.archive, alfred_shared.split_file, 2)
+  ]
   assert len(reals) == 2 and all(len(data["images"]) > 5 for _, data in reals)
   base = tmp_path_factory.mktemp("cli_corrupted")
   layout = base / "alfred" / "json_2.1.0" / "train"

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 import support
 
-from alfsum_jax import config_lib, optim, sharding, steps
+from alfsum_jax import optim, sharding, steps
 from alfsum_jax.models import t5
 
 STEPS = 5  # train steps compared across device counts
@@ -38,48 +38,6 @@ def tiny_t5_config(dropout_rate: float = 0.1, vocab_size: int = VOCAB):
   return t5.T5Config.from_size("tiny", vocab_size=vocab_size, dropout_rate=dropout_rate, d_ff=256)
 
 
-def make_batches(
-  num: int,
-  rows: int = GLOBAL_BATCH,
-  src: int = 24,
-  tgt: int = 12,
-  vocab: int = VOCAB,
-  seed: int = 0,
-  padding_rows: int = 2,
-) -> list[dict[str, np.ndarray]]:
-  """Model batches (models/interface.py layout) of random lengths; the last rows are eval-style
-  padding (``example_valid`` False, zero loss weight)."""
-  rng = np.random.default_rng(seed)
-  out = []
-  for _ in range(num):
-    enc = np.zeros((rows, src), np.int32)
-    target = np.zeros((rows, tgt), np.int32)
-    for r in range(rows):
-      n_src, n_tgt = rng.integers(3, src + 1), rng.integers(2, tgt + 1)
-      enc[r, : n_src - 1] = rng.integers(3, vocab, n_src - 1)
-      enc[r, n_src - 1] = 1
-      target[r, : n_tgt - 1] = rng.integers(3, vocab, n_tgt - 1)
-      target[r, n_tgt - 1] = 1
-    valid = np.ones(rows, bool)
-    valid[rows - padding_rows :] = False
-    out.append(
-      {
-        "encoder_input_tokens": enc,
-        "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
-        "decoder_target_tokens": target,
-        "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
-        "example_valid": valid,
-      }
-    )
-  return out
-
-
-def base_optimizer_config(**overrides):
-  cfg = config_lib.base_config().optimizer
-  cfg.update(overrides)
-  return cfg
-
-
 def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) -> dict:
   """``num_steps`` train steps of the tiny T5 on a (data, fsdp) mesh, jitted as train.py does."""
   # Gated GELU, not ReLU: with a kinked activation a pre-activation within
@@ -88,9 +46,9 @@ def run_sharded_steps(mesh_data: int, mesh_fsdp: int, num_steps: int = STEPS) ->
   # an MLP kernel after 3 steps, 4e-4 relative in the grad norm after 5), which
   # would hide the rounding-level agreement this comparison is about.
   module = t5.T5(dataclasses.replace(tiny_t5_config(), feed_forward_proj="gated-gelu"))
-  tx, lr_fn = optim.make_optimizer(base_optimizer_config(warmup_steps=2, learning_rate=3e-3), 20)
+  tx, lr_fn = optim.make_optimizer(support.optimizer_config(warmup_steps=2, learning_rate=3e-3), 20)
   mesh = sharding.make_mesh(mesh_data, mesh_fsdp, devices=jax.devices()[: mesh_data * mesh_fsdp])
-  batches = make_batches(num_steps)
+  batches = support.make_batches(num_steps)
   rng = jax.random.PRNGKey(0)
 
   def init_fn(rng):

@@ -30,12 +30,7 @@ def _config(path_arg: str, **overrides):
   config.compile.topology = TOPOLOGY
   config.compile.vocab_size = 300
   config.compile.source_vocab_size = 120
-  for key, value in overrides.items():
-    node = config
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = value
+  config.update_from_flattened_dict(overrides)
   return config
 
 

@@ -72,12 +72,7 @@ def synthetic_config(data_dir: str, **overrides) -> ml_collections.ConfigDict:
   c.log_every = 1
   c.checkpoint_every = N
   c.num_train_steps = 2 * N
-  for key, value in overrides.items():
-    node = c
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    node[leaf] = value
+  c.update_from_flattened_dict(overrides)
   return c
 
 

@@ -51,9 +51,11 @@ import re
 import tarfile
 import time
 
+from alfred_sample import first_listed_trajectories
 import ml_collections
 import numpy as np
 import pytest
+import support
 
 from alfsum_jax import config_lib, experiment
 from alfsum_jax.data import alfred, features, frames, preprocess, shards, views
@@ -95,18 +97,12 @@ class Real:
 @pytest.fixture(scope="module")
 def reals(alfred_shared) -> list[Real]:
   """The first NUM_REAL train trajectories of the archive that the split file lists."""
-  with open(alfred_shared.split_file) as f:
-    listed = {e["task"] for e in json.load(f)["train"]}
-  out = []
-  with tarfile.open(alfred_shared.archive, "r|xz") as tar:
-    for member in tar:
-      parts = member.name.split("/")  # json_2.1.0/<split>/<task folder>/<trial>/traj_data.json
-      if len(parts) == 5 and parts[1] == "train" and parts[-1] == TRAJ and member.isfile():
-        task = "/".join(parts[2:4])
-        if task in listed:
-          out.append(Real(task, tar.extractfile(member).read()))
-          if len(out) == NUM_REAL:
-            break
+  out = [
+    Real(task, raw)
+    for task, raw in first_listed_trajectories(
+      alfred_shared.archive, alfred_shared.split_file, NUM_REAL
+    )
+  ]
   assert len(out) == NUM_REAL
   for real in out:  # the corpus edits assume these
     assert (
@@ -1730,24 +1726,7 @@ def test_unset_model_sizes_mean_the_named_size():
 def test_configs_saved_with_a_preset_and_zero_sizes_still_build():
   """A run's config from before ``model.t5.size`` (``preset``; a size of 0 is the preset's) builds
   the T5 that the same settings give now."""
-  saved = ml_collections.ConfigDict(
-    dict(
-      preset="tiny",
-      d_model=0,
-      d_kv=0,
-      d_ff=0,
-      num_layers=0,
-      num_decoder_layers=0,
-      num_heads=2,
-      dropout_rate=0.1,
-      feed_forward_proj="relu",
-      tie_word_embeddings=True,
-      dtype="float32",
-      param_dtype="float32",
-      scan_layers=False,
-      remat=False,
-    )
-  )
+  saved = ml_collections.ConfigDict(support.legacy_t5_block(num_heads=2))
   config = _smoke_config()
   config.model.t5.num_heads = 2
   now = registry.t5_config(config.model.t5, 100, None, "xla")

@@ -17,7 +17,7 @@ import optax
 import pytest
 import support
 
-from alfsum_jax import config_lib, optim, steps
+from alfsum_jax import optim, steps
 from alfsum_jax.models import registry, rnn, t5
 
 GLOBAL_BATCH = 16
@@ -30,46 +30,8 @@ def tiny_t5_config(dropout_rate: float = 0.1, vocab_size: int = VOCAB):
   return t5.T5Config.from_size("tiny", vocab_size=vocab_size, dropout_rate=dropout_rate)
 
 
-def make_batches(
-  num: int,
-  rows: int = GLOBAL_BATCH,
-  src: int = 24,
-  tgt: int = 12,
-  vocab: int = VOCAB,
-  seed: int = 0,
-  padding_rows: int = 2,
-) -> list[dict[str, np.ndarray]]:
-  """Model batches (models/interface.py layout) of random lengths; the last rows are eval-style
-  padding (``example_valid`` False, zero loss weight)."""
-  rng = np.random.default_rng(seed)
-  out = []
-  for _ in range(num):
-    enc = np.zeros((rows, src), np.int32)
-    target = np.zeros((rows, tgt), np.int32)
-    for r in range(rows):
-      n_src, n_tgt = rng.integers(3, src + 1), rng.integers(2, tgt + 1)
-      enc[r, : n_src - 1] = rng.integers(3, vocab, n_src - 1)
-      enc[r, n_src - 1] = 1
-      target[r, : n_tgt - 1] = rng.integers(3, vocab, n_tgt - 1)
-      target[r, n_tgt - 1] = 1
-    valid = np.ones(rows, bool)
-    valid[rows - padding_rows :] = False
-    out.append(
-      {
-        "encoder_input_tokens": enc,
-        "decoder_input_tokens": np.pad(target[:, :-1], ((0, 0), (1, 0))),
-        "decoder_target_tokens": target,
-        "decoder_loss_weights": ((target != 0) & valid[:, None]).astype(np.float32),
-        "example_valid": valid,
-      }
-    )
-  return out
-
-
-def base_optimizer_config(**overrides):
-  cfg = config_lib.base_config().optimizer
-  cfg.update(overrides)
-  return cfg
+make_batches = support.make_batches
+base_optimizer_config = support.optimizer_config
 
 
 # ---- loss: a numpy hand computation over tiny logits
@@ -331,7 +293,7 @@ def test_grad_clip_bounds_the_update():
   )
   params = {"w": jnp.zeros((10,))}
   updates, _ = tx.update({"w": jnp.full((10,), 100.0)}, tx.init(params), params)
-  np.testing.assert_allclose(float(optax.global_norm(updates)), 1.0, rtol=1e-5)
+  np.testing.assert_allclose(float(optax.tree.norm(updates)), 1.0, rtol=1e-5)
 
 
 def test_unknown_optimizer_and_schedule_raise():

@@ -23,6 +23,8 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
+import support  # noqa: E402
+
 from alfsum_jax import config_lib  # noqa: E402
 from alfsum_jax import decoding as D  # noqa: E402
 from alfsum_jax.models import registry, t5_hf  # noqa: E402
@@ -823,24 +825,7 @@ def test_registry_t5_config():
   with pytest.raises(registry.ConfigMismatchError, match="needs init_from"):
     t5_config(_t5_block(size="pretrained"), 300, None, "xla")
   # A config saved before sizes were named: 'preset' and zeros for the unset sizes.
-  legacy = ml_collections.ConfigDict(
-    dict(
-      preset="tiny",
-      d_model=0,
-      d_kv=0,
-      d_ff=0,
-      num_layers=0,
-      num_decoder_layers=0,
-      num_heads=0,
-      dropout_rate=0.1,
-      feed_forward_proj="relu",
-      tie_word_embeddings=True,
-      dtype="float32",
-      param_dtype="float32",
-      scan_layers=False,
-      remat=False,
-    )
-  )
+  legacy = ml_collections.ConfigDict(support.legacy_t5_block())
   assert t5_config(legacy, 300, None, "xla") == T5Config.from_size("tiny", vocab_size=300)
 
 
