@@ -11,7 +11,7 @@ architecture that stacks these is :mod:`alfsum_jax.models.t5`.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -19,9 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from alfsum_jax.models import fast_ops
-
-if TYPE_CHECKING:
-  from alfsum_jax.models.t5 import T5Config
+from alfsum_jax.models.t5_config import T5Config
 
 Array = jax.Array
 
