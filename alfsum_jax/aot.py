@@ -315,7 +315,10 @@ class Compiler:
       config = ml_collections.ConfigDict(self.config.to_dict())
       config.init_from = ""
       config.model.t5.update({k: getattr(t5_cfg, k) for k in t5.SHAPE_FIELDS})
-      config.model.t5.update(num_layers=layers, num_decoder_layers=layers, scan_layers=False)
+      # remat off: libtpu's compiler crashed (SIGSEGV) on unscanned rematerialised layers
+      config.model.t5.update(
+        num_layers=layers, num_decoder_layers=layers, scan_layers=False, remat=False
+      )
       source = self.exp.source_tok.vocab_size if self.exp.source_tok else t5_cfg.vocab_size
       config.compile.update(vocab_size=t5_cfg.vocab_size, source_vocab_size=source)
       small = Compiler(config, self.devices, load_tokenizers=False)
@@ -326,6 +329,8 @@ class Compiler:
     program.flops = costs[1].xla_flops + (depth - 1) * per_layer_flops
     program.bytes = costs[1].xla_bytes + (depth - 1) * per_layer_bytes
     program.cost_source = f"XLA, unscanned 1- and 2-layer compiles extrapolated to {depth} layers"
+    if t5_cfg.remat:
+      program.cost_source += " (without remat: its recomputation is not counted)"
     return program
 
   def max_train_batch(

@@ -60,22 +60,16 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
+  "base_pddl_v5e8_fsdp": (
+    "configs/t5.py:size=base,input=pddl,target=summary",
+    "v5e:2x4",
+    {**_BF16_SCAN, **_FSDP},
+    _TRAIN,
+  ),
   "xl_pddl_v5e8_fsdp_remat": (
     "configs/t5.py:size=xl,input=pddl,target=summary",
     "v5e:2x4",
     {**_BF16_SCAN, **_FSDP, **_REMAT},
-    _TRAIN,
-  ),
-  "xl_pddl_v5e256_dp": (
-    "configs/t5.py:size=xl,input=pddl,target=summary",
-    "v5e:16x16",
-    {**_BF16_SCAN, "data.batch_size": 256},
-    _TRAIN,
-  ),
-  "xl_pddl_v5e256_fsdp": (
-    "configs/t5.py:size=xl,input=pddl,target=summary",
-    "v5e:16x16",
-    {**_BF16_SCAN, **_FSDP, "data.batch_size": 256},
     _TRAIN,
   ),
   "base_pddl_v4_8": (
@@ -114,28 +108,34 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
-  "xl_actions_v5e256_fsdp_remat": (
-    "configs/t5.py:size=xl,input=actions,target=summary",
-    "v5e:16x16",
-    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
-    _TRAIN,
-  ),
   "base_pddl_inst_v5e8": (
     "configs/t5.py:size=base,input=pddl,target=instructions",
     "v5e:2x4",
     _BF16_SCAN,
     _TRAIN,
   ),
-  "base_pddl_v5e8_fsdp": (
-    "configs/t5.py:size=base,input=pddl,target=summary",
-    "v5e:2x4",
-    {**_BF16_SCAN, **_FSDP},
-    _TRAIN,
-  ),
   "xl_pddl_v5e8_fsdp": (
     "configs/t5.py:size=xl,input=pddl,target=summary",
     "v5e:2x4",
     {**_BF16_SCAN, **_FSDP},
+    _TRAIN,
+  ),
+  "xl_pddl_v5e256_dp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, "data.batch_size": 256},
+    _TRAIN,
+  ),
+  "xl_pddl_v5e256_fsdp": (
+    "configs/t5.py:size=xl,input=pddl,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, "data.batch_size": 256},
+    _TRAIN,
+  ),
+  "xl_actions_v5e256_fsdp_remat": (
+    "configs/t5.py:size=xl,input=actions,target=summary",
+    "v5e:16x16",
+    {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
     _TRAIN,
   ),
 }
@@ -151,9 +151,40 @@ def config_of(name: str):
   return config
 
 
+def summary(out: str) -> str:
+  """One row per compiled program of every finished entry (per chip figures)."""
+  lines = [
+    "| entry | topology | mesh | program | global batch | peak GiB | HBM | TFLOP | analytic TFLOP "
+    "| GB accessed | roofline ms | epoch min |",
+    "|---|---|---|---|---|---|---|---|---|---|---|---|",
+  ]
+  for name in ENTRIES:
+    [path] = glob.glob(os.path.join(out, name, "compile", "*.json")) or [None]
+    if path is None:
+      continue
+    with open(path) as fh:
+      r = json.load(fh)
+    mesh = "x".join(f"{k}={v}" for k, v in r["mesh"].items())
+    for p in r["programs"]:
+      roof = p["roofline"]
+      fit = "FITS" if roof.get("fits") else "DOES NOT FIT"
+      step = f"{roof['step_s'] * 1e3:.1f}" if roof.get("step_s") else "-"
+      epoch = f"{r['epoch_s'] / 60:.1f}" if p["name"] == "train" and r.get("epoch_s") else "-"
+      analytic = f"{p['analytic_flops'] / 1e12:.3f}" if p["analytic_flops"] else "-"
+      lines.append(
+        f"| {name} | {r['topology']} | {mesh} | {p['name']} | {p['global_batch']} | "
+        f"{p['memory']['total'] / 2**30:.2f} | {fit} | {p['flops'] / 1e12:.3f} | {analytic} | "
+        f"{p['bytes'] / 1e9:.1f} | {step} | {epoch} |"
+      )
+  return "\n".join(lines)
+
+
 def main(argv):
   del argv
   f = flags.FLAGS
+  if f.summary:
+    print(summary(f.out))
+    return
   if f.tables:
     for path in sorted(glob.glob(os.path.join(f.out, "*", "compile", "*.md"))):
       print(f"#### {path.split(os.sep)[-3]}\n")
@@ -183,4 +214,5 @@ if __name__ == "__main__":
   flags.DEFINE_string("out", "bench/results/tpu_compile", "Folder of the entries' outputs.")
   flags.DEFINE_string("only", "", "Comma-separated entry names (default: all).")
   flags.DEFINE_bool("tables", False, "Print the finished entries' Markdown tables and exit.")
+  flags.DEFINE_bool("summary", False, "Print one summary table of the finished entries and exit.")
   app.run(main)
