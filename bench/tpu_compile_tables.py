@@ -138,6 +138,30 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
     _TRAIN,
   ),
+  "base_actions_inst_v5e8": (
+    "configs/t5.py:size=base,input=actions,target=instructions",
+    "v5e:2x4",
+    _BF16_SCAN,
+    _TRAIN,
+  ),
+  "base_actions_v4_8": (
+    "configs/t5.py:size=base,input=actions,target=summary",
+    "v4:2x2x1",
+    _BF16_SCAN,
+    _TRAIN,
+  ),
+  "base_pddl_inst_v4_8": (
+    "configs/t5.py:size=base,input=pddl,target=instructions",
+    "v4:2x2x1",
+    _BF16_SCAN,
+    _TRAIN,
+  ),
+  "base_actions_inst_v4_8": (
+    "configs/t5.py:size=base,input=actions,target=instructions",
+    "v4:2x2x1",
+    _BF16_SCAN,
+    _TRAIN,
+  ),
 }
 
 

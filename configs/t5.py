@@ -14,12 +14,14 @@ seconds on CPU.
 from alfsum_jax import config_lib
 
 # Sizes for accelerators: bf16 compute over f32 parameters and optimizer state, scanned layers
-# (one layer compiled). large and xl also shard parameters and optimizer state over every device
-# (FSDP), and xl rematerialises each layer: what a v5e-8 fits at the default batch (docs/SCALING.md).
+# (one layer compiled), parameters and optimizer state sharded over every device (FSDP: compiled
+# for v5e-8, the step reads 2.9x fewer HBM bytes than data parallel for t5-base, 2.7x for
+# t5-large), and for xl every layer rematerialised. Each fits a v5e-8 at the default batch
+# (docs/SCALING.md has the compiled memory and the roofline of each choice).
 ACCELERATOR_SIZES = {
-  "base": (dict(dtype="bfloat16", scan_layers=True), dict()),
-  "large": (dict(dtype="bfloat16", scan_layers=True), dict(fsdp=-1)),
-  "xl": (dict(dtype="bfloat16", scan_layers=True, remat=True), dict(fsdp=-1)),
+  "base": (dict(dtype="bfloat16", scan_layers=True), dict(data=-1, fsdp=-1)),
+  "large": (dict(dtype="bfloat16", scan_layers=True), dict(data=-1, fsdp=-1)),
+  "xl": (dict(dtype="bfloat16", scan_layers=True, remat=True), dict(data=-1, fsdp=-1)),
 }
 
 
