@@ -16,12 +16,12 @@ from alfsum_jax import config_lib
 # Sizes for accelerators: bf16 compute over f32 parameters and optimizer state, scanned layers
 # (one layer compiled), parameters and optimizer state sharded over every device (FSDP: compiled
 # for v5e-8, the step reads 2.9x fewer HBM bytes than data parallel for t5-base, 2.7x for
-# t5-large), and for xl every layer rematerialised. Each fits a v5e-8 at the default batch
-# (docs/SCALING.md has the compiled memory and the roofline of each choice).
+# t5-large). Each fits a v5e-8 at the default global batch of 32 without rematerialisation
+# (flan-t5-xl: 8.8 of 16 GiB); add --config.model.t5.remat=True for larger batches.
+# docs/SCALING.md has the compiled memory and the roofline of each choice.
 ACCELERATOR_SIZES = {
-  "base": (dict(dtype="bfloat16", scan_layers=True), dict(data=-1, fsdp=-1)),
-  "large": (dict(dtype="bfloat16", scan_layers=True), dict(data=-1, fsdp=-1)),
-  "xl": (dict(dtype="bfloat16", scan_layers=True, remat=True), dict(data=-1, fsdp=-1)),
+  size: (dict(dtype="bfloat16", scan_layers=True), dict(data=-1, fsdp=-1))
+  for size in ("base", "large", "xl")
 }
 
 

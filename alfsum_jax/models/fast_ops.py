@@ -142,13 +142,28 @@ def _mix32(h: Array) -> Array:
   return h ^ (h >> 16)
 
 
-def hash_bits(seed: Array, shape: tuple[int, ...]) -> Array:
-  """uint32 bits for every element of ``shape`` from a uint32[2] seed (counter-based)."""
+def hash_bits(seed: Array, shape: tuple[int, ...], counter_limit: int = 2**32) -> Array:
+  """uint32 bits for every element of ``shape`` from a uint32[2] seed (counter-based).
+
+  The counter is the element's flat index. Arrays of ``counter_limit`` elements
+  or more (a global attention-probability array on a pod: 256 x 32 x 768 x 768)
+  hash a pair instead: the index within the trailing axes that stay under the
+  limit, and the index over the leading ones, each mixed before they meet.
+  """
+  shape = tuple(shape)
   size = int(np.prod(shape, dtype=np.int64))
-  if size >= 2**32:
-    raise ValueError(f"hash_bits supports fewer than 2**32 elements, got shape {shape}")
-  counter = jax.lax.iota(jnp.uint32, size).reshape(shape)
-  return _mix32(_mix32(counter ^ seed[0]) + seed[1])
+  if size < counter_limit:
+    counter = jax.lax.iota(jnp.uint32, size).reshape(shape)
+    return _mix32(_mix32(counter ^ seed[0]) + seed[1])
+  split = len(shape)
+  while split > 0 and int(np.prod(shape[split - 1 :], dtype=np.int64)) < counter_limit:
+    split -= 1
+  lead, tail = shape[:split], shape[split:]
+  if int(np.prod(lead, dtype=np.int64)) >= counter_limit or not tail:
+    raise ValueError(f"hash_bits: no split of {shape} into two counters under {counter_limit}")
+  low = jax.lax.iota(jnp.uint32, int(np.prod(tail))).reshape((1,) * len(lead) + tail)
+  high = jax.lax.iota(jnp.uint32, int(np.prod(lead))).reshape(lead + (1,) * len(tail))
+  return _mix32(_mix32(low ^ seed[0]) + _mix32(high ^ seed[1]))
 
 
 def keep_threshold(rate: float) -> int:

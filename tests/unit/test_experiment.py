@@ -62,11 +62,11 @@ def test_named_sizes_and_overrides():
   assert (tiny.d_model, tiny.num_heads) == (t5.SIZES["tiny"]["d_model"], 2)
   xl = experiment.build(load("size=xl"), load_tokenizers=False).module.config
   assert xl.is_gated and not xl.tie_word_embeddings and xl.d_model == 2048
-  # the accelerator sizes bring their settings (docs/SCALING.md): bf16, scan, FSDP; xl remat
+  # the accelerator sizes bring their settings (docs/SCALING.md): bf16, scan, FSDP
   for size in ("base", "large", "xl"):
     c = load(f"size={size}")
     assert (c.model.t5.dtype, c.model.t5.scan_layers, c.mesh.fsdp) == ("bfloat16", True, -1)
-    assert c.model.t5.remat == (size == "xl")
+    assert not c.model.t5.remat
   assert load("size=small").model.t5.dtype == "float32"
 
 

@@ -196,6 +196,26 @@ def test_dropout_keep_rate_scale_and_independence(rate):
     assert abs((base & shifted).mean() - (1 - rate) ** 2) < 0.01
 
 
+def test_hash_bits_of_arrays_past_the_counter_limit_are_uniform_and_distinct():
+  """Past 2**32 elements the counter is a pair (leading index, trailing index); shown here with
+  a limit of 2**12 on a [64, 32, 16] array (2**15 elements)."""
+  seed = jax.random.bits(jax.random.PRNGKey(0), (2,), jnp.uint32)
+  small = np.asarray(fast_ops.hash_bits(seed, (64, 32, 16)))
+  flat = np.arange(64 * 32 * 16, dtype=np.uint32).reshape(64, 32, 16)
+  mix = lambda h: np.asarray(fast_ops._mix32(jnp.asarray(h)))
+  np.testing.assert_array_equal(small, mix(mix(flat ^ np.asarray(seed[0])) + np.asarray(seed[1])))
+  bits = np.asarray(fast_ops.hash_bits(seed, (64, 32, 16), counter_limit=2**12))
+  assert bits.shape == (64, 32, 16) and len(np.unique(bits)) > 0.999 * bits.size
+  keep = bits < fast_ops.keep_threshold(0.3)
+  assert abs(keep.mean() - 0.7) < 6 * np.sqrt(0.21 / keep.size)
+  for axis in range(3):  # neighbours along every axis are independent
+    a, b = np.moveaxis(keep, axis, 0)[1:], np.moveaxis(keep, axis, 0)[:-1]
+    assert abs((a & b).mean() - 0.49) < 0.02
+  # A pod-sized global shape traces (nothing is allocated).
+  out = jax.eval_shape(lambda s: fast_ops.hash_bits(s, (256, 32, 768, 768)), seed)
+  assert out.shape == (256, 32, 768, 768) and out.dtype == jnp.uint32
+
+
 def test_dropout_edge_rates():
   x = _rand((3, 4), 15)
   key = jax.random.PRNGKey(3)
