@@ -264,13 +264,17 @@ class Compiler:
       sharded_params=sharded,
     )
 
-  def train(self, rows: int) -> Program:
+  def lower_train(self, rows: int):
+    """The train step of ``--mode=train`` lowered for a global batch of ``rows``."""
     step = train.make_train_step(self.exp, self.tx, self.lr_fn, self.state_shardings)
     state = _abstract(self.abstract_state, self.state_shardings)
-    batch = self._batch(rows)
     rng = jax.ShapeDtypeStruct((2,), np.uint32, sharding=self.repl)
+    return step.lower(state, self._batch(rows), rng)
+
+  def train(self, rows: int) -> Program:
+    batch = self._batch(rows)
     flops = self.exp.train_step_flops({k: v.shape for k, v in batch.items()})
-    return self._finish("train", rows, batch, lambda: step.lower(state, batch, rng), flops)
+    return self._finish("train", rows, batch, lambda: self.lower_train(rows), flops)
 
   def _variables(self):
     state = _abstract(self.abstract_state, self.state_shardings)

@@ -26,6 +26,9 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import jax
+from jax.sharding import PartitionSpec
+
 PAD_ID = 0
 EOS_ID = 1
 UNK_ID = 2
@@ -35,6 +38,24 @@ TEXT_SOURCE_KEYS = ("encoder_input_tokens",)
 FRAME_KEYS = ("encoder_features", "encoder_feature_mask")
 TARGET_KEYS = ("decoder_input_tokens", "decoder_target_tokens", "decoder_loss_weights")
 MODEL_KEYS = TEXT_SOURCE_KEYS + FRAME_KEYS + TARGET_KEYS + ("example_valid",)
+
+# The mesh axes a batch (and every activation's leading axis) is split over.
+BATCH_AXES = ("data", "fsdp")
+
+
+def constrain_batch(x: jax.Array) -> jax.Array:
+  """``x`` with its leading (batch) axis split over :data:`BATCH_AXES` of the mesh in use.
+
+  Models call it on the activations between layers so that XLA keeps every
+  device on its own rows when the weights are sharded (FSDP): without it the
+  partitioner may all-gather whole-batch activations to meet a weight sharded on
+  its contracting axis. The identity when traced outside a mesh with those axes
+  (``sharding.under_mesh`` provides it to the jitted steps) or on one device.
+  """
+  mesh = jax.sharding.get_abstract_mesh()
+  if mesh.empty or not set(BATCH_AXES) <= set(mesh.axis_names) or mesh.size == 1:
+    return x
+  return jax.lax.with_sharding_constraint(x, PartitionSpec(BATCH_AXES))
 
 
 def model_inputs(batch: Mapping[str, Any]) -> dict[str, Any]:

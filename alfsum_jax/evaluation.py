@@ -43,13 +43,15 @@ class Evaluator:
     self.exp = exp
     self.batch_sharding = sharding.batch_sharding(exp.mesh)
     repl = sharding.replicated(exp.mesh)
-    self.eval_step = jax.jit(steps.make_eval_step(exp.module), out_shardings=repl)
+    self.eval_step = jax.jit(
+      sharding.under_mesh(steps.make_eval_step(exp.module), exp.mesh), out_shardings=repl
+    )
     self._decoders: dict[decoding.DecodeSettings, object] = {}
 
   def decoder(self, settings: decoding.DecodeSettings):
     if settings not in self._decoders:
       fn = functools.partial(decoding.decode_batch, self.exp.module, settings=settings)
-      self._decoders[settings] = jax.jit(fn)
+      self._decoders[settings] = jax.jit(sharding.under_mesh(fn, self.exp.mesh))
     return self._decoders[settings]
 
   def evaluate(

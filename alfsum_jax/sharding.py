@@ -10,6 +10,7 @@ inserts the all-gathers and reduce-scatters).
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -17,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 import numpy as np
 
-BATCH_AXES = ("data", "fsdp")
+from alfsum_jax.contract import BATCH_AXES
 
 
 def resolve_mesh_shape(data: int, fsdp: int, n: int) -> tuple[int, int]:
@@ -45,6 +46,17 @@ def make_mesh(data: int = -1, fsdp: int = 1, devices=None) -> Mesh:
 
 def batch_sharding(mesh: Mesh) -> NamedSharding:
   return NamedSharding(mesh, P(BATCH_AXES))
+
+
+def under_mesh(fn, mesh: Mesh):
+  """``fn`` traced under ``mesh``'s abstract mesh, for the models' ``contract.constrain_batch``."""
+
+  @functools.wraps(fn)
+  def traced(*args, **kwargs):
+    with jax.sharding.use_abstract_mesh(mesh.abstract_mesh):
+      return fn(*args, **kwargs)
+
+  return traced
 
 
 def replicated(mesh: Mesh) -> NamedSharding:

@@ -66,7 +66,7 @@ def make_train_step(exp: experiment.Experiment, tx, lr_fn, state_shardings):
   )  # fmt: skip
   repl = sharding.replicated(exp.mesh)
   return jax.jit(
-    step,
+    sharding.under_mesh(step, exp.mesh),
     in_shardings=(state_shardings, sharding.batch_sharding(exp.mesh), repl),
     out_shardings=(state_shardings, repl),
     donate_argnums=0,

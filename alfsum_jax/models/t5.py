@@ -18,7 +18,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from alfsum_jax.contract import PAD_ID
+from alfsum_jax.contract import PAD_ID, constrain_batch
 from alfsum_jax.models import fast_ops
 from alfsum_jax.models.interface import BeamLayout
 from alfsum_jax.models.t5_config import SHAPE_FIELDS, SIZES, T5Config
@@ -62,7 +62,7 @@ class EncoderBlock(nn.Module):
     h = Attention(cfg, det, name="self_attention")(h, h, ctx["bias"], ctx["mask"])
     x_BxLxD = x_BxLxD + drop(h)
     h = MLP(cfg, det, name="mlp")(RMSNorm(cfg, name="pre_mlp_norm")(x_BxLxD))
-    return x_BxLxD + drop(h), None
+    return constrain_batch(x_BxLxD + drop(h)), None
 
 
 class DecoderBlock(nn.Module):
@@ -129,7 +129,7 @@ class DecoderBlock(nn.Module):
     x_BxTxD = x_BxTxD + drop(h)
 
     h = MLP(cfg, det, name="mlp")(RMSNorm(cfg, name="pre_mlp_norm")(x_BxTxD))
-    return x_BxTxD + drop(h), new_cache
+    return constrain_batch(x_BxTxD + drop(h)), new_cache
 
 
 def run_layers(block_cls, cfg: T5Config, num_layers: int, x, caches, ctx, **block_kwargs):
@@ -305,8 +305,8 @@ class T5(nn.Module):
     if cfg.fast_matmul:
       if not jnp.issubdtype(tokens_BxL.dtype, jnp.integer):
         raise ValueError("Input type must be an integer or unsigned integer.")
-      return jnp.take(self.shared.embedding, tokens_BxL, axis=0).astype(cfg.dtype)
-    return self.shared(tokens_BxL)
+      return constrain_batch(jnp.take(self.shared.embedding, tokens_BxL, axis=0).astype(cfg.dtype))
+    return constrain_batch(self.shared(tokens_BxL))
 
   def encode_embeds(
     self, embeds_BxLxD: Array, mask_BxL: Array, *, deterministic: bool = True
@@ -330,6 +330,9 @@ class T5(nn.Module):
 
   def logits(self, y_BxTxD: Array) -> Array:
     """Decoder output -> float32 vocabulary logits (scaled and tied for v1.0)."""
+    return constrain_batch(self._logits(y_BxTxD))
+
+  def _logits(self, y_BxTxD: Array) -> Array:
     cfg = self.config
     if cfg.scale_decoder_outputs:
       y_BxTxD = y_BxTxD * (cfg.d_model**-0.5)

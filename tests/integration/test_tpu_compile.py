@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -65,6 +66,34 @@ def test_fsdp_shards_the_parameters_the_config_asks_for(tmp_path):
   assert "['shared']['embedding']" in train["sharded_params"]
   assert any("mlp" in leaf for leaf in train["sharded_params"])
   assert train["cost_source"].startswith("XLA, unscanned 1- and 2-layer compiles")
+
+
+def _collectives_of_whole_batch(hlo: str, rows: int) -> list[str]:
+  """The collectives in ``hlo`` whose result has the global batch as its leading axis."""
+  ops = "all-gather|all-reduce|reduce-scatter|all-to-all|collective-permute"
+  pattern = re.compile(rf"= \w+\[{rows},[\d,]+\]\S* (?:{ops})(?:-start)?\(")
+  return [line.strip()[:160] for line in hlo.splitlines() if pattern.search(line)]
+
+
+def test_fsdp_keeps_every_chip_on_its_own_rows(monkeypatch):
+  # A vocabulary of 302 does not split over 4 chips, so the embedding and the
+  # head are sharded on d_model, their contracting axis: left alone, XLA's
+  # partitioner met that by gathering whole-batch activations on every chip (a
+  # flan-t5-xl step on v5e-256 moved 4x the bytes). The models' batch constraints
+  # (contract.constrain_batch) keep each chip on its rows.
+  rows = 20
+  config = _config("configs/t5.py:smoke", **{"mesh.fsdp": -1, "model.t5.scan_layers": True})
+  config.compile.vocab_size = 302
+  compiler = aot.Compiler(config, aot.topology_devices(TOPOLOGY))
+  hlo = compiler.lower_train(rows).compile().as_text()
+  assert not _collectives_of_whole_batch(hlo, rows)
+  assert "all-gather" in hlo  # the FSDP weights are gathered (the test sees collectives)
+
+  from alfsum_jax.models import t5
+
+  monkeypatch.setattr(t5, "constrain_batch", lambda x: x)
+  unconstrained = aot.Compiler(config, aot.topology_devices(TOPOLOGY)).lower_train(rows)
+  assert _collectives_of_whole_batch(unconstrained.compile().as_text(), rows)
 
 
 def test_the_bigru_train_step_compiles_for_v5e(tmp_path):
