@@ -35,6 +35,7 @@ _PDDL_WORDS = 92
 
 # name -> (config file:arg, topology, overrides, compile options)
 _TRAIN = {"programs": ("train",)}
+# The Table-1 rows on t5-base use the size=base preset's strategy (FSDP over every chip).
 ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
   "base_pddl_v5e8": (
     "configs/t5.py:size=base,input=pddl,target=summary",
@@ -78,10 +79,10 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     _BF16_SCAN,
     _TRAIN,
   ),
-  "base_actions_v5e8": (
+  "base_actions_v5e8_fsdp": (
     "configs/t5.py:size=base,input=actions,target=summary",
     "v5e:2x4",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     {"programs": ("train",), "find_max_batch": True},
   ),
   "multimodal_pddl_summary_v5e8": (
@@ -108,10 +109,10 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
-  "base_pddl_inst_v5e8": (
+  "base_pddl_inst_v5e8_fsdp": (
     "configs/t5.py:size=base,input=pddl,target=instructions",
     "v5e:2x4",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
   "xl_pddl_v5e8_fsdp": (
@@ -138,28 +139,28 @@ ENTRIES = {  # in the order they are compiled (the ones the docs lean on first)
     {**_BF16_SCAN, **_FSDP, **_REMAT, "data.batch_size": 256},
     _TRAIN,
   ),
-  "base_actions_inst_v5e8": (
+  "base_actions_inst_v5e8_fsdp": (
     "configs/t5.py:size=base,input=actions,target=instructions",
     "v5e:2x4",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
-  "base_actions_v4_8": (
+  "base_actions_v4_8_fsdp": (
     "configs/t5.py:size=base,input=actions,target=summary",
     "v4:2x2x1",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
-  "base_pddl_inst_v4_8": (
+  "base_pddl_inst_v4_8_fsdp": (
     "configs/t5.py:size=base,input=pddl,target=instructions",
     "v4:2x2x1",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
-  "base_actions_inst_v4_8": (
+  "base_actions_inst_v4_8_fsdp": (
     "configs/t5.py:size=base,input=actions,target=instructions",
     "v4:2x2x1",
-    _BF16_SCAN,
+    {**_BF16_SCAN, **_FSDP},
     _TRAIN,
   ),
 }
