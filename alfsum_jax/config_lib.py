@@ -8,6 +8,7 @@ tests and benchmarks. Checking a config's values is ``experiment.validate_config
 
 from __future__ import annotations
 
+import importlib.resources
 import importlib.util
 import os
 
@@ -197,20 +198,45 @@ def apply_smoke(c: ml_collections.ConfigDict) -> None:
   c.decode.max_len = 24
 
 
+def shipped_configs() -> dict[str, str]:
+  """The config files that ship with the package: name -> path (``t5`` -> ``.../configs/t5.py``)."""
+  folder = importlib.resources.files("alfsum_jax.configs")
+  return {
+    entry.name[:-3]: str(entry)
+    for entry in folder.iterdir()
+    if entry.name.endswith(".py") and not entry.name.startswith("_")
+  }
+
+
+def resolve_config_path(path_and_arg: str) -> str:
+  """``path[:arg]`` with ``path`` made a file that exists, from any working directory.
+
+  An existing file is used as given. Otherwise a shipped config is looked up by
+  name: ``t5``, ``t5.py`` and ``configs/t5.py`` all name the package's
+  ``configs/t5.py`` (so ``--config configs/t5.py:smoke`` works outside the
+  checkout too).
+  """
+  path, sep, arg = path_and_arg.partition(":")
+  if os.path.isfile(path):
+    return path_and_arg
+  name = os.path.basename(path)
+  name = name[:-3] if name.endswith(".py") else name
+  shipped = shipped_configs()
+  parent = os.path.dirname(path)
+  if name in shipped and parent in ("", "configs"):
+    return shipped[name] + sep + arg
+  raise FileNotFoundError(
+    f"config file {path!r} not found (from {os.getcwd()}), and it is not one of the "
+    f"shipped configs: {', '.join(sorted(shipped))} (e.g. --config t5:input=pddl)"
+  )
+
+
 def load_config_file(path_and_arg: str) -> ml_collections.ConfigDict:
   """``get_config(arg)`` of ``path[:arg]``, as ``--config path:arg`` gives it to main.
 
-  A relative ``path`` is read from the working directory, or else from the
-  repository this package is in (``configs/t5.py`` works from anywhere in a
-  checkout).
+  ``path``: a config file, or a shipped config's name (:func:`resolve_config_path`).
   """
-  path, _, arg = path_and_arg.partition(":")
-  if not os.path.isfile(path):
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    if os.path.isfile(os.path.join(repo, path)):
-      path = os.path.join(repo, path)
-    else:
-      raise FileNotFoundError(f"config file {path!r} not found")
+  path, _, arg = resolve_config_path(path_and_arg).partition(":")
   spec = importlib.util.spec_from_file_location(f"config_{os.path.basename(path)[:-3]}", path)
   module = importlib.util.module_from_spec(spec)
   spec.loader.exec_module(module)

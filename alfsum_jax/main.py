@@ -1,5 +1,8 @@
 r"""Entry point: ``python -m alfsum_jax.main --config configs/t5.py:... --workdir DIR [--mode=...]``.
 
+``--config`` takes a config file, or from any directory a shipped config by name
+(``--config t5:input=pddl,target=summary``, the package's ``configs/t5.py``).
+
 Modes (:mod:`alfsum_jax.runner`): ``train`` (default); ``eval`` (a checkpoint on
 ``config.eval_split`` -> metrics JSON and predictions JSONL under
 ``workdir/eval``); ``predict`` (``config.predict_input`` -> printed text);
@@ -14,7 +17,7 @@ from absl import app, flags, logging
 import jax
 from ml_collections import config_flags
 
-from alfsum_jax import aot, runner
+from alfsum_jax import aot, config_lib, runner
 
 
 def _define_flags() -> None:
@@ -31,6 +34,17 @@ def _define_flags() -> None:
   flags.DEFINE_string("coordinator_address", None, "host:port of process 0 (CPU multi-process).")
   flags.DEFINE_integer("num_processes", None, "Number of processes (CPU multi-process).")
   flags.DEFINE_integer("process_id", None, "This process's id (CPU multi-process).")
+
+
+def _resolve_config_flag(args: list[str]) -> list[str]:
+  """``args`` with ``--config``'s file made one that exists (a shipped config by name)."""
+  args = list(args)
+  for i, a in enumerate(args):
+    if a == "--config" and i + 1 < len(args):
+      args[i + 1] = config_lib.resolve_config_path(args[i + 1])
+    elif a.startswith("--config="):
+      args[i] = "--config=" + config_lib.resolve_config_path(a[len("--config=") :])
+  return args
 
 
 def main(argv):
@@ -60,6 +74,10 @@ if __name__ == "__main__":
     "--mode" in args[:-1] and args[args.index("--mode") + 1] == "compile"
   ):
     aot.reexec_with_unlimited_stack("alfsum_jax.main", args)
+  try:
+    args = _resolve_config_flag(args)
+  except FileNotFoundError as e:
+    sys.exit(f"--config: {e}")
   _define_flags()
   flags.mark_flags_as_required(["config", "workdir"])
-  app.run(main)
+  app.run(main, argv=[sys.argv[0], *args])

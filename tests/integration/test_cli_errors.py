@@ -24,10 +24,10 @@ from alfsum_jax.data import alfred, shards
 TRAJ = alfred.TRAJ_FILE
 
 
-def _run(module: str, *args: str, timeout: int = 300, **env_extra: str):
+def _run(module: str, *args: str, timeout: int = 300, cwd=support.REPO_ROOT, **env_extra: str):
   return subprocess.run(
     [sys.executable, "-m", module, *args],
-    cwd=support.REPO_ROOT,
+    cwd=cwd,
     env=support.subprocess_env(**env_extra),
     capture_output=True,
     text=True,
@@ -130,6 +130,27 @@ def test_config_argument_that_is_no_boolean_on_the_command_line(tmp_path):
   assert "config argument smoke='ture': expected one of ['0', '1', 'false'," in proc.stderr
   assert not workdir.exists()
   assert "Compiling" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["t5:smoke", "configs/t5.py:smoke", "t5.py:smoke"])
+def test_shipped_configs_by_name_from_another_directory(name, tmp_path):
+  # A typo after the config was found and loaded: the error proves the shipped file was read.
+  proc = _main(
+    "--config", name, "--config.data.batch_sise=4", "--workdir", "never", cwd=str(tmp_path)
+  )
+  assert proc.returncode != 0
+  assert 'Did you mean "batch_size"' in proc.stderr, proc.stderr[-2000:]
+  assert not (tmp_path / "never").exists()
+
+
+def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path):
+  proc = _main("--config", "t6:smoke", "--workdir", "never", cwd=str(tmp_path))
+  assert proc.returncode == 1
+  last = proc.stderr.strip().splitlines()[-1]
+  assert last.startswith("--config: config file 't6' not found"), last
+  assert (
+    "shipped configs: frames, pipeline, quickstart, t5" in last and "Traceback" not in proc.stderr
+  )
 
 
 def test_impossible_sizes_on_the_command_line_fail_before_compiling(tmp_path):

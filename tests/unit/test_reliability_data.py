@@ -1774,5 +1774,12 @@ def test_load_config_file_gives_what_config_gives_main(tmp_path, monkeypatch):
   assert config_lib.load_config_file("configs/t5.py").model.t5.size == "small"
   with pytest.raises(ValueError, match="smoke='ture'"):
     config_lib.load_config_file("configs/t5.py:smoke=ture")
-  with pytest.raises(FileNotFoundError, match="configs/nope.py"):
+  with pytest.raises(FileNotFoundError, match="configs/nope.py.*shipped configs: frames, pipeline"):
     config_lib.load_config_file("configs/nope.py:smoke")
+  # a shipped config by name; another folder's t5.py is not the shipped one
+  assert config_lib.load_config_file("t5:smoke").to_dict() == config.to_dict()
+  assert config_lib.resolve_config_path("t5.py:size=base").endswith("configs/t5.py:size=base")
+  with pytest.raises(FileNotFoundError, match="'elsewhere/t5.py' not found"):
+    config_lib.resolve_config_path("elsewhere/t5.py")
+  (tmp_path / "t5.py").write_text("def get_config(arg):\n  return None\n")
+  assert config_lib.resolve_config_path("t5.py:smoke") == "t5.py:smoke"  # a file here wins

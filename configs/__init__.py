@@ -1,0 +1,1 @@
+"""The shipped experiment configs (``alfsum_jax.configs`` once installed): ``--config t5:...``."""
