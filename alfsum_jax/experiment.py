@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 import dataclasses
+import json
 import os
 from typing import Any
 
@@ -226,11 +227,72 @@ def build(
   )
 
 
+RUN_CONFIG = "config.json"
+# model settings that may differ from the run's: they change how it computes, not its parameters
+_FREE_MODEL_KEYS = ("dtype", "remat", "kernels", "dropout_rate", "dropout")
+_SHAPE_DATA_KEYS = ("source_view", "target_view", "source_tokenizer", "target_tokenizer")
+
+
+def load_run_config(workdir: str) -> ml_collections.ConfigDict:
+  """The config a run was trained with (``workdir/config.json``)."""
+  path = os.path.join(workdir, RUN_CONFIG)
+  try:
+    with open(path) as f:
+      return ml_collections.ConfigDict(json.load(f))
+  except FileNotFoundError:
+    raise FileNotFoundError(f"{path} not found: is {workdir!r} a trained alfsum_jax run?") from None
+  except ValueError as e:
+    raise ConfigError(f"{path}: not valid JSON ({e})") from None
+
+
+def _flat(tree, prefix: str) -> dict:
+  if isinstance(tree, dict):
+    out = {}
+    for k, v in tree.items():
+      out.update(_flat(v, f"{prefix}.{k}"))
+    return out
+  return {prefix: list(tree) if isinstance(tree, tuple) else tree}
+
+
+def check_against_run(config: ml_collections.ConfigDict, run: ml_collections.ConfigDict, path: str):
+  """Refuses a config whose model or vocabularies differ from the run's (its checkpoint's shapes)."""
+  mine = _flat(config.model.to_dict(), "config.model")
+  theirs = _flat(run.model.to_dict(), "config.model")
+  for key in _SHAPE_DATA_KEYS:
+    mine[f"config.data.{key}"] = config.data.get(key)
+    theirs[f"config.data.{key}"] = run.data.get(key)
+  problems = [
+    f"{key}: {mine.get(key)!r} here, {theirs.get(key)!r} in {path}"
+    for key in sorted(set(mine) | set(theirs))
+    if key.rsplit(".", 1)[-1] not in _FREE_MODEL_KEYS and mine.get(key) != theirs.get(key)
+  ]
+  if problems:
+    raise ConfigError(
+      f"the config does not describe the run it loads ({len(problems)} differences; leave "
+      "--config out to use the run's own):\n  " + "\n  ".join(problems)
+    )
+
+
+def _with_run_tokenizers(config: ml_collections.ConfigDict, workdir: str):
+  """``config`` reading the run's verified tokenizer copies, where it has them."""
+  mapped = tokenizers.run_specs(workdir)
+  if not mapped:
+    return config
+  config = ml_collections.ConfigDict(config.to_dict())
+  for key in ("source_tokenizer", "target_tokenizer"):
+    spec = config.data[key]
+    if spec in mapped:
+      config.data[key] = mapped[spec]
+  return config
+
+
 def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
   """``(experiment, variables, step)`` of a trained run, or of an ``init_from`` T5 if it has none.
 
   ``variables`` is ``{'params': ..., **model_state}``, what decoding and eval take.
-  Nothing is written to ``workdir``.
+  A run's own tokenizer copies (``workdir/tokenizers``, hashes checked) are used
+  instead of the dataset's, and ``config`` must describe the run's model
+  (:func:`check_against_run`). Nothing is written to ``workdir``.
   """
   if checkpointing.latest_step(workdir) is None:
     if init_from_kind(config.init_from) != "hf":
@@ -239,7 +301,10 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
       )
     exp = build(config)
     return exp, {"params": exp.pretrained_params}, 0
-  exp = build(config)
+  run_config = os.path.join(workdir, RUN_CONFIG)
+  if os.path.isfile(run_config):
+    check_against_run(config, load_run_config(workdir), run_config)
+  exp = build(_with_run_tokenizers(config, workdir))
   tx, _ = exp.optimizer()
   _, abstract, shardings = exp.state_setup(tx, jax.random.PRNGKey(0))
   manager = checkpointing.make_manager(workdir, async_save=False, create=False)

@@ -1,7 +1,8 @@
 r"""Entry point: ``python -m alfsum_jax.main --config configs/t5.py:... --workdir DIR [--mode=...]``.
 
 ``--config`` takes a config file, or from any directory a shipped config by name
-(``--config t5:input=pddl,target=summary``, the package's ``configs/t5.py``).
+(``--config t5:input=pddl,target=summary``, the package's ``configs/t5.py``);
+``--mode=eval`` and ``predict`` default to the run's own (``--config run:<workdir>``).
 
 Modes (:mod:`alfsum_jax.runner`): ``train`` (default); ``eval`` (a checkpoint on
 ``config.eval_split`` -> metrics JSON and predictions JSONL under
@@ -36,9 +37,25 @@ def _define_flags() -> None:
   flags.DEFINE_integer("process_id", None, "This process's id (CPU multi-process).")
 
 
+def _flag_value(args: list[str], name: str) -> str | None:
+  for i, a in enumerate(args):
+    if a == f"--{name}" and i + 1 < len(args):
+      return args[i + 1]
+    if a.startswith(f"--{name}="):
+      return a[len(name) + 3 :]
+  return None
+
+
 def _resolve_config_flag(args: list[str]) -> list[str]:
-  """``args`` with ``--config``'s file made one that exists (a shipped config by name)."""
+  """``args`` with ``--config``'s file made one that exists (a shipped config by name).
+
+  ``--mode=eval`` / ``predict`` without ``--config`` read the run's own
+  (``--config run:<workdir>``).
+  """
   args = list(args)
+  mode, workdir = _flag_value(args, "mode"), _flag_value(args, "workdir")
+  if _flag_value(args, "config") is None and mode in ("eval", "predict") and workdir:
+    args = ["--config", f"run:{workdir}", *args]
   for i, a in enumerate(args):
     if a == "--config" and i + 1 < len(args):
       args[i + 1] = config_lib.resolve_config_path(args[i + 1])

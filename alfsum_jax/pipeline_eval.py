@@ -9,7 +9,6 @@ intermediate text against the gold PDDL/actions) and their predictions written.
 
 from __future__ import annotations
 
-import json
 import os
 
 import jax
@@ -19,19 +18,10 @@ from alfsum_jax import evaluation, experiment, metrics, predict
 from alfsum_jax.data import pipeline
 
 
-def load_run_config(workdir: str) -> ml_collections.ConfigDict:
-  path = os.path.join(workdir, "config.json")
-  try:
-    with open(path) as f:
-      return ml_collections.ConfigDict(json.load(f))
-  except FileNotFoundError:
-    raise FileNotFoundError(f"{path} not found: is {workdir!r} a trained alfsum_jax run?") from None
-
-
 def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
   pcfg = config.pipeline
-  frames_cfg = load_run_config(pcfg.frames_workdir)
-  text_cfg = load_run_config(pcfg.text_workdir)
+  frames_cfg = experiment.load_run_config(pcfg.frames_workdir)
+  text_cfg = experiment.load_run_config(pcfg.text_workdir)
   split, dedup = config.eval_split, config.eval_dedup
   if text_cfg.data.source_view != frames_cfg.data.target_view:
     raise ValueError(

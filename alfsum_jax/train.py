@@ -22,7 +22,7 @@ import tqdm
 
 from alfsum_jax import checkpointing, experiment, metric_writers, sharding, steps
 from alfsum_jax.contract import model_inputs
-from alfsum_jax.data import pipeline
+from alfsum_jax.data import pipeline, tokenizers
 from alfsum_jax.evaluation import Evaluator
 
 
@@ -47,6 +47,19 @@ def check_workdir(workdir: str, min_free_bytes: int = 50 * 2**20) -> None:
       f"workdir {workdir!r} has only {free / 2**20:.1f} MiB free; "
       f"need >= {min_free_bytes / 2**20:.0f} MiB"
     )
+
+
+def save_run_files(config: ml_collections.ConfigDict, exp: experiment.Experiment, workdir: str):
+  """What eval / predict need besides checkpoints: the config (its data_dir absolute, so the
+  run works from any directory) and copies of its tokenizers (``tokenizers.snapshot``)."""
+  saved = ml_collections.ConfigDict(config.to_dict())
+  saved.data.data_dir = os.path.abspath(config.data.data_dir)
+  with open(os.path.join(workdir, experiment.RUN_CONFIG), "w") as f:
+    f.write(saved.to_json_best_effort(indent=1))
+  specs = [config.data.target_tokenizer]
+  if exp.source_tok is not None:
+    specs.insert(0, config.data.source_tokenizer)
+  tokenizers.snapshot(specs, config.data.data_dir, workdir)
 
 
 def loss_config(config: ml_collections.ConfigDict) -> steps.LossConfig:
@@ -121,8 +134,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   )
   writer = metric_writers.MetricWriter(workdir, enabled=is_main)
   if is_main:
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-      f.write(config.to_json_best_effort(indent=1))
+    save_run_files(config, exp, workdir)
   config_json = checkpointing.config_to_json(config)
   train_step = make_train_step(exp, tx, lr_fn, state_shardings)
   evaluator = Evaluator(exp)

@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import collections
 from collections.abc import Iterable
+import hashlib
 import json
 import os
 import re
+import shutil
 
 import sentencepiece as spm
 
@@ -256,3 +258,91 @@ def load_tokenizer(spec: str, data_dir: str | None = None):
   raise TokenizerError(
     f"unknown tokenizer spec {spec!r} (expected spm, words:<view>, hf:<path>, or a file)"
   )
+
+
+# -- a run's own copies ---------------------------------------------------------------------
+
+RUN_TOKENIZERS = "tokenizers"
+MANIFEST = "manifest.json"
+
+
+def spec_file(spec: str, data_dir: str | None = None) -> str | None:
+  """The one file a spec loads from, or None for ``hf:`` specs (resolved as transformers does)."""
+  if spec == "spm":
+    return os.path.join(tokenizer_dir(data_dir or ""), "spm.model")
+  if spec.startswith("words:"):
+    return os.path.join(tokenizer_dir(data_dir or ""), f"words_{spec[6:]}.json")
+  if spec.endswith((".model", ".json")) and not spec.startswith("hf:"):
+    return spec
+  return None
+
+
+def _sha256(path: str) -> str:
+  digest = hashlib.sha256()
+  with open(path, "rb") as fh:
+    for chunk in iter(lambda: fh.read(1 << 20), b""):
+      digest.update(chunk)
+  return digest.hexdigest()
+
+
+def snapshot(specs: Iterable[str], data_dir: str, run_dir: str) -> dict:
+  """Copies each spec's file into ``run_dir/tokenizers`` with its sha256 in ``manifest.json``.
+
+  A trained run then carries the vocabularies it was trained with: eval and
+  predict need neither the dataset folder nor the working directory it ran in.
+  Returns the manifest (``spec -> {file, sha256}``; ``hf:`` specs are recorded
+  without a file).
+  """
+  folder = os.path.join(run_dir, RUN_TOKENIZERS)
+  os.makedirs(folder, exist_ok=True)
+  manifest = {}
+  for spec in dict.fromkeys(specs):
+    path = spec_file(spec, data_dir)
+    if path is None:
+      manifest[spec] = {"file": None, "sha256": None}
+      continue
+    name = os.path.basename(path)
+    shutil.copyfile(path, os.path.join(folder, name))
+    manifest[spec] = {"file": name, "sha256": _sha256(path)}
+  tmp = os.path.join(folder, MANIFEST + ".tmp")
+  with open(tmp, "w") as fh:
+    json.dump(manifest, fh, indent=1)
+  os.replace(tmp, os.path.join(folder, MANIFEST))
+  return manifest
+
+
+def run_specs(run_dir: str) -> dict[str, str] | None:
+  """``spec -> path of the run's verified copy``, or None if the run has no copies.
+
+  Every copied file is checked against its manifest hash: a changed or
+  truncated vocabulary would silently map ids to other words.
+  """
+  folder = os.path.join(run_dir, RUN_TOKENIZERS)
+  path = os.path.join(folder, MANIFEST)
+  if not os.path.isfile(path):
+    return None
+  try:
+    with open(path) as fh:
+      manifest = json.load(fh)
+  except (OSError, ValueError) as e:
+    raise TokenizerError(f"{path}: not a readable tokenizer manifest ({e})") from None
+  if not isinstance(manifest, dict):
+    raise TokenizerError(f"{path}: expected an object of spec -> {{file, sha256}}")
+  mapped = {}
+  for spec, entry in manifest.items():
+    if not isinstance(entry, dict) or "file" not in entry or "sha256" not in entry:
+      raise TokenizerError(f"{path}: entry {spec!r}: expected {{'file': ..., 'sha256': ...}}")
+    if entry["file"] is None:
+      mapped[spec] = spec
+      continue
+    copy = os.path.join(folder, os.path.basename(str(entry["file"])))
+    if not os.path.isfile(copy):
+      raise TokenizerError(f"{copy}: missing (listed in {path} for tokenizer {spec!r})")
+    digest = _sha256(copy)
+    if digest != entry["sha256"]:
+      raise TokenizerError(
+        f"{copy}: sha256 {digest[:12]}... but {path} says {str(entry['sha256'])[:12]}...: "
+        "the run's vocabulary was changed or corrupted"
+      )
+    mapped[spec] = copy
+  return mapped

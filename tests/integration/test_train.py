@@ -13,11 +13,13 @@ unaffected: a cached executable is the same compiled program.
 from __future__ import annotations
 
 import contextlib
+import copy
 import glob
 import io
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -38,7 +40,7 @@ from alfsum_jax import (
   sharding,
   train,
 )
-from alfsum_jax.data import pipeline
+from alfsum_jax.data import pipeline, tokenizers
 
 REPO_ROOT = str(support.REPO_ROOT)
 N = 3  # steps before the restart; the uninterrupted run has 2N
@@ -455,6 +457,61 @@ def test_predict_mode_without_input_says_what_to_set(resume_runs):
   config = resume_runs["config"]
   with pytest.raises(ValueError, match="predict_input"):
     runner.run_predict(config, resume_runs["full"]["workdir"])
+
+
+def test_a_run_carries_its_config_and_tokenizers(resume_runs, tmp_path):
+  """Predict from a copy of the run whose dataset folder is gone; a changed vocabulary is refused."""
+  run = tmp_path / "run"
+  shutil.copytree(resume_runs["full"]["workdir"], run)
+  with open(run / "tokenizers" / "manifest.json") as f:
+    manifest = json.load(f)
+  assert set(manifest) == {"spm"} and manifest["spm"]["file"] == "spm.model"
+  saved = experiment.load_run_config(str(run))
+  assert os.path.isabs(saved.data.data_dir)
+  saved.data.data_dir = str(tmp_path / "no_dataset_here")
+  saved.predict_input = (
+    "GotoLocation desk, PickupObject pen, GotoLocation shelf, PutObject pen shelf"
+  )
+  result = runner.run_predict(saved, str(run))
+  config = copy.deepcopy(resume_runs["config"])
+  config.predict_input = saved.predict_input
+  assert result == runner.run_predict(config, resume_runs["full"]["workdir"])  # the dataset's
+  before = sorted(p.relative_to(run) for p in run.rglob("*"))
+
+  other = copy.deepcopy(saved)
+  other.model.t5.d_model = 96
+  with pytest.raises(experiment.ConfigError, match=r"config.model.t5.d_model: 96 here, None in "):
+    runner.run_predict(other, str(run))
+
+  with open(run / "tokenizers" / "spm.model", "r+b") as f:
+    f.seek(100)
+    byte = f.read(1)
+    f.seek(100)
+    f.write(bytes([byte[0] ^ 0xFF]))
+  with pytest.raises(tokenizers.TokenizerError, match=r"spm.model: sha256 .* changed or corrupted"):
+    runner.run_predict(saved, str(run))
+  assert sorted(p.relative_to(run) for p in run.rglob("*")) == before  # read-only: nothing new
+
+
+def test_eval_and_predict_from_another_directory_need_no_config(resume_runs, tmp_path):
+  workdir = str(tmp_path / "run")
+  shutil.copytree(resume_runs["full"]["workdir"], workdir)
+  elsewhere = tmp_path / "elsewhere"
+  elsewhere.mkdir()
+  env = support.subprocess_env(JAX_PLATFORMS="cpu")
+  text = "GotoLocation desk, PickupObject pen, GotoLocation shelf, PutObject pen shelf"
+  for args in (
+    ["--mode=predict", f"--config.predict_input={text}"],
+    ["--mode=eval"],
+  ):
+    proc = subprocess.run(
+      [sys.executable, "-m", "alfsum_jax.main", "--workdir", workdir, *args],
+      cwd=elsewhere, env=env, capture_output=True, text=True, timeout=300, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert ("summary: " if "predict" in args[0] else "| valid_seen_dedup |") in proc.stdout
+  assert os.path.exists(os.path.join(workdir, "eval", "metrics_valid_seen_dedup.json"))
+  assert not os.listdir(elsewhere), "nothing is written where the command ran"
 
 
 # ----------------------------------------------------------------------------- command line
