@@ -2,12 +2,13 @@ r"""Entry point: ``python -m alfsum_jax.main --config configs/t5.py:... --workdi
 
 ``--config`` takes a config file, or from any directory a shipped config by name
 (``--config t5:input=pddl,target=summary``, the package's ``configs/t5.py``);
-``--mode=eval`` and ``predict`` default to the run's own (``--config run:<workdir>``).
+``--mode=eval``, ``predict`` and ``export`` default to the run's own (``--config run:<workdir>``).
 
 Modes (:mod:`alfsum_jax.runner`): ``train`` (default); ``eval`` (a checkpoint on
 ``config.eval_split`` -> metrics JSON and predictions JSONL under
 ``workdir/eval``); ``predict`` (``config.predict_input`` -> printed text);
-``pipeline`` (frames -> PDDL/actions -> text); ``compile`` (the train, eval and
+``pipeline`` (frames -> PDDL/actions -> text); ``export`` (a T5 run as a
+Hugging Face folder, ``config.export_dir``); ``compile`` (the train, eval and
 decode programs compiled for ``config.compile.topology``, e.g. a TPU pod slice,
 without running them). ``--jax_distributed`` starts multi-host JAX first.
 """
@@ -54,7 +55,7 @@ def _resolve_config_flag(args: list[str]) -> list[str]:
   """
   args = list(args)
   mode, workdir = _flag_value(args, "mode"), _flag_value(args, "workdir")
-  if _flag_value(args, "config") is None and mode in ("eval", "predict") and workdir:
+  if _flag_value(args, "config") is None and mode in ("eval", "predict", "export") and workdir:
     args = ["--config", f"run:{workdir}", *args]
   for i, a in enumerate(args):
     if a == "--config" and i + 1 < len(args):

@@ -8,9 +8,9 @@ import os
 import jax
 import ml_collections
 
-from alfsum_jax import aot, evaluation, experiment, metrics, pipeline_eval, predict, train
+from alfsum_jax import aot, evaluation, experiment, export, metrics, pipeline_eval, predict, train
 
-MODES = ("train", "eval", "predict", "pipeline", "compile")
+MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
 
 def run(mode: str, config: ml_collections.ConfigDict, workdir: str) -> dict:
@@ -27,6 +27,8 @@ def run(mode: str, config: ml_collections.ConfigDict, workdir: str) -> dict:
     return pipeline_eval.run(config, workdir)
   if mode == "compile":
     return aot.run(config, workdir)
+  if mode == "export":
+    return export.run(config, workdir)
   raise ValueError(f"unknown mode {mode!r}")
 
 

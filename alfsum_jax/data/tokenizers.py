@@ -33,8 +33,9 @@ from alfsum_jax.contract import EOS_ID, PAD_ID, UNK_ID
 
 _SPECIALS = ("<pad>", "</s>", "<unk>")
 MIN_PLAUSIBLE_VOCAB = 1000
-_WORD_RE = re.compile(r"[A-Za-z0-9]+(?:'[A-Za-z]+)?|[^\sA-Za-z0-9]")
-_NO_SPACE_BEFORE = set(".,;:!?)'")
+WORD_PATTERN = r"[A-Za-z0-9]+(?:'[A-Za-z]+)?|[^\sA-Za-z0-9]"  # split_words' tokens
+NO_SPACE_BEFORE = ".,;:!?)'"  # join_words glues these to the word before
+_WORD_RE = re.compile(WORD_PATTERN)
 
 
 class TokenizerError(ValueError):
@@ -113,7 +114,7 @@ def count_words(texts: Iterable[str]) -> collections.Counter:
 def join_words(words: Iterable[str]) -> str:
   out = ""
   for word in words:
-    if out and not (word[0] in _NO_SPACE_BEFORE or word.startswith("'")):
+    if out and not (word[0] in NO_SPACE_BEFORE or word.startswith("'")):
       out += " "
     out += word
   return out

@@ -36,6 +36,7 @@ from alfsum_jax import (
   config_lib,
   experiment,
   metric_writers,
+  predict,
   runner,
   sharding,
   train,
@@ -514,6 +515,56 @@ def test_eval_and_predict_from_another_directory_need_no_config(resume_runs, tmp
   assert not os.listdir(elsewhere), "nothing is written where the command ran"
 
 
+def test_export_generates_with_transformers_what_the_run_predicts(resume_runs, tmp_path):
+  import torch
+  from transformers import AutoTokenizer, GenerationConfig, T5ForConditionalGeneration
+
+  workdir = resume_runs["full"]["workdir"]
+  config = copy.deepcopy(resume_runs["config"])
+  config.export_dir = str(tmp_path / "hf")
+  result = runner.run("export", config, workdir)
+  assert result["tokenizer_class"] == "T5Tokenizer" and result["step"] == 2 * N
+  names = sorted(os.listdir(config.export_dir))
+  for name in ("README.md", "alfsum_config.json", "config.json", "generation_config.json",
+               "model.safetensors", "spiece.model", "tokenizer_config.json"):  # fmt: skip
+    assert name in names, names
+  card = (tmp_path / "hf" / "README.md").read_text()
+  assert f"checkpoint step {2 * N}" in card and f"--config run:{workdir}" in card
+
+  exp, variables, _ = experiment.load_for_inference(config, workdir)
+  _, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
+  texts = [r[config.data.source_view].decode() for r in records[:8]]
+  ours = predict.predict_tokens(exp, variables, texts)
+
+  tok = AutoTokenizer.from_pretrained(config.export_dir)
+  model = T5ForConditionalGeneration.from_pretrained(config.export_dir).eval()
+  generation = GenerationConfig.from_pretrained(config.export_dir)
+  assert generation.max_length == exp.decode.max_len + 1 and generation.num_beams == 1
+  with torch.no_grad():
+    out = model.generate(**tok(texts, padding=True, return_tensors="pt")).numpy()
+  for i, text in enumerate(texts):
+    mine = [int(t) for t in ours[i]]
+    theirs = [int(t) for t in out[i, 1 : 1 + len(mine)]]  # after the decoder start
+    assert theirs == mine and not out[i, 1 + len(mine) :].any(), text  # then padding only
+    # This barely trained model emits runs of the bare "▁" piece: SentencePiece decodes them to
+    # nothing, transformers' T5Tokenizer to spaces; the words are the same.
+    text_hf = " ".join(tok.decode(theirs, skip_special_tokens=True).split())
+    assert text_hf == exp.target_tok.decode(ours[i])
+
+
+def test_export_refuses_what_it_cannot_do(resume_runs, tmp_path, monkeypatch):
+  workdir = resume_runs["full"]["workdir"]
+  config = copy.deepcopy(resume_runs["config"])
+  with pytest.raises(experiment.ConfigError, match="set --config.export_dir"):
+    runner.run("export", config, workdir)
+  config.export_dir = str(tmp_path / "hf")
+  config.export_push_to_hub = "someone/alfsum-t5"
+  monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+  with pytest.raises(ConnectionError, match="HF_HUB_OFFLINE is set, so nothing can be pushed"):
+    runner.run("export", config, workdir)
+  assert (tmp_path / "hf" / "model.safetensors").exists()  # the export itself is kept
+
+
 # ----------------------------------------------------------------------------- command line
 
 
@@ -644,7 +695,27 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   assert result["num_examples"] == manifest["splits"]["valid_seen"]["dedup_examples"]
   assert result["checkpoint_step"] == 6
   with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
-    assert sum(1 for _ in f) == result["num_examples"]
+    predictions = [json.loads(line) for line in f]
+  assert len(predictions) == result["num_examples"]
+
+  # export (the run's own config: no --config) -> transformers alone generates the eval's output
+  export_dir = os.path.join(str(tmp_path), "hf")
+  out = cli("export", "alfsum_jax.main", "--mode=export", "--workdir", workdir,
+            f"--config.export_dir={export_dir}")  # fmt: skip
+  assert f"exported step 6 of {workdir}" in out
+  from transformers import AutoTokenizer, T5ForConditionalGeneration
+  import torch
+
+  tok = AutoTokenizer.from_pretrained(export_dir)
+  model = T5ForConditionalGeneration.from_pretrained(export_dir).eval()
+  rows = predictions[:8]
+  with torch.no_grad():
+    generated = model.generate(**tok([r["input"] for r in rows], padding=True, return_tensors="pt"))
+  for row, ids in zip(rows, generated):
+    text = " ".join(tok.decode(ids, skip_special_tokens=True).split())
+    assert text == row["prediction"], row["input"]
+  card = (tmp_path / "hf" / "README.md").read_text()  # the card has the eval's metrics
+  assert "| valid_seen_dedup | single reference |" in card and "checkpoint step 6" in card
   duration = time.perf_counter() - start
   print(
     f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
