@@ -703,8 +703,8 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   out = cli("export", "alfsum_jax.main", "--mode=export", "--workdir", workdir,
             f"--config.export_dir={export_dir}")  # fmt: skip
   assert f"exported step 6 of {workdir}" in out
-  from transformers import AutoTokenizer, T5ForConditionalGeneration
   import torch
+  from transformers import AutoTokenizer, T5ForConditionalGeneration
 
   tok = AutoTokenizer.from_pretrained(export_dir)
   model = T5ForConditionalGeneration.from_pretrained(export_dir).eval()
