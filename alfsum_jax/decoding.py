@@ -87,6 +87,12 @@ class DecodeSettings:
   def as_dict(self) -> dict[str, Any]:
     return dataclasses.asdict(self)
 
+  @property
+  def tag(self) -> str:
+    """A file-name part that tells decodes apart: ``greedy``, ``beam4_lp0.6``, ``..._norep3``."""
+    tag = "greedy" if self.beam_size == 1 else f"beam{self.beam_size}_lp{self.length_penalty:g}"
+    return tag + (f"_norep{self.no_repeat_ngram}" if self.no_repeat_ngram else "")
+
 
 def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:
   if valid_B is None:

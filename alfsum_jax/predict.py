@@ -2,27 +2,135 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import glob
+import json
 import os
+import time
 
 import jax
 import numpy as np
+import tqdm
 
 from alfsum_jax import decoding
 from alfsum_jax.contract import EOS_ID, model_inputs
 from alfsum_jax.data import alfred, pipeline
 from alfsum_jax.experiment import Experiment
 
+PLAN_STEPS = ("GotoLocation",)  # only the high-level plan moves by locations
+LOW_STEPS = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp")
+_PATH_SUFFIXES = (".json", ".jsonl", ".txt", ".log")
+
+
+@dataclasses.dataclass
+class Input:
+  """One input to summarise: where it came from, what it was detected as, its model text."""
+
+  id: str
+  kind: str  # traj_data.json | pddl plan | action log | typed text | jsonl
+  text: str = ""
+  rejected: str = ""  # why it cannot be summarised ('' if it can)
+
+
+def text_kind(text: str) -> str:
+  """``'pddl plan'``, ``'action log'`` or ``'unknown'`` from the step names a text holds."""
+  words = set(text.replace(",", " ").split())
+  if words & set(PLAN_STEPS):
+    return "pddl plan"
+  if words & set(LOW_STEPS):
+    return "action log"
+  return "unknown"
+
+
+def _typed(id_: str, text: str, view: str, kind: str | None = None) -> Input:
+  text = text.strip()
+  detected = text_kind(text)
+  kind = kind or detected
+  if not text:
+    return Input(id_, kind, text, "empty input")
+  wants = {"pddl": "pddl plan", "actions": "action log", "actions_compact": "action log"}.get(view)
+  if wants and detected not in (wants, "unknown"):
+    article = "an" if detected[0] in "aeiou" else "a"
+    return Input(id_, kind, text, f"{article} {detected}, but this run reads {view!r} inputs")
+  return Input(id_, kind, text)
+
+
+def _from_file(path: str, view: str) -> list[Input]:
+  try:
+    with open(path, "rb") as f:
+      raw = f.read()
+  except OSError as e:
+    return [Input(path, "file", rejected=f"cannot read: {e.strerror or e}")]
+  if path.endswith(".jsonl"):
+    return _from_jsonl(path, raw, view)
+  if path.endswith(".json"):
+    try:
+      example = alfred.example_from_json_bytes(raw, path=path)
+    except ValueError as e:  # names the file and the field
+      return [Input(path, "traj_data.json", rejected=str(e))]
+    return [Input(path, "traj_data.json", getattr(example, view))]
+  try:
+    return [_typed(path, raw.decode("utf-8"), view)]
+  except UnicodeDecodeError:
+    return [Input(path, "file", rejected="not UTF-8 text")]
+
+
+def _from_jsonl(path: str, raw: bytes, view: str) -> list[Input]:
+  out = []
+  for n, line in enumerate(raw.decode("utf-8", errors="replace").splitlines(), 1):
+    if not line.strip():
+      continue
+    where = f"{path}:{n}"
+    try:
+      row = json.loads(line)
+    except ValueError as e:
+      out.append(Input(where, "jsonl", rejected=f"not JSON ({e})"))
+      continue
+    if not isinstance(row, dict) or not isinstance(row.get("text"), str):
+      out.append(Input(where, "jsonl", rejected="field 'text': expected a string"))
+      continue
+    out.append(_typed(str(row.get("id", where)), row["text"], view, "jsonl"))
+  return out
+
+
+def collect_inputs(spec: str, view: str) -> list[Input]:
+  """Every input that ``config.predict_input`` names, in a stable order.
+
+  ``spec``: a ``traj_data.json``; a text file (a PDDL plan or an action log);
+  a ``.jsonl`` of ``{"id", "text"}`` rows; a folder (every ``traj_data.json``,
+  ``.txt``, ``.log`` and ``.jsonl`` under it); a glob; or else the text itself.
+  Something that looks like a path but names nothing is an error, never text.
+  """
+  spec = spec.strip()
+  if os.path.isdir(spec):
+    paths = sorted(
+      os.path.join(root, name)
+      for root, _, names in os.walk(spec)
+      for name in names
+      if name == "traj_data.json" or name.endswith((".txt", ".log", ".jsonl"))
+    )
+    if not paths:
+      raise FileNotFoundError(f"predict_input {spec!r}: a folder with no input files in it")
+  elif any(c in spec for c in "*?[") and "\n" not in spec:
+    paths = sorted(p for p in glob.glob(spec, recursive=True) if os.path.isfile(p))
+    if not paths:
+      raise FileNotFoundError(f"predict_input {spec!r}: the pattern matches no file")
+  elif os.path.isfile(spec):
+    paths = [spec]
+  elif os.sep in spec or spec.endswith(_PATH_SUFFIXES):
+    raise FileNotFoundError(f"predict_input {spec!r}: no such file or folder")
+  else:
+    return [_typed("typed", spec, view, "typed text")]
+  return [inp for path in paths for inp in _from_file(path, view)]
+
 
 def source_text(path_or_text: str, view: str) -> str:
-  """The model input: the ``view`` of a trajectory file, or the text itself (a typed log)."""
-  if os.path.isfile(path_or_text):
-    with open(path_or_text, "rb") as f:
-      raw = f.read()
-    if path_or_text.endswith(".json"):
-      return getattr(alfred.example_from_json_bytes(raw, path=path_or_text), view)
-    return raw.decode("utf-8").strip()
-  return path_or_text.strip()
+  """The model input of one trajectory file, text file or typed text."""
+  [inp] = collect_inputs(path_or_text, view)
+  if inp.rejected:
+    raise ValueError(f"{inp.id}: {inp.rejected}")
+  return inp.text
 
 
 def _element(index: int, ids: list[int]) -> dict:
@@ -36,7 +144,11 @@ def _element(index: int, ids: list[int]) -> dict:
 
 
 def predict_tokens(
-  exp: Experiment, variables, texts: list[str], settings: decoding.DecodeSettings | None = None
+  exp: Experiment,
+  variables,
+  texts: list[str],
+  settings: decoding.DecodeSettings | None = None,
+  progress: bool = False,
 ) -> list[np.ndarray]:
   """The generated token ids of each input text (EOS included), batch by batch.
 
@@ -49,7 +161,10 @@ def predict_tokens(
   )
   rows = spec.batch_size
   outputs = []
-  for start in range(0, len(texts), rows):
+  starts = range(0, len(texts), rows)
+  if progress:
+    starts = tqdm.tqdm(starts, desc="predict", unit="batch", dynamic_ncols=True)
+  for start in starts:
     chunk = texts[start : start + rows]
     elements = [
       _element(i, pipeline.with_eos(exp.source_tok.encode(t), spec.source_buckets[-1])[0])
@@ -69,3 +184,45 @@ def predict_texts(
 ) -> list[str]:
   """Decodes one output text per input text (see :func:`predict_tokens`)."""
   return [exp.target_tok.decode(t) for t in predict_tokens(exp, variables, texts, settings)]
+
+
+def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bool = False):
+  """``(rows, report)``: one output row per input (rejected ones included, with the reason)
+  and per input kind how many were read, summarised, truncated and rejected."""
+  target, longest = exp.spec.target_view, exp.spec.source_buckets[-1]
+  ok = [inp for inp in inputs if not inp.rejected]
+  start = time.perf_counter()
+  tokens = predict_tokens(exp, variables, [inp.text for inp in ok], progress=progress)
+  seconds = time.perf_counter() - start
+  outputs = iter(tokens)
+  rows, report = [], {}
+  for inp in inputs:
+    counts = report.setdefault(
+      inp.kind, {"read": 0, "summarised": 0, "truncated": 0, "rejected": 0}
+    )
+    counts["read"] += 1
+    row = {"id": inp.id, "kind": inp.kind, "input": inp.text}
+    if inp.rejected:
+      counts["rejected"] += 1
+      rows.append({**row, target: None, "rejected": inp.rejected})
+      continue
+    truncated = len(exp.source_tok.encode(inp.text)) + 1 > longest
+    counts["summarised"] += 1
+    counts["truncated"] += int(truncated)
+    rows.append({**row, target: exp.target_tok.decode(next(outputs)), "truncated": truncated})
+  summary = {
+    "kinds": report,
+    "seconds": round(seconds, 2),
+    "inputs_per_sec": round(len(ok) / seconds, 2) if ok and seconds > 0 else 0.0,
+    "max_source_tokens": longest,
+  }
+  return rows, summary
+
+
+def report_table(summary: dict) -> str:
+  lines = ["| input kind | read | summarised | truncated | rejected |", "|---|---|---|---|---|"]
+  for kind, c in sorted(summary["kinds"].items()):
+    lines.append(
+      f"| {kind} | {c['read']} | {c['summarised']} | {c['truncated']} | {c['rejected']} |"
+    )
+  return "\n".join(lines)

@@ -53,17 +53,48 @@ def run_eval(
 
 
 def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
-  """Summarizes ``config.predict_input`` with the run's decode settings; prints and returns it."""
+  """Summarises every input ``config.predict_input`` names, with the run's decode settings.
+
+  One input (a file or typed text): printed and returned. Several (a folder, a
+  glob, a ``.jsonl``): decoded in batches, written to ``config.predict_output``
+  (default ``workdir/predict/predictions_<decode settings>.jsonl``, one row per
+  input, rejected ones with their reason) and a per-kind report printed.
+  """
   if not config.predict_input:
     raise ValueError(
-      "set --config.predict_input to a traj_data.json, a text file or the text itself"
+      "set --config.predict_input to a traj_data.json, a text file, a .jsonl, a folder, "
+      "a glob or the text itself"
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
-  text = predict.source_text(config.predict_input, exp.spec.source_view)
-  [tokens] = predict.predict_tokens(exp, variables, [text])
-  output = exp.target_tok.decode(tokens)
-  print(f"input ({exp.spec.source_view}): {text}\n{exp.spec.target_view}: {output}")
-  return {"input": text, exp.spec.target_view: output, "num_tokens": len(tokens)}
+  target = exp.spec.target_view
+  inputs = predict.collect_inputs(config.predict_input, exp.spec.source_view)
+  progress = len(inputs) > exp.spec.batch_size and config.progress_bar
+  rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
+  if len(rows) == 1 and not config.get("predict_output", ""):
+    [row] = rows
+    if row.get("rejected"):
+      raise ValueError(f"{row['id']}: {row['rejected']}")
+    print(f"input ({exp.spec.source_view}): {row['input']}\n{target}: {row[target]}")
+    if row["truncated"]:
+      print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
+    return {"input": row["input"], target: row[target], **summary, "rows": rows}
+  path = config.get("predict_output", "") or os.path.join(
+    workdir, "predict", f"predictions_{exp.decode.tag}.jsonl"
+  )
+  if jax.process_index() == 0:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+      for row in rows:
+        f.write(json.dumps(row, ensure_ascii=False) + "\n")
+    print(predict.report_table(summary))
+    print(
+      f"{sum(c['summarised'] for c in summary['kinds'].values())} inputs summarised in "
+      f"{summary['seconds']:.1f} s ({summary['inputs_per_sec']:.1f}/s); wrote {path}"
+    )
+    for row in rows:
+      if row.get("rejected"):
+        print(f"rejected {row['id']}: {row['rejected']}")
+  return {**summary, "path": path, "rows": rows}
 
 
 def print_tables(result: dict) -> None:

@@ -476,7 +476,8 @@ def test_a_run_carries_its_config_and_tokenizers(resume_runs, tmp_path):
   result = runner.run_predict(saved, str(run))
   config = copy.deepcopy(resume_runs["config"])
   config.predict_input = saved.predict_input
-  assert result == runner.run_predict(config, resume_runs["full"]["workdir"])  # the dataset's
+  original = runner.run_predict(config, resume_runs["full"]["workdir"])  # the dataset's
+  assert result["rows"] == original["rows"] and result["summary"] == original["summary"]
   before = sorted(p.relative_to(run) for p in run.rglob("*"))
 
   other = copy.deepcopy(saved)
@@ -615,11 +616,11 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   if os.environ.get("ALFSUM_TEST_XLA_FLAGS"):
     env["XLA_FLAGS"] = os.environ["ALFSUM_TEST_XLA_FLAGS"]
 
-  def cli(stage, *args):
+  def cli(stage, *args, cwd=REPO_ROOT):
     t = time.perf_counter()
     proc = subprocess.run(
       [sys.executable, "-m", *args],
-      cwd=REPO_ROOT,
+      cwd=cwd,
       env=env,
       capture_output=True,
       text=True,
@@ -697,6 +698,36 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
     predictions = [json.loads(line) for line in f]
   assert len(predictions) == result["num_examples"]
+
+  # batch predict over a folder: the 15 real valid_seen trajectories, a plan too long for the
+  # model, a trajectory without its plan and an action log given to a PDDL model
+  logs = tmp_path / "logs"
+  shutil.copytree(os.path.join(root, "valid_seen"), logs / "valid_seen")
+  plan = predictions[0]["input"]
+  (logs / "long_plan.txt").write_text(", ".join([plan] * 40))
+  (logs / "low_level.log").write_text("LookDown, MoveAhead, RotateLeft, PickupObject apple")
+  broken = json.loads(next((logs / "valid_seen").rglob("traj_data.json")).read_text())
+  del broken["plan"]
+  (logs / "broken").mkdir()
+  (logs / "broken" / "traj_data.json").write_text(json.dumps(broken))
+  elsewhere = tmp_path / "elsewhere"
+  elsewhere.mkdir()
+  out = cli("predict", "alfsum_jax.main", "--mode=predict", "--workdir", workdir,
+            f"--config.predict_input={logs}", cwd=elsewhere)  # fmt: skip
+  [written] = glob.glob(os.path.join(workdir, "predict", "predictions_greedy.jsonl"))
+  with open(written) as f:
+    rows = {r["id"]: r for r in map(json.loads, f)}
+  assert len(rows) == 15 + 3 and not os.listdir(elsewhere)
+  assert "| traj_data.json | 16 | 15 | 0 | 1 |" in out and "| pddl plan | 1 | 1 | 1 | 0 |" in out
+  assert "| action log | 1 | 0 | 0 | 1 |" in out, out
+  assert rows[str(logs / "long_plan.txt")]["truncated"] is True
+  assert "plan" in rows[str(logs / "broken" / "traj_data.json")]["rejected"]
+  assert "an action log, but this run reads 'pddl'" in rows[str(logs / "low_level.log")]["rejected"]
+  by_input = {r["input"]: r["prediction"] for r in predictions}
+  real = [r for r in rows.values() if r["kind"] == "traj_data.json" and r["summary"] is not None]
+  assert len(real) == 15 and all(
+    by_input.get(r["input"], r["summary"]) == r["summary"] for r in real
+  )
 
   # export (the run's own config: no --config) -> transformers alone generates the eval's output
   export_dir = os.path.join(str(tmp_path), "hf")

@@ -62,3 +62,36 @@ def test_generation_config_carries_the_decode_settings():
     decoding.DecodeSettings(beam_size=4, length_penalty=0.6, max_len=48, no_repeat_ngram=3)
   )
   assert (beam["num_beams"], beam["length_penalty"], beam["no_repeat_ngram_size"]) == (4, 0.6, 3)
+
+
+# ----------------------------------------------------------------------------- predict inputs
+
+
+def test_predict_inputs_are_found_detected_or_refused(tmp_path):
+  from alfsum_jax import predict
+
+  with pytest.raises(FileNotFoundError, match=r"'runs/typo/traj_data.json': no such file"):
+    predict.collect_inputs("runs/typo/traj_data.json", "pddl")
+  with pytest.raises(FileNotFoundError, match="a folder with no input files"):
+    predict.collect_inputs(str(tmp_path), "pddl")
+  with pytest.raises(FileNotFoundError, match="the pattern matches no file"):
+    predict.collect_inputs(str(tmp_path / "*.txt"), "pddl")
+  [typed] = predict.collect_inputs("GotoLocation desk, PickupObject pen", "pddl")
+  assert (typed.kind, typed.rejected) == ("typed text", "")
+  (tmp_path / "rows.jsonl").write_text(
+    '{"id": "a", "text": "GotoLocation desk"}\n\nnot json\n{"text": 3}\n'
+    '{"id": "b", "text": "MoveAhead, RotateLeft"}\n'
+  )
+  (tmp_path / "plan.txt").write_text("GotoLocation shelf, PutObject pen shelf\n")
+  found = predict.collect_inputs(str(tmp_path), "pddl")
+  got = [(i.id, i.kind, i.rejected) for i in found]
+  rows = str(tmp_path / "rows.jsonl")
+  assert got == [
+    (str(tmp_path / "plan.txt"), "pddl plan", ""),
+    ("a", "jsonl", ""),
+    (f"{rows}:3", "jsonl", got[2][2]),
+    (f"{rows}:4", "jsonl", "field 'text': expected a string"),
+    ("b", "jsonl", "an action log, but this run reads 'pddl' inputs"),
+  ]
+  assert got[2][2].startswith("not JSON")
+  assert [i.id for i in predict.collect_inputs(str(tmp_path / "*.txt"), "actions")] == [got[0][0]]
