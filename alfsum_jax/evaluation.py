@@ -12,10 +12,12 @@ from __future__ import annotations
 import functools
 import json
 import os
+import time
 
 import jax
 from jax.experimental import multihost_utils
 import numpy as np
+import tqdm
 
 from alfsum_jax import decoding, metrics, sharding, steps
 from alfsum_jax.contract import model_inputs
@@ -82,7 +84,10 @@ class Evaluator:
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
     decoder = self.decoder(settings)
-    for local in ds:
+    batches = -(-len(chosen) // exp.spec.batch_size)
+    show = jax.process_index() == 0 and exp.config.progress_bar
+    start = time.perf_counter()
+    for local in tqdm.tqdm(ds, total=batches, desc=f"eval {split}", unit="batch", disable=not show):
       gbatch = sharding.global_batch(model_inputs(local), exp.mesh)
       for k, v in jax.device_get(self.eval_step(variables, gbatch)).items():
         sums[k] = sums.get(k, 0.0) + float(v)
@@ -111,6 +116,10 @@ class Evaluator:
           "prediction": exp.target_tok.decode(predicted[index]),
         }
       )
+    seconds = time.perf_counter() - start
+    if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
+      print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "
+            f"({len(rows) / max(seconds, 1e-9):.1f}/s, {settings.tag})", flush=True)  # fmt: skip
     result = metrics.score_protocols(rows, references_by_trajectory(records, exp.spec.target_view))
     weight = max(sums.get("weight_sum", 0.0), 1.0)
     result.update(
@@ -139,8 +148,8 @@ class Evaluator:
       writer.write_scalars(step, result, prefix=f"eval/{name}/")
       writer.write_samples(step, name, rows[: config.num_samples_logged])
       out[name] = result
-      if jax.process_index() == 0 and config.progress_bar:
-        print(f"\n[step {step}] eval {name}: " + format_brief(result))
+      if jax.process_index() == 0:
+        print(f"\n[step {step}] eval {name}: " + format_brief(result), flush=True)
     return out
 
 

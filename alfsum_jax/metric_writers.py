@@ -7,6 +7,7 @@ import json
 import math
 import os
 import time
+from typing import Any
 
 import numpy as np
 
@@ -18,6 +19,7 @@ class MetricWriter:
     self.enabled = enabled
     self.path = os.path.join(workdir, "metrics.jsonl")
     self._tb = None
+    self._events = None
     if enabled:
       os.makedirs(workdir, exist_ok=True)
       from tensorboard.summary import Writer
@@ -41,16 +43,82 @@ class MetricWriter:
     self._tb.flush()
 
   def write_samples(self, step: int, name: str, rows: list[dict]) -> None:
+    """Decoded examples: ``samples_<name>.jsonl`` and a TensorBoard text table."""
     if not self.enabled:
       return
     path = os.path.join(os.path.dirname(self.path), f"samples_{name}.jsonl")
     with open(path, "a") as f:
       for row in rows:
         f.write(json.dumps({"step": int(step), **row}) + "\n")
+    if rows:
+      keys = [k for k in ("example_id", "input", "reference", "prediction") if k in rows[0]]
+      self.write_text(step, f"samples/{name}", markdown_table(keys, rows))
+
+  def write_text(self, step: int, tag: str, markdown: str) -> None:
+    """A TensorBoard text summary (rendered as Markdown by the Text dashboard)."""
+    if not self.enabled:
+      return
+    from tensorboard.compat.proto import summary_pb2
+    from tensorboard.compat.proto.tensor_pb2 import TensorProto
+    from tensorboard.compat.proto.tensor_shape_pb2 import TensorShapeProto
+    from tensorboard.plugins.text import metadata
+
+    value = summary_pb2.Summary.Value(
+      tag=tag,
+      metadata=metadata.create_summary_metadata(display_name=tag, description=""),
+      tensor=TensorProto(
+        dtype="DT_STRING", string_val=[markdown.encode()], tensor_shape=TensorShapeProto()
+      ),
+    )
+    self._event(step, summary_pb2.Summary(value=[value]))
+
+  def write_hparams(self, hparams: Mapping[str, Any]) -> None:
+    """The run's settings for TensorBoard's HParams dashboard (scalars and strings only)."""
+    if not self.enabled:
+      return
+    from tensorboard.plugins.hparams import summary_v2
+
+    values = {
+      k: v if isinstance(v, bool | int | float | str) else str(v)
+      for k, v in hparams.items()
+      if v is not None
+    }
+    self._event(0, summary_v2.hparams_pb(values))
+
+  def _event(self, step: int, summary) -> None:
+    from tensorboard.compat.proto import event_pb2
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter
+
+    if self._events is None:  # beside the scalar writer's file; TensorBoard reads both
+      self._events = EventFileWriter(os.path.join(os.path.dirname(self.path), "tensorboard"))
+    self._events.add_event(event_pb2.Event(step=int(step), wall_time=time.time(), summary=summary))
+    self._events.flush()
 
   def close(self) -> None:
     if self._tb is not None:
       self._tb.close()
+    if self._events is not None:
+      self._events.close()
+
+
+def markdown_table(keys: list[str], rows: list[dict]) -> str:
+  def cell(value) -> str:
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+  lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+  lines += ["| " + " | ".join(cell(r.get(k, "")) for k in keys) + " |" for r in rows]
+  return "\n".join(lines)
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+  """``{'a': {'b': 1}}`` -> ``{'a.b': 1}``."""
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, Mapping):
+      out.update(flatten(value, f"{prefix}{key}."))
+    else:
+      out[f"{prefix}{key}"] = value
+  return out
 
 
 def read_metrics(workdir: str) -> list[dict]:

@@ -45,8 +45,10 @@ def run_eval(
   result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup)
   result["checkpoint_step"] = step
   name = f"{split}{'_dedup' if dedup else ''}"
-  if jax.process_index() == 0:
-    paths = evaluation.write_eval_outputs(os.path.join(workdir, "eval"), name, result, rows)
+  if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
+    paths = evaluation.write_eval_outputs(
+      os.path.join(workdir, "eval"), f"{name}_{exp.decode.tag}", result, rows
+    )
     print(metrics.protocol_table(result, name=name))
     print(f"wrote {paths[0]} and {paths[1]}")
   return result

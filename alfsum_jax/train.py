@@ -135,6 +135,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   writer = metric_writers.MetricWriter(workdir, enabled=is_main)
   if is_main:
     save_run_files(config, exp, workdir)
+  writer.write_hparams(metric_writers.flatten(config.to_dict()))
   config_json = checkpointing.config_to_json(config)
   train_step = make_train_step(exp, tx, lr_fn, state_shardings)
   evaluator = Evaluator(exp)
@@ -183,6 +184,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         scalars.update(window.rates(peak))
         writer.write_scalars(step, scalars, prefix="train/")
         bar.set_postfix(loss=f"{scalars['loss']:.3f}", acc=f"{scalars['accuracy']:.3f}")
+        if is_main and not config.progress_bar:
+          print(log_line(step, num_steps, start_step, scalars, time.time() - run_start), flush=True)
         window = _Window()
       if (
         step % config.checkpoint_every == 0 or is_last
@@ -202,6 +205,24 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   if is_main:
     metric_writers.plot_curves(workdir)
   return final_metrics
+
+
+def _duration(seconds: float) -> str:
+  seconds = int(round(seconds))
+  if seconds >= 3600:
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+  return f"{seconds // 60}m{seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
+
+
+def log_line(step: int, num_steps: int, start_step: int, scalars: dict, elapsed: float) -> str:
+  """One plain line per log step (no progress bar: cluster logs, files)."""
+  done = step - start_step
+  eta = elapsed / done * (num_steps - step) if done else 0.0
+  return (
+    f"step {step}/{num_steps} ({100 * step / num_steps:.1f}%) loss {scalars['loss']:.4f} "
+    f"acc {scalars['accuracy']:.3f} | {scalars['steps_per_sec']:.2f} steps/s "
+    f"{scalars['examples_per_sec']:.0f} ex/s | elapsed {_duration(elapsed)} ETA {_duration(eta)}"
+  )
 
 
 class _Window:

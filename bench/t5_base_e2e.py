@@ -101,7 +101,7 @@ def main(argv):
     env,
   )  # fmt: skip
   rows.append(("eval mode (dedup valid_seen, greedy)", wall, peak))
-  with open(os.path.join(f.work, "run", "eval", "metrics_valid_seen_dedup.json")) as fh:
+  with open(os.path.join(f.work, "run", "eval", "metrics_valid_seen_dedup_greedy.json")) as fh:
     eval_metrics = json.load(fh)
 
   # Export: the trained params out with save_pretrained, back in with transformers.

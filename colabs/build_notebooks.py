@@ -179,7 +179,7 @@ dedup subset), both metric protocols, `eval/metrics_*.json` and one prediction p
 
 import json
 
-with open(os.path.join(WORKDIR, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
+with open(os.path.join(WORKDIR, "eval", "predictions_valid_seen_dedup_greedy.jsonl")) as f:
   predictions = [json.loads(line) for line in f]
 print(f"{len(predictions)} predictions; the first 10:")
 markdown_table(["input (PDDL)", "reference", "prediction"],

@@ -151,7 +151,7 @@ def test_quickstart_trains_evaluates_and_plots(executed):
   )
   work = executed["work"]
   assert (work / "runs" / "quickstart" / "curves.png").is_file()
-  assert (work / "runs" / "quickstart" / "eval" / "metrics_valid_seen_dedup.json").is_file()
+  assert (work / "runs" / "quickstart" / "eval" / "metrics_valid_seen_dedup_greedy.json").is_file()
 
 
 def test_explore_shows_views_lengths_and_dedup(executed):

@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -267,6 +268,13 @@ def test_training_writes_metrics_tensorboard_and_curves(resume_runs):
   tags = acc.Tags()
   scalar_tags = set(tags.get("scalars", [])) | set(tags.get("tensors", []))
   assert "train/loss" in scalar_tags, tags
+  # the config for TensorBoard's HParams dashboard
+  from tensorboard.plugins.hparams import plugin_data_pb2
+
+  [hparams] = acc.PluginTagToContent("hparams").values()
+  start = plugin_data_pb2.HParamsPluginData.FromString(hparams).session_start_info
+  assert start.hparams["num_train_steps"].number_value == 2 * N
+  assert start.hparams["model.name"].string_value == "t5"
   curves = os.path.join(workdir, "curves.png")
   with open(curves, "rb") as f:
     assert f.read(8) == b"\x89PNG\r\n\x1a\n"
@@ -360,6 +368,16 @@ def test_init_from_loads_params_only(resume_runs, synthetic_data, tmp_path):
   with open(os.path.join(workdir, "samples_valid_seen.jsonl")) as f:
     samples = [json.loads(line) for line in f]
   assert samples and all({"step", "input", "reference", "prediction"} <= set(s) for s in samples)
+  from tensorboard.backend.event_processing import event_accumulator
+
+  acc = event_accumulator.EventAccumulator(os.path.join(workdir, "tensorboard"))
+  acc.Reload()
+  [sample] = acc.Tensors("samples/valid_seen")  # the same samples as a TensorBoard text table
+  table = sample.tensor_proto.string_val[0].decode().splitlines()
+  assert table[0] == "| example_id | input | reference | prediction |" and len(table) == 2 + len(
+    samples
+  )
+  assert samples[0]["prediction"].replace("|", "\\|") in table[2]
 
 
 def test_resume_from_another_run_continues_its_step(resume_runs, synthetic_data, tmp_path):
@@ -389,7 +407,7 @@ def evaluated(resume_runs):
 def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_runs):
   config, result, output = evaluated
   eval_dir = os.path.join(resume_runs["full"]["workdir"], "eval")
-  with open(os.path.join(eval_dir, "metrics_valid_seen_dedup.json")) as f:
+  with open(os.path.join(eval_dir, "metrics_valid_seen_dedup_greedy.json")) as f:
     written = json.load(f)
   missing = [k for k in METRIC_FIELDS if k not in written]
   assert not missing, f"metrics JSON lacks {missing}"
@@ -418,7 +436,9 @@ def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_ru
 
 def test_eval_mode_writes_one_prediction_row_per_example(evaluated, synthetic_data, resume_runs):
   config = evaluated[0]
-  path = os.path.join(resume_runs["full"]["workdir"], "eval", "predictions_valid_seen_dedup.jsonl")
+  path = os.path.join(
+    resume_runs["full"]["workdir"], "eval", "predictions_valid_seen_dedup_greedy.jsonl"
+  )
   with open(path) as f:
     rows = [json.loads(line) for line in f]
   _, records = pipeline.eval_records(config.data.data_dir, "valid_seen", dedup=True)
@@ -512,7 +532,7 @@ def test_eval_and_predict_from_another_directory_need_no_config(resume_runs, tmp
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert ("summary: " if "predict" in args[0] else "| valid_seen_dedup |") in proc.stdout
-  assert os.path.exists(os.path.join(workdir, "eval", "metrics_valid_seen_dedup.json"))
+  assert os.path.exists(os.path.join(workdir, "eval", "metrics_valid_seen_dedup_greedy.json"))
   assert not os.listdir(elsewhere), "nothing is written where the command ran"
 
 
@@ -672,6 +692,9 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   )
   assert "scratch" in out and "| valid_seen | single reference |" in out
   assert checkpoint_steps(workdir) == [2, 4]
+  # no progress bar: a plain line per log step and per eval (cluster logs)
+  assert re.search(r"^step 2/4 \(50\.0%\) loss \d+\.\d{4} acc .* steps/s .* ETA \d+", out, re.M)
+  assert re.search(r"^eval valid_seen: 8 examples decoded in .* s \(.*/s, greedy\)", out, re.M)
   out = cli(
     "resume",
     "alfsum_jax.main",
@@ -689,13 +712,13 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
   assert os.path.exists(os.path.join(workdir, "curves.png"))
 
   out = cli("eval", "alfsum_jax.main", *common, "--mode=eval")
-  with open(os.path.join(workdir, "eval", "metrics_valid_seen_dedup.json")) as f:
+  with open(os.path.join(workdir, "eval", "metrics_valid_seen_dedup_greedy.json")) as f:
     result = json.load(f)
   missing = [k for k in METRIC_FIELDS if k not in result]
   assert not missing, f"metrics JSON lacks {missing}"
   assert result["num_examples"] == manifest["splits"]["valid_seen"]["dedup_examples"]
   assert result["checkpoint_step"] == 6
-  with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup.jsonl")) as f:
+  with open(os.path.join(workdir, "eval", "predictions_valid_seen_dedup_greedy.jsonl")) as f:
     predictions = [json.loads(line) for line in f]
   assert len(predictions) == result["num_examples"]
 
@@ -746,7 +769,7 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
     text = " ".join(tok.decode(ids, skip_special_tokens=True).split())
     assert text == row["prediction"], row["input"]
   card = (tmp_path / "hf" / "README.md").read_text()  # the card has the eval's metrics
-  assert "| valid_seen_dedup | single reference |" in card and "checkpoint step 6" in card
+  assert "| valid_seen_dedup_greedy | single reference |" in card and "checkpoint step 6" in card
   duration = time.perf_counter() - start
   print(
     f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
