@@ -8,7 +8,18 @@ import os
 import jax
 import ml_collections
 
-from alfsum_jax import aot, evaluation, experiment, export, metrics, pipeline_eval, predict, train
+from alfsum_jax import (
+  aot,
+  evaluation,
+  experiment,
+  export,
+  metrics,
+  pipeline_eval,
+  predict,
+  report,
+  train,
+)  # fmt: skip
+from alfsum_jax.data import shards
 
 MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
@@ -49,9 +60,38 @@ def run_eval(
     paths = evaluation.write_eval_outputs(
       os.path.join(workdir, "eval"), f"{name}_{exp.decode.tag}", result, rows
     )
+    report = write_report(exp, result, rows, split, os.path.join(workdir, "eval"), name)
     print(metrics.protocol_table(result, name=name))
-    print(f"wrote {paths[0]} and {paths[1]}")
+    print(f"wrote {paths[0]}, {paths[1]} and {report}")
   return result
+
+
+def table1_row(exp: experiment.Experiment) -> tuple[str, str]:
+  """The paper's Table 1 row an experiment is: (input, target), input ``images[+view]``."""
+  source = exp.spec.source_view or ""
+  if exp.family.reads_frames:
+    source = "images" + (f"+{source}" if source and exp.source_tok is not None else "")
+  return source, exp.spec.target_view
+
+
+def write_report(exp, result: dict, rows: list[dict], split: str, out_dir: str, name: str) -> str:
+  """``report_<name>_<decode>.html`` (:mod:`alfsum_jax.report`); summaries get error flags."""
+  if exp.spec.target_view == "summary":
+    fields = ("example_id", "task_type", "pddl_params", "pddl")
+    source = shards.open_split(exp.config.data.data_dir, split, fields=fields)
+    wanted = {r["example_id"] for r in rows}
+    records = {}
+    for i in range(len(source)):
+      rec = source[i]
+      if rec["example_id"].decode() in wanted:
+        records[rec["example_id"].decode()] = rec
+    rows = report.flag_rows(rows, records)
+  title = f"{exp.config.model.name}: {' -> '.join(table1_row(exp))} on {name}"
+  page = report.render(result, rows, title=title, row_key=table1_row(exp), split=split)
+  path = os.path.join(out_dir, f"report_{name}_{exp.decode.tag}.html")
+  with open(path, "w", encoding="utf-8") as f:
+    f.write(page)
+  return path
 
 
 def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:

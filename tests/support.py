@@ -140,3 +140,23 @@ def legacy_t5_block(**fields) -> dict:
     param_dtype="float32", scan_layers=False, remat=False,
   )  # fmt: skip
   return {**block, **fields}
+
+
+def chromium(path: str | os.PathLike, fragment: str = "", screenshot: str | None = None) -> str:
+  """The DOM of a local HTML file after its scripts ran, in headless Chromium (Debian's
+  ``chromium``); with ``screenshot``, also a 1280x900 PNG of the page there. Skips without it."""
+  import shutil
+  import subprocess
+
+  import pytest
+
+  binary = shutil.which("chromium") or shutil.which("chromium-browser")
+  if binary is None:
+    pytest.skip("headless Chromium is not installed (apt-get install -y chromium)")
+  url = pathlib.Path(path).resolve().as_uri() + (f"#{fragment}" if fragment else "")
+  args = [binary, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+          "--disable-dev-shm-usage", "--window-size=1280,900"]  # fmt: skip
+  args += [f"--screenshot={screenshot}", url] if screenshot else ["--dump-dom", url]
+  proc = subprocess.run(args, capture_output=True, text=True, timeout=120, check=False)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  return proc.stdout

@@ -24,6 +24,7 @@ import shutil
 import subprocess
 import sys
 import time
+import urllib.parse
 
 from alfred_sample import small_alfred_sample
 import jax
@@ -722,6 +723,11 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
     predictions = [json.loads(line) for line in f]
   assert len(predictions) == result["num_examples"]
 
+  # the eval's HTML report as a person sees it in a browser (headless Chromium)
+  report = os.path.join(workdir, "eval", "report_valid_seen_dedup_greedy.html")
+  assert f"{report}" in out
+  check_report_in_a_browser(report, predictions, tmp_path)
+
   # batch predict over a folder: the 15 real valid_seen trajectories, a plan too long for the
   # model, a trajectory without its plan and an action log given to a PDDL model
   logs = tmp_path / "logs"
@@ -775,3 +781,38 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
     f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "
     f"{result['num_examples']} dedup valid_seen examples): {duration:.1f} s; stages {times}"
   )
+
+
+def check_report_in_a_browser(report: str, predictions: list[dict], tmp_path) -> None:
+  from xml.etree import ElementTree
+
+  from matplotlib import image
+
+  def shown(dom: str) -> int:
+    return int(re.search(r'<body data-shown="(\d+)"', dom).group(1))
+
+  dom = support.chromium(report)
+  assert shown(dom) == len(predictions) and f"{len(predictions)} of {len(predictions)}" in dom
+  metrics_table = re.search(r'<table id="metrics">.*?</table>', dom, re.S).group(0)
+  cells = ["".join(td.itertext()) for td in ElementTree.fromstring(metrics_table).iter("td")]
+  assert cells[0].startswith("this run") and cells[6] == "the paper, Table 1 (valid_seen)"
+  assert cells[7:12] == ["0.628", "0.372", "0.590", "0.624", "0.902"]  # Table 1, PDDL -> summary
+  flags = re.findall(r'<tr data-task="[^"]*" data-errors="([a-z ]*)"', dom)
+  assert len(flags) == len(predictions)
+  # the filters, set from the page's fragment: a task type, an error kind, a text search
+  kind = predictions[0]["task"].split("-")[0]
+  of_kind = sum(r["task"].split("-")[0] == kind for r in predictions)
+  assert shown(support.chromium(report, f"task={kind}")) == of_kind
+  clean, with_object = sum(not f for f in flags), sum("object" in f.split() for f in flags)
+  assert clean != with_object, "the error filter should change what is shown here"
+  assert shown(support.chromium(report, "error=none")) == clean
+  assert shown(support.chromium(report, "error=object")) == with_object
+  plan = predictions[0]["input"]  # dedup: one trajectory per plan, all its annotations shown
+  same = sum(r["input"] == plan for r in predictions)
+  assert shown(support.chromium(report, "q=" + urllib.parse.quote(plan))) == same < len(predictions)
+  # the screenshot: a white page with dark text at the top (the title and the metrics table)
+  png = str(tmp_path / "report.png")
+  support.chromium(report, screenshot=png)
+  pixels = image.imread(png)[..., :3].mean(axis=-1)
+  assert pixels.shape == (900, 1280) and pixels.mean() > 0.8  # mostly background
+  assert (pixels[:200] < 0.3).mean() > 0.005, "no text drawn at the top of the page"
