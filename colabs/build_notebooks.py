@@ -23,42 +23,53 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 
 # ----------------------------------------------------------------------------- shared cells
 
-SETUP = r'''# Setup. On Colab: clone the repository and install it (a minute). Locally (a checkout installed
-# with `pip install -e .`): nothing to install, the checkout is used as it is.
-import os, pathlib, subprocess, sys
+SETUP = r"""# Setup. On Colab: install alfsum_jax from INSTALL_FROM with the jax build of this runtime (TPU, GPU
+# or CPU; a minute). Locally (a checkout installed with `pip install -e .`): nothing is installed.
+import os, pathlib, shutil, subprocess, sys
 
 IN_COLAB = "google.colab" in sys.modules
+
+
+def runtime_accelerator():
+  if os.environ.get("COLAB_TPU_ADDR") or os.environ.get("TPU_ACCELERATOR_TYPE") or os.path.exists("/dev/accel0"):
+    return "tpu"
+  return "gpu" if shutil.which("nvidia-smi") else "cpu"
+
+
+ACCELERATOR = runtime_accelerator()
 if IN_COLAB:
-  REPO = pathlib.Path("/content/alfsum_jax")
-  if not REPO.exists():
-    if "YOUR_ORG" in REPO_URL:
-      raise RuntimeError("Set REPO_URL in the parameters cell to the alfsum_jax git repository "
-                         "(or upload a checkout to /content/alfsum_jax).")
-    subprocess.run(["git", "clone", "--depth=1", REPO_URL, str(REPO)], check=True)
-  subprocess.run([sys.executable, "-m", "pip", "install", "-q", "-e", str(REPO)], check=True)
-  sys.path.insert(0, str(REPO))   # an editable install is on sys.path only after a restart
+  if not INSTALL_FROM:
+    raise RuntimeError(
+        "Set INSTALL_FROM in the parameters cell to where alfsum_jax comes from: its git repository "
+        "(https://.../alfsum_jax.git), a wheel (a path or URL) or a checkout uploaded to /content.")
+  source = INSTALL_FROM
+  if source.endswith(".git") and not source.startswith("git+"):
+    source = "git+" + source
+  jax_build = {"tpu": "jax[tpu]", "gpu": "jax[cuda12]", "cpu": "jax"}[ACCELERATOR]
+  print(f"installing {source} with {jax_build} ({ACCELERATOR} runtime)")
+  subprocess.run([sys.executable, "-m", "pip", "install", "-q", source, jax_build], check=True)
 
 import alfsum_jax
 import jax
 
-if not IN_COLAB:
-  REPO = pathlib.Path(alfsum_jax.__file__).resolve().parent.parent
-assert (REPO / "configs").is_dir(), f"{REPO} is not an alfsum_jax checkout (no configs/ folder)"
+checkout = pathlib.Path(alfsum_jax.__file__).resolve().parent.parent
+REPO = checkout if (checkout / "configs").is_dir() else None   # a checkout (None: an installed wheel)
 jax.config.update("jax_compilation_cache_dir", os.path.abspath(CACHE_DIR))   # re-runs skip compiling
 
 
 from alfsum_jax import config_lib
 
 
-def load_config(path, arg=""):
-  """``get_config(arg)`` of a config file of the checkout, as ``--config path:arg`` gives it to main."""
-  return config_lib.load_config_file(f"{REPO / path}:{arg}")
+def load_config(name, arg=""):
+  # get_config(arg) of a shipped config (quickstart, t5, frames, ...), as --config name:arg gives it
+  return config_lib.load_config_file(f"{name}:{arg}")
 
 
 print(f"python: {sys.executable}\nalfsum_jax: {alfsum_jax.__file__}\n"
-      f"jax {jax.__version__}: {jax.device_count()} {jax.devices()[0].platform} device(s); Colab: {IN_COLAB}")'''
+      f"jax {jax.__version__}: {jax.device_count()} {jax.devices()[0].platform} device(s); "
+      f"{ACCELERATOR} runtime; Colab: {IN_COLAB}")"""
 
-COMMON_PARAMETERS = r"""REPO_URL = os.environ.get("ALFSUM_REPO_URL", "https://github.com/YOUR_ORG/alfsum_jax.git")   # Colab only
+COMMON_PARAMETERS = r"""INSTALL_FROM = os.environ.get("ALFSUM_INSTALL_FROM", "")   # Colab: git URL, wheel or folder of alfsum_jax
 CACHE_DIR = os.environ.get("ALFSUM_CACHE_DIR", "jax_cache")   # persistent compilation cache"""
 
 MARKDOWN_TABLE = r'''from IPython.display import Markdown, display
@@ -141,7 +152,7 @@ configs/quickstart.py`); here the same config is built in Python and a few field
     "code",
     r"""from alfsum_jax import runner, train
 
-config = load_config("configs/quickstart.py", f"data_dir={DATA_DIR},steps={STEPS}")
+config = load_config("quickstart", f"data_dir={DATA_DIR},steps={STEPS}")
 config.log_every = max(1, min(config.log_every, STEPS // 10))
 config.evals.valid_seen.max_examples = EVAL_EXAMPLES
 print(f"model {config.model.name} {dict(config.model.t5)}\nbatch {config.data.batch_size}, "
@@ -199,13 +210,16 @@ lengths of summaries, instructions, PDDL plans and low-level actions in words an
 tokens, how many inputs the configs' largest buckets truncate, and the paper's validation dedup.
 
 It reads the real ALFRED data in `../shared/alfred` (next to the checkout) when it is there, or any
-`json_2.1.0` folder / `.tar.*` archive given as `ALFRED_ROOT`; otherwise it makes **synthetic** data.""",
+`json_2.1.0` folder / `.tar.*` archive given as `ALFRED_ROOT`; on Colab (or with `DATA = "download"`) it
+downloads ALFRED's json archive and split file from their official locations; otherwise, or offline,
+it makes **synthetic** data.""",
   ),
   (
     "parameters",
     _parameters(r"""
-DATA = os.environ.get("ALFSUM_EXPLORE_DATA", "auto")           # auto | real | synthetic
+DATA = os.environ.get("ALFSUM_EXPLORE_DATA", "auto")           # auto | real | download | synthetic
 ALFRED_ROOT = os.environ.get("ALFSUM_ALFRED_ROOT", "")          # json_2.1.0 folder or .tar.* archive
+DOWNLOAD_DIR = os.environ.get("ALFSUM_DOWNLOAD_DIR", "alfred_download")  # download: where the data goes
 SPLIT_FILE = os.environ.get("ALFSUM_SPLIT_FILE", "")            # oct21.json
 NUM_SYNTHETIC = int(os.environ.get("ALFSUM_NUM_TRAIN", 300))    # synthetic train trajectories
 SPM_VOCAB = int(os.environ.get("ALFSUM_SPM_VOCAB", 4000))       # as the preprocessing's default
@@ -214,13 +228,50 @@ SPM_VOCAB = int(os.environ.get("ALFSUM_SPM_VOCAB", 4000))       # as the preproc
   ("code", SETUP),
   (
     "code",
-    r"""import time
+    r"""import time, urllib.request
 from alfsum_jax.data import alfred, synthetic
 
-shared = REPO.parent / "shared" / "alfred"
-if DATA == "real" or (DATA == "auto" and (ALFRED_ROOT or shared.is_dir())):
-  root = ALFRED_ROOT or str(shared / "json_2.1.0-train-valid_seen.tar.xz")
-  split_file = SPLIT_FILE or str(shared / "oct21.json")
+# ALFRED's official locations: the json archive of its download script and the split file of its repository
+ALFRED_JSON_URL = "https://ai2-vision-alfred.s3-us-west-2.amazonaws.com/json_2.1.0.7z"
+SPLIT_URL = "https://raw.githubusercontent.com/askforalfred/alfred/master/data/splits/oct21.json"
+
+
+def download_alfred(folder):
+  # ALFRED's json_2.1.0 (unpacked here) and oct21.json, or None when they cannot be reached (offline)
+  os.makedirs(folder, exist_ok=True)
+  try:
+    for url in (SPLIT_URL, ALFRED_JSON_URL):
+      path = os.path.join(folder, url.rsplit("/", 1)[-1])
+      if not os.path.exists(path):
+        print(f"downloading {url}")
+        with urllib.request.urlopen(url, timeout=60) as response, open(path + ".part", "wb") as f:
+          shutil.copyfileobj(response, f, 1 << 22)
+        os.replace(path + ".part", path)
+  except OSError as e:
+    print(f"skipped the ALFRED download ({e}): offline? The synthetic data is used instead.")
+    return None
+  if not os.path.isdir(os.path.join(folder, "json_2.1.0")):
+    archive = os.path.join(folder, "json_2.1.0.7z")
+    if shutil.which("7z"):
+      subprocess.run(["7z", "x", "-y", f"-o{folder}", archive], check=True, stdout=subprocess.DEVNULL)
+    else:
+      subprocess.run([sys.executable, "-m", "pip", "install", "-q", "py7zr"], check=True)
+      import py7zr
+      with py7zr.SevenZipFile(archive) as z:
+        z.extractall(folder)
+  return os.path.join(folder, "json_2.1.0"), os.path.join(folder, "oct21.json")
+
+
+shared = REPO.parent / "shared" / "alfred" if REPO else None
+found = None
+if ALFRED_ROOT:
+  found = ALFRED_ROOT, SPLIT_FILE
+elif DATA in ("real", "auto") and shared and shared.is_dir():
+  found = str(shared / "json_2.1.0-train-valid_seen.tar.xz"), str(shared / "oct21.json")
+elif DATA == "download" or (DATA == "auto" and IN_COLAB):
+  found = download_alfred(DOWNLOAD_DIR)
+if found:
+  root, split_file = found
   SOURCE = "real ALFRED"
 else:
   root, split_file = synthetic.write_synthetic_alfred("explore_synthetic", num_train=NUM_SYNTHETIC,
@@ -272,11 +323,11 @@ spm_path = tokenizers.train_sentencepiece(preprocess.train_texts(train_examples)
                                           os.path.join(tempfile.mkdtemp(), "spm.model"), SPM_VOCAB)
 spm = tokenizers.SentencePieceTokenizer(spm_path)
 largest_bucket = {
-    "summary": load_config("configs/t5.py", "target=summary").data.target_buckets[-1],
-    "instructions": load_config("configs/t5.py", "target=instructions").data.target_buckets[-1],
-    "pddl": load_config("configs/t5.py", "input=pddl").data.source_buckets[-1],
-    "actions": load_config("configs/t5.py", "input=actions").data.source_buckets[-1],
-    "actions_compact": load_config("configs/t5.py", "input=actions").data.source_buckets[-1],
+    "summary": load_config("t5", "target=summary").data.target_buckets[-1],
+    "instructions": load_config("t5", "target=instructions").data.target_buckets[-1],
+    "pddl": load_config("t5", "input=pddl").data.source_buckets[-1],
+    "actions": load_config("t5", "input=actions").data.source_buckets[-1],
+    "actions_compact": load_config("t5", "input=actions").data.source_buckets[-1],
 }
 lengths, rows = {}, []
 for view, bucket in largest_bucket.items():
@@ -348,7 +399,8 @@ SUMMARIZE = [
 Load a trained model and summarize what a robot did:
 
 - a run of this project: `experiment.load_for_inference(config, WORKDIR)` restores the last checkpoint
-  (`quickstart.ipynb` writes one to `runs/colab_quickstart`);
+  with the run's own config and tokenizers (`quickstart.ipynb` writes one to `runs/colab_quickstart`;
+  without one, this notebook first trains the quickstart's tiny model itself);
 - or a Hugging Face T5 directory (e.g. a fine-tuned t5-base saved with `save_pretrained`, with its
   `spiece.model` / `tokenizer.json`): `configs/t5.py:init_from=DIR`, which loads it with
   `t5_hf.from_pretrained` and its own tokenizer.
@@ -360,9 +412,8 @@ decode settings (greedy, or beam search with `BEAM_SIZE > 1`).""",
   (
     "parameters",
     _parameters(r"""
-WORKDIR = os.environ.get("ALFSUM_WORKDIR", "runs/colab_quickstart")          # a trained run
-CONFIG_FILE = os.environ.get("ALFSUM_CONFIG_FILE", "configs/quickstart.py")   # the config it was trained with
-CONFIG_ARG = os.environ.get("ALFSUM_CONFIG_ARG", "data_dir=colab_data/synthetic")
+WORKDIR = os.environ.get("ALFSUM_SUMMARIZE_WORKDIR", "runs/colab_quickstart")  # a trained run (none: train one)
+STEPS = int(os.environ.get("ALFSUM_STEPS", 300))         # without a run: steps of the tiny model trained here
 HF_T5_DIR = os.environ.get("ALFSUM_HF_T5_DIR", "")       # instead of WORKDIR: a Hugging Face T5 directory
 TRAJECTORY = os.environ.get("ALFSUM_TRAJECTORY", "")     # a traj_data.json; empty: a new synthetic one
 TYPED_LOG = os.environ.get("ALFSUM_TYPED_LOG", "")       # empty: an example in the model's input view
@@ -372,14 +423,26 @@ BEAM_SIZE = int(os.environ.get("ALFSUM_BEAM_SIZE", 1))
   ("code", SETUP),
   (
     "code",
-    r"""from alfsum_jax import experiment
+    r"""import tensorflow_datasets as tfds
+from alfsum_jax import checkpointing, experiment, train
+from alfsum_jax.data import preprocess, synthetic
 
+tfds.disable_progress_bar()
 if HF_T5_DIR:   # a pretrained / fine-tuned Hugging Face T5 and its tokenizer, through t5_hf.from_pretrained
-  config = load_config("configs/t5.py", f"input=pddl,target=summary,init_from={HF_T5_DIR}")
+  config = load_config("t5", f"input=pddl,target=summary,init_from={HF_T5_DIR}")
   exp = experiment.build(config)   # reads the checkpoint with t5_hf.from_pretrained
   variables, step = {"params": exp.pretrained_params}, "(Hugging Face checkpoint)"
 else:
-  config = load_config(CONFIG_FILE, CONFIG_ARG)
+  if checkpointing.latest_step(WORKDIR) is None:   # standalone: the quickstart's tiny model, trained here
+    print(f"no trained run in {WORKDIR}: training the quickstart's tiny model for {STEPS} steps first")
+    data_dir = os.path.join("colab_data", "summarize")
+    alfred_root, split_file = synthetic.write_synthetic_alfred(
+        os.path.join("colab_data", "summarize_raw"), num_train=120, num_valid_seen=12, num_valid_unseen=12)
+    preprocess.preprocess(alfred_root, split_file, data_dir, spm_vocab_size=300, show_progress=False)
+    tiny = load_config("quickstart", f"data_dir={data_dir},steps={STEPS}")
+    tiny.evals.valid_seen.max_examples, tiny.progress_bar = 8, False
+    train.train_and_evaluate(tiny, WORKDIR)
+  config = experiment.load_run_config(WORKDIR)   # the run's own config and tokenizers: nothing else needed
   exp, variables, step = experiment.load_for_inference(config, WORKDIR)   # {'params': ..., **model state}
 n_params = sum(x.size for x in jax.tree.leaves(variables["params"]))
 print(f"{type(exp.module).__name__} with {n_params:,} parameters, step {step}: "

@@ -2,7 +2,8 @@
 
 They run in order in one temporary folder, as a person would: quickstart.ipynb
 writes synthetic data and a trained run, explore_alfred.ipynb reads synthetic
-ALFRED, summarize.ipynb loads quickstart's checkpoint. The kernel is the
+ALFRED (the download of real ALFRED is tried and skipped: offline), summarize.ipynb
+trains its own tiny run (none is given) and loads it. The kernel is the
 ``python3`` kernelspec of the interpreter running the tests (jupyter_client
 starts it with ``sys.executable``); a setup cell prints which interpreter and
 which ``alfsum_jax`` it uses, and the test checks both. The notebooks' JSON is
@@ -33,10 +34,10 @@ TINY = {
   "ALFSUM_SPM_VOCAB": "300",
   "ALFSUM_STEPS": "6",
   "ALFSUM_EVAL_EXAMPLES": "8",
-  "ALFSUM_EXPLORE_DATA": "synthetic",
+  "ALFSUM_EXPLORE_DATA": "download",  # offline here: the download is skipped, saying so
   "ALFSUM_DATA_ROOT": "data",
   "ALFSUM_WORKDIR": "runs/quickstart",
-  "ALFSUM_CONFIG_ARG": "data_dir=data/synthetic",
+  "ALFSUM_SUMMARIZE_WORKDIR": "runs/summarize_own",  # none there: the notebook trains its own
   "HF_HUB_OFFLINE": "1",
   "JAX_PLATFORMS": "cpu",
 }
@@ -157,7 +158,7 @@ def test_quickstart_trains_evaluates_and_plots(executed):
 def test_explore_shows_views_lengths_and_dedup(executed):
   nb = executed["nb"]["explore_alfred.ipynb"]
   text = notebook_text(nb)
-  assert "SYNTHETIC data from" in text
+  assert "skipped the ALFRED download (<urlopen error" in text and "SYNTHETIC data from" in text
   for view in ("summary", "instructions", "pddl", "actions", "actions_compact"):
     assert f"{view:>16}: " in text
   assert "| view | words mean | words p50 | tokens mean |" in text
@@ -169,9 +170,10 @@ def test_explore_shows_views_lengths_and_dedup(executed):
   ), "the length histograms"
 
 
-def test_summarize_loads_the_checkpoint_and_summarizes(executed):
+def test_summarize_stands_alone_and_summarizes(executed):
   text = notebook_text(executed["nb"]["summarize.ipynb"])
-  assert "step 6: pddl -> summary" in text, "restored the quickstart run's last checkpoint"
+  assert "no trained run in runs/summarize_own: training the quickstart's tiny model" in text
+  assert "step 6: pddl -> summary" in text, "restored the run it trained, from its own config"
   assert "trajectory\n  input (pddl): GotoLocation" in text
   assert "typed log\n  input (pddl): GotoLocation countertop, PickupObject mug" in text
   assert text.count("\n  summary: ") == 2
