@@ -209,7 +209,10 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
     truncated = len(exp.source_tok.encode(inp.text)) + 1 > longest
     counts["summarised"] += 1
     counts["truncated"] += int(truncated)
-    rows.append({**row, target: exp.target_tok.decode(next(outputs)), "truncated": truncated})
+    ids = next(outputs)
+    rows.append(
+      {**row, target: exp.target_tok.decode(ids), "num_tokens": len(ids), "truncated": truncated}
+    )
   summary = {
     "kinds": report,
     "seconds": round(seconds, 2),

@@ -119,7 +119,8 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
     print(f"input ({exp.spec.source_view}): {row['input']}\n{target}: {row[target]}")
     if row["truncated"]:
       print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
-    return {"input": row["input"], target: row[target], **summary, "rows": rows}
+    return {"input": row["input"], target: row[target], "num_tokens": row["num_tokens"],
+            **summary, "rows": rows}  # fmt: skip
   path = config.get("predict_output", "") or os.path.join(
     workdir, "predict", f"predictions_{exp.decode.tag}.jsonl"
   )
