@@ -116,6 +116,9 @@ def base_config() -> ml_collections.ConfigDict:
       length_grouping=0,  # > 0: length-grouped train batches, sorted in windows of this many batches
       read_threads=1,
       prefetch_batches=4,
+      # False: let init_from's model have another vocabulary than a spm / words tokenizer (a
+      # random-weight stand-in such as bench/t5_base_e2e.py's; ids it lacks decode as <unk>)
+      check_vocab=True,
     )
   )  # train batches made ahead in a background thread
 

@@ -193,6 +193,18 @@ def build(
         f"init_from={config.init_from!r}: model vocabulary {pretrained_cfg.vocab_size} < "
         f"the tokenizer's {target_vocab} (data.target_tokenizer={data.target_tokenizer!r})"
       )
+    own = data.target_tokenizer.startswith("hf:")  # a T5 tokenizer pads to the model's 32128
+    mismatch = target_tok is not None and target_tok.vocab_size != pretrained_cfg.vocab_size
+    if mismatch and not own and data.get("check_vocab", True):
+      # the checkpoint's embeddings belong to another vocabulary, and it can generate ids the
+      # tokenizer cannot decode ("piece id is out of range" at the first eval)
+      raise ConfigError(
+        f"init_from={config.init_from!r} was trained with a vocabulary of "
+        f"{pretrained_cfg.vocab_size}, but data.target_tokenizer={data.target_tokenizer!r} has "
+        f"{target_tok.vocab_size} pieces: use the checkpoint's own tokenizer "
+        f"(data.source_tokenizer = data.target_tokenizer = 'hf:{config.init_from}'), or set "
+        "data.check_vocab=False for a stand-in whose weights mean nothing"
+      )
     if load_weights:  # in the model's own layout and parameter dtype
       t5_cfg = module.config if isinstance(module.config, t5.T5Config) else module.config.t5
       _, pretrained_params = t5_hf.from_pretrained(

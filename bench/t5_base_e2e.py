@@ -82,6 +82,8 @@ def main(argv):
     "--config", f"configs/t5.py:{arg}", "--workdir", os.path.join(f.work, "run"),
     "--config.progress_bar=False", f"--config.data.batch_size={f.batch}",
     "--config.evals.valid_seen.max_examples=16", "--config.log_every=1",
+    # random t5-base weights of 32,128 ids with the dataset's SentencePiece (no t5 tokenizer offline)
+    "--config.data.check_vocab=False",
     # one bucket per input, so that every step runs the same compiled program
     "--config.data.source_buckets=(128,)", "--config.data.target_buckets=(48,)",
   ]  # fmt: skip

@@ -75,7 +75,8 @@ class SentencePieceTokenizer:
     return self._sp.encode(texts)
 
   def decode(self, ids: Iterable[int]) -> str:
-    return self._sp.decode(_cut_at_eos(ids))
+    size = self.vocab_size  # a model of a larger vocabulary (data.check_vocab=False): <unk>
+    return self._sp.decode([i if i < size else UNK_ID for i in _cut_at_eos(ids)])
 
 
 def train_sentencepiece(texts: Iterable[str], out_path: str, vocab_size: int = 4000) -> str:
@@ -172,7 +173,8 @@ class WordTokenizer:
     return [self.encode(t) for t in texts]
 
   def decode(self, ids: Iterable[int]) -> str:
-    return join_words(self.words[i] for i in _cut_at_eos(ids))
+    size = self.vocab_size
+    return join_words(self.words[i if i < size else UNK_ID] for i in _cut_at_eos(ids))
 
 
 class HFTokenizer:

@@ -13,6 +13,7 @@ import pytest
 
 from alfsum_jax import backends, checkpointing, config_lib, experiment, runner, steps
 from alfsum_jax.contract import EOS_ID
+from alfsum_jax.data import tokenizers
 from alfsum_jax.models import registry, t5, t5_hf
 
 
@@ -225,6 +226,20 @@ def test_a_pretrained_t5_is_loaded_in_the_layout_the_config_asks_for(tiny_hf_t5)
   want = jax.tree.map(lambda x: (x.shape, x.dtype), abstract.params)
   assert jax.tree.map(lambda x: (x.shape, x.dtype), exp.pretrained_params) == want
   assert exp.pretrained_params["encoder"]["layers"]["mlp"]["wi"]["kernel"].shape[0] == 2  # stacked
+
+
+def test_a_pretrained_t5_refuses_a_tokenizer_of_another_vocabulary(tiny_hf_t5, synthetic_data):
+  config = load(f"init_from={tiny_hf_t5},tokenizer=spm,data_dir={synthetic_data.data_dir}")
+  size = tokenizers.load_tokenizer("spm", synthetic_data.data_dir).vocab_size
+  assert size != 320
+  with pytest.raises(
+    experiment.ConfigError, match=rf"vocabulary of 320, but .*'spm' has {size} pieces: use .*'hf:"
+  ):
+    experiment.build(config, load_weights=False)
+  config.data.check_vocab = False  # a stand-in: ids the tokenizer lacks decode as <unk>
+  exp = experiment.build(config, load_weights=False)
+  assert exp.module.config.vocab_size == 320
+  assert exp.target_tok.decode([319, 5, EOS_ID]) == exp.target_tok.decode([2, 5])
 
 
 def test_configured_sizes_must_match_a_pretrained_checkpoint(tiny_hf_t5):
