@@ -13,6 +13,7 @@ decode programs compiled for ``config.compile.topology``, e.g. a TPU pod slice,
 without running them). ``--jax_distributed`` starts multi-host JAX first.
 """
 
+import os
 import sys
 
 from absl import app, flags, logging
@@ -56,6 +57,10 @@ def _resolve_config_flag(args: list[str]) -> list[str]:
   args = list(args)
   mode, workdir = _flag_value(args, "mode"), _flag_value(args, "workdir")
   if _flag_value(args, "config") is None and mode in ("eval", "predict", "export") and workdir:
+    if not os.path.isfile(os.path.join(workdir, "config.json")):
+      raise FileNotFoundError(
+        f"no --config, and {workdir!r} has no config.json: is it a trained alfsum_jax run?"
+      )
     args = ["--config", f"run:{workdir}", *args]
   for i, a in enumerate(args):
     if a == "--config" and i + 1 < len(args):

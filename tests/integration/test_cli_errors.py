@@ -233,3 +233,13 @@ def test_error_analysis_without_predictions_is_a_usage_error():
   proc = _run("alfsum_jax.error_analysis", "--data_dir", "nowhere")
   assert proc.returncode != 0
   assert "Flag --predictions must have a value other than None" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_read_only_modes_on_a_folder_that_is_no_run_create_nothing(tmp_path):
+  for mode in ("eval", "predict", "export"):
+    proc = _main(f"--mode={mode}", "--workdir", str(tmp_path), cwd=str(tmp_path))
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last == f"--config: no --config, and {str(tmp_path)!r} has no config.json: is it a " \
+      "trained alfsum_jax run?", last  # fmt: skip
+  assert not os.listdir(tmp_path)
