@@ -314,6 +314,20 @@ def analyze_rows(rows: Sequence[dict], records_by_id: dict[str, dict]) -> tuple[
   return flagged, summarize([r["errors"] for r in flagged])
 
 
+def records_by_id(data_dir: str, split: str, ids: Iterable[str]) -> dict[str, dict]:
+  """The shard records of ``split`` whose ``example_id`` is in ``ids`` (what the flags read)."""
+  source = shards.open_split(
+    data_dir, split, fields=("example_id", "task_type", "pddl_params", "pddl")
+  )
+  wanted, records = set(ids), {}
+  for i in range(len(source)):
+    rec = source[i]
+    key = rec["example_id"].decode()
+    if key in wanted:
+      records[key] = rec
+  return records
+
+
 def analyze_file(
   predictions_path: str, data_dir: str, split: str = "valid_seen", *, on_references: bool = False
 ) -> dict:
@@ -330,16 +344,8 @@ def analyze_file(
             f"{predictions_path}:{line_no}: no {key!r} field (a main --mode=eval predictions file?)"
           )
       rows.append({**row, "prediction": row["reference"]} if on_references else row)
-  source = shards.open_split(
-    data_dir, split, fields=("example_id", "task_type", "pddl_params", "pddl")
-  )
   wanted = {r["example_id"] for r in rows}
-  records = {}
-  for i in range(len(source)):
-    rec = source[i]
-    key = rec["example_id"].decode()
-    if key in wanted:
-      records[key] = rec
+  records = records_by_id(data_dir, split, wanted)
   missing = sorted(wanted - set(records))
   if missing:
     raise KeyError(

@@ -10,6 +10,7 @@ import ml_collections
 
 from alfsum_jax import (
   aot,
+  error_analysis,
   evaluation,
   experiment,
   export,
@@ -19,7 +20,6 @@ from alfsum_jax import (
   report,
   train,
 )  # fmt: skip
-from alfsum_jax.data import shards
 
 MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
@@ -77,17 +77,13 @@ def table1_row(exp: experiment.Experiment) -> tuple[str, str]:
 def write_report(exp, result: dict, rows: list[dict], split: str, out_dir: str, name: str) -> str:
   """``report_<name>_<decode>.html`` (:mod:`alfsum_jax.report`); summaries get error flags."""
   if exp.spec.target_view == "summary":
-    fields = ("example_id", "task_type", "pddl_params", "pddl")
-    source = shards.open_split(exp.config.data.data_dir, split, fields=fields)
-    wanted = {r["example_id"] for r in rows}
-    records = {}
-    for i in range(len(source)):
-      rec = source[i]
-      if rec["example_id"].decode() in wanted:
-        records[rec["example_id"].decode()] = rec
-    rows = report.flag_rows(rows, records)
-  title = f"{exp.config.model.name}: {' -> '.join(table1_row(exp))} on {name}"
-  page = report.render(result, rows, title=title, row_key=table1_row(exp), split=split)
+    ids = (r["example_id"] for r in rows)
+    rows = report.flag_rows(
+      rows, error_analysis.records_by_id(exp.config.data.data_dir, split, ids)
+    )
+  row_key = table1_row(exp)
+  title = f"{exp.config.model.name}: {' -> '.join(row_key)} on {name}"
+  page = report.render(result, rows, title=title, row_key=row_key, split=split)
   path = os.path.join(out_dir, f"report_{name}_{exp.decode.tag}.html")
   with open(path, "w", encoding="utf-8") as f:
     f.write(page)
