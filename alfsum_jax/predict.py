@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import tqdm
 
-from alfsum_jax import decoding
+from alfsum_jax import decoding, metric_writers
 from alfsum_jax.contract import EOS_ID, model_inputs
 from alfsum_jax.data import alfred, pipeline
 from alfsum_jax.experiment import Experiment
@@ -143,6 +143,11 @@ def _element(index: int, ids: list[int]) -> dict:
   }
 
 
+def encode_sources(exp: Experiment, texts: list[str]) -> list[tuple[list[int], bool]]:
+  """Each text's source ids, EOS-ended and cut to the largest source bucket, and whether cut."""
+  return [pipeline.with_eos(exp.source_tok.encode(t), exp.spec.source_buckets[-1]) for t in texts]
+
+
 def predict_tokens(
   exp: Experiment,
   variables,
@@ -155,21 +160,30 @@ def predict_tokens(
   ``variables``: ``{'params': ..., **model_state}`` (``experiment.load_for_inference``);
   ``settings``: the experiment's decode settings unless given.
   """
+  sources = [ids for ids, _ in encode_sources(exp, texts)]
+  return decode_sources(exp, variables, sources, settings, progress)
+
+
+def decode_sources(
+  exp: Experiment,
+  variables,
+  sources: list[list[int]],
+  settings: decoding.DecodeSettings | None = None,
+  progress: bool = False,
+) -> list[np.ndarray]:
+  """:func:`predict_tokens` of already encoded sources (:func:`encode_sources`)."""
   spec = exp.spec
   fn = jax.jit(
     functools.partial(decoding.decode_batch, exp.module, settings=settings or exp.decode)
   )
   rows = spec.batch_size
   outputs = []
-  starts = range(0, len(texts), rows)
+  starts = range(0, len(sources), rows)
   if progress:
     starts = tqdm.tqdm(starts, desc="predict", unit="batch", dynamic_ncols=True)
   for start in starts:
-    chunk = texts[start : start + rows]
-    elements = [
-      _element(i, pipeline.with_eos(exp.source_tok.encode(t), spec.source_buckets[-1])[0])
-      for i, t in enumerate(chunk)
-    ]
+    chunk = sources[start : start + rows]
+    elements = [_element(i, ids) for i, ids in enumerate(chunk)]
     elements += [_element(-1, [])] * (rows - len(chunk))
     batch = model_inputs(pipeline.PadBatch(spec)(elements))
     tokens = np.asarray(fn(variables, batch))
@@ -191,10 +205,11 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
   and per input kind how many were read, summarised, truncated and rejected."""
   target, longest = exp.spec.target_view, exp.spec.source_buckets[-1]
   ok = [inp for inp in inputs if not inp.rejected]
+  encoded = encode_sources(exp, [inp.text for inp in ok])
   start = time.perf_counter()
-  tokens = predict_tokens(exp, variables, [inp.text for inp in ok], progress=progress)
+  tokens = decode_sources(exp, variables, [ids for ids, _ in encoded], progress=progress)
   seconds = time.perf_counter() - start
-  outputs = iter(tokens)
+  outputs = iter(zip(tokens, (cut for _, cut in encoded)))
   rows, report = [], {}
   for inp in inputs:
     counts = report.setdefault(
@@ -206,10 +221,9 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
       counts["rejected"] += 1
       rows.append({**row, target: None, "rejected": inp.rejected})
       continue
-    truncated = len(exp.source_tok.encode(inp.text)) + 1 > longest
+    ids, truncated = next(outputs)
     counts["summarised"] += 1
     counts["truncated"] += int(truncated)
-    ids = next(outputs)
     rows.append(
       {**row, target: exp.target_tok.decode(ids), "num_tokens": len(ids), "truncated": truncated}
     )
@@ -223,9 +237,6 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
 
 
 def report_table(summary: dict) -> str:
-  lines = ["| input kind | read | summarised | truncated | rejected |", "|---|---|---|---|---|"]
-  for kind, c in sorted(summary["kinds"].items()):
-    lines.append(
-      f"| {kind} | {c['read']} | {c['summarised']} | {c['truncated']} | {c['rejected']} |"
-    )
-  return "\n".join(lines)
+  keys = ["input kind", "read", "summarised", "truncated", "rejected"]
+  rows = [{"input kind": kind, **counts} for kind, counts in sorted(summary["kinds"].items())]
+  return metric_writers.markdown_table(keys, rows)
