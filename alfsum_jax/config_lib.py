@@ -205,6 +205,22 @@ def apply_smoke(c: ml_collections.ConfigDict) -> None:
   c.decode.max_len = 24
 
 
+def hub_offline() -> bool:
+  """Whether ``HF_HUB_OFFLINE`` is set, read now and with huggingface_hub's true words."""
+  return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on")
+
+
+def flatten(tree, prefix: str = "") -> dict:
+  """``{'a': {'b': 1}}`` (a config's ``to_dict()``) -> ``{'a.b': 1}``."""
+  out = {}
+  for key, value in tree.items():
+    if isinstance(value, dict):
+      out.update(flatten(value, f"{prefix}{key}."))
+    else:
+      out[f"{prefix}{key}"] = value
+  return out
+
+
 def shipped_configs() -> dict[str, str]:
   """The config files that ship with the package: name -> path (``t5`` -> ``.../configs/t5.py``)."""
   folder = importlib.resources.files("alfsum_jax.configs")

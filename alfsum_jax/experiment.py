@@ -18,7 +18,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from alfsum_jax import backends, checkpointing, decoding, optim, sharding, steps
+from alfsum_jax import backends, checkpointing, config_lib, decoding, optim, sharding, steps
 from alfsum_jax.config_checks import ConfigError, validate_config
 from alfsum_jax.data import frames, pipeline, tokenizers
 from alfsum_jax.models import registry, t5, t5_hf
@@ -257,19 +257,14 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     raise ConfigError(f"{path}: not valid JSON ({e})") from None
 
 
-def _flat(tree, prefix: str) -> dict:
-  if isinstance(tree, dict):
-    out = {}
-    for k, v in tree.items():
-      out.update(_flat(v, f"{prefix}.{k}"))
-    return out
-  return {prefix: list(tree) if isinstance(tree, tuple) else tree}
-
-
 def check_against_run(config: ml_collections.ConfigDict, run: ml_collections.ConfigDict, path: str):
   """Refuses a config whose model or vocabularies differ from the run's (its checkpoint's shapes)."""
-  mine = _flat(config.model.to_dict(), "config.model")
-  theirs = _flat(run.model.to_dict(), "config.model")
+
+  def flat(model):  # tuples (a config) and lists (the run's JSON) compare equal
+    values = config_lib.flatten(model.to_dict(), "config.model.")
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
+
+  mine, theirs = flat(config.model), flat(run.model)
   for key in _SHAPE_DATA_KEYS:
     mine[f"config.data.{key}"] = config.data.get(key)
     theirs[f"config.data.{key}"] = run.data.get(key)

@@ -27,7 +27,7 @@ import shutil
 
 import ml_collections
 
-from alfsum_jax import decoding, experiment, metrics
+from alfsum_jax import config_lib, decoding, experiment, metrics
 from alfsum_jax.config_checks import ConfigError
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
 from alfsum_jax.data import tokenizers
@@ -182,7 +182,7 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
 
 
 def push_to_hub(out_dir: str, repo_id: str) -> None:
-  if os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes"):
+  if config_lib.hub_offline():
     raise ConnectionError(
       f"export_push_to_hub={repo_id!r}: HF_HUB_OFFLINE is set, so nothing can be pushed; "
       f"the export is in {out_dir} (upload it later with `hf upload {repo_id} {out_dir}`)"

@@ -20,7 +20,7 @@ from absl import app, flags, logging
 import jax
 from ml_collections import config_flags
 
-from alfsum_jax import aot, config_lib, runner
+from alfsum_jax import aot, config_lib, experiment, runner
 
 
 def _define_flags() -> None:
@@ -57,7 +57,7 @@ def _resolve_config_flag(args: list[str]) -> list[str]:
   args = list(args)
   mode, workdir = _flag_value(args, "mode"), _flag_value(args, "workdir")
   if _flag_value(args, "config") is None and mode in ("eval", "predict", "export") and workdir:
-    if not os.path.isfile(os.path.join(workdir, "config.json")):
+    if not os.path.isfile(os.path.join(workdir, experiment.RUN_CONFIG)):
       raise FileNotFoundError(
         f"no --config, and {workdir!r} has no config.json: is it a trained alfsum_jax run?"
       )
@@ -93,9 +93,7 @@ def main(argv):
 
 if __name__ == "__main__":
   args = sys.argv[1:]
-  if "--mode=compile" in args or (
-    "--mode" in args[:-1] and args[args.index("--mode") + 1] == "compile"
-  ):
+  if _flag_value(args, "mode") == "compile":
     aot.reexec_with_unlimited_stack("alfsum_jax.main", args)
   try:
     args = _resolve_config_flag(args)

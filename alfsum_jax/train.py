@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from alfsum_jax import checkpointing, experiment, metric_writers, sharding, steps
+from alfsum_jax import checkpointing, config_lib, experiment, metric_writers, sharding, steps
 from alfsum_jax.contract import model_inputs
 from alfsum_jax.data import pipeline, tokenizers
 from alfsum_jax.evaluation import Evaluator
@@ -135,7 +135,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   writer = metric_writers.MetricWriter(workdir, enabled=is_main)
   if is_main:
     save_run_files(config, exp, workdir)
-  writer.write_hparams(metric_writers.flatten(config.to_dict()))
+  writer.write_hparams(config_lib.flatten(config.to_dict()))
   config_json = checkpointing.config_to_json(config)
   train_step = make_train_step(exp, tx, lr_fn, state_shardings)
   evaluator = Evaluator(exp)

@@ -29,6 +29,7 @@ import shutil
 
 import sentencepiece as spm
 
+from alfsum_jax import config_lib
 from alfsum_jax.contract import EOS_ID, PAD_ID, UNK_ID
 
 _SPECIALS = ("<pad>", "</s>", "<unk>")
@@ -185,7 +186,9 @@ class HFTokenizer:
 
     local = os.path.isdir(name_or_path)
     try:
-      tok = AutoTokenizer.from_pretrained(name_or_path, local_files_only=local or _offline())
+      tok = AutoTokenizer.from_pretrained(
+        name_or_path, local_files_only=local or config_lib.hub_offline()
+      )
     except (OSError, ValueError) as e:
       raise TokenizerError(
         f"{name_or_path}: cannot load a tokenizer ({e}). Offline, pass a local directory "
@@ -204,10 +207,6 @@ class HFTokenizer:
 
   def decode(self, ids: Iterable[int]) -> str:
     return self._tok.decode(_cut_at_eos(ids), skip_special_tokens=True)
-
-
-def _offline() -> bool:
-  return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes")
 
 
 def check_tokenizer(
@@ -249,9 +248,8 @@ def load_tokenizer(spec: str, data_dir: str | None = None):
   if spec == "spm" or spec.startswith("words:"):
     if data_dir is None:
       raise TokenizerError(f"tokenizer {spec!r} lives with a preprocessed dataset: pass data_dir")
-    if spec == "spm":
-      return SentencePieceTokenizer(os.path.join(tokenizer_dir(data_dir), "spm.model"))
-    return WordTokenizer.load(os.path.join(tokenizer_dir(data_dir), f"words_{spec[6:]}.json"))
+    path = spec_file(spec, data_dir)
+    return SentencePieceTokenizer(path) if spec == "spm" else WordTokenizer.load(path)
   if spec.startswith("hf:"):
     return HFTokenizer(spec[3:])
   if spec.endswith(".model"):

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from alfsum_jax import config_lib
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
 from alfsum_jax.models.t5 import T5Config, param_shapes
 
@@ -121,7 +122,7 @@ def resolve_checkpoint_dir(path_or_hub_id: str | os.PathLike) -> Path:
 def _download(repo_id: str) -> Path:
   import huggingface_hub
 
-  offline = os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on")
+  offline = config_lib.hub_offline()
   try:
     return Path(
       huggingface_hub.snapshot_download(
