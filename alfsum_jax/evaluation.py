@@ -3,8 +3,10 @@
 Each ``config.evals`` entry names a split, whether to use the paper's dedup
 subset, a cap on examples and decode overrides. Every example is decoded once
 (padding rows are masked, never scored) and scored as ``single/*`` (per
-annotation, its own reference) and ``multi/*`` (per trajectory, all of its
-annotations: the protocol whose BLEU matches the paper's scale).
+annotation, its own reference), ``multi/*`` (per trajectory, all of its
+annotations: the protocol whose BLEU matches the paper's scale) and the
+headline ``paper/*`` (ROUGE from ``single``, BLEU from ``multi``: the one to
+compare with the paper; :mod:`alfsum_jax.metrics`).
 """
 
 from __future__ import annotations
@@ -167,8 +169,8 @@ def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) 
 
 def format_brief(result: dict) -> str:
   keys = (
-    "loss", "single/rouge1_recall", "single/rouge2_recall", "single/rougeL_f1", "single/bleu",
-    "multi/bleu", "multi/bleu1_precision",
+    "loss", "paper/rouge1_recall", "paper/rouge2_recall", "paper/rougeL_f1", "paper/bleu",
+    "paper/bleu1_precision",
   )  # fmt: skip
   brief = " ".join(f"{k}={result[k]:.3f}" for k in keys if k in result)
   return brief + f" n={result.get('num_examples', 0)}"

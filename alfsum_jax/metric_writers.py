@@ -123,8 +123,8 @@ def plot_curves(
   keys: tuple[str, ...] = (
     "train/loss",
     "eval/valid_seen/loss",
-    "eval/valid_seen/single/rougeL_f1",
-    "eval/valid_seen/single/bleu",
+    "eval/valid_seen/paper/rougeL_f1",
+    "eval/valid_seen/paper/bleu",
   ),
 ) -> str | None:
   """Learning curves as ``<workdir>/curves.png``; returns the path (None if nothing to plot)."""

@@ -56,11 +56,21 @@ Multiple references
     of precision / recall / F1 independently over the references (an upper
     bound, kept only for sensitivity checks).
 
-    :func:`score_protocols` scores decoded rows in both protocols: per
-    annotation against its own reference (``single/*``), and one prediction per
-    trajectory (its *first* row's, in input order; for a deterministic model
-    fed the same trajectory input they are all equal anyway) against every
-    annotation of that trajectory (``multi/*``).
+    :func:`score_protocols` scores decoded rows per annotation against its
+    own reference (``single/*``), and one prediction per trajectory (its
+    *first* row's, in input order; for a deterministic model fed the same
+    trajectory input they are all equal anyway) against every annotation of
+    that trajectory (``multi/*``).
+
+The "paper" protocol (the headline; ``paper/*``)
+    The five columns to set beside the paper's Table 1: ROUGE-1/2 recall and
+    ROUGE-L F1 from ``single/*`` (one reference per annotation, mean over
+    annotations) and BLEU / BLEU-1 from ``multi/*`` (per trajectory, all of its
+    annotations as references), as the authors' follow-up code scores them
+    (../shared/paper/NOTES.md). ``multi/rouge*`` takes, per prediction, the
+    best of several references: more generous than anything the paper
+    describes, so it is shown only under its own name ("best-of-references
+    ROUGE") and never beside the paper's ROUGE.
 """
 
 from __future__ import annotations
@@ -356,11 +366,28 @@ def score_protocols(
   if missing:
     raise ValueError(f"no references for trajectory {missing[0]!r} ({len(missing)} in all)")
   multi = compute_metrics(list(first.values()), [list(references[t]) for t in first])
-  out = {f"single/{k}": v for k, v in single.items()}
+  out = {f"paper/{k}": v for k, v in paper_protocol(single, multi).items()}
+  out.update({f"single/{k}": v for k, v in single.items()})
   out.update({f"multi/{k}": v for k, v in multi.items()})
   out["num_examples"] = len(rows)
   out["num_trajectories"] = len(first)
   return out
+
+
+# The paper's five columns: which protocol each one is taken from.
+PAPER_PROTOCOL_SOURCE = {
+  "rouge1_recall": "single",
+  "rouge2_recall": "single",
+  "rougeL_f1": "single",
+  "bleu": "multi",
+  "bleu1_precision": "multi",
+}
+
+
+def paper_protocol(single: Mapping[str, Any], multi: Mapping[str, Any]) -> dict[str, float]:
+  """The paper's columns: ROUGE from the single-reference scores, BLEU from the multi-reference."""
+  sources = {"single": single, "multi": multi}
+  return {k: float(sources[src][k]) for k, src in PAPER_PROTOCOL_SOURCE.items()}
 
 
 def protocol_columns(result: Mapping[str, Any], protocol: str) -> dict[str, Any]:
@@ -370,15 +397,22 @@ def protocol_columns(result: Mapping[str, Any], protocol: str) -> dict[str, Any]
 
 
 def protocol_table(result: Mapping[str, Any], name: str = "") -> str:
-  """:func:`paper_table` of a :func:`score_protocols` result."""
+  """A :func:`score_protocols` result as a table: the "paper" protocol first."""
   return paper_table(
-    protocol_columns(result, "single"), protocol_columns(result, "multi"), name=name
+    protocol_columns(result, "single"),
+    protocol_columns(result, "multi"),
+    name=name,
   )
 
 
 def paper_columns(metrics: dict[str, Any]) -> dict[str, float]:
   """The paper's five columns (R-1 R, R-2 R, R-L F1, BLEU, BLEU-1 = unigram precision)."""
   return {name: float(metrics[key]) for name, key in PAPER_COLUMNS}
+
+
+PAPER_ROW = "paper protocol (ROUGE per annotation, BLEU vs all of a trajectory's)"
+SINGLE_ROW = "single reference (every column per annotation)"
+BEST_OF_ROW = "best-of-references ROUGE, multi-ref BLEU (not the paper's protocol)"
 
 
 def paper_table(
@@ -388,20 +422,20 @@ def paper_table(
   name: str = "",
   digits: int = 3,
 ) -> str:
-  """Markdown table of the paper's columns, one row per protocol given.
+  """Markdown table of the paper's columns, one row per protocol.
 
-  Rows: "single reference" (one prediction per annotation, that annotation
-  as reference) and "multi-reference" (one prediction per trajectory, all its
-  annotations as references; the protocol the paper's BLEU most likely used).
+  With both dicts the first row is the "paper" protocol (the one to compare
+  with the paper), then single reference, then the multi-reference scores with
+  best-of-references ROUGE (more generous than the paper's; for reference
+  only). With one dict, that dict's row alone.
   """
-  rows = [
-    (label, m)
-    for label, m in (
-      ("single reference", metrics_single),
-      ("multi-reference (per trajectory)", metrics_multi),
-    )
-    if m is not None
-  ]
+  rows = []
+  if metrics_single is not None and metrics_multi is not None:
+    rows.append((PAPER_ROW, paper_protocol(metrics_single, metrics_multi)))
+  if metrics_single is not None:
+    rows.append((SINGLE_ROW, metrics_single))
+  if metrics_multi is not None:
+    rows.append((BEST_OF_ROW, metrics_multi))
   if not rows:
     raise ValueError("give at least one metrics dict")
   header = ["model", "protocol"] + [col for col, _ in PAPER_COLUMNS]

@@ -62,11 +62,10 @@ COLUMNS = [name for name, _ in metrics.PAPER_COLUMNS]
 
 def paper_protocol(result: Mapping) -> list[float]:
   """The five columns in the paper's protocol: ROUGE single-reference, BLEU multi-reference."""
-  single, multi = (
-    metrics.protocol_columns(result, "single"),
-    metrics.protocol_columns(result, "multi"),
+  columns = metrics.paper_protocol(
+    metrics.protocol_columns(result, "single"), metrics.protocol_columns(result, "multi")
   )
-  return [float(single[k] if i < 3 else multi[k]) for i, (_, k) in enumerate(metrics.PAPER_COLUMNS)]
+  return [columns[k] for _, k in metrics.PAPER_COLUMNS]
 
 
 def task_type(task: str) -> str:

@@ -431,7 +431,7 @@ def test_eval_mode_writes_all_metric_fields(evaluated, synthetic_data, resume_ru
   assert expected < synthetic_data.manifest["splits"]["valid_seen"]["examples"], (
     "the dedup removed nothing"
   )
-  assert "wrote " in output and "| valid_seen_dedup | single reference |" in output
+  assert "wrote " in output and "| valid_seen_dedup | paper protocol (" in output
   assert result["num_examples"] == expected
 
 
@@ -691,7 +691,7 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
     "--config.checkpoint_every=2",
     "--mode=train",
   )
-  assert "scratch" in out and "| valid_seen | single reference |" in out
+  assert "scratch" in out and "| valid_seen | paper protocol (" in out
   assert checkpoint_steps(workdir) == [2, 4]
   # no progress bar: a plain line per log step and per eval (cluster logs)
   assert re.search(r"^step 2/4 \(50\.0%\) loss \d+\.\d{4} acc .* steps/s .* ETA \d+", out, re.M)
@@ -775,7 +775,7 @@ def test_end_to_end_on_real_alfred(alfred_shared, tmp_path, compilation_cache):
     text = " ".join(tok.decode(ids, skip_special_tokens=True).split())
     assert text == row["prediction"], row["input"]
   card = (tmp_path / "hf" / "README.md").read_text()  # the card has the eval's metrics
-  assert "| valid_seen_dedup_greedy | single reference |" in card and "checkpoint step 6" in card
+  assert "| valid_seen_dedup_greedy | paper protocol (" in card and "checkpoint step 6" in card
   duration = time.perf_counter() - start
   print(
     f"\nend-to-end on real ALFRED ({manifest['splits']['train']['examples']} train / "

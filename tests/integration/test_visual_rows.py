@@ -114,7 +114,7 @@ def test_generated_pddl_feeds_the_text_model(trained, tmp_path):
     result["intermediate"]["single/rougeL_f1"] == frames_result["valid_seen"]["single/rougeL_f1"]
   )
   for part in ("intermediate", "final"):
-    assert {"single/rougeL_f1", "multi/bleu"} <= set(result[part])
+    assert {"paper/rougeL_f1", "paper/bleu", "single/rougeL_f1", "multi/bleu"} <= set(result[part])
 
 
 def test_pipeline_refuses_mismatched_stages(trained, tmp_path):

@@ -357,7 +357,10 @@ def test_protocol_table_is_the_paper_table_of_both_protocols():
   multi = M.compute_metrics(MULTI_PREDICTIONS, MULTI_REFERENCES)
   table = M.protocol_table(result, name="toy")
   assert table == M.paper_table(single, multi, name="toy")
-  assert "| toy | multi-reference (per trajectory) | 1.000 | " in table.splitlines()[3]
+  lines = table.splitlines()
+  assert lines[2].startswith(f"| toy | {M.PAPER_ROW} | ")
+  assert lines[3].startswith(f"| toy | {M.SINGLE_ROW} | ")
+  assert f"| toy | {M.BEST_OF_ROW} | 1.000 | " in lines[4]
   assert M.protocol_columns(
     {"single/bleu": 0.5, "multi/bleu": 0.7, "num_examples": 3}, "multi"
   ) == {"bleu": 0.7}
@@ -371,6 +374,38 @@ def test_paper_table_formats_five_columns():
   table = M.paper_table(single, multi, name="toy")
   lines = table.splitlines()
   assert lines[0] == "| model | protocol | R-1 R | R-2 R | R-L F1 | BLEU | BLEU-1 |"
-  assert len(lines) == 4
-  assert lines[2].startswith("| toy | single reference | 0.857 | 0.667 | 0.923 |")
-  assert "| 1.000 | 1.000 | 1.000 | 1.000 | 1.000 |" in lines[3]
+  assert len(lines) == 5
+  # paper: ROUGE of the single reference, BLEU of both references (an exact match: 1.0)
+  assert lines[2] == f"| toy | {M.PAPER_ROW} | 0.857 | 0.667 | 0.923 | 1.000 | 1.000 |"
+  assert lines[3].startswith(f"| toy | {M.SINGLE_ROW} | 0.857 | 0.667 | 0.923 |")
+  assert lines[4] == f"| toy | {M.BEST_OF_ROW} | 1.000 | 1.000 | 1.000 | 1.000 | 1.000 |"
+  only_single = M.paper_table(single, name="toy").splitlines()
+  assert len(only_single) == 3 and M.SINGLE_ROW in only_single[2]
+
+
+def test_paper_protocol_is_single_rouge_and_multi_bleu_by_hand():
+  # Trajectory t1 has two annotations and the model says the first one for both; t2 has one.
+  refs = {
+    "t1": ["put the apple in the fridge", "place an apple into a fridge"],
+    "t2": ["cut the bread with a knife"],
+  }
+  rows = [
+    {"task": "t1", "prediction": "put the apple in the fridge", "reference": refs["t1"][0]},
+    {"task": "t1", "prediction": "put the apple in the fridge", "reference": refs["t1"][1]},
+    {"task": "t2", "prediction": "cut the bread with a knife", "reference": refs["t2"][0]},
+  ]
+  result = M.score_protocols(rows, refs)
+  # Row 2 against its own reference: unigrams apple, fridge of 6 (R-1 R 1/3), no bigram in common
+  # (R-2 R 0), LCS apple .. fridge of 6 and 6 (R-L F1 1/3); rows 1 and 3 are exact (1, 1, 1).
+  assert result["paper/rouge1_recall"] == pytest.approx((1 + 1 / 3 + 1) / 3)
+  assert result["paper/rouge2_recall"] == pytest.approx((1 + 0 + 1) / 3)
+  assert result["paper/rougeL_f1"] == pytest.approx((1 + 1 / 3 + 1) / 3)
+  # BLEU per trajectory against all its annotations: both predictions are references themselves,
+  # every n-gram is matched and neither is shorter than its shortest reference.
+  assert result["paper/bleu"] == pytest.approx(1.0)
+  assert result["paper/bleu1_precision"] == pytest.approx(1.0)
+  # Best-of-references ROUGE would score t1 as exact: the generous number the paper never used.
+  assert result["multi/rouge1_recall"] == pytest.approx(1.0)
+  # Single-reference BLEU is lower: row 2 shares only 'apple' and 'fridge' (and no 2-gram).
+  assert result["single/bleu"] < 0.9
+  assert list(result)[:5] == [f"paper/{k}" for _, k in M.PAPER_COLUMNS]
