@@ -149,9 +149,21 @@ def base_config() -> ml_collections.ConfigDict:
   c.progress_bar = True
   c.num_samples_logged = 8
 
-  # no_repeat_ngram > 0: never repeat an n-gram of the output (transformers' no_repeat_ngram_size)
+  # no_repeat_ngram > 0: never repeat an n-gram of the output (transformers' no_repeat_ngram_size);
+  # mbr_samples > 0: minimum-Bayes-risk decoding over the usual output and that many samples
+  # (epsilon sampling at this temperature), keeping the highest expected mbr_utility
   c.decode = ml_collections.ConfigDict(
-    dict(beam_size=1, length_penalty=0.6, max_len=0, no_repeat_ngram=0)
+    dict(
+      beam_size=1,
+      length_penalty=0.6,
+      max_len=0,
+      no_repeat_ngram=0,
+      mbr_samples=0,
+      epsilon=0.02,
+      temperature=1.0,
+      mbr_utility="rougeL",
+      seed=0,
+    )
   )
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(

@@ -22,6 +22,15 @@ from the K alive beams; as in fairseq, an EOS extension finishes only if it is
 among the K best extensions of its step, so K = 1 with alpha = 0 is exactly
 greedy. A row stops when its K-th finished score reaches the best score an alive
 beam can still get (log-probs only fall, so the bound is exact).
+
+Minimum-Bayes-risk decoding (``mbr_samples = N > 0``): :func:`decode_candidates`
+returns, per example, the usual output (greedy or the best beam) followed by N
+ancestral samples (epsilon sampling: tokens of probability below ``epsilon`` are
+never drawn, the most likely one always may be). The caller keeps the candidate
+with the highest expected utility against the samples
+(:func:`alfsum_jax.metrics.mbr_choose`). Each row's random stream is a function
+of ``seed`` and of that row's inputs alone, so an example gets the same samples
+in any batch, at any position.
 """
 
 from __future__ import annotations
@@ -59,10 +68,24 @@ class DecodeSettings:
   length_penalty: float = 0.6
   no_repeat_ngram: int = 0
   kernels: str = "xla"
+  mbr_samples: int = 0
+  epsilon: float = 0.02
+  temperature: float = 1.0
+  mbr_utility: str = "rougeL"
+  seed: int = 0
 
   def __post_init__(self):
     if self.max_len < 1 or self.beam_size < 1 or self.no_repeat_ngram < 0:
       raise ValueError(f"decode settings out of range: {self}")
+    if self.mbr_samples < 0 or not 0.0 <= self.epsilon < 1.0 or not self.temperature > 0.0:
+      raise ValueError(
+        f"decode settings out of range: mbr_samples {self.mbr_samples} (>= 0), epsilon "
+        f"{self.epsilon} (in [0, 1)), temperature {self.temperature} (> 0)"
+      )
+    if self.mbr_utility not in MBR_UTILITIES:
+      raise ValueError(
+        f"decode.mbr_utility {self.mbr_utility!r}: expected one of {list(MBR_UTILITIES)}"
+      )
     backends.kernel_set(self.kernels)  # validates
 
   @classmethod
@@ -80,6 +103,7 @@ class DecodeSettings:
       "length_penalty": decode.get("length_penalty", 0.6),
       "no_repeat_ngram": decode.get("no_repeat_ngram", 0),
       "kernels": kernels,
+      **{k: decode[k] for k in _MBR_FIELDS if k in decode},
     }
     values.update({k: v for k, v in overrides.items() if v is not None})
     return cls(**values)
@@ -91,7 +115,18 @@ class DecodeSettings:
   def tag(self) -> str:
     """A file-name part that tells decodes apart: ``greedy``, ``beam4_lp0.6``, ``..._norep3``."""
     tag = "greedy" if self.beam_size == 1 else f"beam{self.beam_size}_lp{self.length_penalty:g}"
-    return tag + (f"_norep{self.no_repeat_ngram}" if self.no_repeat_ngram else "")
+    tag += f"_norep{self.no_repeat_ngram}" if self.no_repeat_ngram else ""
+    if self.mbr_samples:
+      tag += f"_mbr{self.mbr_samples}_eps{self.epsilon:g}"
+      tag += f"_t{self.temperature:g}" if self.temperature != 1.0 else ""
+      tag += f"_{self.mbr_utility}" if self.mbr_utility != "rougeL" else ""
+      tag += f"_seed{self.seed}" if self.seed else ""
+    return tag
+
+
+# Utilities MBR can maximise (alfsum_jax.metrics.mbr_choose computes them).
+MBR_UTILITIES = ("rougeL", "rouge1", "rouge2")
+_MBR_FIELDS = ("mbr_samples", "epsilon", "temperature", "mbr_utility", "seed")
 
 
 def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:
@@ -207,6 +242,75 @@ def greedy_decode(
 
   carry = (jnp.int32(0), tokens_BxT, prev_B, finished_B, state)
   return jax.lax.while_loop(cond, body, carry)[1]
+
+
+# ---------------------------------------------------------------------- sampling
+
+
+def sample_decode(
+  step_fn: StepFn,
+  state: Any,
+  keys_N: jax.Array,
+  *,
+  max_len: int,
+  temperature: float = 1.0,
+  epsilon: float = 0.0,
+  eos_id: int = EOS_ID,
+  start_id: int = DECODER_START_ID,
+  pad_id: int = PAD_ID,
+  valid_N: jax.Array | None = None,
+  no_repeat_ngram: int = 0,
+) -> jax.Array:
+  """Ancestral sampling, one stream per row (``keys_N``: one PRNG key each) -> tokens_NxT.
+
+  ``epsilon > 0`` truncates: a token whose probability is below it is never
+  drawn (the most likely token stays allowed, so no row is left without one).
+  """
+  num_rows = keys_N.shape[0]
+  tokens_NxT = jnp.full((num_rows, max_len), pad_id, dtype=jnp.int32)
+  prev_N = jnp.full((num_rows,), start_id, dtype=jnp.int32)
+  finished_N = ~_valid_or_all(valid_N, num_rows)
+  draw = jax.vmap(jax.random.categorical)
+  fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
+
+  def cond(carry):
+    step, _, _, finished_N, _ = carry
+    return (step < max_len) & ~jnp.all(finished_N)
+
+  def body(carry):
+    step, tokens_NxT, prev_N, finished_N, state = carry
+    logits_NxV, state = step_fn(prev_N, state, step)
+    logits_NxV = logits_NxV.astype(jnp.float32) / temperature
+    if no_repeat_ngram:
+      banned = repeated_ngram_mask(tokens_NxT, step, no_repeat_ngram, logits_NxV.shape[-1])
+      logits_NxV = jnp.where(banned, NEG_INF, logits_NxV)
+    if epsilon > 0.0:
+      logp_NxV = jax.nn.log_softmax(logits_NxV, axis=-1)
+      best_NxV = logits_NxV >= jnp.max(logits_NxV, axis=-1, keepdims=True)
+      keep_NxV = (logp_NxV >= jnp.log(epsilon)) | best_NxV
+      logits_NxV = jnp.where(keep_NxV, logits_NxV, NEG_INF)
+    next_N = draw(fold(keys_N, step), logits_NxV).astype(jnp.int32)
+    next_N = jnp.where(finished_N, pad_id, next_N)
+    tokens_NxT = tokens_NxT.at[:, step].set(next_N)
+    finished_N = finished_N | (next_N == eos_id)
+    return step + 1, tokens_NxT, next_N, finished_N, state
+
+  carry = (jnp.int32(0), tokens_NxT, prev_N, finished_N, state)
+  return jax.lax.while_loop(cond, body, carry)[1]
+
+
+def row_fingerprints(batch: Mapping[str, Any]) -> jax.Array:
+  """One int32 per row that depends only on that row's values (its own inputs)."""
+  leaves = [x for x in jax.tree.leaves(dict(batch)) if jnp.ndim(x) >= 1]
+  fingerprint_B = jnp.zeros((leaves[0].shape[0],), jnp.uint32)
+  for x in leaves:
+    x = jnp.asarray(x)
+    x = x.reshape(x.shape[0], -1)
+    if jnp.issubdtype(x.dtype, jnp.floating):
+      x = jax.lax.bitcast_convert_type(x.astype(jnp.float32), jnp.uint32)
+    weights = jnp.arange(1, x.shape[1] + 1, dtype=jnp.uint32) * jnp.uint32(2654435761)
+    fingerprint_B = fingerprint_B * jnp.uint32(31) + jnp.sum(x.astype(jnp.uint32) * weights, 1)
+  return jax.lax.bitcast_convert_type(fingerprint_B, jnp.int32)
 
 
 # ------------------------------------------------------------------- beam search
@@ -441,3 +545,54 @@ def decode_batch(
     top_k=top_k_last if chosen["chunked_top_k"] else jax.lax.top_k,
   )
   return tokens_BxKxT[:, 0]
+
+
+def decode_candidates(
+  module, variables, batch: Mapping[str, Any], settings: DecodeSettings
+) -> jax.Array:
+  """MBR candidates -> tokens_BxCxT: candidate 0 is :func:`decode_batch`'s output
+  (greedy or the best beam), candidates 1..N are ``settings.mbr_samples`` samples.
+
+  The samples come from the batch repeated N times (row ``b * N + n`` is sample
+  ``n`` of example ``b``), so any model layout works unchanged. Padding rows come
+  back all PAD. Jit it with ``module`` and ``settings`` bound.
+  """
+  num = settings.mbr_samples
+  if num < 1:
+    raise ValueError("decode_candidates needs settings.mbr_samples >= 1")
+  mode_BxT = decode_batch(module, variables, batch, settings)
+  batch_size = mode_BxT.shape[0]
+  rows = jax.tree.map(lambda x: jnp.repeat(x, num, axis=0), dict(batch))
+  encoded = module.apply(variables, rows, method=module.encode)
+  cache = module.apply(variables, encoded, settings.max_len, 1, method=module.init_cache)
+
+  def step_fn(tokens_N, state, step):
+    logits_NxV, cache = module.apply(
+      variables, state["encoded"], state["cache"], tokens_N, step, 1, method=module.decode_step
+    )
+    return logits_NxV, {"encoded": state["encoded"], "cache": cache}
+
+  base = jax.random.PRNGKey(settings.seed)
+  per_example_B = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(base, row_fingerprints(batch))
+  keys_BN = jax.vmap(lambda k: jax.vmap(jax.random.fold_in, in_axes=(None, 0))(k, jnp.arange(num)))(
+    per_example_B
+  ).reshape(batch_size * num, *per_example_B.shape[1:])
+  valid_B = _valid_or_all(batch.get("example_valid"), batch_size)
+  samples_NxT = sample_decode(
+    step_fn,
+    {"encoded": encoded, "cache": cache},
+    keys_BN,
+    max_len=settings.max_len,
+    temperature=settings.temperature,
+    epsilon=settings.epsilon,
+    valid_N=jnp.repeat(valid_B, num),
+    no_repeat_ngram=settings.no_repeat_ngram,
+  )
+  samples_BxNxT = samples_NxT.reshape(batch_size, num, settings.max_len)
+  return jnp.concatenate([mode_BxT[:, None, :], samples_BxNxT], axis=1)
+
+
+def batch_decoder(module, settings: DecodeSettings) -> Callable:
+  """``fn(variables, batch)`` for ``settings``: tokens_BxT, or tokens_BxCxT with MBR on."""
+  fn = decode_candidates if settings.mbr_samples else decode_batch
+  return functools.partial(fn, module, settings=settings)

@@ -11,7 +11,6 @@ compare with the paper; :mod:`alfsum_jax.metrics`).
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
@@ -54,7 +53,7 @@ class Evaluator:
 
   def decoder(self, settings: decoding.DecodeSettings):
     if settings not in self._decoders:
-      fn = functools.partial(decoding.decode_batch, self.exp.module, settings=settings)
+      fn = decoding.batch_decoder(self.exp.module, settings)
       self._decoders[settings] = jax.jit(sharding.under_mesh(fn, self.exp.mesh))
     return self._decoders[settings]
 
@@ -94,6 +93,7 @@ class Evaluator:
       for k, v in jax.device_get(self.eval_step(variables, gbatch)).items():
         sums[k] = sums.get(k, 0.0) + float(v)
       tokens = np.asarray(multihost_utils.process_allgather(decoder(variables, gbatch), tiled=True))
+      tokens = choose_candidates(exp, tokens, settings)
       example_index = sharding.global_batch({"i": local["example_index"]}, exp.mesh)["i"]
       example_index = np.asarray(multihost_utils.process_allgather(example_index, tiled=True))
       for row, index in zip(tokens, example_index):
@@ -125,6 +125,7 @@ class Evaluator:
     result = metrics.score_protocols(rows, references_by_trajectory(records, exp.spec.target_view))
     weight = max(sums.get("weight_sum", 0.0), 1.0)
     result.update(
+      decode_seconds_per_example=seconds / max(len(rows), 1),
       loss=sums.get("loss_sum", 0.0) / weight,
       accuracy=sums.get("correct_sum", 0.0) / weight,
       split=split,
@@ -133,6 +134,8 @@ class Evaluator:
       max_decode_len=settings.max_len,
       length_penalty=settings.length_penalty,
       no_repeat_ngram=settings.no_repeat_ngram,
+      mbr_samples=settings.mbr_samples,
+      decode_tag=settings.tag,
     )
     return result, rows
 
@@ -153,6 +156,17 @@ class Evaluator:
       if jax.process_index() == 0:
         print(f"\n[step {step}] eval {name}: " + format_brief(result), flush=True)
     return out
+
+
+def choose_candidates(exp: Experiment, tokens: np.ndarray, settings) -> np.ndarray:
+  """tokens_BxT as they are; MBR's tokens_BxCxT -> the candidate each row keeps, tokens_BxT."""
+  if tokens.ndim == 2:
+    return tokens
+  chosen = []
+  for candidates in tokens:
+    texts = [exp.target_tok.decode(c) for c in candidates]
+    chosen.append(candidates[metrics.mbr_choose(texts, settings.mbr_samples, settings.mbr_utility)])
+  return np.stack(chosen)
 
 
 def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) -> tuple[str, str]:

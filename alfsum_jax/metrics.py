@@ -83,7 +83,7 @@ from typing import Any, NamedTuple
 
 from nltk.tokenize import PunktSentenceTokenizer, TreebankWordTokenizer
 import numpy as np
-from rouge_score import rouge_scorer, scoring
+from rouge_score import rouge_scorer, scoring, tokenizers
 import sacrebleu
 
 ROUGE_TYPES = ("rouge1", "rouge2", "rougeL")
@@ -444,3 +444,76 @@ def paper_table(
     cells = [name, label] + [f"{v:.{digits}f}" for v in paper_columns(metrics).values()]
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- MBR
+
+_ROUGE_TOKENIZER = tokenizers.DefaultTokenizer(use_stemmer=True)
+
+
+def _lcs_length(a: Sequence[str], b: Sequence[str]) -> int:
+  previous = [0] * (len(b) + 1)
+  for x in a:
+    current = [0]
+    for j, y in enumerate(b):
+      current.append(previous[j] + 1 if x == y else max(previous[j + 1], current[j]))
+    previous = current
+  return previous[-1]
+
+
+def _f1(overlap: int, candidate_len: int, reference_len: int) -> float:
+  if overlap == 0:
+    return 0.0
+  precision, recall = overlap / candidate_len, overlap / reference_len
+  return 2 * precision * recall / (precision + recall)
+
+
+def _ngram_f1(a: Sequence[str], b: Sequence[str], n: int) -> float:
+  grams_a = collections.Counter(tuple(a[i : i + n]) for i in range(len(a) - n + 1))
+  grams_b = collections.Counter(tuple(b[i : i + n]) for i in range(len(b) - n + 1))
+  overlap = sum((grams_a & grams_b).values())
+  return _f1(overlap, sum(grams_a.values()), sum(grams_b.values()))
+
+
+def rouge_f1_tokens(candidate: Sequence[str], reference: Sequence[str], kind: str) -> float:
+  """ROUGE F1 (``rougeL``, ``rouge1``, ``rouge2``) of rouge-score-tokenized texts.
+
+  The same values as ``RougeScorer([kind], use_stemmer=True)`` on the texts,
+  computed once per token list so that MBR's N x N comparisons skip re-tokenizing.
+  """
+  if kind == "rougeL":
+    if not candidate or not reference:
+      return 0.0
+    return _f1(_lcs_length(candidate, reference), len(candidate), len(reference))
+  if kind in ("rouge1", "rouge2"):
+    return _ngram_f1(candidate, reference, int(kind[-1]))
+  raise ValueError(f"unknown ROUGE kind {kind!r}; expected rougeL, rouge1 or rouge2")
+
+
+def mbr_choose(candidates: Sequence[str], num_samples: int, utility: str = "rougeL") -> int:
+  """Index of the candidate with the highest expected ``utility`` against the samples.
+
+  ``candidates``: any leading candidates (e.g. the greedy or beam output), then
+  the ``num_samples`` samples, which also serve as the pseudo-references of the
+  model's distribution. A sample is not compared with itself (leave one out),
+  so it gains nothing from being one; ties go to the earliest candidate.
+  """
+  if not 1 <= num_samples <= len(candidates):
+    raise ValueError(f"{num_samples} samples among {len(candidates)} candidates")
+  tokens = [tuple(_ROUGE_TOKENIZER.tokenize(c)) for c in candidates]
+  first_sample = len(candidates) - num_samples
+  cache: dict[tuple[tuple[str, ...], tuple[str, ...]], float] = {}  # F1 is symmetric
+  best, best_score = 0, -1.0
+  for i, cand in enumerate(tokens):
+    total, count = 0.0, 0
+    for j in range(first_sample, len(candidates)):
+      if j == i:
+        continue
+      key = (cand, tokens[j]) if cand <= tokens[j] else (tokens[j], cand)
+      if key not in cache:
+        cache[key] = rouge_f1_tokens(cand, tokens[j], utility)
+      total, count = total + cache[key], count + 1
+    score = total / count if count else 0.0
+    if score > best_score:
+      best, best_score = i, score
+  return best

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
 import glob
 import json
 import os
@@ -13,7 +12,7 @@ import jax
 import numpy as np
 import tqdm
 
-from alfsum_jax import decoding, metric_writers
+from alfsum_jax import decoding, evaluation, metric_writers
 from alfsum_jax.contract import EOS_ID, model_inputs
 from alfsum_jax.data import alfred, pipeline
 from alfsum_jax.experiment import Experiment
@@ -173,9 +172,8 @@ def decode_sources(
 ) -> list[np.ndarray]:
   """:func:`predict_tokens` of already encoded sources (:func:`encode_sources`)."""
   spec = exp.spec
-  fn = jax.jit(
-    functools.partial(decoding.decode_batch, exp.module, settings=settings or exp.decode)
-  )
+  settings = settings or exp.decode
+  fn = jax.jit(decoding.batch_decoder(exp.module, settings))
   rows = spec.batch_size
   outputs = []
   starts = range(0, len(sources), rows)
@@ -186,7 +184,7 @@ def decode_sources(
     elements = [_element(i, ids) for i, ids in enumerate(chunk)]
     elements += [_element(-1, [])] * (rows - len(chunk))
     batch = model_inputs(pipeline.PadBatch(spec)(elements))
-    tokens = np.asarray(fn(variables, batch))
+    tokens = evaluation.choose_candidates(exp, np.asarray(fn(variables, batch)), settings)
     for row in tokens[: len(chunk)]:
       ends = np.flatnonzero(row == EOS_ID)
       outputs.append(row[: ends[0] + 1] if len(ends) else row)

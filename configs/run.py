@@ -5,10 +5,17 @@ r"""A trained run's own config: ``--config run:<workdir>`` (what eval and predic
 does the same with overrides.
 """
 
-from alfsum_jax import experiment
+from alfsum_jax import config_lib, experiment
 
 
 def get_config(arg=None):
   if not arg:
     raise ValueError("configs/run.py needs the run's folder: --config run:<workdir>")
-  return experiment.load_run_config(arg)
+  config = experiment.load_run_config(arg)
+  # Decode fields added after the run was trained keep their defaults, so that they can be
+  # overridden on the command line (--config.decode.mbr_samples=16) for an older run too.
+  if "decode" in config:
+    for key, value in config_lib.base_config().decode.items():
+      if key not in config.decode:
+        config.decode[key] = value
+  return config

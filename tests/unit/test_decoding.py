@@ -5,6 +5,7 @@ tile it themselves (``D.tile_beams``). ``decode_batch`` runs on toy flax models
 of the model interface in the TILED and SHARED layouts.
 """
 
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -519,8 +520,17 @@ def test_decode_settings_from_config():
   block.update(dict(max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3))
   settings = D.DecodeSettings.from_config(block, (16, 48), "xla")
   assert settings.as_dict() == dict(
-    max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla"
-  )
+    max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla",
+    mbr_samples=0, epsilon=0.02, temperature=1.0, mbr_utility="rougeL", seed=0,
+  )  # fmt: skip
+  block.update(dict(mbr_samples=8, epsilon=0.05, seed=3))
+  mbr = D.DecodeSettings.from_config(block, (16, 48), "xla")
+  assert (mbr.mbr_samples, mbr.epsilon, mbr.seed) == (8, 0.05, 3)
+  assert mbr.tag == "beam4_lp1_norep3_mbr8_eps0.05_seed3"
+  with pytest.raises(ValueError, match="mbr_utility 'bleu'"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, mbr_utility="bleu")
+  with pytest.raises(ValueError, match="epsilon 1.0"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, epsilon=1.0)
   # overrides win; None leaves the config's value
   settings = D.DecodeSettings.from_config(block, (16, 48), "xla", beam_size=2, max_len=None)
   assert (settings.beam_size, settings.max_len) == (2, 20)
@@ -581,3 +591,73 @@ def test_no_repeat_ngram_greedy_and_beam_never_repeat(n):
     for row in np.asarray(out).tolist():
       grams = _ngrams([t for t in row if t > 2], n)
       assert len(grams) == len(set(grams)), (n, row)
+
+
+# ----------------------------------------------------------------- sampling and MBR
+
+
+def run_sampling(step_fn, state, keys, **kwargs):
+  return jax.jit(lambda s, k: D.sample_decode(step_fn, s, k, **kwargs))(state, keys)
+
+
+def test_sampling_with_a_high_epsilon_is_greedy():
+  _, step_fn = make_hash_model(vocab_size=12, eos_bias=1.0)
+  state = init_state(np.arange(5))
+  keys = jax.random.split(jax.random.PRNGKey(0), 5)
+  greedy = np.asarray(run_greedy(step_fn, state, batch_size=5, max_len=9))
+  # only the most likely token is ever above epsilon = 0.999 (or allowed as the best)
+  sampled = np.asarray(run_sampling(step_fn, state, keys, max_len=9, epsilon=0.999))
+  np.testing.assert_array_equal(sampled, greedy)
+  cold = np.asarray(run_sampling(step_fn, state, keys, max_len=9, temperature=1e-4))
+  np.testing.assert_array_equal(cold, greedy)
+
+
+@pytest.mark.parametrize("epsilon", [0.0, 0.1])
+def test_sampling_draws_from_the_softmax_and_never_below_epsilon(epsilon):
+  table, step_fn = make_hash_model(vocab_size=6, scale=1.0)
+  rows = 6000
+  state = init_state(np.zeros(rows, np.int64))
+  keys = jax.random.split(jax.random.PRNGKey(1), rows)
+  first = np.asarray(run_sampling(step_fn, state, keys, max_len=1, epsilon=epsilon))[:, 0]
+  probs = np.exp(log_softmax_np(table[_hash(0, 0)].astype(np.float64)))
+  allowed = (probs >= epsilon) | (probs == probs.max())
+  want = np.where(allowed, probs, 0.0) / np.where(allowed, probs, 0.0).sum()
+  freq = np.bincount(first, minlength=6) / rows
+  assert (freq[~allowed] == 0).all()
+  np.testing.assert_allclose(freq, want, atol=0.025)
+  if epsilon:
+    assert (~allowed).any(), "the test needs a token below epsilon"
+
+
+def test_sampling_rows_follow_their_own_keys_and_stop_at_eos():
+  _, step_fn = make_hash_model(vocab_size=10, eos_bias=1.5)
+  state = init_state(np.zeros(4, np.int64))
+  keys = jax.random.split(jax.random.PRNGKey(2), 4)
+  out = np.asarray(run_sampling(step_fn, state, keys, max_len=12, valid_N=jnp.array([1, 1, 1, 0])))
+  again = np.asarray(run_sampling(step_fn, state, keys[::-1], max_len=12))
+  np.testing.assert_array_equal(again[::-1][:3], out[:3])  # a row's stream is its key's
+  assert (out[3] == 0).all()
+  for row in out[:3]:
+    if EOS in row:
+      assert (row[list(row).index(EOS) + 1 :] == 0).all()
+
+
+def test_decode_candidates_mode_first_then_samples_that_depend_on_the_row_only(tiny_model):
+  module, _, batch = tiny_model
+  variables = _tiny_variables(module, batch, seed=3, eos_bias=0.0)
+  settings = D.DecodeSettings(max_len=8, mbr_samples=5, epsilon=0.0)
+  fn = jax.jit(D.batch_decoder(module, settings))
+  cands = np.asarray(fn(variables, batch))
+  assert cands.shape == (6, 6, 8)
+  greedy = np.asarray(decode(module, variables, batch, D.DecodeSettings(max_len=8)))
+  np.testing.assert_array_equal(cands[:, 0], greedy)
+  assert (cands[5] == 0).all()  # the padding row
+  assert len({tuple(r) for r in cands[0, 1:]}) > 1, "samples should differ"
+  # the same examples in another order (the padding row last): the same samples each
+  order = np.array([3, 1, 4, 0, 2, 5])
+  swapped = np.asarray(fn(variables, jax.tree.map(lambda x: x[order], batch)))
+  np.testing.assert_array_equal(swapped, cands[order])
+  other_seed = jax.jit(D.batch_decoder(module, dataclasses.replace(settings, seed=1)))
+  assert (np.asarray(other_seed(variables, batch))[:5, 1:] != cands[:5, 1:]).any()
+  with pytest.raises(ValueError, match="mbr_samples >= 1"):
+    D.decode_candidates(module, variables, batch, D.DecodeSettings(max_len=8))

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from rouge_score import rouge_scorer
 import sacrebleu
 
 from alfsum_jax import metrics as M
@@ -409,3 +410,35 @@ def test_paper_protocol_is_single_rouge_and_multi_bleu_by_hand():
   # Single-reference BLEU is lower: row 2 shares only 'apple' and 'fridge' (and no 2-gram).
   assert result["single/bleu"] < 0.9
   assert list(result)[:5] == [f"paper/{k}" for _, k in M.PAPER_COLUMNS]
+
+
+ROUGE_PAIRS = [
+  ("put the apple in the fridge", "place an apple into a fridge"),
+  ("Pick up the knife, slice the bread.", "slice bread with the knife"),
+  ("a a a b", "a b a"),
+  ("", "something"),
+  ("walking to the cabinets", "walk to a cabinet"),
+]
+
+
+@pytest.mark.parametrize("kind", ["rougeL", "rouge1", "rouge2"])
+def test_rouge_f1_tokens_equals_rouge_score(kind):
+  scorer = rouge_scorer.RougeScorer([kind], use_stemmer=True)
+  for cand, ref in ROUGE_PAIRS:
+    tokens = [M._ROUGE_TOKENIZER.tokenize(t) for t in (cand, ref)]
+    want = scorer.score(ref, cand)[kind].fmeasure
+    assert M.rouge_f1_tokens(*tokens, kind) == pytest.approx(want), (cand, ref)
+
+
+def test_mbr_choose_by_hand():
+  # The greedy output first, then 3 samples. Unigram F1 (no repeated words): greedy 'a b c' vs
+  # the samples: 2/3, 2/3, 0 -> 4/9. Sample 'a b d' vs 'a b e', 'x y z': 2/3, 0 -> 1/3; 'a b e'
+  # likewise 1/3; 'x y z' 0. The greedy output wins although no sample equals it.
+  cands = ["a b c", "a b d", "a b e", "x y z"]
+  assert M.mbr_choose(cands, 3, "rouge1") == 0
+  # Without the greedy candidate the two similar samples tie (1/3 each): the earliest wins.
+  assert M.mbr_choose(cands[1:], 3, "rouge1") == 0
+  # A sample drawn twice: each copy matches the other (1), so it wins over the greedy output.
+  assert M.mbr_choose(["a b c", "x y", "x y", "a b"], 3, "rougeL") == 1
+  with pytest.raises(ValueError, match="5 samples among 4 candidates"):
+    M.mbr_choose(cands, 5)
