@@ -145,6 +145,8 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval_every = 500
   c.checkpoint_every = 500
   c.keep_checkpoints = 3
+  # eval / predict / export: the mean params of the newest N kept checkpoints (0 or 1: the newest)
+  c.average_checkpoints = 0
   c.async_checkpoints = True
   c.progress_bar = True
   c.num_samples_logged = 8

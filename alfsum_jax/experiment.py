@@ -18,7 +18,16 @@ import jax
 import ml_collections
 import numpy as np
 
-from alfsum_jax import backends, checkpointing, config_lib, decoding, optim, sharding, steps
+from alfsum_jax import (
+  averaging,
+  backends,
+  checkpointing,
+  config_lib,
+  decoding,
+  optim,
+  sharding,
+  steps,
+)
 from alfsum_jax.config_checks import ConfigError, validate_config
 from alfsum_jax.data import frames, pipeline, tokenizers
 from alfsum_jax.models import registry, t5, t5_hf
@@ -318,4 +327,11 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
   restored_step, state, _ = checkpointing.restore(
     manager, checkpointing.abstract_like(abstract, shardings), step
   )
-  return exp, state.variables, restored_step
+  variables = state.variables
+  count = config.get("average_checkpoints", 0)
+  if count > 1 and step is None:
+    abstract_params = checkpointing.abstract_like(abstract.params, shardings.params)
+    params, steps = averaging.average_newest(workdir, abstract_params, count)
+    print(f"{workdir}: parameters averaged over checkpoints {steps}", flush=True)
+    variables = {**variables, "params": params}
+  return exp, variables, restored_step

@@ -55,10 +55,13 @@ def run_eval(
   exp, variables, step = experiment.load_for_inference(config, workdir)
   result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup)
   result["checkpoint_step"] = step
+  averaged = config.get("average_checkpoints", 0)
+  result["average_checkpoints"] = max(averaged, 1)
   name = f"{split}{'_dedup' if dedup else ''}"
+  tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "")
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
-      os.path.join(workdir, "eval"), f"{name}_{exp.decode.tag}", result, rows
+      os.path.join(workdir, "eval"), f"{name}_{tag}", result, rows
     )
     report = write_report(exp, result, rows, split, os.path.join(workdir, "eval"), name)
     print(metrics.protocol_table(result, name=name))

@@ -12,10 +12,14 @@ def get_config(arg=None):
   if not arg:
     raise ValueError("configs/run.py needs the run's folder: --config run:<workdir>")
   config = experiment.load_run_config(arg)
-  # Decode fields added after the run was trained keep their defaults, so that they can be
+  # Inference fields added after the run was trained keep their defaults, so that they can be
   # overridden on the command line (--config.decode.mbr_samples=16) for an older run too.
+  base = config_lib.base_config()
+  for key in ("average_checkpoints",):
+    if key not in config:
+      config[key] = base[key]
   if "decode" in config:
-    for key, value in config_lib.base_config().decode.items():
+    for key, value in base.decode.items():
       if key not in config.decode:
         config.decode[key] = value
   return config

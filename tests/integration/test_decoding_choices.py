@@ -1,0 +1,78 @@
+"""Inference-time levers on a trained run: checkpoint averaging and MBR decoding, end to end.
+
+A tiny T5 (``configs/t5.py:smoke``) trains 6 steps on the session's synthetic
+dataset, keeping the checkpoints of steps 2, 4 and 6; eval then averages them
+or decodes with minimum-Bayes-risk selection.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+
+import jax
+import ml_collections
+import numpy as np
+import pytest
+
+from alfsum_jax import averaging, checkpointing, config_lib, experiment, runner, train
+
+
+@pytest.fixture(scope="module")
+def trained(synthetic_data, tmp_path_factory):
+  config = config_lib.load_config_file(f"configs/t5.py:smoke,data_dir={synthetic_data.data_dir}")
+  config.progress_bar = False
+  config.evals = ml_collections.ConfigDict()
+  config.num_train_steps = 6
+  config.checkpoint_every = 2
+  config.keep_checkpoints = 3
+  config.async_checkpoints = False
+  workdir = str(tmp_path_factory.mktemp("levers") / "run")
+  with contextlib.redirect_stdout(io.StringIO()):
+    train.train_and_evaluate(config, workdir)
+  return config, workdir
+
+
+def _params_at(config, workdir, step):
+  exp, variables, _ = experiment.load_for_inference(config, workdir, step=step)
+  return jax.device_get(variables["params"])
+
+
+def test_average_checkpoints_is_the_mean_of_the_newest_params(trained):
+  config, workdir = trained
+  assert averaging.newest_steps(workdir, 2) == [4, 6]
+  averaged = config.copy_and_resolve_references()
+  averaged.average_checkpoints = 2
+  _, variables, step = experiment.load_for_inference(averaged, workdir)
+  assert step == 6
+  got = jax.device_get(variables["params"])
+  p4, p6 = _params_at(config, workdir, 4), _params_at(config, workdir, 6)
+  want = jax.tree.map(lambda a, b: ((a.astype(np.float32) + b) / 2).astype(a.dtype), p4, p6)
+  jax.tree.map(lambda g, w: np.testing.assert_allclose(g, w, rtol=1e-6, atol=1e-7), got, want)
+  assert any((a != b).any() for a, b in zip(jax.tree.leaves(p4), jax.tree.leaves(p6)))
+  averaged.average_checkpoints = 4
+  with pytest.raises(
+    checkpointing.CheckpointError, match=r"kept 3 checkpoint\(s\) \(steps \[2, 4, 6\]\)"
+  ):
+    experiment.load_for_inference(averaged, workdir)
+
+
+def test_eval_with_averaging_and_mbr_writes_its_own_files(trained):
+  config, workdir = trained
+  c = config.copy_and_resolve_references()
+  c.average_checkpoints = 3
+  c.decode.mbr_samples = 4
+  with contextlib.redirect_stdout(io.StringIO()) as out:
+    result = runner.run_eval(c, workdir)
+  tag = "greedy_mbr4_eps0.02_avg3"
+  path = os.path.join(workdir, "eval", f"metrics_valid_seen_dedup_{tag}.json")
+  with open(path) as f:
+    written = json.load(f)
+  assert written["decode_tag"] == "greedy_mbr4_eps0.02" and written["mbr_samples"] == 4
+  assert written["average_checkpoints"] == 3 and written["decode_seconds_per_example"] > 0
+  for key in ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision"):
+    assert 0.0 <= written[f"paper/{key}"] <= 1.0
+  assert written["num_examples"] == result["num_examples"] > 0
+  assert "averaged over checkpoints [2, 4, 6]" in out.getvalue()
