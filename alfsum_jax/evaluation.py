@@ -9,6 +9,7 @@ annotations: the protocol whose BLEU matches the paper's scale).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -19,7 +20,7 @@ from jax.experimental import multihost_utils
 import numpy as np
 import tqdm
 
-from alfsum_jax import decoding, metrics, sharding, steps
+from alfsum_jax import decoding, metrics, qa_metrics, sharding, steps
 from alfsum_jax.contract import model_inputs
 from alfsum_jax.data import pipeline
 from alfsum_jax.experiment import Experiment
@@ -64,21 +65,24 @@ class Evaluator:
     dedup: bool = True,
     max_examples: int = 0,
     decode: decoding.DecodeSettings | None = None,
+    task: str | None = None,
   ) -> tuple[dict, list[dict]]:
     """``(metrics, rows)``: rows hold id, input, reference and prediction per example.
 
     ``variables``: ``{'params': ..., **model_state}`` (``TrainState.variables``);
-    ``decode``: the experiment's settings unless given.
+    ``decode``: the experiment's settings unless given; ``task``: another task of the
+    experiment's data (a joint model on ``summarize`` or ``qa``; ``data.qa_shards``).
     """
     exp = self.exp
+    spec = dataclasses.replace(exp.spec, task=task) if task else exp.spec
     settings = decode or exp.decode
     data_dir = exp.config.data.data_dir
     ds = pipeline.eval_dataset(
-      data_dir, exp.spec, exp.source_tok, exp.target_tok, split=split, dedup=dedup,
+      data_dir, spec, exp.source_tok, exp.target_tok, split=split, dedup=dedup,
       max_examples=max_examples, process_index=jax.process_index(),
       process_count=jax.process_count(), batch_maps=exp.batch_maps(split),
     )  # fmt: skip
-    indices, records = pipeline.eval_records(data_dir, split, dedup)
+    indices, records = pipeline.eval_records(data_dir, split, dedup, spec)
     position = {index: i for i, index in enumerate(indices)}
     chosen = indices[: max_examples or len(indices)]
     sums: dict[str, float] = {}
@@ -114,13 +118,17 @@ class Evaluator:
           "input": text(record[source]) if source else "(frames)",
           "reference": text(record[exp.spec.target_view]),
           "prediction": exp.target_tok.decode(predicted[index]),
+          **({"type": text(record["type"]), "question": text(record["question"])}
+             if spec.task != "summary" else {}),
         }
-      )
+      )  # fmt: skip
     seconds = time.perf_counter() - start
     if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
       print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "
             f"({len(rows) / max(seconds, 1e-9):.1f}/s, {settings.tag})", flush=True)  # fmt: skip
     result = metrics.score_protocols(rows, references_by_trajectory(records, exp.spec.target_view))
+    if spec.task in ("qa", "joint"):
+      result.update(qa_metrics.score(rows))
     weight = max(sums.get("weight_sum", 0.0), 1.0)
     result.update(
       loss=sums.get("loss_sum", 0.0) / weight,
@@ -143,7 +151,12 @@ class Evaluator:
         beam_size=ecfg.get("beam_size"), max_len=ecfg.get("max_decode_len")
       )
       result, rows = self.evaluate(
-        variables, ecfg.split, dedup=ecfg.dedup, max_examples=ecfg.max_examples, decode=settings
+        variables,
+        ecfg.split,
+        dedup=ecfg.dedup,
+        max_examples=ecfg.max_examples,
+        decode=settings,
+        task=ecfg.get("task"),
       )
       writer.write_scalars(step, result, prefix=f"eval/{name}/")
       writer.write_samples(step, name, rows[: config.num_samples_logged])
@@ -168,7 +181,7 @@ def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) 
 def format_brief(result: dict) -> str:
   keys = (
     "loss", "single/rouge1_recall", "single/rouge2_recall", "single/rougeL_f1", "single/bleu",
-    "multi/bleu", "multi/bleu1_precision",
+    "multi/bleu", "multi/bleu1_precision", "qa/em", "qa/f1",
   )  # fmt: skip
   brief = " ".join(f"{k}={result[k]:.3f}" for k in keys if k in result)
   return brief + f" n={result.get('num_examples', 0)}"

@@ -221,6 +221,8 @@ def build(
     length_grouping=data.get("length_grouping", 0),
     read_threads=data.get("read_threads", pipeline.PipelineSpec.read_threads),
     prefetch_batches=data.get("prefetch_batches", pipeline.PipelineSpec.prefetch_batches),
+    task=data.get("task", "summary"),
+    qa_dir=data.get("qa_dir", ""),
   )
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp, devices)
   decode = decoding.DecodeSettings.from_config(config.decode, spec.target_buckets, kernels)

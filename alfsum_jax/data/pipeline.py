@@ -38,10 +38,11 @@ import grain
 import numpy as np
 
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import frames, shards
+from alfsum_jax.data import frames, qa_shards, shards
 
 SOURCE_VIEWS = ("pddl", "actions", "actions_compact", "summary", "instructions")
-TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
+# "answer": the target of a QA / joint task's records (data.qa_shards.TaskSource)
+TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact", "answer")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,10 @@ class PipelineSpec:
   # from compiling the first step; docs/PERFORMANCE.md has the measurements behind 1 and 4.
   read_threads: int = 1
   prefetch_batches: int = 4
+  # summary: the summary shards as they are; summarize / qa / joint: prompted records of
+  # data.qa_shards.TaskSource (source_view is then the context view, target_view 'answer')
+  task: str = "summary"
+  qa_dir: str = ""  # where the QA shards are ('' = the data_dir)
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -77,6 +82,20 @@ class PipelineSpec:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
     if self.length_grouping < 0:
       raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
+    if self.task not in qa_shards.TASKS:
+      raise ValueError(f"task: expected one of {qa_shards.TASKS}, got {self.task!r}")
+    if self.task != "summary" and (
+      self.target_view != "answer"
+      or self.source_view not in qa_shards.CONTEXT_VIEWS
+      or self.frame_buckets
+    ):
+      raise ValueError(
+        f"task {self.task!r}: expected target_view 'answer', a source_view of "
+        f"{qa_shards.CONTEXT_VIEWS} and no frames, got {self.target_view!r}, "
+        f"{self.source_view!r}, frame_buckets {self.frame_buckets}"
+      )
+    if self.task == "summary" and self.target_view == "answer":
+      raise ValueError("target_view 'answer' is the target of the summarize / qa / joint tasks")
     if self.read_threads < 0 or self.prefetch_batches < 0:
       raise ValueError(
         f"read_threads / prefetch_batches: expected >= 0, got {self.read_threads} / "
@@ -203,6 +222,13 @@ def _fields(spec: PipelineSpec) -> tuple[str, ...]:
   views = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
   extra = ("task", "num_low_actions") if spec.frame_buckets else ()
   return tuple(dict.fromkeys(views + ("pddl_in_train",) + extra))
+
+
+def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
+  """The random-access records of a split: the summary shards, or a task's QA records."""
+  if spec.task == "summary":
+    return shards.open_split(data_dir, split, fields)
+  return qa_shards.task_source(data_dir, split, spec.task, spec.source_view, spec.qa_dir)
 
 
 def _with_frames(
@@ -333,7 +359,8 @@ def train_dataset(
   batch (e.g. loading frame features only for its own rows).
   """
   per_process_batch(spec.batch_size, process_count)
-  source = _in_memory(shards.open_split(data_dir, split, _fields(spec)))
+  source = open_records(data_dir, split, spec, _fields(spec))
+  source = _in_memory(source) if spec.task == "summary" else source  # a TaskSource is in memory
   indices = _with_frames(data_dir, split, spec, source, list(range(len(source))))
   tokenize = Tokenize(spec, source_tok, target_tok)
   if spec.length_grouping:
@@ -381,7 +408,7 @@ def eval_dataset(
   batches, so every process runs the same number of batches.
   """
   per_process_batch(spec.batch_size, process_count)
-  source = shards.open_split(data_dir, split, _fields(spec))
+  source = open_records(data_dir, split, spec, _fields(spec))
   dedup = spec.dedup_eval if dedup is None else dedup
   indices = _with_frames(
     data_dir, split, spec, source, eval_indices(source, dedup and split != "train")
@@ -399,8 +426,10 @@ def eval_dataset(
   return ds
 
 
-def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], list[dict]]:
+def eval_records(
+  data_dir: str, split: str, dedup: bool, spec: PipelineSpec | None = None
+) -> tuple[list[int], list[dict]]:
   """The indices and decoded records of an eval subset (references, ids), all of it."""
-  source = shards.open_split(data_dir, split)
+  source = open_records(data_dir, split, spec) if spec else shards.open_split(data_dir, split)
   indices = eval_indices(source, dedup and split != "train")
   return indices, [source[i] for i in indices]

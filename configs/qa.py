@@ -1,0 +1,60 @@
+r"""T5 answering questions about a robot's past actions, alone or jointly with summaries (issue 19).
+
+    python -m alfsum_jax.data.qa_shards --data_dir data/alfred \
+      --alfred_root ../shared/alfred/json_2.1.0-train-valid_seen.tar.xz   # QA shards, once
+    python -m alfsum_jax.main --workdir runs/qa_pddl \
+      --config configs/qa.py:input=pddl,task=qa,size=base \
+      --config.init_from=t5-base --config.data.data_dir=data/alfred
+
+``task=qa``: ``"question: <question> context: <view>"`` -> the answer.
+``task=joint``: those plus every summary record as ``"summarize: <view>"`` ->
+the summary, shuffled together (one model, the task picked by the prompt, as
+the follow-up trains it); evaluated twice on valid_seen: ``valid_seen_qa``
+(exact match and token F1 per question type, ``qa/*``) and
+``valid_seen_summary`` (the paper's metrics, summarize prompt).
+``input``: the context view, ``pddl``, ``actions`` or ``actions_compact``.
+``qa_dir``: where the QA shards are ('' = ``data_dir``). Every other argument
+is ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``smoke``).
+"""
+
+import os
+
+from alfsum_jax import config_lib
+
+
+def get_config(arg=None):
+  a = config_lib.parse_arg(
+    arg,
+    input="pddl",
+    task="qa",
+    size="",
+    smoke=False,
+    init_from="",
+    tokenizer="",
+    data_dir="data/alfred",
+    qa_dir="",
+  )
+  if a.task not in ("qa", "joint"):
+    raise ValueError(f"configs/qa.py: task={a.task!r}, expected 'qa' or 'joint'")
+  t5_arg = f"input={a.input},target=summary,data_dir={a.data_dir}"
+  for key in ("size", "init_from", "tokenizer"):
+    if a[key]:
+      t5_arg += f",{key}={a[key]}"
+  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  c.data.task = a.task
+  c.data.qa_dir = a.qa_dir
+  c.data.target_view = "answer"
+  long_input = c.data.source_view in ("actions", "actions_compact")
+  # the question (about 10-30 tokens) comes before the context
+  c.data.source_buckets = (192, 320, 576, 832) if long_input else (64, 128, 192)
+  c.data.target_buckets = (8, 16, 32) if a.task == "qa" else (16, 32, 48)
+  if a.smoke:
+    config_lib.apply_smoke(c)
+  eval_qa = dict(split="valid_seen", dedup=True, max_examples=16 if a.smoke else 0, task="qa")
+  if a.task == "qa":
+    c.evals.valid_seen = eval_qa
+  else:
+    del c.evals["valid_seen"]
+    c.evals.valid_seen_qa = eval_qa
+    c.evals.valid_seen_summary = dict(eval_qa, task="summarize")
+  return c

@@ -1,0 +1,107 @@
+"""QA shards on the synthetic dataset: what is written, what the pipeline reads, the hooks."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from alfsum_jax.data import pipeline, qa, qa_shards, shards, tokenizers
+
+
+@pytest.fixture(scope="module")
+def qa_data(synthetic_data, tmp_path_factory):
+  """The QA shards of the synthetic data, written to their own folder: ``(qa_dir, manifest)``."""
+  out = str(tmp_path_factory.mktemp("qa"))
+  manifest = qa_shards.build_qa(synthetic_data.data_dir, out, seed=0)
+  return out, manifest
+
+
+def test_manifest_counts_every_split_and_type(qa_data, synthetic_data):
+  qa_dir, manifest = qa_data
+  with open(os.path.join(qa_dir, qa_shards.MANIFEST)) as f:
+    assert json.load(f)["splits"] == json.loads(json.dumps(manifest["splits"]))
+  assert set(manifest["splits"]) == {"train", "valid_seen", "valid_unseen"}
+  for split, c in manifest["splits"].items():
+    records = qa_shards.open_qa_split(qa_dir, split)
+    assert c["questions"] == len(records) > 0
+    assert c["by_type"] == {t: sum(r["type"] == t for r in records) for t in qa.TYPES}
+    kept = [r for r in records if not r["pddl_in_train"]]
+    assert c["dedup"]["questions"] == len(kept)
+    assert c["yes_fraction"] == 0.5
+    assert c["episodes"] == len(shards.open_split(synthetic_data.data_dir, split))
+    # the synthetic scenes have no object_poses: was_there is skipped for every episode
+    assert c["by_type"]["was_there"] == 0
+    assert c["skips"]["was_there: no scene.object_poses (scene objects not read)"] == c["episodes"]
+  # the validation dedup is the summary shards' own flag
+  valid = qa_shards.open_qa_split(qa_dir, "valid_seen")
+  summary = shards.open_split(synthetic_data.data_dir, "valid_seen")
+  for r in valid:
+    assert r["pddl_in_train"] == int(summary[r["source_index"]]["pddl_in_train"])
+  assert 0 < manifest["splits"]["valid_seen"]["dedup"]["questions"] < len(valid)
+
+
+def test_records_point_at_their_annotation_and_answer_from_its_plan(qa_data, synthetic_data):
+  qa_dir, _ = qa_data
+  records = qa_shards.read_records(synthetic_data.data_dir, "train")
+  episodes = {r["example_id"]: qa.episode_from_example(r, i) for i, r in enumerate(records)}
+  for r in qa_shards.open_qa_split(qa_dir, "train"):
+    assert records[r["source_index"]]["example_id"] == r["example_id"]
+    assert qa.answer_from_plan(episodes[r["example_id"]], r["question"], r["type"]) == r["answer"]
+
+
+def test_the_same_seed_writes_the_same_questions(qa_data, synthetic_data, tmp_path):
+  qa_dir, _ = qa_data
+  again = qa_shards.build_qa(synthetic_data.data_dir, str(tmp_path / "again"), seed=0)
+  assert again["splits"]["train"]["by_type"] == qa_data[1]["splits"]["train"]["by_type"]
+  assert qa_shards.open_qa_split(str(tmp_path / "again"), "train") == qa_shards.open_qa_split(
+    qa_dir, "train"
+  )
+
+
+def test_task_sources_compose_prompts(qa_data, synthetic_data):
+  qa_dir, manifest = qa_data
+  data_dir = synthetic_data.data_dir
+  summary = shards.open_split(data_dir, "valid_seen")
+  questions = qa_shards.open_qa_split(qa_dir, "valid_seen")
+  source = qa_shards.task_source(data_dir, "valid_seen", "qa", "pddl", qa_dir)
+  assert len(source) == len(questions)
+  first = source[0]
+  pddl = summary[questions[0]["source_index"]]["pddl"].decode()
+  assert first["pddl"].decode() == f"question: {questions[0]['question']} context: {pddl}"
+  assert first["answer"].decode() == questions[0]["answer"]
+  joint = qa_shards.task_source(data_dir, "valid_seen", "joint", "actions", qa_dir)
+  assert len(joint) == len(summary) + len(questions)
+  assert joint[0]["actions"].decode() == "summarize: " + summary[0]["actions"].decode()
+  assert joint[0]["answer"] == summary[0]["summary"] and joint[0]["type"] == b"summary"
+  assert joint[len(summary)]["actions"].decode().startswith("question: ")
+  with pytest.raises(ValueError, match="a QA context is one of"):
+    qa_shards.task_source(data_dir, "valid_seen", "qa", "summary", qa_dir)
+
+
+def test_pipeline_reads_a_task(qa_data, synthetic_data):
+  qa_dir, manifest = qa_data
+  data_dir = synthetic_data.data_dir
+  tok = tokenizers.load_tokenizer("spm", data_dir)
+  spec = pipeline.PipelineSpec(
+    "pddl", "answer", source_buckets=(64, 128), target_buckets=(8, 16), batch_size=8,
+    task="qa", qa_dir=qa_dir,
+  )  # fmt: skip
+  indices, records = pipeline.eval_records(data_dir, "valid_seen", True, spec)
+  assert len(indices) == manifest["splits"]["valid_seen"]["dedup"]["questions"]
+  batches = list(pipeline.eval_dataset(data_dir, spec, tok, tok, split="valid_seen"))
+  assert sum(int(b["example_valid"].sum()) for b in batches) == len(indices)
+  row = batches[0]["encoder_input_tokens"][0]
+  first = records[0]
+  # (the synthetic texts have no "q", ":" or "?": their SentencePiece model lacks them)
+  assert list(row[row > 0][:-1]) == tok.encode(first["pddl"].decode())
+  assert first["pddl"].decode().startswith("question: ")
+  target = batches[0]["decoder_target_tokens"][0]
+  assert list(target[target > 0][:-1]) == tok.encode(first["answer"].decode())
+  train = iter(pipeline.train_dataset(data_dir, spec, tok, tok, seed=0))
+  assert next(train)["encoder_input_tokens"].shape[0] == 8
+  with pytest.raises(ValueError, match="task 'qa': expected target_view 'answer'"):
+    pipeline.PipelineSpec("pddl", "summary", task="qa")
+  with pytest.raises(ValueError, match="task: expected one of"):
+    pipeline.PipelineSpec("pddl", "answer", task="quiz")
