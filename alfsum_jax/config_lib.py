@@ -179,6 +179,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval_dedup = True
   c.predict_input = ""
   c.predict_output = ""  # several inputs: the JSONL to write ('' = workdir/predict/...)
+  c.question = ""  # a QA / joint run (configs/qa.py): the question asked of predict_input
   # main --mode=export: the Hugging Face folder to write, and a hub repo id to push it to
   c.export_dir = ""
   c.export_push_to_hub = ""

@@ -10,6 +10,7 @@ import ml_collections
 
 from alfsum_jax import (
   aot,
+  ask,
   error_analysis,
   evaluation,
   experiment,
@@ -105,7 +106,10 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
   target = exp.spec.target_view
-  inputs = predict.collect_inputs(config.predict_input, exp.spec.source_view)
+  # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
+  inputs = ask.collect(
+    config.predict_input, exp.spec.source_view, config.get("question", ""), exp.spec.task
+  )
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar
   rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
   if len(rows) == 1 and not config.get("predict_output", ""):
