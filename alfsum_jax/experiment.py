@@ -223,6 +223,7 @@ def build(
     prefetch_batches=data.get("prefetch_batches", pipeline.PipelineSpec.prefetch_batches),
     task=data.get("task", "summary"),
     qa_dir=data.get("qa_dir", ""),
+    summary_repeat=data.get("summary_repeat", 1),
   )
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp, devices)
   decode = decoding.DecodeSettings.from_config(config.decode, spec.target_buckets, kernels)

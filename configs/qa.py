@@ -13,7 +13,9 @@ the follow-up trains it); evaluated twice on valid_seen: ``valid_seen_qa``
 (exact match and token F1 per question type, ``qa/*``) and
 ``valid_seen_summary`` (the paper's metrics, summarize prompt).
 ``input``: the context view, ``pddl``, ``actions`` or ``actions_compact``.
-``qa_dir``: where the QA shards are ('' = ``data_dir``). Every other argument
+``qa_dir``: where the QA shards are ('' = ``data_dir``). ``summary_repeat``
+(joint): each summary record this many times per train epoch (ALFRED train:
+21,023 summaries beside 353,260 questions; 1 = each once, 5.6% of the records). Every other argument
 is ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``smoke``).
 """
 
@@ -33,6 +35,7 @@ def get_config(arg=None):
     tokenizer="",
     data_dir="data/alfred",
     qa_dir="",
+    summary_repeat=1,
   )
   if a.task not in ("qa", "joint"):
     raise ValueError(f"configs/qa.py: task={a.task!r}, expected 'qa' or 'joint'")
@@ -43,6 +46,7 @@ def get_config(arg=None):
   c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
   c.data.task = a.task
   c.data.qa_dir = a.qa_dir
+  c.data.summary_repeat = a.summary_repeat
   c.data.target_view = "answer"
   long_input = c.data.source_view in ("actions", "actions_compact")
   # the question (about 10-30 tokens) comes before the context

@@ -66,6 +66,7 @@ class PipelineSpec:
   # data.qa_shards.TaskSource (source_view is then the context view, target_view 'answer')
   task: str = "summary"
   qa_dir: str = ""  # where the QA shards are ('' = the data_dir)
+  summary_repeat: int = 1  # joint: each summary record this many times per epoch
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -228,7 +229,8 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
   """The random-access records of a split: the summary shards, or a task's QA records."""
   if spec.task == "summary":
     return shards.open_split(data_dir, split, fields)
-  return qa_shards.task_source(data_dir, split, spec.task, spec.source_view, spec.qa_dir)
+  repeat = spec.summary_repeat if split == "train" else 1
+  return qa_shards.task_source(data_dir, split, spec.task, spec.source_view, spec.qa_dir, repeat)
 
 
 def _with_frames(

@@ -187,9 +187,8 @@ def parse_pddl_text(text: str, field: str = "pddl") -> tuple[Step, ...]:
     words = part.split(" ")
     if not words[0]:
       raise views.FieldError(field, f"expected 'Action arg ...' steps joined by ', ', got {text!r}")
-    if not all(
-      words[1:]
-    ):  # real data: 24 train trajectories have e.g. 'CleanObject' with args ['']
+    # real data: 24 train trajectories have a step such as CleanObject with args ['']
+    if not all(words[1:]):
       raise views.FieldError(field, f"a {words[0]} step with an empty argument")
     steps.append((words[0], tuple(words[1:])))
   return tuple(steps)

@@ -25,7 +25,8 @@ Task sources (:func:`task_source`) give the pipeline records whose
 
 - ``qa``: ``"question: <question> context: <view>"`` -> the answer;
 - ``summarize``: ``"summarize: <view>"`` -> the annotation's summary;
-- ``joint``: both, the summary records first (a joint model picks its task by the prompt).
+- ``joint``: both, the summary records first (a joint model picks its task by the prompt);
+  ``summary_repeat`` > 1 repeats them (real train: 21k summaries beside 353k questions).
 """
 
 from __future__ import annotations
@@ -288,53 +289,75 @@ class TaskSource:
   """Random access to the records of a task (module docstring), composed on access.
 
   Each record has ``example_id, task, repeat_idx, type, question, pddl_in_train``,
-  ``<view>`` (the model input) and ``answer`` (the target); summary records have
-  type ``summary`` and question ``""``.
+  ``<view>`` (the model input) and ``answer`` (the target), text as bytes; summary
+  records have type ``summary`` and question ``""``. ``joint`` holds every
+  summary record ``summary_repeat`` times, then the questions. Questions are
+  held as ``(type, question, answer, source_index)`` only; the rest is the
+  summary record's (checked to be the question's annotation when loaded).
   """
 
-  def __init__(self, data_dir: str, split: str, task: str, view: str, qa_dir: str = ""):
+  def __init__(
+    self,
+    data_dir: str,
+    split: str,
+    task: str,
+    view: str,
+    qa_dir: str = "",
+    summary_repeat: int = 1,
+  ):
     if task not in TASKS[1:]:
       raise ValueError(f"task: expected one of {TASKS[1:]}, got {task!r}")
     if view not in CONTEXT_VIEWS:
       raise ValueError(f"data.source_view: a QA context is one of {CONTEXT_VIEWS}, got {view!r}")
+    if summary_repeat < 1:
+      raise ValueError(f"summary_repeat: expected >= 1, got {summary_repeat}")
     self.view = view
     fields = ("example_id", "task", "repeat_idx", "pddl_in_train", view, "summary")
     summary = shards.open_split(data_dir, split, fields)
     self._summary = [summary[i] for i in range(len(summary))]
-    self._questions = open_qa_split(qa_dir or data_dir, split) if task != "summarize" else []
-    self._n_summary = len(self._summary) if task != "qa" else 0
+    self._questions = [] if task == "summarize" else self._load_questions(qa_dir or data_dir, split)
+    self._n_summary = len(self._summary) * summary_repeat if task != "qa" else 0
+
+  def _load_questions(self, qa_dir: str, split: str) -> list[tuple]:
+    out = []
+    for q in open_qa_split(qa_dir, split):
+      index = q["source_index"]
+      if not 0 <= index < len(self._summary) or self._summary[index]["example_id"] != q[
+        "example_id"
+      ].encode("utf-8"):
+        raise ValueError(
+          f"{qa_shard_dir(qa_dir)}: QA record {q['qa_id']} points at summary record {index}, "
+          "which is another annotation: the QA shards were built from other summary shards "
+          "(rebuild them with python -m alfsum_jax.data.qa_shards)"
+        )
+      out.append((q["type"].encode(), q["question"], q["answer"].encode("utf-8"), index))
+    return out
 
   def __len__(self) -> int:
     return self._n_summary + len(self._questions)
 
+  def _base(self, s: dict) -> dict:
+    keys = ("example_id", "task", "repeat_idx", "pddl_in_train")
+    return {k: s[k] for k in keys}
+
   def __getitem__(self, index: int) -> dict:
     index = int(index)
     if index < self._n_summary:
-      s = self._summary[index]
-      return {
-        "example_id": s["example_id"], "task": s["task"], "repeat_idx": s["repeat_idx"],
-        "pddl_in_train": s["pddl_in_train"], "type": b"summary", "question": b"",
-        self.view: summarize_source(s[self.view].decode("utf-8")).encode("utf-8"),
-        "answer": s["summary"],
-      }  # fmt: skip
-    q = self._questions[index - self._n_summary]
-    s = self._summary[q["source_index"]]
-    if s["example_id"].decode("utf-8") != q["example_id"]:
-      raise ValueError(
-        f"QA record {q['qa_id']}: source_index {q['source_index']} is "
-        f"{s['example_id'].decode()!r} in the summary shards: rebuild the QA shards"
-      )
-    return {
-      "example_id": q["example_id"].encode(), "task": q["task"].encode(),
-      "repeat_idx": q["repeat_idx"], "pddl_in_train": q["pddl_in_train"],
-      "type": q["type"].encode(), "question": q["question"].encode(),
-      self.view: question_source(q["question"], s[self.view].decode("utf-8")).encode("utf-8"),
-      "answer": q["answer"].encode("utf-8"),
-    }  # fmt: skip
+      s = self._summary[index % len(self._summary)]
+      context = summarize_source(s[self.view].decode("utf-8"))
+      return {**self._base(s), "type": b"summary", "question": b"",
+              self.view: context.encode("utf-8"), "answer": s["summary"]}  # fmt: skip
+    kind, question, answer, source_index = self._questions[index - self._n_summary]
+    s = self._summary[source_index]
+    context = question_source(question, s[self.view].decode("utf-8"))
+    return {**self._base(s), "type": kind, "question": question.encode("utf-8"),
+            self.view: context.encode("utf-8"), "answer": answer}  # fmt: skip
 
 
-def task_source(data_dir: str, split: str, task: str, view: str, qa_dir: str = "") -> TaskSource:
-  return TaskSource(data_dir, split, task, view, qa_dir)
+def task_source(
+  data_dir: str, split: str, task: str, view: str, qa_dir: str = "", summary_repeat: int = 1
+) -> TaskSource:
+  return TaskSource(data_dir, split, task, view, qa_dir, summary_repeat)
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -7,6 +7,7 @@ import os
 
 import pytest
 
+from alfsum_jax import config_lib
 from alfsum_jax.data import pipeline, qa, qa_shards, shards, tokenizers
 
 
@@ -105,3 +106,39 @@ def test_pipeline_reads_a_task(qa_data, synthetic_data):
     pipeline.PipelineSpec("pddl", "summary", task="qa")
   with pytest.raises(ValueError, match="task: expected one of"):
     pipeline.PipelineSpec("pddl", "answer", task="quiz")
+
+
+def test_joint_repeats_summaries_and_refuses_foreign_qa_shards(
+  qa_data, synthetic_data, monkeypatch
+):
+  qa_dir, _ = qa_data
+  data_dir = synthetic_data.data_dir
+  n_summary = len(shards.open_split(data_dir, "train", ("example_id",)))
+  n_questions = len(qa_shards.open_qa_split(qa_dir, "train"))
+  joint = qa_shards.task_source(data_dir, "train", "joint", "pddl", qa_dir, summary_repeat=3)
+  assert len(joint) == 3 * n_summary + n_questions
+  assert joint[n_summary]["example_id"] == joint[0]["example_id"]  # the second pass
+  assert joint[3 * n_summary]["type"] != b"summary"
+  records = qa_shards.open_qa_split(qa_dir, "train")
+  shifted = [dict(records[0], source_index=records[0]["source_index"] + 1)] + records[1:]
+  monkeypatch.setattr(qa_shards, "open_qa_split", lambda *a: shifted)
+  with pytest.raises(ValueError, match="QA shards were built from other summary shards"):
+    qa_shards.task_source(data_dir, "train", "qa", "pddl", qa_dir)
+
+
+@pytest.mark.parametrize("arg", ["input=pddl,task=qa", "input=actions,task=joint,summary_repeat=4"])
+def test_qa_configs(arg):
+  c = config_lib.load_config_file(f"configs/qa.py:{arg}")
+  assert c.data.target_view == "answer" and c.model.name == "t5"
+  if "joint" in arg:
+    assert c.data.task == "joint" and c.data.summary_repeat == 4
+    assert c.data.source_view == "actions" and c.data.source_buckets[-1] == 832
+    assert {k: e.task for k, e in c.evals.items()} == {
+      "valid_seen_qa": "qa",
+      "valid_seen_summary": "summarize",
+    }
+  else:
+    assert c.data.task == "qa" and c.evals.valid_seen.task == "qa"
+    assert c.data.target_buckets == (8, 16, 32)
+  with pytest.raises(ValueError, match="task='summary', expected 'qa' or 'joint'"):
+    config_lib.load_config_file("configs/qa.py:task=summary")
