@@ -101,6 +101,18 @@ def baselines(
   return {"majority": score(maj_rows, ""), "oracle": score(oracle_rows, "")}
 
 
+def type_table(result: dict, prefix: str = "qa/") -> str:
+  """A model's exact match and F1 per question type (a :func:`score` result), in %."""
+  lines = ["| type | n | EM | F1 |", "|---|---|---|---|"]
+  for t in ("", *(f"/{t}" for t in qa.TYPES)):
+    if f"{prefix}count{t}" in result:
+      lines.append(
+        f"| {t[1:] or 'all'} | {result[f'{prefix}count{t}']} | "
+        f"{100 * result[f'{prefix}em{t}']:.1f} | {100 * result[f'{prefix}f1{t}']:.1f} |"
+      )
+  return "\n".join(lines)
+
+
 def baseline_table(result: dict[str, dict]) -> str:
   kinds = [""] + [f"/{t}" for t in qa.TYPES if f"count/{t}" in result["oracle"]]
   lines = [

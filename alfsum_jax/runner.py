@@ -18,6 +18,7 @@ from alfsum_jax import (
   metrics,
   pipeline_eval,
   predict,
+  qa_metrics,
   report,
   train,
 )  # fmt: skip
@@ -54,15 +55,18 @@ def run_eval(
   split = split or config.eval_split
   dedup = config.eval_dedup if dedup is None else dedup
   exp, variables, step = experiment.load_for_inference(config, workdir)
-  result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup)
+  task = config.get("eval_task", "") or None  # a joint run: summarize or qa (configs/qa.py)
+  result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup, task=task)
   result["checkpoint_step"] = step
-  name = f"{split}{'_dedup' if dedup else ''}"
+  name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
       os.path.join(workdir, "eval"), f"{name}_{exp.decode.tag}", result, rows
     )
     report = write_report(exp, result, rows, split, os.path.join(workdir, "eval"), name)
     print(metrics.protocol_table(result, name=name))
+    if "qa/em" in result:
+      print(qa_metrics.type_table(result))
     print(f"wrote {paths[0]}, {paths[1]} and {report}")
   return result
 

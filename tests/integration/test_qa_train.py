@@ -100,3 +100,28 @@ def test_batch_predict_reads_input_question_pairs(trained, synthetic_data, tmp_p
   assert all(isinstance(r["answer"], str) for r in out[:2])
   assert out[2]["answer"] is None
   assert out[2]["rejected"] == "field 'question': expected a non-empty string"
+
+
+@pytest.mark.parametrize("trained", ["joint"], indirect=True)
+def test_eval_mode_on_either_task_of_a_joint_run(trained, capsys):
+  task, c, workdir, _ = trained
+  config = config_lib.load_config_file(f"configs/qa.py:task={task},smoke")
+  config.update_from_flattened_dict(
+    {"data.data_dir": c.data.data_dir, "data.qa_dir": c.data.qa_dir, "decode.max_len": 8}
+  )
+  config.eval_task = "qa"
+  qa_result = runner.run_eval(config, workdir)
+  assert "| did_step |" in capsys.readouterr().out
+  config.eval_task = "summarize"
+  summary_result = runner.run_eval(config, workdir)
+  assert "qa/em" in qa_result and "qa/em" not in summary_result
+  records = qa_shards.open_qa_split(c.data.qa_dir, "valid_seen")
+  assert qa_result["num_examples"] == sum(not r["pddl_in_train"] for r in records)
+  assert os.path.isfile(
+    os.path.join(workdir, "eval", f"metrics_valid_seen_dedup_qa_{_tag(workdir)}.json")
+  )
+
+
+def _tag(workdir: str) -> str:
+  [path] = glob.glob(os.path.join(workdir, "eval", "metrics_valid_seen_dedup_summarize_*.json"))
+  return path.rsplit("_summarize_", 1)[1][: -len(".json")]

@@ -357,3 +357,16 @@ def test_majority_and_oracle_baselines():
   result = qa_metrics.baselines(train, rows, {HEAT.example_id: HEAT})
   assert result["majority"]["em"] == 0.0  # "1" for 3, "no" for yes
   assert result["oracle"]["em"] == 1.0 and result["oracle"]["count/did_step"] == 1
+
+
+def test_type_table():
+  rows = [
+    {"type": "did_step", "reference": "yes", "prediction": "yes"},
+    {"type": "where_put", "reference": "on the sofa", "prediction": "sofa"},
+  ]
+  lines = qa_metrics.type_table(qa_metrics.score(rows)).splitlines()
+  assert lines[2:] == [
+    "| all | 2 | 50.0 | 83.3 |",
+    "| did_step | 1 | 100.0 | 100.0 |",
+    "| where_put | 1 | 0.0 | 66.7 |",
+  ]
