@@ -10,6 +10,7 @@ import ml_collections
 
 from alfsum_jax import (
   aot,
+  ask,
   error_analysis,
   evaluation,
   experiment,
@@ -17,6 +18,7 @@ from alfsum_jax import (
   metrics,
   pipeline_eval,
   predict,
+  qa_metrics,
   report,
   train,
 )  # fmt: skip
@@ -53,11 +55,12 @@ def run_eval(
   split = split or config.eval_split
   dedup = config.eval_dedup if dedup is None else dedup
   exp, variables, step = experiment.load_for_inference(config, workdir)
-  result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup)
+  task = config.get("eval_task", "") or None  # a joint run: summarize or qa (configs/qa.py)
+  result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup, task=task)
   result["checkpoint_step"] = step
   averaged = config.get("average_checkpoints", 0)
   result["average_checkpoints"] = max(averaged, 1)
-  name = f"{split}{'_dedup' if dedup else ''}"
+  name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
   tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "")
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
@@ -65,6 +68,8 @@ def run_eval(
     )
     report = write_report(exp, result, rows, split, os.path.join(workdir, "eval"), name)
     print(metrics.protocol_table(result, name=name))
+    if "qa/em" in result:
+      print(qa_metrics.type_table(result))
     print(f"wrote {paths[0]}, {paths[1]} and {report}")
   return result
 
@@ -108,7 +113,10 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
   target = exp.spec.target_view
-  inputs = predict.collect_inputs(config.predict_input, exp.spec.source_view)
+  # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
+  inputs = ask.collect(
+    config.predict_input, exp.spec.source_view, config.get("question", ""), exp.spec.task
+  )
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar
   rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
   if len(rows) == 1 and not config.get("predict_output", ""):
