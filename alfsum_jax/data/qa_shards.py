@@ -45,7 +45,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.proto import tf_example_pb2
 
-from alfsum_jax.data import alfred, qa, shards, views
+from alfsum_jax.data import alfred, qa, shards, tokenizers, views
 
 BUILDER_NAME = "alfred_qa"
 VERSION = "1.0.0"
@@ -148,6 +148,26 @@ def _features() -> tfds.features.FeaturesDict:
   return tfds.features.FeaturesDict(spec)
 
 
+QA_WORDS = "words_qa.json"  # <qa_dir>/tokenizers/: tokenizer spec words:qa (qa_dir = data_dir)
+
+
+def qa_vocabulary(data_dir: str, train: Sequence[dict]) -> tokenizers.WordTokenizer:
+  """The shared word vocabulary ``words:all`` with the words of train's questions, answers and
+  prompts appended (by count), so that a word-level T5 can read questions and say "yes": the
+  summary views' vocabulary lacks words such as "yes" and "question". The ids of ``words:all``
+  are kept, so a summary model's vocabulary is a prefix of this one."""
+  base_path = tokenizers.spec_file("words:all", data_dir)
+  base = tokenizers.WordTokenizer.load(base_path).words if os.path.isfile(base_path) else []
+  texts = [r["question"] for r in train] + [r["answer"] for r in train]
+  texts += [QUESTION_PREFIX, CONTEXT_PREFIX, SUMMARIZE_PREFIX]
+  counts = tokenizers.count_words(texts)
+  known = set(base)
+  added = sorted((w for w in counts if w not in known), key=lambda w: (-counts[w], w))
+  if base:
+    return tokenizers.WordTokenizer(base + added)
+  return tokenizers.WordTokenizer.from_counts(counts)
+
+
 def qa_records(questions: Sequence[qa.QA], records: Sequence[dict]) -> list[dict]:
   out, per_example = [], collections.Counter()
   for q in questions:
@@ -239,8 +259,15 @@ def build_qa(
       manual_dir=out_dir, compute_stats=tfds.download.ComputeStatsMode.SKIP
     )
   )
+  vocab_info = {}
+  if "train" in written:
+    vocab = qa_vocabulary(data_dir, written["train"])
+    vocab_path = os.path.join(tokenizers.tokenizer_dir(out_dir), QA_WORDS)
+    vocab.save(vocab_path)
+    vocab_info["words:qa"] = {"path": os.path.abspath(vocab_path), "vocab_size": vocab.vocab_size}
   manifest = {
     "format": f"{BUILDER_NAME}/{VERSION}",
+    "tokenizers": vocab_info,
     "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
     "summary_shards": os.path.abspath(shards.shard_dir(data_dir)),
     "seed": seed,

@@ -142,3 +142,21 @@ def test_qa_configs(arg):
     assert c.data.target_buckets == (8, 16, 32)
   with pytest.raises(ValueError, match="task='summary', expected 'qa' or 'joint'"):
     config_lib.load_config_file("configs/qa.py:task=summary")
+
+
+def test_qa_vocabulary_extends_the_shared_one_and_reads_every_question(qa_data, synthetic_data):
+  qa_dir, manifest = qa_data
+  path = manifest["tokenizers"]["words:qa"]["path"]
+  assert path == os.path.join(os.path.abspath(qa_dir), "tokenizers", qa_shards.QA_WORDS)
+  vocab = tokenizers.load_tokenizer(path)
+  shared = tokenizers.load_tokenizer("words:all", synthetic_data.data_dir)
+  assert vocab.words[: shared.vocab_size] == shared.words  # a summary model's ids are kept
+  assert {"yes", "question", "context", "summarize"} <= set(vocab.words)
+  assert "yes" not in shared.words  # why it is needed
+  unk_id = vocab.words.index(tokenizers._SPECIALS[2])
+  assert unk_id in vocab.encode("zzzunknownword")
+  for r in qa_shards.open_qa_split(qa_dir, "train"):
+    text = qa_shards.question_source(r["question"], "") + " " + r["answer"]
+    ids = vocab.encode(text)
+    assert unk_id not in ids, text
+    assert vocab.decode(vocab.encode(r["answer"])) == r["answer"]
