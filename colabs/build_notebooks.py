@@ -303,6 +303,26 @@ for e in same_trajectory:
   ),
   (
     "markdown",
+    r"""## Questions about the episode, and their answers
+
+The question-answering data of `alfsum_jax.data.qa` (built for every split by `python -m
+alfsum_jax.data.qa_shards`): questions generated from the high-level plan, each with its type and the
+answer the plan gives. Negatives ("no" answers, the wrong half of an "A or B") are drawn from the
+split's step frequencies, so the split's statistics come first.""",
+  ),
+  (
+    "code",
+    r"""from alfsum_jax.data import qa
+
+episodes = [qa.episode_from_example(e, i) for i, e in enumerate(train_examples)]
+stats = qa.SplitStats.build(episodes)
+asked = qa.generate(episodes[0], stats, seed=0)
+print(f"{len(asked)} questions about {episodes[0].example_id}:")
+for q in asked:
+  print(f"  [{q.type}] {q.question} -> {q.answer}")""",
+  ),
+  (
+    "markdown",
     r"""## Lengths in words and in SentencePiece tokens
 
 Tokens as the T5 models see them: a SentencePiece model trained on the train texts, as the
