@@ -18,14 +18,17 @@ silently.
 
 from __future__ import annotations
 
+import bz2
 from collections.abc import Iterator, Sequence
 import dataclasses
 import hashlib
 import json
+import lzma
 import os
 import stat
 import tarfile
 from typing import Any
+import zlib
 
 from alfsum_jax.data import views
 
@@ -35,6 +38,9 @@ TRAJ_FILE = "traj_data.json"
 # 164 characters, longest high_desc 292): anything beyond is corrupt, rejected with a reason.
 MAX_FILE_BYTES = 64 * 2**20
 MAX_TEXT_CHARS = 10_000
+# oct21.json is 2.2 MB; a split file beyond this is not one.
+MAX_SPLIT_FILE_BYTES = 256 * 2**20
+INT32_RANGE = (-(2**31), 2**31 - 1)  # the shards store every integer field as int32
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,15 +114,49 @@ class AlfredError(ValueError):
 # ----------------------------------------------------------------------------- split file
 
 
-def read_split_file(path: str) -> dict[str, list[tuple[str, int]]]:
-  """``{split: [(task, repeat_idx), ...]}`` from an official split file."""
+def _parse_split_json(path: str) -> Any:
+  """The split file's JSON value; every way it can be unreadable is an :class:`AlfredError`."""
   try:
-    with open(path, "rb") as f:
-      data = json.loads(f.read().decode("utf-8"))
+    info = os.stat(path)
   except FileNotFoundError:
     raise AlfredError(path, "", "split file not found") from None
-  except (UnicodeDecodeError, json.JSONDecodeError) as e:
-    raise AlfredError(path, "", f"not a UTF-8 JSON split file ({e})") from None
+  except OSError as e:
+    raise AlfredError(path, "", f"split file unreadable ({e.strerror or e})") from None
+  # Only a regular file is opened: a directory, FIFO or device is named, never read.
+  if stat.S_ISDIR(info.st_mode):
+    raise AlfredError(path, "", "split file is a directory, expected a JSON file")
+  if not stat.S_ISREG(info.st_mode):
+    raise AlfredError(path, "", "split file is not a regular file (FIFO, socket or device)")
+  if info.st_size > MAX_SPLIT_FILE_BYTES:
+    raise AlfredError(
+      path,
+      "",
+      f"split file of {info.st_size:,} bytes, more than the {MAX_SPLIT_FILE_BYTES:,} allowed",
+    )
+  try:
+    with open(path, "rb") as f:
+      raw = f.read()
+  except OSError as e:  # a permission or I/O error
+    raise AlfredError(path, "", f"split file unreadable ({e.strerror or e})") from None
+  try:
+    return json.loads(raw.decode("utf-8"))
+  except UnicodeDecodeError as e:
+    raise AlfredError(
+      path, "", f"not a UTF-8 JSON split file ({e.reason} at byte {e.start})"
+    ) from None
+  except json.JSONDecodeError as e:
+    raise AlfredError(
+      path, "", f"not a UTF-8 JSON split file ({e.msg} at line {e.lineno} column {e.colno})"
+    ) from None
+  except RecursionError:
+    raise AlfredError(path, "", "not a valid JSON split file (nested too deeply)") from None
+  except ValueError as e:  # e.g. an integer literal of more than 4300 digits
+    raise AlfredError(path, "", f"not a valid JSON split file ({views.shorten(str(e))})") from None
+
+
+def read_split_file(path: str) -> dict[str, list[tuple[str, int]]]:
+  """``{split: [(task, repeat_idx), ...]}`` from an official split file."""
+  data = _parse_split_json(path)
   if not isinstance(data, dict):
     raise AlfredError(path, "", "expected an object {split: [entries]}")
   out = {}
@@ -130,9 +170,13 @@ def read_split_file(path: str) -> dict[str, list[tuple[str, int]]]:
         raise AlfredError(path, field, "expected an object")
       task, repeat = entry.get("task"), entry.get("repeat_idx")
       if not isinstance(task, str) or not task.strip("/"):
-        raise AlfredError(path, field + ".task", f"expected '<task folder>/<trial>', got {task!r}")
+        raise AlfredError(
+          path, field + ".task", f"expected '<task folder>/<trial>', got {views.shorten(task)}"
+        )
       if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 0:
-        raise AlfredError(path, field + ".repeat_idx", f"expected an int >= 0, got {repeat!r}")
+        raise AlfredError(
+          path, field + ".repeat_idx", f"expected an int >= 0, got {views.shorten(repeat)}"
+        )
       parsed.append((task, repeat))
     out[split] = parsed
   return out
@@ -197,8 +241,187 @@ def _find_layout_root(root: str) -> str:
   return nested if os.path.isdir(nested) else root
 
 
+class ArchiveDamaged(Exception):
+  """Raised inside the tar stream: the archive is damaged at ``offset`` (a byte of the tar data)."""
+
+  def __init__(self, offset: int, reason: str):
+    super().__init__(reason)
+    self.offset, self.reason = offset, reason
+
+
+class _StrictTarInfo(tarfile.TarInfo):
+  """A header that does not parse after the first member is an error, not the end of the archive.
+
+  ``tarfile`` in stream mode (``r|``) returns "no more members" for an invalid header at any
+  offset but 0, so a flipped bit in the middle of an archive would silently cut it short.
+  Only the end-of-archive marker (a zero block) ends the iteration.
+  """
+
+  @classmethod
+  def fromtarfile(cls, tarfile_):
+    try:
+      return super().fromtarfile(tarfile_)
+    except tarfile.EOFHeaderError:
+      raise
+    except tarfile.EmptyHeaderError:
+      raise ArchiveDamaged(
+        tarfile_.offset, "the data ends without the end-of-archive marker (truncated)"
+      ) from None
+    except tarfile.TruncatedHeaderError:
+      raise ArchiveDamaged(
+        tarfile_.offset, "the data ends inside a member header (truncated)"
+      ) from None
+    except tarfile.HeaderError as e:
+      raise ArchiveDamaged(tarfile_.offset, f"bad tar header ({e})") from None
+
+
+_MAGIC = ((b"\x1f\x8b", "gzip"), (b"\xfd7zXZ\x00", "xz"), (b"BZh", "bzip2"))
+
+
+class _Ended:
+  """A finished decompressor with nothing left over (after zero padding)."""
+
+  eof = True
+  unused_data = b""
+
+
+_ENDED = _Ended()
+
+
+class _VerifiedStream:
+  """The decompressed bytes of a ``.tar.gz`` / ``.tar.xz`` / ``.tar.bz2``, checksums enforced.
+
+  ``tarfile``'s own gzip stream never checks the CRC-32 and ISIZE trailer, and stops reading at
+  the end-of-archive marker, before any trailer. Here zlib (gzip, wbits 31) and liblzma / libbz2
+  check every stream's trailer (xz: the check of every block and the index), several
+  concatenated streams are read in turn, and reading to the end of the file with a stream left
+  unfinished is an error (a truncated file).
+  """
+
+  CHUNK = 1 << 16  # compressed bytes per read
+
+  def __init__(self, raw, kind: str):
+    self._raw, self.kind = raw, kind
+    self._buf, self._off = b"", 0  # decompressed bytes not yet delivered: _buf[_off:]
+    self.compressed_read = 0  # bytes of the file consumed
+    self.position = 0  # decompressed bytes delivered
+    self._done = False
+    self._new()
+
+  def _new(self) -> None:
+    if self.kind == "gzip":
+      self._dec = zlib.decompressobj(wbits=31)
+    elif self.kind == "xz":
+      self._dec = lzma.LZMADecompressor(format=lzma.FORMAT_XZ)
+    else:
+      self._dec = bz2.BZ2Decompressor()
+
+  def _feed(self, data: bytes) -> bytes:
+    try:
+      return self._dec.decompress(data)
+    except (zlib.error, lzma.LZMAError, OSError, EOFError) as e:
+      raise ArchiveDamaged(
+        self.position + len(self._buf) - self._off,
+        f"corrupt {self.kind} data ({e}) in bytes {self.compressed_read - len(data):,} to "
+        f"{self.compressed_read:,} of the compressed file",
+      ) from None
+
+  def _raw_read(self) -> bytes:
+    data = self._raw.read(self.CHUNK)
+    self.compressed_read += len(data)
+    return data
+
+  def _fill(self) -> bytes:
+    """The next decompressed bytes (b"" at the verified end of the file)."""
+    while True:
+      if self._dec.eof:  # a stream ended: the file ends, pads with zeros, or a new stream begins
+        leftover = self._dec.unused_data or self._raw_read()
+        if not leftover:
+          self._done = True
+          return b""
+        if self.kind != "bzip2":  # gzip tools and xz (stream padding) may add zero bytes
+          leftover = leftover.lstrip(b"\x00")
+        if not leftover:
+          self._dec = _ENDED
+          continue
+        self._new()
+        out = self._feed(leftover)
+      else:
+        data = self._raw_read()
+        if not data:
+          raise ArchiveDamaged(
+            self.position + len(self._buf) - self._off,
+            f"the compressed {self.kind} data ends early, after {self.compressed_read:,} bytes "
+            "(truncated file)",
+          )
+        out = self._feed(data)
+      if out:
+        return out
+
+  def read(self, size: int = -1) -> bytes:
+    want = size if size >= 0 else float("inf")
+    while len(self._buf) - self._off < want and not self._done:
+      more = self._fill()
+      self._buf = self._buf[self._off :] + more
+      self._off = 0
+    end = len(self._buf) if size < 0 else min(len(self._buf), self._off + size)
+    out = self._buf[self._off : end]
+    self._off = end
+    self.position += len(out)
+    return out
+
+  def read_to_end(self) -> int | None:
+    return _read_to_end(self)
+
+
+def _read_to_end(stream) -> int | None:
+  """Reads (and so verifies) the rest of ``stream``; the offset of its first non-zero byte."""
+  first_nonzero = None
+  while True:
+    start = stream.position
+    chunk = stream.read(_VerifiedStream.CHUNK)
+    if not chunk:
+      return first_nonzero
+    stripped = chunk.lstrip(b"\x00")
+    if stripped and first_nonzero is None:
+      first_nonzero = start + len(chunk) - len(stripped)
+
+
+class _PlainStream:
+  """An uncompressed ``.tar`` read through the same interface as :class:`_VerifiedStream`."""
+
+  kind = "tar"
+
+  def __init__(self, raw):
+    self._raw, self.position = raw, 0
+
+  def read(self, size: int = -1) -> bytes:
+    out = self._raw.read(size)
+    self.position += len(out)
+    return out
+
+  def read_to_end(self) -> int | None:
+    return _read_to_end(self)
+
+
+def _open_stream(raw):
+  head = raw.read(6)
+  raw.seek(0)
+  for magic, kind in _MAGIC:
+    if head.startswith(magic):
+      return _VerifiedStream(raw, kind)
+  return _PlainStream(raw)
+
+
 class TarSource:
-  """Streams a tar archive of the layout once, keeping only the wanted files."""
+  """Streams a tar archive of the layout once, keeping only the wanted files.
+
+  The archive is verified as a whole while it is read: the compression checksums (gzip CRC-32
+  and size, xz block checks, bzip2 CRCs), every tar header (a bad one after the first member is
+  an error naming its byte offset in the tar data, not a silent end), and the end: only zero
+  blocks may follow the end-of-archive marker. A damaged archive is an :class:`AlfredError`
+  whatever ``on_error`` says: which of its members the damage changed cannot be known.
+  """
 
   def __init__(self, archive: str):
     self.archive = archive
@@ -208,28 +431,49 @@ class TarSource:
   def _load(self, wanted: set[tuple[str, str]]) -> None:
     files: dict[tuple[str, str], bytes | _Missing] = {}
     splits: set[str] = set()
+    stream = None
     try:
-      with tarfile.open(self.archive, mode="r|*") as tar:
-        for member in tar:
-          parts = member.name.strip("/").split("/")
-          if len(parts) < 4 or parts[-1] != TRAJ_FILE:
-            continue
-          key = (parts[-4], f"{parts[-3]}/{parts[-2]}")
-          splits.add(key[0])  # present even if none of its wanted files is (as a folder would be)
-          if key not in wanted:
-            continue
-          if not member.isfile():
-            files[key] = _Missing("not a regular file in the archive")
-            continue
-          if member.size > MAX_FILE_BYTES:
-            files[key] = _Missing(
-              f"{member.size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed"
+      with open(self.archive, "rb") as raw:
+        stream = _open_stream(raw)
+        with tarfile.open(fileobj=stream, mode="r|", tarinfo=_StrictTarInfo) as tar:
+          for member in tar:
+            parts = member.name.strip("/").split("/")
+            if len(parts) < 4 or parts[-1] != TRAJ_FILE:
+              continue
+            key = (parts[-4], f"{parts[-3]}/{parts[-2]}")
+            splits.add(key[0])  # present even if none of its wanted files is (as a folder would be)
+            if key not in wanted:
+              continue
+            if not member.isfile():
+              files[key] = _Missing("not a regular file in the archive")
+              continue
+            if member.size > MAX_FILE_BYTES:
+              files[key] = _Missing(
+                f"{member.size:,} bytes, larger than the {MAX_FILE_BYTES:,} allowed"
+              )
+              continue
+            handle = tar.extractfile(member)
+            files[key] = handle.read() if handle else _Missing("unreadable archive member")
+          end = tar.offset  # the end-of-archive marker
+          # tarfile's stream holds read-ahead bytes: what it buffered past the marker, then the rest
+          buffered = tar.fileobj.buf if hasattr(tar.fileobj, "buf") else b""
+          buffered_start = stream.position - len(buffered)
+          stripped = buffered.lstrip(b"\x00")
+          trailing = buffered_start + len(buffered) - len(stripped) if stripped else None
+          later = stream.read_to_end()
+          trailing = trailing if trailing is not None else later
+          if trailing is not None and trailing >= end + tarfile.BLOCKSIZE:
+            raise ArchiveDamaged(
+              trailing,
+              "data after the end-of-archive marker (a damaged header or a second archive)",
             )
-            continue
-          handle = tar.extractfile(member)
-          files[key] = handle.read() if handle else _Missing("unreadable archive member")
+    except ArchiveDamaged as e:
+      raise AlfredError(
+        self.archive, "", f"damaged archive at byte {e.offset:,} of the tar data: {e.reason}"
+      ) from None
     except (tarfile.TarError, OSError, EOFError) as e:
-      raise AlfredError(self.archive, "", f"cannot read the archive ({e})") from None
+      where = f" (near byte {stream.position:,} of the tar data)" if stream is not None else ""
+      raise AlfredError(self.archive, "", f"cannot read the archive{where} ({e})") from None
     self._files = files
     self._splits = splits
 
@@ -261,8 +505,17 @@ def open_source(root: str) -> DirectorySource | TarSource:
     raise AlfredError(
       root, "", "7z archives are not streamed: unpack with `7z x` and pass the folder"
     )
-  if not tarfile.is_tarfile(root):
-    raise AlfredError(root, "", "not a folder and not a tar archive (.tar, .tar.gz, .tar.xz)")
+  try:
+    with open(root, "rb") as f:
+      head = f.read(6)
+  except OSError as e:
+    raise AlfredError(root, "", f"unreadable ({e.strerror or e})") from None
+  # A compressed file is checked as it is read (a damaged one is named there, with the offset);
+  # an uncompressed one must start with a tar header.
+  if not any(head.startswith(magic) for magic, _ in _MAGIC) and not tarfile.is_tarfile(root):
+    raise AlfredError(
+      root, "", "not a folder and not a tar archive (.tar, .tar.gz, .tar.xz, .tar.bz2)"
+    )
   return TarSource(root)
 
 
@@ -294,6 +547,7 @@ def parse_trajectory(raw: bytes) -> Trajectory:
   images = req(data, "images", list, "images")
   frames = views.frame_indices(images, len(actions))
   scene = req(req(data, "scene", dict, "scene"), "scene_num", int, "scene.scene_num")
+  check_int32(scene, "scene.scene_num")
   anns = req(
     req(data, "turk_annotations", dict, "turk_annotations"), "anns", list, "turk_annotations.anns"
   )
@@ -322,6 +576,14 @@ def parse_trajectory(raw: bytes) -> Trajectory:
     pddl_params=req(data, "pddl_params", dict, "pddl_params"),
     annotations=tuple(annotations),
   )
+
+
+def check_int32(value: int, field: str) -> None:
+  """The shards store integers as int32: a value outside that range is rejected, never wrapped."""
+  if not INT32_RANGE[0] <= value <= INT32_RANGE[1]:
+    raise views.FieldError(
+      field, f"{views.shorten(value)} is outside the int32 range the shards store it in"
+    )
 
 
 def _check_text(text: str, field: str, max_chars: int | None = MAX_TEXT_CHARS) -> None:
@@ -384,6 +646,17 @@ class SplitResult:
   rejected: list[Rejected]
   pddl_keys: dict[str, tuple]  # task -> dedup key, for every parsed trajectory
   entries: int
+  paths: dict[str, str] = dataclasses.field(
+    default_factory=dict
+  )  # task -> the file it was read from
+
+  def reject_examples(self, bad: Sequence[tuple[Example, str, str]]) -> None:
+    """Moves examples found unusable after loading (``(example, field, reason)``) to ``rejected``."""
+    ids = {id(e) for e, _, _ in bad}
+    self.examples = [e for e in self.examples if id(e) not in ids]
+    for e, field, reason in bad:
+      path = self.paths.get(e.task, e.task)
+      self.rejected.append(Rejected(path, reason, field, self.split, e.task, e.repeat_idx))
 
   @property
   def trajectories(self) -> int:
@@ -457,13 +730,24 @@ def load_split(
     except views.FieldError as e:
       reject(task, repeats, e.field, e.reason)
       continue
+    except Exception as e:  # one bad file never costs the run (isolated, reported)
+      reject(task, repeats, "", unexpected_reason(e))
+      continue
     result.pddl_keys[task] = traj.pddl_steps
+    result.paths[task] = source.path(split, task)
     for repeat in repeats:
       try:
         result.examples.append(make_example(traj, split, task, repeat))
       except views.FieldError as e:
         reject(task, [repeat], e.field, e.reason)
+      except Exception as e:  # as above, for one annotation
+        reject(task, [repeat], "", unexpected_reason(e))
   return result
+
+
+def unexpected_reason(error: BaseException) -> str:
+  """The reason recorded for an exception that no check foresaw (type and message, shortened)."""
+  return f"unexpected {type(error).__name__}: {views.printable(str(error))}"
 
 
 def mark_train_overlap(result: SplitResult, train_keys: set[tuple]) -> SplitResult:

@@ -28,9 +28,13 @@ from array_record.python import array_record_module
 import numpy as np
 import tqdm
 
-from alfsum_jax.data import features
+from alfsum_jax.data import features, views
 
 FRAME_HWC = (7, 7, 512)
+
+
+def _unexpected(error: BaseException) -> str:
+  return f"unexpected {type(error).__name__}: {views.printable(str(error))}"
 
 
 def frames_dir(out_dir: str) -> str:
@@ -58,7 +62,19 @@ def select_frames(feats_NxCxHxW: np.ndarray, example, path: str) -> np.ndarray:
       f"{num_frames} feature frames, but the trajectory has {example.num_images} "
       f"images and {actions} low-level actions (expected {example.num_images} or {actions + 1})",
     )
-  return np.ascontiguousarray(np.transpose(feats_NxCxHxW[keep], (0, 2, 3, 1))).astype(np.float16)
+  with np.errstate(over="ignore"):
+    frames16 = np.ascontiguousarray(np.transpose(feats_NxCxHxW[keep], (0, 2, 3, 1))).astype(
+      np.float16
+    )
+  finite = np.isfinite(frames16).reshape(len(keep), -1).all(axis=1)
+  if not finite.all():  # finite in float32 but beyond float16: would be stored as +-inf
+    raise features.FeatureError(
+      path,
+      "values",
+      f"{int((~finite).sum())} of {len(keep)} frames hold values beyond the float16 range "
+      f"(|x| > {float(np.finfo(np.float16).max):g}) that frames are stored in",
+    )
+  return frames16
 
 
 def write_frames(
@@ -84,11 +100,17 @@ def write_frames(
     ):
       feat_path = os.path.join(features_root, split, task, features.FEAT_FILE)
       try:
-        frames = select_frames(features.load_feat_conv(feat_path), example, feat_path)
+        feats = features.load_feat_conv(feat_path, (example.num_images, example.num_low_actions))
+        frames = select_frames(feats, example, feat_path)
       except features.FeatureError as e:
         if on_error == "fail":
           raise
         rejected.append({"path": e.path, "field": e.field, "reason": e.reason, "task": task})
+        continue
+      except Exception as e:  # one file never costs the run: isolated and reported
+        if on_error == "fail":
+          raise features.FeatureError(feat_path, "", _unexpected(e)) from e
+        rejected.append({"path": feat_path, "field": "", "reason": _unexpected(e), "task": task})
         continue
       writer.write(frames.tobytes())
       tasks[task] = [len(tasks), int(frames.shape[0])]

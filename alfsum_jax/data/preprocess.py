@@ -26,7 +26,7 @@ import time
 from absl import app, flags
 import tqdm
 
-from alfsum_jax.data import alfred, features, frames, shards, tokenizers
+from alfsum_jax.data import alfred, features, frames, shards, tokenizers, views
 
 WORD_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact")
 
@@ -115,6 +115,34 @@ def preprocess(
   )
 
 
+class DatasetError(ValueError):
+  """The inputs were read, but what is left cannot make a dataset (e.g. an empty train split).
+
+  The manifest, with every rejected input and its reason, is written before this is raised."""
+
+
+def check_records(results: dict, on_error: str = "skip") -> None:
+  """Rejects (``skip``) or raises on (``fail``) every example that the shards cannot store.
+
+  :func:`shards.check_record` encodes each example as the writer will, so a value that would
+  fail inside TFDS (an integer beyond int32, ...) costs its own entry, never the whole run.
+  """
+  spec = shards._features()
+  for result in results.values():
+    bad = []
+    for example in result.examples:
+      try:
+        shards.check_record(example, spec)
+      except shards.RecordError as e:
+        bad.append((example, e.field, e.reason))
+      except Exception as e:  # isolated: one example, reported with the reason
+        bad.append((example, "", alfred.unexpected_reason(e)))
+      if bad and on_error == "fail":
+        example, field, reason = bad[0]
+        raise alfred.AlfredError(result.paths.get(example.task, example.task), field, reason)
+    result.reject_examples(bad)
+
+
 def write_dataset(
   results: dict,
   provenance: dict,
@@ -127,36 +155,69 @@ def write_dataset(
   show_progress: bool = True,
   load_s: float = 0.0,
 ) -> dict:
-  """Writes shards, tokenizers, frames and the manifest of already loaded splits (``load_alfred``'s output)."""
+  """Writes shards, tokenizers, frames and the manifest of already loaded splits (``load_alfred``'s output).
+
+  The manifest is written whatever happens after loading: when a later step fails (an empty
+  train split, a tokenizer that cannot be trained, a full disk) it is written with ``status:
+  "failed"`` and the ``error``, so the rejected inputs and their reasons are never lost, and the
+  error is raised again. A manifest left by an earlier run is removed first: it would describe
+  shards that are being replaced.
+  """
   start = time.perf_counter() - load_s
   os.makedirs(out_dir, exist_ok=True)
-  shutil.rmtree(os.path.join(out_dir, shards.BUILDER_NAME), ignore_errors=True)
-  examples = {s: r.examples for s, r in results.items() if r.examples}
-  shards.write_shards(examples, out_dir)
-  write_s = time.perf_counter() - start - load_s
-  tok_info = {}
-  if "train" in results:
-    tok_info = build_tokenizers(results["train"].examples, out_dir, spm_vocab_size, word_min_count)
-  frames_summary = None
-  if features_root:
-    frames_summary = frames.write_frames(
-      features_root, results, out_dir, on_error=on_error, show_progress=show_progress
-    )
+  manifest_path = os.path.join(out_dir, "manifest.json")
+  if os.path.lexists(manifest_path):
+    os.remove(manifest_path)
   manifest = {
     "format": f"{shards.BUILDER_NAME}/{shards.VERSION}",
     "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    "status": "running",
     "provenance": provenance,
-    "splits": {s: r.counts() for s, r in results.items()},
-    "tokenizers": tok_info,
-    "frames": frames_summary,
-    "timing_s": {
-      "load": round(load_s, 2),
-      "write_shards": round(write_s, 2),
-      "total": round(time.perf_counter() - start, 2),
-    },
+    "splits": {},
+    "tokenizers": {},
+    "frames": None,
+    "timing_s": {},
   }
-  with open(os.path.join(out_dir, "manifest.json"), "w") as f:
-    json.dump(manifest, f, indent=1)
+
+  def write_manifest() -> None:
+    manifest["splits"] = {s: r.counts() for s, r in results.items()}
+    manifest["timing_s"]["total"] = round(time.perf_counter() - start, 2)
+    tmp = manifest_path + ".tmp"
+    with open(tmp, "w") as f:
+      json.dump(manifest, f, indent=1)
+    os.replace(tmp, manifest_path)
+
+  try:
+    check_records(results, on_error)
+    if "train" in results and not results["train"].examples:
+      raise DatasetError(
+        f"{out_dir}: train has 0 usable examples "
+        f"({len(results['train'].rejected)} rejected, see manifest.json)"
+      )
+    shutil.rmtree(os.path.join(out_dir, shards.BUILDER_NAME), ignore_errors=True)
+    examples = {s: r.examples for s, r in results.items() if r.examples}
+    shards.write_shards(examples, out_dir)
+    write_s = time.perf_counter() - start - load_s
+    if "train" in results:
+      manifest["tokenizers"] = build_tokenizers(
+        results["train"].examples, out_dir, spm_vocab_size, word_min_count
+      )
+    if features_root:
+      manifest["frames"] = frames.write_frames(
+        features_root, results, out_dir, on_error=on_error, show_progress=show_progress
+      )
+  except BaseException as e:
+    # --on_error=fail stops at the first bad input with no manifest (the error is the report);
+    # otherwise the counts and reasons so far are kept with the error.
+    if on_error == "fail" and isinstance(e, (alfred.AlfredError, features.FeatureError)):
+      raise
+    manifest["status"] = "failed"
+    manifest["error"] = views.printable(f"{type(e).__name__}: {e}", 2000)
+    write_manifest()
+    raise
+  manifest["status"] = "complete"
+  manifest["timing_s"].update(load=round(load_s, 2), write_shards=round(write_s, 2))
+  write_manifest()
   return manifest
 
 
@@ -187,13 +248,16 @@ def main(argv):
       word_min_count=f.word_min_count,
       features_root=f.features,
     )
-  except (alfred.AlfredError, features.FeatureError) as e:  # --on_error=fail: the path and field
-    print(f"error: {e}", file=sys.stderr)
+  except (alfred.AlfredError, features.FeatureError, DatasetError) as e:  # the path and field
+    print(f"error: {views.printable(str(e), 2000)}", file=sys.stderr)
     return 2
   print(summary_table(manifest))
+  show = views.printable
   for split, c in manifest["splits"].items():
-    for r in c["rejected"][:20]:
-      print(f"rejected [{split}] {r['path']}: {r['field'] or '-'}: {r['reason']}")
+    for r in c["rejected"][:20]:  # paths, fields and reasons hold text from the inputs
+      print(
+        f"rejected [{show(split)}] {show(r['path'])}: {show(r['field']) or '-'}: {show(r['reason'])}"
+      )
     if c["rejected_count"] > 20:
       print(f"... {c['rejected_count'] - 20} more in manifest.json")
   if manifest["provenance"]["absent_splits"]:

@@ -25,7 +25,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 from tensorflow_datasets.proto import tf_example_pb2
 
-from alfsum_jax.data import alfred
+from alfsum_jax.data import alfred, views
 
 BUILDER_NAME = "alfred_text"
 VERSION = "1.0.0"
@@ -78,6 +78,85 @@ def example_record(example: alfred.Example) -> dict:
   return record
 
 
+# Where a record field comes from in traj_data.json / the split file (what a rejection names).
+SOURCE_FIELDS = {
+  "repeat_idx": "repeat_idx",
+  "scene": "scene.scene_num",
+  "num_images": "images",
+  "num_low_actions": "plan.low_actions",
+  "frame_indices": "images",
+  "task_type": "task_type",
+  "summary": "turk_annotations.anns.task_desc",
+  "instructions": "turk_annotations.anns.high_descs",
+  "high_descs": "turk_annotations.anns.high_descs",
+  "pddl": "plan.high_pddl",
+  "actions": "plan.low_actions",
+  "actions_compact": "plan.low_actions",
+  "pddl_params": "pddl_params",
+}
+
+
+class RecordError(ValueError):
+  """One example cannot be stored: the record field, where it comes from, and why."""
+
+  def __init__(self, field: str, reason: str):
+    super().__init__(f"field {field!r}: {reason}")
+    self.field, self.reason = field, reason
+
+
+def check_record(example: alfred.Example, features: tfds.features.FeaturesDict | None = None):
+  """Raises :class:`RecordError` unless ``example`` encodes exactly as the shards store it.
+
+  Every integer field is range-checked for the dtype it is stored as (a value beyond int32 would
+  otherwise fail inside TFDS's writer and stop the whole run), then the record is encoded by the
+  same TFDS features as the writer uses, so whatever else could fail there fails here, for this
+  example alone.
+  """
+  features = features or _features()
+  record = generator_record(example)
+  for name, feature in features.items():
+    dtype = np.dtype(feature.np_dtype)
+    if dtype.kind not in "iu":
+      continue
+    values = np.asarray(record[name], dtype=object).reshape(-1)
+    info = np.iinfo(dtype)
+    for value in values:
+      if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise RecordError(
+          SOURCE_FIELDS.get(name, name), f"{name}: expected an integer, got {type(value).__name__}"
+        )
+      if not info.min <= int(value) <= info.max:
+        raise RecordError(
+          SOURCE_FIELDS.get(name, name),
+          f"{name} = {views.shorten(int(value))} is outside the {dtype} range "
+          f"[{info.min}, {info.max}] it is stored as",
+        )
+  try:
+    features.encode_example(record)
+  except Exception:  # find the field, then report it
+    for name, feature in features.items():
+      try:
+        feature.encode_example(record[name])
+      except Exception as e:
+        raise RecordError(
+          SOURCE_FIELDS.get(name, name),
+          f"{name} cannot be stored: {type(e).__name__}: {views.printable(str(e))}",
+        ) from None
+    raise
+
+
+def generator_record(example: alfred.Example) -> dict:
+  """The record as the builder hands it to TFDS (text lists as bytes, int lists as int32)."""
+  record = example_record(example)
+  record["high_descs"] = np.asarray([h.encode("utf-8") for h in record["high_descs"]], dtype=object)
+  frame_indices = record["frame_indices"]
+  if any(not -(2**31) <= i < 2**31 for i in frame_indices):
+    record["frame_indices"] = frame_indices  # left as Python ints: check_record names the value
+  else:
+    record["frame_indices"] = np.asarray(frame_indices, np.int32)
+  return record
+
+
 class AlfredText(tfds.core.GeneratorBasedBuilder):
   """ALFRED text views, one record per split-file annotation."""
 
@@ -103,12 +182,7 @@ class AlfredText(tfds.core.GeneratorBasedBuilder):
 
   def _generate_examples(self, split: str = ""):
     for example in self._examples[split]:
-      record = example_record(example)
-      record["high_descs"] = np.asarray(
-        [h.encode("utf-8") for h in record["high_descs"]], dtype=object
-      )
-      record["frame_indices"] = np.asarray(record["frame_indices"], np.int32)
-      yield example.example_id, record
+      yield example.example_id, generator_record(example)
 
 
 def write_shards(examples: dict[str, Sequence[alfred.Example]], out_dir: str) -> str:

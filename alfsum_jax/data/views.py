@@ -54,6 +54,45 @@ _SPACE_BEFORE_PUNCT = re.compile(r"\s+([.,;:!?])")
 _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
 
 
+# Every character that a terminal may act on: C0 and C1 controls, DEL, and the bidirectional
+# overrides and isolates (which can make a printed line read differently from its bytes).
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+SHOWN_CHARS = 200  # how much of an untrusted value an error message or a report shows
+
+
+def printable(text: str, limit: int = SHOWN_CHARS) -> str:
+  """``text`` safe to print: control and bidi characters as ``\\xNN`` / ``\\uNNNN`` escapes,
+  cut to ``limit`` characters with the size of what was left out (``... [12,345 more]``)."""
+  text = str(text)
+  cut = len(text) - limit if len(text) > limit else 0
+  if cut:
+    text = text[:limit]
+  text = _UNPRINTABLE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
+  try:
+    text.encode("utf-8")
+  except UnicodeEncodeError:  # a lone surrogate cannot be printed either
+    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
+  return f"{text}... [{cut:,} more characters]" if cut else text
+
+
+def shorten(value, limit: int = SHOWN_CHARS) -> str:
+  """``repr(value)`` for a message, at most ``limit`` characters (an int by its digit count)."""
+  if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 600:
+    return f"an integer of about {int(value.bit_length() * 0.30103):,} digits"
+  if isinstance(value, str) and len(value) > limit:
+    return (
+      printable(repr(value[:limit]), limit + 2) + f"... [{len(value) - limit:,} more characters]"
+    )
+  text = repr(value) if not isinstance(value, (list, dict)) or len(value) < 50 else None
+  if text is None or len(text) > limit:
+    return (
+      f"a {type(value).__name__} of {len(value):,} items"
+      if hasattr(value, "__len__")
+      else type(value).__name__
+    )
+  return printable(text, limit)
+
+
 class FieldError(ValueError):
   """A trajectory field is missing or has the wrong type / value."""
 
