@@ -7,6 +7,7 @@ import functools
 import glob
 import json
 import os
+import stat
 import time
 
 import jax
@@ -15,12 +16,14 @@ import tqdm
 
 from alfsum_jax import decoding, metric_writers
 from alfsum_jax.contract import EOS_ID, model_inputs
-from alfsum_jax.data import alfred, pipeline
+from alfsum_jax.data import alfred, pipeline, views
 from alfsum_jax.experiment import Experiment
 
 PLAN_STEPS = ("GotoLocation",)  # only the high-level plan moves by locations
 LOW_STEPS = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp")
 _PATH_SUFFIXES = (".json", ".jsonl", ".txt", ".log")
+MAX_INPUT_BYTES = alfred.MAX_FILE_BYTES  # an input file larger than this is rejected unread
+ECHO_CHARS = 2_000  # the most of an input that a row or a message echoes back
 
 
 @dataclasses.dataclass
@@ -58,10 +61,25 @@ def _typed(id_: str, text: str, view: str, kind: str | None = None) -> Input:
 
 def _from_file(path: str, view: str) -> list[Input]:
   try:
+    info = os.stat(path)
+    if not stat.S_ISREG(info.st_mode):  # a FIFO would block, a device never end
+      return [Input(path, "file", rejected="not a regular file (FIFO, socket or device)")]
+    if info.st_size > MAX_INPUT_BYTES:
+      return [
+        Input(
+          path,
+          "file",
+          rejected=f"{info.st_size:,} bytes, more than the {MAX_INPUT_BYTES:,} allowed",
+        )
+      ]
     with open(path, "rb") as f:
       raw = f.read()
   except OSError as e:
     return [Input(path, "file", rejected=f"cannot read: {e.strerror or e}")]
+  if not raw.strip():
+    return [
+      Input(path, "file", rejected="empty file" if not raw else "blank file (whitespace only)")
+    ]
   if path.endswith(".jsonl"):
     return _from_jsonl(path, raw, view)
   if path.endswith(".json"):
@@ -71,27 +89,54 @@ def _from_file(path: str, view: str) -> list[Input]:
       return [Input(path, "traj_data.json", rejected=str(e))]
     return [Input(path, "traj_data.json", getattr(example, view))]
   try:
-    return [_typed(path, raw.decode("utf-8"), view)]
-  except UnicodeDecodeError:
-    return [Input(path, "file", rejected="not UTF-8 text")]
+    text = raw.decode("utf-8")
+  except UnicodeDecodeError as e:
+    return [Input(path, "file", rejected=f"not UTF-8 text ({e.reason} at byte {e.start:,})")]
+  if "\x00" in text:
+    return [
+      Input(path, "file", rejected=f"a binary file (NUL byte at character {text.index(chr(0)):,})")
+    ]
+  return [_typed(path, text, view)]
 
 
 def _from_jsonl(path: str, raw: bytes, view: str) -> list[Input]:
+  try:
+    text = raw.decode("utf-8")
+  except UnicodeDecodeError as e:  # no row is guessed from a damaged file
+    return [Input(path, "jsonl", rejected=f"not UTF-8 ({e.reason} at byte {e.start:,})")]
   out = []
-  for n, line in enumerate(raw.decode("utf-8", errors="replace").splitlines(), 1):
+  for n, line in enumerate(text.splitlines(), 1):
     if not line.strip():
       continue
     where = f"{path}:{n}"
     try:
       row = json.loads(line)
+    except RecursionError:
+      out.append(Input(where, "jsonl", rejected="not JSON (nested too deeply)"))
+      continue
     except ValueError as e:
-      out.append(Input(where, "jsonl", rejected=f"not JSON ({e})"))
+      out.append(Input(where, "jsonl", rejected=f"not JSON ({views.shorten(str(e))})"))
       continue
     if not isinstance(row, dict) or not isinstance(row.get("text"), str):
       out.append(Input(where, "jsonl", rejected="field 'text': expected a string"))
       continue
-    out.append(_typed(str(row.get("id", where)), row["text"], view, "jsonl"))
+    row_id = row.get("id", where)
+    out.append(
+      _typed(
+        row_id if isinstance(row_id, str) else views.shorten(row_id), row["text"], view, "jsonl"
+      )
+    )
   return out
+
+
+def _looks_like_path(spec: str) -> bool:
+  """A mistyped path must be an error, never summarised as text: anything with a path separator,
+  an input suffix, a leading ``~`` or ``.``, or a single word that is no PDDL step or action."""
+  if "\n" in spec:
+    return False
+  if os.sep in spec or "\\" in spec or spec.endswith(_PATH_SUFFIXES) or spec.startswith(("~", ".")):
+    return True
+  return not any(c.isspace() for c in spec) and text_kind(spec) == "unknown"
 
 
 def collect_inputs(spec: str, view: str) -> list[Input]:
@@ -103,6 +148,9 @@ def collect_inputs(spec: str, view: str) -> list[Input]:
   Something that looks like a path but names nothing is an error, never text.
   """
   spec = spec.strip()
+  if spec.startswith("~"):
+    spec = os.path.expanduser(spec)
+  shown = views.shorten(spec)
   if os.path.isdir(spec):
     paths = sorted(
       os.path.join(root, name)
@@ -111,15 +159,19 @@ def collect_inputs(spec: str, view: str) -> list[Input]:
       if name == "traj_data.json" or name.endswith((".txt", ".log", ".jsonl"))
     )
     if not paths:
-      raise FileNotFoundError(f"predict_input {spec!r}: a folder with no input files in it")
+      raise FileNotFoundError(f"predict_input {shown}: a folder with no input files in it")
   elif any(c in spec for c in "*?[") and "\n" not in spec:
     paths = sorted(p for p in glob.glob(spec, recursive=True) if os.path.isfile(p))
     if not paths:
-      raise FileNotFoundError(f"predict_input {spec!r}: the pattern matches no file")
-  elif os.path.isfile(spec):
-    paths = [spec]
-  elif os.sep in spec or spec.endswith(_PATH_SUFFIXES):
-    raise FileNotFoundError(f"predict_input {spec!r}: no such file or folder")
+      raise FileNotFoundError(f"predict_input {shown}: the pattern matches no file")
+  elif os.path.exists(spec) and not os.path.isdir(spec):
+    paths = [spec]  # a FIFO or device is rejected by _from_file, never opened
+  elif _looks_like_path(spec):
+    single_word = not any(c.isspace() for c in spec) and text_kind(spec) == "unknown"
+    raise FileNotFoundError(
+      f"predict_input {shown}: no such file or folder"
+      + (" (and not a PDDL plan or an action log: it names no step)" if single_word else "")
+    )
   else:
     return [_typed("typed", spec, view, "typed text")]
   return [inp for path in paths for inp in _from_file(path, view)]
@@ -129,7 +181,7 @@ def source_text(path_or_text: str, view: str) -> str:
   """The model input of one trajectory file, text file or typed text."""
   [inp] = collect_inputs(path_or_text, view)
   if inp.rejected:
-    raise ValueError(f"{inp.id}: {inp.rejected}")
+    raise ValueError(f"{views.printable(inp.id)}: {views.printable(inp.rejected, ECHO_CHARS)}")
   return inp.text
 
 
@@ -200,6 +252,17 @@ def predict_texts(
   return [exp.target_tok.decode(t) for t in predict_tokens(exp, variables, texts, settings)]
 
 
+def echo_row(inp: Input) -> dict:
+  """What a row echoes of an input: its id and text without control characters, each cut to
+  ``ECHO_CHARS`` (``input_chars``: the length of the whole text the model read)."""
+  return {
+    "id": views.printable(inp.id, ECHO_CHARS),
+    "kind": inp.kind,
+    "input": views.printable(inp.text, ECHO_CHARS),
+    "input_chars": len(inp.text),
+  }
+
+
 def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bool = False):
   """``(rows, report)``: one output row per input (rejected ones included, with the reason)
   and per input kind how many were read, summarised, truncated and rejected."""
@@ -216,10 +279,10 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
       inp.kind, {"read": 0, "summarised": 0, "truncated": 0, "rejected": 0}
     )
     counts["read"] += 1
-    row = {"id": inp.id, "kind": inp.kind, "input": inp.text}
+    row = echo_row(inp)
     if inp.rejected:
       counts["rejected"] += 1
-      rows.append({**row, target: None, "rejected": inp.rejected})
+      rows.append({**row, target: None, "rejected": views.printable(inp.rejected, ECHO_CHARS)})
       continue
     ids, truncated = next(outputs)
     counts["summarised"] += 1

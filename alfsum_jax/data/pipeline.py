@@ -17,7 +17,10 @@ The shuffle is per epoch (grain reseeds each epoch), the iterator state is
 grain's (``get_state``/``set_state``) so a restored iterator continues
 identically. Shapes are static under jit: every batch is padded to one of a
 few bucket lengths (``source_buckets`` / ``target_buckets``), texts longer than
-the largest bucket are truncated (keeping EOS) and counted.
+the largest bucket are truncated (keeping EOS) and counted: every batch carries
+``source_truncated`` / ``target_truncated`` per row, :class:`TruncationCounter` sums them
+over the batches a loop sees, and :func:`truncation_stats` counts a whole split up front
+(:func:`truncation_warnings`: the splits where more than 1% is cut).
 
 Eval: the split in file order (optionally the paper's dedup subset), padded
 to full global batches whose extra rows have ``example_valid = False``, so no
@@ -404,3 +407,107 @@ def eval_records(data_dir: str, split: str, dedup: bool) -> tuple[list[int], lis
   source = shards.open_split(data_dir, split)
   indices = eval_indices(source, dedup and split != "train")
   return indices, [source[i] for i in indices]
+
+
+# ----------------------------------------------------------------------------- truncation counts
+
+TRUNCATION_WARN_FRACTION = (
+  0.01  # warn when more than 1% of a split is longer than the largest bucket
+)
+
+
+@dataclasses.dataclass
+class TruncationStats:
+  """How many examples of a split are longer than the largest bucket, per side.
+
+  ``source_truncated`` / ``target_truncated``: texts cut to ``max_source`` / ``max_target``
+  tokens (EOS included); ``frames_subsampled``: frame sequences longer than the largest frame
+  bucket (uniformly subsampled, see ``frames.fit_frames``).
+  """
+
+  split: str
+  examples: int = 0
+  source_truncated: int = 0
+  target_truncated: int = 0
+  frames_subsampled: int = 0
+  max_source: int = 0
+  max_target: int = 0
+  max_frames: int = 0
+
+  def to_json(self) -> dict:
+    return dataclasses.asdict(self)
+
+  def warnings(self, fraction: float = TRUNCATION_WARN_FRACTION) -> list[str]:
+    """One line per side where more than ``fraction`` of the split is cut."""
+    out = []
+    for side, count, limit, what in (
+      ("source", self.source_truncated, self.max_source, "tokens"),
+      ("target", self.target_truncated, self.max_target, "tokens"),
+      ("frames", self.frames_subsampled, self.max_frames, "frames"),
+    ):
+      if self.examples and count > fraction * self.examples:
+        verb = "subsampled to" if side == "frames" else "truncated to"
+        out.append(
+          f"warning: {self.split}: {count} of {self.examples} examples "
+          f"({100 * count / self.examples:.1f}%) have a {side} longer than the largest bucket, "
+          f"{verb} {limit} {what}"
+        )
+    return out
+
+
+class TruncationCounter:
+  """Sums the truncation flags of the batches a loop sees (real rows only, ``example_valid``).
+
+  ``update(batch)`` before ``contract.model_inputs`` drops the flags; ``stats`` is then the
+  count over every batch seen (a train loop: examples seen, with repeats).
+  """
+
+  def __init__(self, split: str, spec: PipelineSpec):
+    self.stats = TruncationStats(
+      split,
+      max_source=spec.source_buckets[-1] if spec.source_view is not None else 0,
+      max_target=spec.target_buckets[-1],
+      max_frames=spec.frame_buckets[-1] if spec.frame_buckets else 0,
+    )
+
+  def update(self, batch: dict) -> None:
+    valid = np.asarray(batch["example_valid"], bool)
+    self.stats.examples += int(valid.sum())
+    for key in ("source_truncated", "target_truncated"):
+      if key in batch:
+        flags = np.asarray(batch[key], bool)
+        setattr(self.stats, key, getattr(self.stats, key) + int((flags & valid).sum()))
+
+
+def truncation_stats(
+  data_dir: str,
+  spec: PipelineSpec,
+  source_tok,
+  target_tok,
+  *,
+  split: str,
+  dedup: bool | None = None,
+) -> TruncationStats:
+  """Counts the examples of ``split`` (eval: the subset :func:`eval_dataset` reads) that are cut.
+
+  Tokenizes the split once (the train split of ALFRED: a few seconds); for the lead's call at
+  the start of train / eval, with :meth:`TruncationStats.warnings` printed.
+  """
+  source = _in_memory(shards.open_split(data_dir, split, _fields(spec)))
+  if split == "train":
+    indices = list(range(len(source)))
+  else:
+    dedup = spec.dedup_eval if dedup is None else dedup
+    indices = eval_indices(source, dedup)
+  indices = _with_frames(data_dir, split, spec, source, indices)
+  counter = TruncationCounter(split, spec)
+  tokenize = Tokenize(spec, source_tok, target_tok)
+  stats = counter.stats
+  for index in indices:
+    t = tokenize.map((index, source[index]))
+    stats.examples += 1
+    stats.target_truncated += int(t["target_truncated"])
+    stats.source_truncated += int(t.get("source_truncated", False))
+    if spec.frame_buckets:
+      stats.frames_subsampled += int(t["num_frames"] > spec.frame_buckets[-1])
+  return stats

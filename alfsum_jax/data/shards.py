@@ -93,6 +93,10 @@ SOURCE_FIELDS = {
   "actions": "plan.low_actions",
   "actions_compact": "plan.low_actions",
   "pddl_params": "pddl_params",
+  "example_id": "task",  # the split file's task (folder and trial)
+  "task": "task",
+  "task_folder": "task",
+  "trial": "task",
 }
 
 
@@ -108,9 +112,10 @@ def check_record(example: alfred.Example, features: tfds.features.FeaturesDict |
   """Raises :class:`RecordError` unless ``example`` encodes exactly as the shards store it.
 
   Every integer field is range-checked for the dtype it is stored as (a value beyond int32 would
-  otherwise fail inside TFDS's writer and stop the whole run), then the record is encoded by the
-  same TFDS features as the writer uses, so whatever else could fail there fails here, for this
-  example alone.
+  otherwise fail inside TFDS's writer and stop the whole run), every text field must encode as
+  UTF-8 (a lone surrogate in a split-file task name would fail the writer's serialization), then
+  the record is encoded by the same TFDS features as the writer uses, so whatever else could
+  fail there fails here, for this example alone.
   """
   features = features or _features()
   record = generator_record(example)
@@ -131,6 +136,14 @@ def check_record(example: alfred.Example, features: tfds.features.FeaturesDict |
           f"{name} = {views.shorten(int(value))} is outside the {dtype} range "
           f"[{info.min}, {info.max}] it is stored as",
         )
+  for name in TEXT_FIELDS:  # serialized as UTF-8 (a lone surrogate from the split file would fail)
+    try:
+      record[name].encode("utf-8")
+    except UnicodeEncodeError as e:
+      raise RecordError(
+        SOURCE_FIELDS.get(name, name),
+        f"{name} is not encodable as UTF-8 ({e.reason} at character {e.start})",
+      ) from None
   try:
     features.encode_example(record)
   except Exception:  # find the field, then report it

@@ -60,19 +60,27 @@ _UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\
 SHOWN_CHARS = 200  # how much of an untrusted value an error message or a report shows
 
 
+def _escape(ch: str) -> str:
+  if _UNPRINTABLE.match(ch) or 0xD800 <= ord(ch) <= 0xDFFF:  # a lone surrogate cannot be printed
+    return ch.encode("unicode_escape").decode("ascii") if ord(ch) < 0xD800 else f"\\u{ord(ch):04x}"
+  return ch
+
+
 def printable(text: str, limit: int = SHOWN_CHARS) -> str:
-  """``text`` safe to print: control and bidi characters as ``\\xNN`` / ``\\uNNNN`` escapes,
-  cut to ``limit`` characters with the size of what was left out (``... [12,345 more]``)."""
+  """``text`` safe to print: control and bidi characters (and lone surrogates) as ``\\xNN`` /
+  ``\\uNNNN`` escapes, at most ``limit`` characters, then how many were left out
+  (``... [12,345 more characters]``)."""
   text = str(text)
-  cut = len(text) - limit if len(text) > limit else 0
-  if cut:
-    text = text[:limit]
-  text = _UNPRINTABLE.sub(lambda m: m.group().encode("unicode_escape").decode("ascii"), text)
-  try:
-    text.encode("utf-8")
-  except UnicodeEncodeError:  # a lone surrogate cannot be printed either
-    text = text.encode("utf-8", "backslashreplace").decode("utf-8")
-  return f"{text}... [{cut:,} more characters]" if cut else text
+  out, size, used = [], 0, 0
+  for ch in text[: limit + 1]:
+    shown = _escape(ch)
+    if size + len(shown) > limit:
+      break
+    out.append(shown)
+    size += len(shown)
+    used += 1
+  rest = len(text) - used
+  return "".join(out) + (f"... [{rest:,} more characters]" if rest else "")
 
 
 def shorten(value, limit: int = SHOWN_CHARS) -> str:
