@@ -115,7 +115,7 @@ def _from_jsonl(path: str, raw: bytes, view: str) -> list[Input]:
       out.append(Input(where, "jsonl", rejected="not JSON (nested too deeply)"))
       continue
     except ValueError as e:
-      out.append(Input(where, "jsonl", rejected=f"not JSON ({views.shorten(str(e))})"))
+      out.append(Input(where, "jsonl", rejected=f"not JSON ({views.printable(str(e))})"))
       continue
     if not isinstance(row, dict) or not isinstance(row.get("text"), str):
       out.append(Input(where, "jsonl", rejected="field 'text': expected a string"))

@@ -151,7 +151,9 @@ def _parse_split_json(path: str) -> Any:
   except RecursionError:
     raise AlfredError(path, "", "not a valid JSON split file (nested too deeply)") from None
   except ValueError as e:  # e.g. an integer literal of more than 4300 digits
-    raise AlfredError(path, "", f"not a valid JSON split file ({views.shorten(str(e))})") from None
+    raise AlfredError(
+      path, "", f"not a valid JSON split file ({views.printable(str(e))})"
+    ) from None
 
 
 def read_split_file(path: str) -> dict[str, list[tuple[str, int]]]:
