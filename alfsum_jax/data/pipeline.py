@@ -459,7 +459,8 @@ class TruncationCounter:
   """Sums the truncation flags of the batches a loop sees (real rows only, ``example_valid``).
 
   ``update(batch)`` before ``contract.model_inputs`` drops the flags; ``stats`` is then the
-  count over every batch seen (a train loop: examples seen, with repeats).
+  count over every batch seen (a train loop: examples seen, with repeats). Text only: batches
+  carry no per-row frame flag (``frames_subsampled`` comes from :func:`truncation_stats`).
   """
 
   def __init__(self, split: str, spec: PipelineSpec):
