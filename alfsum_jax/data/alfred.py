@@ -446,6 +446,12 @@ class TarSource:
             splits.add(key[0])  # present even if none of its wanted files is (as a folder would be)
             if key not in wanted:
               continue
+            if key in files:  # an appended copy (tar -r) would silently replace the first
+              files[key] = _Missing(
+                f"more than one member for this file in the archive (again at byte "
+                f"{member.offset:,} of the tar data)"
+              )
+              continue
             if not member.isfile():
               files[key] = _Missing("not a regular file in the archive")
               continue

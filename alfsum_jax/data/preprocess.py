@@ -160,14 +160,18 @@ def write_dataset(
   The manifest is written whatever happens after loading: when a later step fails (an empty
   train split, a tokenizer that cannot be trained, a full disk) it is written with ``status:
   "failed"`` and the ``error``, so the rejected inputs and their reasons are never lost, and the
-  error is raised again. A manifest left by an earlier run is removed first: it would describe
-  shards that are being replaced.
+  error is raised again. The manifest, shards, frames and tokenizers of an earlier run in
+  ``out_dir`` are removed first: they would describe or mix with what is being replaced.
   """
   start = time.perf_counter() - load_s
   os.makedirs(out_dir, exist_ok=True)
   manifest_path = os.path.join(out_dir, "manifest.json")
+  # What an earlier run wrote would describe, or mix with, the outputs being replaced: removed
+  # first, so a run that fails leaves its failed manifest and nothing stale beside it.
   if os.path.lexists(manifest_path):
     os.remove(manifest_path)
+  for stale in (shards.BUILDER_NAME, frames.frames_dir(""), tokenizers.tokenizer_dir("")):
+    shutil.rmtree(os.path.join(out_dir, stale), ignore_errors=True)
   manifest = {
     "format": f"{shards.BUILDER_NAME}/{shards.VERSION}",
     "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
@@ -194,7 +198,6 @@ def write_dataset(
         f"{out_dir}: train has 0 usable examples "
         f"({len(results['train'].rejected)} rejected, see manifest.json)"
       )
-    shutil.rmtree(os.path.join(out_dir, shards.BUILDER_NAME), ignore_errors=True)
     examples = {s: r.examples for s, r in results.items() if r.examples}
     shards.write_shards(examples, out_dir)
     write_s = time.perf_counter() - start - load_s

@@ -163,6 +163,26 @@ def test_concatenated_gzip_members_and_zero_padding_are_accepted(small_root, tar
   assert _counts(results) == {"train": (24, 0), "valid_seen": (9, 0)}
 
 
+def test_a_member_appended_twice_is_rejected_not_silently_replaced(small_root, tar_bytes, tmp_path):
+  """``tar -r`` of a changed copy: the second member used to replace the first without a word."""
+  with tarfile.open(fileobj=io.BytesIO(tar_bytes)) as tar:
+    member = next(m for m in tar.getmembers() if m.name.endswith(alfred.TRAJ_FILE))
+    original = tar.extractfile(member).read()
+  path = tmp_path / "appended.tar"
+  path.write_bytes(tar_bytes)
+  with tarfile.open(path, "a") as tar:
+    changed = original.replace(b'"task_desc": "', b'"task_desc": "CHANGED ', 1)
+    info = tarfile.TarInfo(member.name)
+    info.size = len(changed)
+    tar.addfile(info, io.BytesIO(changed))
+  results, _ = _load(path, small_root[1])
+  task = "/".join(member.name.split("/")[2:4])
+  rejected = [r for r in results["train"].rejected if r.task == task]
+  assert len(rejected) == 3 and len(results["train"].rejected) == 3
+  assert rejected[0].reason.startswith("more than one member for this file in the archive")
+  assert not any("CHANGED" in e.summary for e in results["train"].examples)
+
+
 def test_damaged_bzip2_archive_is_named_as_damaged(small_root, tar_bytes, tmp_path):
   import bz2
 
@@ -353,8 +373,10 @@ def test_empty_train_split_writes_the_manifest_and_says_why(small_root, tmp_path
   for f in files:
     f.write_text("{")
   out = tmp_path / "out"
-  (out).mkdir()
+  for stale in ("alfred_text/1.0.0", "tokenizers", "frames"):  # an earlier run's outputs
+    (out / stale).mkdir(parents=True)
   (out / "manifest.json").write_text('{"stale": true}')
+  (out / "tokenizers" / "spm.model").write_bytes(b"old")
   with pytest.raises(preprocess.DatasetError) as info:
     preprocess.preprocess(
       str(root), split_file, str(out), SPLITS, spm_vocab_size=100, show_progress=False
@@ -367,6 +389,7 @@ def test_empty_train_split_writes_the_manifest_and_says_why(small_root, tmp_path
   assert {r["field"] for r in train["rejected"]} == {""}
   assert all(r["reason"].startswith("not valid JSON") for r in train["rejected"])
   assert manifest["splits"]["valid_seen"]["examples"] == 9
+  assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]  # nothing stale beside it
 
 
 def test_a_failure_after_loading_keeps_the_manifest(small_root, tmp_path, monkeypatch):
