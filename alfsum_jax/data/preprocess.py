@@ -92,7 +92,13 @@ def preprocess(
   features_root: str | None = None,
   show_progress: bool = True,
 ) -> dict:
-  """Runs the whole preprocessing; returns the manifest (also written to ``out/manifest.json``)."""
+  """Runs the whole preprocessing; returns the manifest (also written to ``out/manifest.json``).
+
+  The output folder and the features folder are checked before the (long) load: an output that
+  cannot be written, or a features folder that does not exist (a typo would otherwise reject
+  every trajectory's frames one by one), is a :class:`DatasetError` naming it.
+  """
+  check_paths(out_dir, features_root)
   start = time.perf_counter()
   progress = (
     (lambda **kw: tqdm.tqdm(unit="traj", dynamic_ncols=True, **kw)) if show_progress else None
@@ -119,6 +125,24 @@ class DatasetError(ValueError):
   """The inputs were read, but what is left cannot make a dataset (e.g. an empty train split).
 
   The manifest, with every rejected input and its reason, is written before this is raised."""
+
+
+def check_paths(out_dir: str, features_root: str | None = None) -> None:
+  """Raises :class:`DatasetError` unless ``out_dir`` can be written (it, or the nearest folder
+  above it that exists) and ``features_root``, when given, is a folder. Creates nothing."""
+  if features_root is not None and not os.path.isdir(features_root):
+    what = "not a folder" if os.path.exists(features_root) else "not found"
+    raise DatasetError(f"{features_root}: --features folder {what}")
+  probe = os.path.abspath(out_dir)
+  while not os.path.lexists(probe):
+    probe = os.path.dirname(probe)
+  if not os.path.isdir(probe):
+    where = "is" if probe == os.path.abspath(out_dir) else f"is under {probe}, which is"
+    raise DatasetError(f"{out_dir}: the output folder {where} not a folder")
+  if not os.access(probe, os.W_OK | os.X_OK):
+    raise DatasetError(
+      f"{out_dir}: the output folder cannot be written ({probe}: permission denied)"
+    )
 
 
 def check_records(results: dict, on_error: str = "skip") -> None:

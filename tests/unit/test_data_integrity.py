@@ -392,6 +392,29 @@ def test_empty_train_split_writes_the_manifest_and_says_why(small_root, tmp_path
   assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]  # nothing stale beside it
 
 
+def test_output_and_features_folders_are_checked_before_the_load(small_root, tmp_path):
+  """A typo in --features rejected every frame one by one; an output that is a file failed after
+  the whole load with a traceback. Both are named at once now, and nothing is created."""
+  a_file = tmp_path / "a_file"
+  a_file.write_text("x")
+  cases = {
+    str(a_file): f"{a_file}: the output folder is not a folder",
+    str(
+      a_file / "sub"
+    ): f"{a_file / 'sub'}: the output folder is under {a_file}, which is not a folder",
+  }
+  for out, message in cases.items():
+    with pytest.raises(preprocess.DatasetError) as info:
+      preprocess.preprocess(small_root[0], small_root[1], out, show_progress=False)
+    assert str(info.value) == message
+  missing = tmp_path / "feats_typo"
+  with pytest.raises(preprocess.DatasetError, match=r"feats_typo: --features folder not found"):
+    preprocess.preprocess(
+      small_root[0], small_root[1], str(tmp_path / "out"), features_root=str(missing)
+    )
+  assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file"]
+
+
 def test_a_failure_after_loading_keeps_the_manifest(small_root, tmp_path, monkeypatch):
   """A later step that fails (here the tokenizer trainer) still leaves counts and reasons."""
   root, split_file, files = _copy_root(small_root, tmp_path)
