@@ -257,6 +257,7 @@ def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):
     raise FileNotFoundError(
       f"{out_dir}: no shards at {path}; run python -m alfsum_jax.data.preprocess first"
     )
+  check_complete(out_dir)
   builder = tfds.builder_from_directory(path)
   if split not in builder.info.splits:
     raise KeyError(f"{path}: split {split!r} not preprocessed (have {sorted(builder.info.splits)})")
@@ -273,3 +274,26 @@ def read_manifest(out_dir: str) -> dict:
     raise FileNotFoundError(
       f"{path} not found: run python -m alfsum_jax.data.preprocess first"
     ) from None
+
+
+class IncompleteDataset(ValueError):
+  """The preprocessing of a data folder stopped (its manifest says ``status: failed``)."""
+
+
+def check_complete(out_dir: str) -> None:
+  """Raises :class:`IncompleteDataset` when ``out_dir``'s manifest records a failed run: the
+  shards beside it may lack what the run did not finish (a manifest written before the
+  ``status`` field existed counts as complete)."""
+  path = os.path.join(out_dir, "manifest.json")
+  try:
+    with open(path, "rb") as f:
+      manifest = json.loads(f.read())
+  except FileNotFoundError:
+    return
+  except (OSError, ValueError) as e:
+    raise IncompleteDataset(f"{path}: unreadable manifest ({views.printable(str(e))})") from None
+  if isinstance(manifest, dict) and manifest.get("status") == "failed":
+    raise IncompleteDataset(
+      f"{out_dir}: its preprocessing failed ({views.printable(str(manifest.get('error', '')), 500)}); "
+      "rerun python -m alfsum_jax.data.preprocess"
+    )

@@ -430,6 +430,9 @@ def test_a_failure_after_loading_keeps_the_manifest(small_root, tmp_path, monkey
   manifest = json.loads((out / "manifest.json").read_text())
   assert manifest["status"] == "failed" and manifest["error"].startswith("RuntimeError: Internal")
   assert manifest["splits"]["train"]["rejected_count"] == 3
+  # The shards were written before the failure: a reader is told, not handed a half dataset.
+  with pytest.raises(shards.IncompleteDataset, match=r"its preprocessing failed \(RuntimeError"):
+    shards.open_split(str(out), "train")
 
 
 # ============================================================================= feature files
