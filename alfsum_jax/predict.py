@@ -7,6 +7,7 @@ import functools
 import glob
 import json
 import os
+import re
 import stat
 import time
 
@@ -131,12 +132,20 @@ def _from_jsonl(path: str, raw: bytes, view: str) -> list[Input]:
 
 def _looks_like_path(spec: str) -> bool:
   """A mistyped path must be an error, never summarised as text: anything with a path separator,
-  an input suffix, a leading ``~`` or ``.``, or a single word that is no PDDL step or action."""
+  an input suffix, a leading ``~`` or ``.``, or a single word that is no ALFRED step name."""
   if "\n" in spec:
     return False
   if os.sep in spec or "\\" in spec or spec.endswith(_PATH_SUFFIXES) or spec.startswith(("~", ".")):
     return True
-  return not any(c.isspace() for c in spec) and text_kind(spec) == "unknown"
+  return _single_word_no_step(spec)
+
+
+# One ALFRED step name: GotoLocation, PickupObject, ToggleObjectOn, MoveAhead, RotateLeft, LookDown...
+_STEP_NAME = re.compile(r"[A-Z][a-z]+(Location|Object(On|Off)?|Ahead|Left|Right|Up|Down)")
+
+
+def _single_word_no_step(spec: str) -> bool:
+  return not any(c.isspace() for c in spec) and not _STEP_NAME.fullmatch(spec.strip(","))
 
 
 def collect_inputs(spec: str, view: str) -> list[Input]:
@@ -167,10 +176,10 @@ def collect_inputs(spec: str, view: str) -> list[Input]:
   elif os.path.exists(spec) and not os.path.isdir(spec):
     paths = [spec]  # a FIFO or device is rejected by _from_file, never opened
   elif _looks_like_path(spec):
-    single_word = not any(c.isspace() for c in spec) and text_kind(spec) == "unknown"
+    single_word = _single_word_no_step(spec)
     raise FileNotFoundError(
       f"predict_input {shown}: no such file or folder"
-      + (" (and not a PDDL plan or an action log: it names no step)" if single_word else "")
+      + (" (and not a plan or an action log: one word that is no step name)" if single_word else "")
     )
   else:
     return [_typed("typed", spec, view, "typed text")]

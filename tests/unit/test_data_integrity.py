@@ -680,6 +680,9 @@ def test_mistyped_paths_are_errors_not_text(spec):
 def test_single_step_texts_are_still_typed_text():
   [step] = predict.collect_inputs("LookDown", "actions")
   assert (step.id, step.kind, step.rejected, step.text) == ("typed", "typed text", "", "LookDown")
+  for word in ("PickupObject", "ToggleObjectOn", "RotateLeft", "GotoLocation"):
+    [typed] = predict.collect_inputs(word, "actions" if word != "GotoLocation" else "pddl")
+    assert (typed.id, typed.text) == ("typed", word)
   [plan] = predict.collect_inputs("GotoLocation desk", "pddl")
   assert (plan.kind, plan.rejected) == ("typed text", "")
 
