@@ -11,6 +11,7 @@ from collections.abc import Callable, Sequence
 import dataclasses
 import json
 import os
+import sys
 from typing import Any
 
 import flax.linen as nn
@@ -257,26 +258,65 @@ def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     raise ConfigError(f"{path}: not valid JSON ({e})") from None
 
 
-def check_against_run(config: ml_collections.ConfigDict, run: ml_collections.ConfigDict, path: str):
-  """Refuses a config whose model or vocabularies differ from the run's (its checkpoint's shapes)."""
+def _differences(config, run, keys: tuple[str, ...] = _SHAPE_DATA_KEYS) -> list[tuple]:
+  """``(key, here, in the run)`` for every model field (but the free ones) and data ``keys``."""
 
   def flat(model):  # tuples (a config) and lists (the run's JSON) compare equal
     values = config_lib.flatten(model.to_dict(), "config.model.")
     return {k: list(v) if isinstance(v, tuple) else v for k, v in values.items()}
 
   mine, theirs = flat(config.model), flat(run.model)
-  for key in _SHAPE_DATA_KEYS:
-    mine[f"config.data.{key}"] = config.data.get(key)
-    theirs[f"config.data.{key}"] = run.data.get(key)
-  problems = [
-    f"{key}: {mine.get(key)!r} here, {theirs.get(key)!r} in {path}"
+  for key in keys:
+    section, _, field = key.rpartition(".")
+    section = section or "data"
+    mine[f"config.{section}.{field}"] = config[section].get(field)
+    theirs[f"config.{section}.{field}"] = run[section].get(field) if section in run else None
+  return [
+    (key, mine.get(key), theirs.get(key))
     for key in sorted(set(mine) | set(theirs))
     if key.rsplit(".", 1)[-1] not in _FREE_MODEL_KEYS and mine.get(key) != theirs.get(key)
   ]
+
+
+def check_against_run(config: ml_collections.ConfigDict, run: ml_collections.ConfigDict, path: str):
+  """Refuses a config whose model or vocabularies differ from the run's (its checkpoint's shapes)."""
+  problems = [f"{key}: {a!r} here, {b!r} in {path}" for key, a, b in _differences(config, run)]
   if problems:
     raise ConfigError(
       f"the config does not describe the run it loads ({len(problems)} differences; leave "
       "--config out to use the run's own):\n  " + "\n  ".join(problems)
+    )
+
+
+class RunMismatchError(ConfigError):
+  """Resuming a run with a config of another task, data or model."""
+
+
+# what a resumed run must keep: its task, data, vocabularies, and every shape of its state
+_RESUME_KEYS = _SHAPE_DATA_KEYS + ("feature_channels", "optimizer.name")
+
+
+def check_resume(config: ml_collections.ConfigDict, workdir: str) -> None:
+  """Refuses, in one line, to resume ``workdir`` with a config of another task, data or model.
+
+  Its checkpoint would restore into the new model or be continued on the new data without a
+  word. Anything else may change (steps, time limit, log / eval / checkpoint cadence, learning
+  rate, dropout, dtype). A run without a readable ``config.json`` is not compared.
+  """
+  path = os.path.join(workdir, RUN_CONFIG)
+  if not os.path.isfile(path):
+    return
+  try:
+    run = load_run_config(workdir)
+  except ConfigError as e:
+    print(f"warning: {e}: the run's task is not compared", file=sys.stderr)
+    return
+  diffs = _differences(config, run, _RESUME_KEYS)
+  if diffs:
+    fields = "; ".join(f"{k.removeprefix('config.')} {a!r} (run: {b!r})" for k, a, b in diffs)
+    raise RunMismatchError(
+      f"cannot resume {workdir}: the config changes its task, data or model ({fields}); "
+      "train in another --workdir, or set these back"
     )
 
 
@@ -303,9 +343,8 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
   """
   if checkpointing.latest_step(workdir) is None:
     if init_from_kind(config.init_from) != "hf":
-      raise checkpointing.CheckpointError(
-        f"{workdir}: no checkpoint to load (is it a trained run?)"
-      )
+      what = "no checkpoint to load" if os.path.isdir(workdir) else "no such folder"
+      raise checkpointing.CheckpointError(f"{workdir}: {what} (is it a trained run?)")
     exp = build(config)
     return exp, {"params": exp.pretrained_params}, 0
   run_config = os.path.join(workdir, RUN_CONFIG)

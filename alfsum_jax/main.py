@@ -11,6 +11,10 @@ Modes (:mod:`alfsum_jax.runner`): ``train`` (default); ``eval`` (a checkpoint on
 Hugging Face folder, ``config.export_dir``); ``compile`` (the train, eval and
 decode programs compiled for ``config.compile.topology``, e.g. a TPU pod slice,
 without running them). ``--jax_distributed`` starts multi-host JAX first.
+
+Exit codes: 0 done; 1 an error (one line, no traceback, where the workdir cannot be used as
+asked: no checkpoint that verifies, a run of another task, a workdir another trainer holds);
+143 / 130 training stopped by SIGTERM / SIGINT, its checkpoint saved.
 """
 
 import os
@@ -20,7 +24,7 @@ from absl import app, flags, logging
 import jax
 from ml_collections import config_flags
 
-from alfsum_jax import aot, config_lib, experiment, runner
+from alfsum_jax import aot, checkpointing, config_lib, experiment, runner, train
 
 
 def _define_flags() -> None:
@@ -89,6 +93,15 @@ def main(argv):
     runner.run(f.mode, f.config, f.workdir)
   except aot.CompileError as e:  # a topology or an install problem: one line says what to do
     sys.exit(f"--mode=compile: {e}")
+  except train.TrainingInterrupted as e:  # SIGTERM / SIGINT: checkpoint saved, the shell's code
+    print(e, file=sys.stderr, flush=True)
+    sys.exit(e.exit_code)
+  except (
+    checkpointing.CheckpointError,
+    experiment.RunMismatchError,
+    train.WorkdirLockedError,
+  ) as e:  # a workdir that cannot be used as asked: one line, no traceback
+    sys.exit(f"--mode={f.mode}: {e}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,10 @@
-"""Metrics a person can plot: TensorBoard events, ``metrics.jsonl`` and a PNG of the curves."""
+"""Metrics a person can plot: TensorBoard events, ``metrics.jsonl`` and a PNG of the curves.
+
+A process killed in the middle of a ``write()`` leaves a torn last line. The writer repairs
+it before it appends (a complete record without its newline is kept, a fragment dropped, said
+in one warning), so the next record starts on its own line; readers skip a line that is not a
+JSON record, say how many, and go on.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +12,7 @@ from collections.abc import Mapping
 import json
 import math
 import os
+import sys
 import time
 from typing import Any
 
@@ -20,6 +27,7 @@ class MetricWriter:
     self.path = os.path.join(workdir, "metrics.jsonl")
     self._tb = None
     self._events = None
+    self._repaired: set[str] = set()
     if enabled:
       os.makedirs(workdir, exist_ok=True)
       from tensorboard.summary import Writer
@@ -38,18 +46,23 @@ class MetricWriter:
         clean[prefix + key] = value
         if math.isfinite(value):
           self._tb.add_scalar(prefix + key, value, step)
-    with open(self.path, "a") as f:
-      f.write(json.dumps({"step": int(step), "time": time.time(), **clean}) + "\n")
+    self._append(self.path, [{"step": int(step), "time": time.time(), **clean}])
     self._tb.flush()
+
+  def _append(self, path: str, records: list[dict]) -> None:
+    """Appends records, one line each, in one write (a kill tears at most the last line)."""
+    if path not in self._repaired:
+      repair_torn_tail(path)
+      self._repaired.add(path)
+    with open(path, "a") as f:
+      f.write("".join(json.dumps(r) + "\n" for r in records))
 
   def write_samples(self, step: int, name: str, rows: list[dict]) -> None:
     """Decoded examples: ``samples_<name>.jsonl`` and a TensorBoard text table."""
     if not self.enabled:
       return
     path = os.path.join(os.path.dirname(self.path), f"samples_{name}.jsonl")
-    with open(path, "a") as f:
-      for row in rows:
-        f.write(json.dumps({"step": int(step), **row}) + "\n")
+    self._append(path, [{"step": int(step), **row} for row in rows])
     if rows:
       keys = [k for k in ("example_id", "input", "reference", "prediction") if k in rows[0]]
       self.write_text(step, f"samples/{name}", markdown_table(keys, rows))
@@ -110,12 +123,74 @@ def markdown_table(keys: list[str], rows: list[dict]) -> str:
   return "\n".join(lines)
 
 
+def _warn(line: str) -> None:
+  print(f"warning: {line}", file=sys.stderr, flush=True)
+
+
+def repair_torn_tail(path: str) -> str:
+  """Makes a JSONL file end with a newline: a last line without one is a write a kill cut
+  short. Kept (newline added) if it is a whole record, else dropped; returns what was done."""
+  try:
+    with open(path, "r+b") as f:
+      size = f.seek(0, os.SEEK_END)
+      tail_start = size
+      while tail_start > 0:  # the last line: back to the previous newline
+        start = max(0, tail_start - 65536)
+        f.seek(start)
+        newline = f.read(tail_start - start).rfind(b"\n")
+        if newline >= 0:
+          tail_start = start + newline + 1
+          break
+        tail_start = start
+      if tail_start == size:
+        return ""
+      f.seek(tail_start)
+      tail = f.read()
+      if _record(tail) is not None:
+        f.seek(size)
+        f.write(b"\n")
+        done = "kept its last record, which had lost its newline"
+      else:
+        f.truncate(tail_start)
+        done = f"dropped a torn last line ({len(tail)} bytes, a write cut short)"
+  except FileNotFoundError:
+    return ""
+  _warn(f"{path}: {done}")
+  return done
+
+
+def _record(line: bytes | str) -> dict | None:
+  """A JSONL line as a record, or None (not JSON, not an object, or no integer step)."""
+  try:
+    value = json.loads(line)
+  except (ValueError, RecursionError):  # RecursionError: a hostile, deeply nested line
+    return None
+  ok = isinstance(value, dict) and isinstance(value.get("step"), int)
+  return value if ok else None
+
+
 def read_metrics(workdir: str) -> list[dict]:
+  """The records of ``metrics.jsonl``; lines that are none (torn, garbage) are skipped, said
+  once with their line numbers."""
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return []
-  with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+  rows, bad = [], []
+  with open(path, "rb") as f:
+    for number, line in enumerate(f, 1):
+      row = _record(line) if line.strip() else {}
+      if row:
+        rows.append(row)
+      elif row is None:
+        bad.append(number)
+  if bad:
+    shown = ", ".join(map(str, bad[:5])) + (" ..." if len(bad) > 5 else "")
+    _warn(f"{path}: skipped {len(bad)} line(s) that are no metric record (line {shown})")
+  return rows
+
+
+def _number(value) -> bool:
+  return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def plot_curves(
@@ -129,7 +204,7 @@ def plot_curves(
 ) -> str | None:
   """Learning curves as ``<workdir>/curves.png``; returns the path (None if nothing to plot)."""
   rows = read_metrics(workdir)
-  series = {k: [(r["step"], r[k]) for r in rows if k in r and math.isfinite(r[k])] for k in keys}
+  series = {k: [(r["step"], r[k]) for r in rows if _number(r.get(k))] for k in keys}
   series = {k: v for k, v in series.items() if v}
   if not series:
     return None

@@ -4,14 +4,30 @@
 notebooks call. Resume order (big_vision's): a checkpoint in ``workdir``, then
 ``config.resume`` (another run's workdir: state and data iterator), then
 ``config.init_from`` (params only: a Hugging Face T5 directory or hub id, or
-another run's workdir), then scratch.
+another run's workdir), then scratch. A checkpoint is restored only once it
+verifies (:mod:`alfsum_jax.checkpointing`), and only with a config of the same
+task, data and model (``experiment.check_resume``).
+
+The workdir is locked for the whole run (``train.lock``, an ``flock`` the kernel
+releases when the process dies, so a crashed run never blocks the next one): a
+second trainer on it stops at once, naming the holder's pid. SIGTERM (what TPU
+VMs, SLURM and Kubernetes send before they preempt) and SIGINT only record the
+signal; at the next step boundary the loop writes the pending metrics, saves a
+checkpoint with the data iterator and raises :class:`TrainingInterrupted`,
+whose exit code (143 / 130) ``main`` exits with. A second Ctrl-C stops at once.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
 import os
 import shutil
+import signal
 import socket
+import sys
+import threading
 import time
 
 import jax
@@ -28,6 +44,116 @@ from alfsum_jax.evaluation import Evaluator
 
 class NonFiniteLossError(FloatingPointError):
   pass
+
+
+class WorkdirLockedError(RuntimeError):
+  """Another trainer holds the workdir."""
+
+
+class TrainingInterrupted(Exception):
+  """SIGTERM / SIGINT stopped training at a step boundary, its checkpoint saved."""
+
+  def __init__(self, signum: int, step: int, directory: str):
+    self.signum, self.step, self.exit_code = signum, step, 128 + signum
+    super().__init__(
+      f"{signal.Signals(signum).name}: training stopped at step {step}, checkpoint saved in "
+      f"{directory}; the same command resumes it"
+    )
+
+
+LOCK_FILE = "train.lock"
+
+
+def _process_index_before_backend() -> int:
+  """This process's index without starting a backend: a second trainer must stop before it
+  takes the accelerator (a TPU admits one process; a GPU's memory is preallocated)."""
+  try:
+    from jax._src import distributed
+
+    return int(distributed.global_state.process_id or 0)
+  except (ImportError, AttributeError):
+    return jax.process_index()
+
+
+def _lock_holder(fd: int) -> str:
+  try:
+    holder = json.loads(os.pread(fd, 4096, 0))
+    return f"pid {holder['pid']} on {holder['host']}, since {holder['since']}"
+  except (OSError, ValueError, KeyError, TypeError):
+    return "pid unknown"
+
+
+@contextlib.contextmanager
+def workdir_lock(workdir: str):
+  """Holds ``<workdir>/train.lock`` (process 0 of a run) until the block ends.
+
+  ``flock`` rather than a pid file: the kernel drops the lock when its process dies, however
+  it dies, so a stale file never blocks; its content only names the holder.
+  """
+  if _process_index_before_backend() != 0:
+    yield
+    return
+  path = os.path.join(workdir, LOCK_FILE)
+  fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+  try:
+    try:
+      fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      raise WorkdirLockedError(
+        f"workdir {workdir!r} is in use by another trainer ({_lock_holder(fd)}): let it "
+        "finish or stop it, or train in another --workdir"
+      ) from None
+    except OSError as e:  # a file system without locks: train unlocked, and say so
+      print(f"warning: cannot lock {path} ({e.strerror}): a second trainer would not be "
+            "stopped", file=sys.stderr)  # fmt: skip
+    else:
+      since = time.strftime("%Y-%m-%d %H:%M:%S")
+      holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": since}
+      os.ftruncate(fd, 0)
+      os.pwrite(fd, json.dumps(holder).encode() + b"\n", 0)
+    yield
+  finally:
+    os.close(fd)  # releases the lock
+
+
+class StopSignals:
+  """Records SIGTERM / SIGINT while training runs; the loop acts at step boundaries.
+
+  The handler only records the signal (work in a handler could interrupt a checkpoint
+  write); a second SIGINT raises KeyboardInterrupt, for a person who wants out now.
+  Handlers can only be installed from the main thread; elsewhere signals keep theirs.
+  """
+
+  SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+  def __init__(self):
+    self.signum: int | None = None
+    self._previous: dict = {}
+
+  def __enter__(self):
+    if threading.current_thread() is threading.main_thread():
+      self._previous = {s: signal.signal(s, self._record) for s in self.SIGNALS}
+    return self
+
+  def __exit__(self, *exc):
+    for s, handler in self._previous.items():
+      signal.signal(s, handler)
+
+  def _record(self, signum, frame):
+    if signum == signal.SIGINT and self.signum == signal.SIGINT:
+      raise KeyboardInterrupt
+    self.signum = self.signum or signum
+
+  def requested(self, log_step: bool) -> bool:
+    """Whether to stop at this step; in a multi-process run all processes decide together at
+    log steps (a signal may reach one process only, or each at another step)."""
+    if jax.process_count() == 1:
+      return self.signum is not None
+    if not log_step:
+      return False
+    signums = multihost_utils.process_allgather(np.asarray(self.signum or 0, np.int32))
+    self.signum = int(np.max(signums)) or None
+    return self.signum is not None
 
 
 def check_workdir(workdir: str, min_free_bytes: int = 50 * 2**20) -> None:
@@ -91,7 +217,7 @@ def _initial_state(exp, init_fn, abstract_state, state_shardings, init_rng, mana
   config = exp.config
   target = checkpointing.abstract_like(abstract_state, state_shardings)
   if manager.latest_step() is not None:
-    _, state, data_state = checkpointing.restore(manager, target)
+    _, state, data_state = checkpointing.restore(manager, target, quarantine=True)
     train_iter.set_state(data_state)
     workdir = os.path.dirname(str(manager.directory))
     return state, f"resumed {workdir} at step {int(state.step)}"
@@ -111,9 +237,22 @@ def _initial_state(exp, init_fn, abstract_state, state_shardings, init_rng, mana
 
 
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
-  """Trains ``config.num_train_steps`` steps; returns the final eval metrics by eval name."""
+  """Trains ``config.num_train_steps`` steps; returns the final eval metrics by eval name.
+
+  Raises :class:`TrainingInterrupted` after SIGTERM / SIGINT (checkpoint saved) and
+  :class:`WorkdirLockedError` while another trainer holds ``workdir``.
+  """
   experiment.validate_config(config)  # before the workdir is created or anything compiles
   check_workdir(workdir)
+  with workdir_lock(workdir), StopSignals() as signals:
+    if checkpointing.latest_step(workdir) is not None:
+      experiment.check_resume(config, workdir)
+    elif config.resume:
+      experiment.check_resume(config, config.resume)
+    return _train(config, workdir, signals)
+
+
+def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals) -> dict:
   exp = experiment.build(config)
   is_main = jax.process_index() == 0
   tx, lr_fn = exp.optimizer()
@@ -152,7 +291,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
   flops_of_shape: dict[tuple, float] = {}
 
   run_start = time.time()
-  last_good = {"step": start_step}
+  target = checkpointing.abstract_like(abstract_state, state_shardings)
   final_metrics: dict = {}
   bar = tqdm.tqdm(
     total=num_steps, initial=start_step, desc="train", unit="step", dynamic_ncols=True,
@@ -173,13 +312,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         flops_of_shape[shapes] = exp.train_step_flops(dict(shapes))
       window.add(local, flops_of_shape[shapes])
       pending.append(metrics)
-      is_last = step == num_steps or (
-        step % config.log_every == 0 and _out_of_time(config, run_start)
+      stop = step < num_steps and signals.requested(step % config.log_every == 0)
+      is_last = (
+        step == num_steps
+        or stop
+        or (step % config.log_every == 0 and _out_of_time(config, run_start))
       )
       if step % config.log_every == 0 or is_last:
         fetched = jax.device_get(pending)
         pending = []
-        _check_finite(fetched, step - len(fetched) + 1, manager, last_good)
+        _check_finite(fetched, step - len(fetched) + 1, manager, target)
         scalars = {k: float(np.mean([m[k] for m in fetched])) for k in fetched[-1]}
         scalars.update(window.rates(peak))
         writer.write_scalars(step, scalars, prefix="train/")
@@ -191,10 +333,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
         step % config.checkpoint_every == 0 or is_last
       ):  # before eval: a failed eval loses no steps
         if pending:  # never save a non-finite state; the metrics stay pending for the next log
-          _check_finite(jax.device_get(pending), step - len(pending) + 1, manager, last_good)
+          _check_finite(jax.device_get(pending), step - len(pending) + 1, manager, target)
         checkpointing.save(manager, step, state, train_iter.get_state(), config_json, force=is_last)
-        last_good["step"] = step
-      if (config.eval_every and step % config.eval_every == 0) or is_last:
+      if not stop and ((config.eval_every and step % config.eval_every == 0) or is_last):
         final_metrics = evaluator.run_all(state.variables, step, writer)
       if is_last:
         break
@@ -202,9 +343,19 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     bar.close()
     manager.wait_until_finished()
     writer.close()
+  if signals.signum is not None and step < num_steps:
+    raise TrainingInterrupted(signals.signum, step, str(manager.directory))
   if is_main:
-    metric_writers.plot_curves(workdir)
+    _plot(workdir)
   return final_metrics
+
+
+def _plot(workdir: str) -> None:
+  """``curves.png``; a picture that cannot be drawn never fails a finished run."""
+  try:
+    metric_writers.plot_curves(workdir)
+  except Exception as e:
+    print(f"warning: {workdir}/curves.png not drawn: {type(e).__name__}: {e}", file=sys.stderr)
 
 
 def _duration(seconds: float) -> str:
@@ -270,12 +421,24 @@ def _out_of_time(config: ml_collections.ConfigDict, run_start: float) -> bool:
   return bool(over)
 
 
-def _check_finite(fetched: list[dict], first_step: int, manager, last_good: dict) -> None:
+def _check_finite(fetched: list[dict], first_step: int, manager, target) -> None:
   for i, m in enumerate(fetched):
     if not np.isfinite(m["loss"]) or not np.isfinite(m["grad_norm"]):
       manager.wait_until_finished()
       raise NonFiniteLossError(
         f"non-finite loss {m['loss']} / grad norm {m['grad_norm']} at step {first_step + i}; "
-        f"training stopped. The last good checkpoint is step {last_good['step']} "
-        f"(in {manager.directory}); lower the learning rate or enable grad clipping."
+        f"training stopped. {_last_good(manager, target)}; lower the learning rate or enable "
+        "grad clipping."
       )
+
+
+def _last_good(manager, target) -> str:
+  """Names the newest checkpoint that verifies, read back from disk: not merely the last one
+  this process wrote (a damaged step is never named good)."""
+  step, verified, failed = checkpointing.newest_good_step(manager, target)
+  skipped = "; ".join(f"step {s} fails verification: {why}" for s, why in failed)
+  if step is None:
+    return f"No checkpoint in {manager.directory} verifies ({skipped or 'none saved yet'})"
+  how = "verified" if verified else "restorable, saved without checksums"
+  skipped = f"; {skipped}" if skipped else ""
+  return f"The last good checkpoint is step {step} ({how}, in {manager.directory}{skipped})"

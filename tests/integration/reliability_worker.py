@@ -84,11 +84,19 @@ def compilation_cache_env(cache_dir: str) -> dict:
 
 
 def run_training(
-  config_path: str, workdir: str, log_path: str, cache_dir: str, poison_step: int | None = None
+  config_path: str,
+  workdir: str,
+  log_path: str,
+  cache_dir: str,
+  poison_step: int | None = None,
+  step_seconds: float = 0.0,
 ):
   """The body of one training process (a fork-server child): train, output into ``log_path``.
 
   ``poison_step``: the loss weights of that step's batch are NaN (the test's NaN injection).
+  ``step_seconds``: each batch is handed over that much later (slow steps, so that a signal
+  sent after a step is logged lands before the run ends). A run stopped by SIGTERM / SIGINT
+  exits with its code (143 / 130), as ``main`` does.
   """
   fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
   os.dup2(fd, 1)
@@ -119,9 +127,22 @@ def run_training(
       return original(local, mesh)
 
     train.sharding.global_batch = poisoned
+  if step_seconds:
+    import time
+
+    handed_over = train.sharding.global_batch
+
+    def slow(local, mesh):
+      time.sleep(step_seconds)
+      return handed_over(local, mesh)
+
+    train.sharding.global_batch = slow
   try:
     train.train_and_evaluate(config, workdir)
   except train.NonFiniteLossError as e:
     print(f"NonFiniteLossError: {e}", flush=True)
     sys.exit(3)
+  except train.TrainingInterrupted as e:
+    print(e, flush=True)
+    sys.exit(e.exit_code)
   print("TRAINING DONE", flush=True)

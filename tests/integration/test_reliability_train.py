@@ -585,14 +585,18 @@ def test_crafted_pickle_in_a_checkpoint_is_never_unpickled(crash_setup, referenc
   target.write_bytes(pickle.dumps(MarkerPayload(str(marker))))
   with pickle_audit() as events:
     try:
-      restore_final(crash_setup["config"], workdir)
-      outcome = "restored (the tampered file is not needed for the state)"
+      step, _, _ = restore_final(crash_setup["config"], workdir)
+      outcome = (
+        "restored (the tampered file is not needed for the state)"
+        if step == NUM_STEPS
+        else f"step {NUM_STEPS} refused, step {step} (the newest that verifies) restored"
+      )
     except Exception as e:
       outcome = f"refused: {type(e).__name__}: {str(e)[:200]}"
   assert not marker.exists(), "the pickle payload ran"
   assert events == []
-  if item.startswith(("data/", "state/")):
-    assert outcome.startswith("refused"), outcome
+  if item.startswith(("data/", "state/")):  # read as JSON: the step fails verification
+    assert outcome.startswith(f"step {NUM_STEPS} refused, step {NUM_STEPS - 1}"), outcome
   print(f"\n{item} replaced by a pickle: {outcome}")
 
 

@@ -255,7 +255,7 @@ def test_configured_sizes_must_match_a_pretrained_checkpoint(tiny_hf_t5):
 
 def test_load_for_inference_needs_a_run_and_writes_nothing(tmp_path):
   config = load("smoke")
-  with pytest.raises(checkpointing.CheckpointError, match="no checkpoint to load"):
+  with pytest.raises(checkpointing.CheckpointError, match="not_a_run: no such folder"):
     experiment.load_for_inference(config, str(tmp_path / "not_a_run"))
   assert not (tmp_path / "not_a_run").exists()
   assert (
