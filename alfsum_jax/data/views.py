@@ -54,6 +54,53 @@ _SPACE_BEFORE_PUNCT = re.compile(r"\s+([.,;:!?])")
 _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
 
 
+# Every character that a terminal may act on: C0 and C1 controls, DEL, and the bidirectional
+# overrides and isolates (which can make a printed line read differently from its bytes).
+_UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+SHOWN_CHARS = 200  # how much of an untrusted value an error message or a report shows
+
+
+def _escape(ch: str) -> str:
+  if _UNPRINTABLE.match(ch) or 0xD800 <= ord(ch) <= 0xDFFF:  # a lone surrogate cannot be printed
+    return ch.encode("unicode_escape").decode("ascii") if ord(ch) < 0xD800 else f"\\u{ord(ch):04x}"
+  return ch
+
+
+def printable(text: str, limit: int = SHOWN_CHARS) -> str:
+  """``text`` safe to print: control and bidi characters (and lone surrogates) as ``\\xNN`` /
+  ``\\uNNNN`` escapes, at most ``limit`` characters, then how many were left out
+  (``... [12,345 more characters]``)."""
+  text = str(text)
+  out, size, used = [], 0, 0
+  for ch in text[: limit + 1]:
+    shown = _escape(ch)
+    if size + len(shown) > limit:
+      break
+    out.append(shown)
+    size += len(shown)
+    used += 1
+  rest = len(text) - used
+  return "".join(out) + (f"... [{rest:,} more characters]" if rest else "")
+
+
+def shorten(value, limit: int = SHOWN_CHARS) -> str:
+  """``repr(value)`` for a message, at most ``limit`` characters (an int by its digit count)."""
+  if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 600:
+    return f"an integer of about {int(value.bit_length() * 0.30103):,} digits"
+  if isinstance(value, str) and len(value) > limit:
+    return (
+      printable(repr(value[:limit]), limit + 2) + f"... [{len(value) - limit:,} more characters]"
+    )
+  text = repr(value) if not isinstance(value, (list, dict)) or len(value) < 50 else None
+  if text is None or len(text) > limit:
+    return (
+      f"a {type(value).__name__} of {len(value):,} items"
+      if hasattr(value, "__len__")
+      else type(value).__name__
+    )
+  return printable(text, limit)
+
+
 class FieldError(ValueError):
   """A trajectory field is missing or has the wrong type / value."""
 
