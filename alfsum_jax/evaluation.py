@@ -92,7 +92,9 @@ class Evaluator:
     batches = -(-len(chosen) // exp.spec.batch_size)
     show = jax.process_index() == 0 and exp.config.progress_bar
     start = time.perf_counter()
+    cut = pipeline.TruncationCounter(split, spec)
     for local in tqdm.tqdm(ds, total=batches, desc=f"eval {split}", unit="batch", disable=not show):
+      cut.update(local)
       gbatch = sharding.global_batch(model_inputs(local), exp.mesh)
       for k, v in jax.device_get(self.eval_step(variables, gbatch)).items():
         sums[k] = sums.get(k, 0.0) + float(v)
@@ -132,6 +134,9 @@ class Evaluator:
     if spec.task in ("qa", "joint"):
       result.update(qa_metrics.score(rows))
     weight = max(sums.get("weight_sum", 0.0), 1.0)
+    counts = np.asarray([cut.stats.source_truncated, cut.stats.target_truncated], np.int64)
+    counts = np.asarray(multihost_utils.process_allgather(counts)).reshape(-1, 2).sum(0)
+    result.update(source_truncated=int(counts[0]), target_truncated=int(counts[1]))
     result.update(
       decode_seconds_per_example=seconds / max(len(rows), 1),
       loss=sums.get("loss_sum", 0.0) / weight,

@@ -252,6 +252,32 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str) -> dict:
     return _train(config, workdir, signals)
 
 
+TRUNCATION_FILE = "truncation.json"  # <workdir>/: per split and side, the examples cut
+
+
+def report_truncation(exp: experiment.Experiment, config, workdir: str) -> dict:
+  """Counts, per split the run reads (train and each eval), the examples longer than the largest
+  bucket on each side; prints a warning where more than 1% are, writes ``truncation.json``."""
+  splits = {"train": None}
+  for ecfg in config.evals.values():
+    splits.setdefault(ecfg.split, ecfg.get("dedup", True))
+  out = {}
+  for split, dedup in splits.items():
+    try:
+      stats = pipeline.truncation_stats(
+        config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split=split, dedup=dedup
+      )
+    except (FileNotFoundError, KeyError) as e:  # an eval split that is not downloaded
+      print(f"truncation of {split}: not counted ({e})")
+      continue
+    for line in stats.warnings():
+      print(line, flush=True)
+    out[split] = stats.to_json()
+  with open(os.path.join(workdir, TRUNCATION_FILE), "w") as f:
+    json.dump(out, f, indent=1)
+  return out
+
+
 def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals) -> dict:
   exp = experiment.build(config)
   is_main = jax.process_index() == 0
@@ -275,6 +301,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
   if is_main:
     save_run_files(config, exp, workdir)
   writer.write_hparams(config_lib.flatten(config.to_dict()))
+  if is_main:
+    report_truncation(exp, config, workdir)
   config_json = checkpointing.config_to_json(config)
   train_step = make_train_step(exp, tx, lr_fn, state_shardings)
   evaluator = Evaluator(exp)

@@ -525,7 +525,8 @@ def truncation_stats(
   Tokenizes the split once (the train split of ALFRED: a few seconds); for the lead's call at
   the start of train / eval, with :meth:`TruncationStats.warnings` printed.
   """
-  source = _in_memory(shards.open_split(data_dir, split, _fields(spec)))
+  records = open_records(data_dir, split, spec, _fields(spec))
+  source = _in_memory(records) if spec.task == "summary" else records
   if split == "train":
     indices = list(range(len(source)))
   else:

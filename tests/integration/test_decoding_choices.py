@@ -1,4 +1,5 @@
-"""Inference-time levers on a trained run: checkpoint averaging and MBR decoding, end to end.
+"""Inference-time levers on a trained run (checkpoint averaging, MBR decoding) and the
+truncation counts of train and eval, end to end.
 
 A tiny T5 (``configs/t5.py:smoke``) trains 6 steps on the session's synthetic
 dataset, keeping the checkpoints of steps 2, 4 and 6; eval then averages them
@@ -18,6 +19,7 @@ import numpy as np
 import pytest
 
 from alfsum_jax import averaging, checkpointing, config_lib, experiment, runner, train
+from alfsum_jax.data import pipeline
 
 
 @pytest.fixture(scope="module")
@@ -29,10 +31,11 @@ def trained(synthetic_data, tmp_path_factory):
   config.checkpoint_every = 2
   config.keep_checkpoints = 3
   config.async_checkpoints = False
+  config.data.source_buckets = (4, 8)  # shorter than every synthetic plan: the run must say so
   workdir = str(tmp_path_factory.mktemp("levers") / "run")
-  with contextlib.redirect_stdout(io.StringIO()):
+  with contextlib.redirect_stdout(io.StringIO()) as out:
     train.train_and_evaluate(config, workdir)
-  return config, workdir
+  return config, workdir, out.getvalue()
 
 
 def _params_at(config, workdir, step):
@@ -41,7 +44,7 @@ def _params_at(config, workdir, step):
 
 
 def test_average_checkpoints_is_the_mean_of_the_newest_params(trained):
-  config, workdir = trained
+  config, workdir, _ = trained
   assert averaging.newest_steps(workdir, 2) == [4, 6]
   averaged = config.copy_and_resolve_references()
   averaged.average_checkpoints = 2
@@ -60,7 +63,7 @@ def test_average_checkpoints_is_the_mean_of_the_newest_params(trained):
 
 
 def test_eval_with_averaging_and_mbr_writes_its_own_files(trained):
-  config, workdir = trained
+  config, workdir, _ = trained
   c = config.copy_and_resolve_references()
   c.average_checkpoints = 3
   c.decode.mbr_samples = 4
@@ -76,3 +79,27 @@ def test_eval_with_averaging_and_mbr_writes_its_own_files(trained):
     assert 0.0 <= written[f"paper/{key}"] <= 1.0
   assert written["num_examples"] == result["num_examples"] > 0
   assert "averaged over checkpoints [2, 4, 6]" in out.getvalue()
+
+
+def test_truncation_is_counted_at_train_start_and_in_every_eval(trained):
+  config, workdir, output = trained
+  exp = experiment.build(config)
+  with open(os.path.join(workdir, train.TRUNCATION_FILE)) as f:
+    written = json.load(f)
+  assert set(written) == {"train"}  # the fixture's config has no periodic eval
+  want = pipeline.truncation_stats(
+    config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split="train"
+  )
+  assert written["train"] == want.to_json()
+  assert want.source_truncated > 0.01 * want.examples
+  assert f"warning: train: {want.source_truncated} of {want.examples} examples" in output
+  with contextlib.redirect_stdout(io.StringIO()):
+    result = runner.run_eval(config, workdir)
+  valid = pipeline.truncation_stats(
+    config.data.data_dir, exp.spec, exp.source_tok, exp.target_tok, split="valid_seen", dedup=True
+  )
+  assert (result["source_truncated"], result["target_truncated"]) == (
+    valid.source_truncated,
+    valid.target_truncated,
+  )
+  assert valid.examples == result["num_examples"]
