@@ -40,7 +40,15 @@ import numpy as np
 from alfsum_jax.contract import EOS_ID
 from alfsum_jax.data import frames, qa_shards, shards
 
-SOURCE_VIEWS = ("pddl", "actions", "actions_compact", "summary", "instructions")
+# "none": a QA / joint task's prompt without a text context (models that read frames beside it)
+SOURCE_VIEWS = (
+  "pddl",
+  "actions",
+  "actions_compact",
+  "summary",
+  "instructions",
+  qa_shards.NO_CONTEXT,
+)
 # "answer": the target of a QA / joint task's records (data.qa_shards.TaskSource)
 TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact", "answer")
 
@@ -63,7 +71,8 @@ class PipelineSpec:
   read_threads: int = 1
   prefetch_batches: int = 4
   # summary: the summary shards as they are; summarize / qa / joint: prompted records of
-  # data.qa_shards.TaskSource (source_view is then the context view, target_view 'answer')
+  # data.qa_shards.TaskSource (source_view is then the context view, target_view 'answer');
+  # with frames, source_view 'none' is the prompt alone (the frames are the context)
   task: str = "summary"
   qa_dir: str = ""  # where the QA shards are ('' = the data_dir)
   summary_repeat: int = 1  # joint: each summary record this many times per epoch
@@ -85,15 +94,27 @@ class PipelineSpec:
       raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
     if self.task not in qa_shards.TASKS:
       raise ValueError(f"task: expected one of {qa_shards.TASKS}, got {self.task!r}")
+    if self.task != "summary" and self.source_view is None:
+      raise ValueError(
+        f"task {self.task!r}: the prompt is text, but source_view is None (frames only): a "
+        "model that reads frames and text takes it, with source_view 'none' for the prompt "
+        "alone (configs/frames.py:model=multimodal,task=qa)"
+      )
     if self.task != "summary" and (
-      self.target_view != "answer"
-      or self.source_view not in qa_shards.CONTEXT_VIEWS
-      or self.frame_buckets
+      self.target_view != "answer" or self.source_view not in qa_shards.CONTEXT_VIEWS
     ):
       raise ValueError(
-        f"task {self.task!r}: expected target_view 'answer', a source_view of "
-        f"{qa_shards.CONTEXT_VIEWS} and no frames, got {self.target_view!r}, "
-        f"{self.source_view!r}, frame_buckets {self.frame_buckets}"
+        f"task {self.task!r}: expected target_view 'answer' and a source_view of "
+        f"{qa_shards.CONTEXT_VIEWS}, got {self.target_view!r}, {self.source_view!r}"
+      )
+    if self.source_view == qa_shards.NO_CONTEXT and (
+      self.task == "summary" or not self.frame_buckets
+    ):
+      raise ValueError(
+        f"source_view {qa_shards.NO_CONTEXT!r} (a QA / joint prompt without a text context) "
+        "needs frames and a task of "
+        f"{qa_shards.TASKS[1:]}, got task {self.task!r}, frame_buckets {self.frame_buckets}: "
+        "a text-only model would see no trajectory (give it a context view such as 'pddl')"
       )
     if self.task == "summary" and self.target_view == "answer":
       raise ValueError("target_view 'answer' is the target of the summarize / qa / joint tasks")
@@ -219,9 +240,12 @@ class _Indexed:
     return (index, self._source[index]) if index >= 0 else (-1, None)
 
 
+_FRAME_FIELDS = ("task", "num_low_actions")  # what Tokenize hands the frame batch maps
+
+
 def _fields(spec: PipelineSpec) -> tuple[str, ...]:
   views = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
-  extra = ("task", "num_low_actions") if spec.frame_buckets else ()
+  extra = _FRAME_FIELDS if spec.frame_buckets else ()
   return tuple(dict.fromkeys(views + ("pddl_in_train",) + extra))
 
 
@@ -230,7 +254,10 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
   if spec.task == "summary":
     return shards.open_split(data_dir, split, fields)
   repeat = spec.summary_repeat if split == "train" else 1
-  return qa_shards.task_source(data_dir, split, spec.task, spec.source_view, spec.qa_dir, repeat)
+  extra = _FRAME_FIELDS if spec.frame_buckets else ()
+  return qa_shards.task_source(
+    data_dir, split, spec.task, spec.source_view, spec.qa_dir, repeat, extra
+  )
 
 
 def _with_frames(

@@ -27,6 +27,12 @@ Task sources (:func:`task_source`) give the pipeline records whose
 - ``summarize``: ``"summarize: <view>"`` -> the annotation's summary;
 - ``joint``: both, the summary records first (a joint model picks its task by the prompt);
   ``summary_repeat`` > 1 repeats them (real train: 21k summaries beside 353k questions).
+
+The view ``none`` (:data:`NO_CONTEXT`) is the prompt without a text context,
+``"question: <question>"`` / ``"summarize:"``, for the models that read the
+trajectory's frames beside the text (the frames are then the only context).
+``fields`` names more summary-record fields that every record carries (the
+frames models' ``num_low_actions``).
 """
 
 from __future__ import annotations
@@ -53,17 +59,22 @@ MANIFEST = "qa_manifest.json"
 TEXT_FIELDS = ("qa_id", "example_id", "task", "type", "question", "answer")
 INT_FIELDS = ("repeat_idx", "pddl_in_train", "source_index")
 TASKS = ("summary", "summarize", "qa", "joint")  # summary: the plain summary shards, no prompt
-CONTEXT_VIEWS = ("pddl", "actions", "actions_compact")
+TEXT_CONTEXT_VIEWS = ("pddl", "actions", "actions_compact")
+NO_CONTEXT = "none"  # the prompt alone: models that read frames get the trajectory from them
+CONTEXT_VIEWS = TEXT_CONTEXT_VIEWS + (NO_CONTEXT,)
 QUESTION_PREFIX, CONTEXT_PREFIX, SUMMARIZE_PREFIX = "question: ", " context: ", "summarize: "
 
 
-def question_source(question: str, context: str) -> str:
-  """The model input of a question about a trajectory's view text."""
+def question_source(question: str, context: str | None) -> str:
+  """The model input of a question about a trajectory's view text (None: the question alone)."""
+  if context is None:
+    return QUESTION_PREFIX + question.strip()
   return f"{QUESTION_PREFIX}{question.strip()}{CONTEXT_PREFIX}{context}"
 
 
-def summarize_source(context: str) -> str:
-  return SUMMARIZE_PREFIX + context
+def summarize_source(context: str | None) -> str:
+  """The summarize prompt before a view text (None: the prompt alone)."""
+  return SUMMARIZE_PREFIX.strip() if context is None else SUMMARIZE_PREFIX + context
 
 
 # ----------------------------------------------------------------------------- reading episodes
@@ -316,12 +327,15 @@ class TaskSource:
   """Random access to the records of a task (module docstring), composed on access.
 
   Each record has ``example_id, task, repeat_idx, type, question, pddl_in_train``,
-  ``<view>`` (the model input) and ``answer`` (the target), text as bytes; summary
+  ``<view>`` (the model input; ``none``: the prompt alone), ``answer`` (the target)
+  and the summary record's ``fields`` (e.g. ``num_low_actions``), text as bytes; summary
   records have type ``summary`` and question ``""``. ``joint`` holds every
   summary record ``summary_repeat`` times, then the questions. Questions are
   held as ``(type, question, answer, source_index)`` only; the rest is the
   summary record's (checked to be the question's annotation when loaded).
   """
+
+  _BASE = ("example_id", "task", "repeat_idx", "pddl_in_train")
 
   def __init__(
     self,
@@ -331,6 +345,7 @@ class TaskSource:
     view: str,
     qa_dir: str = "",
     summary_repeat: int = 1,
+    fields: Sequence[str] = (),
   ):
     if task not in TASKS[1:]:
       raise ValueError(f"task: expected one of {TASKS[1:]}, got {task!r}")
@@ -339,8 +354,11 @@ class TaskSource:
     if summary_repeat < 1:
       raise ValueError(f"summary_repeat: expected >= 1, got {summary_repeat}")
     self.view = view
-    fields = ("example_id", "task", "repeat_idx", "pddl_in_train", view, "summary")
-    summary = shards.open_split(data_dir, split, fields)
+    self._extra = tuple(f for f in fields if f not in self._BASE)
+    context = () if view == NO_CONTEXT else (view,)
+    summary = shards.open_split(
+      data_dir, split, tuple(dict.fromkeys(self._BASE + context + ("summary",) + self._extra))
+    )
     self._summary = [summary[i] for i in range(len(summary))]
     self._questions = [] if task == "summarize" else self._load_questions(qa_dir or data_dir, split)
     self._n_summary = len(self._summary) * summary_repeat if task != "qa" else 0
@@ -364,27 +382,35 @@ class TaskSource:
     return self._n_summary + len(self._questions)
 
   def _base(self, s: dict) -> dict:
-    keys = ("example_id", "task", "repeat_idx", "pddl_in_train")
-    return {k: s[k] for k in keys}
+    return {k: s[k] for k in self._BASE + self._extra}
+
+  def _context(self, s: dict) -> str | None:
+    return None if self.view == NO_CONTEXT else s[self.view].decode("utf-8")
 
   def __getitem__(self, index: int) -> dict:
     index = int(index)
     if index < self._n_summary:
       s = self._summary[index % len(self._summary)]
-      context = summarize_source(s[self.view].decode("utf-8"))
+      context = summarize_source(self._context(s))
       return {**self._base(s), "type": b"summary", "question": b"",
               self.view: context.encode("utf-8"), "answer": s["summary"]}  # fmt: skip
     kind, question, answer, source_index = self._questions[index - self._n_summary]
     s = self._summary[source_index]
-    context = question_source(question, s[self.view].decode("utf-8"))
+    context = question_source(question, self._context(s))
     return {**self._base(s), "type": kind, "question": question.encode("utf-8"),
             self.view: context.encode("utf-8"), "answer": answer}  # fmt: skip
 
 
 def task_source(
-  data_dir: str, split: str, task: str, view: str, qa_dir: str = "", summary_repeat: int = 1
+  data_dir: str,
+  split: str,
+  task: str,
+  view: str,
+  qa_dir: str = "",
+  summary_repeat: int = 1,
+  fields: Sequence[str] = (),
 ) -> TaskSource:
-  return TaskSource(data_dir, split, task, view, qa_dir, summary_repeat)
+  return TaskSource(data_dir, split, task, view, qa_dir, summary_repeat, fields)
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -160,3 +160,32 @@ def test_qa_vocabulary_extends_the_shared_one_and_reads_every_question(qa_data, 
     ids = vocab.encode(text)
     assert unk_id not in ids, text
     assert vocab.decode(vocab.encode(r["answer"])) == r["answer"]
+
+
+def test_the_prompt_alone_for_frames_models(qa_data, synthetic_data):
+  """Source view 'none': the question (or "summarize:") without a text context, and the frame
+  batch maps' fields carried along."""
+  qa_dir, _ = qa_data
+  data_dir = synthetic_data.data_dir
+  summary = shards.open_split(data_dir, "valid_seen")
+  questions = qa_shards.open_qa_split(qa_dir, "valid_seen")
+  fields = ("task", "num_low_actions")
+  joint = qa_shards.task_source(data_dir, "valid_seen", "joint", "none", qa_dir, fields=fields)
+  assert joint[0]["none"] == b"summarize:" and joint[0]["answer"] == summary[0]["summary"]
+  first = joint[len(summary)]
+  assert first["none"].decode() == f"question: {questions[0]['question']}"
+  s = summary[questions[0]["source_index"]]
+  assert (first["task"], first["num_low_actions"]) == (s["task"], s["num_low_actions"])
+  assert (
+    "num_low_actions" not in qa_shards.task_source(data_dir, "valid_seen", "qa", "pddl", qa_dir)[0]
+  )
+  frames_spec = dict(frame_buckets=(16, 32), target_buckets=(8, 16))
+  spec = pipeline.PipelineSpec("none", "answer", task="qa", qa_dir=qa_dir, **frames_spec)
+  record = pipeline.open_records(data_dir, "valid_seen", spec)[0]
+  assert record["num_low_actions"] == s["num_low_actions"]
+  with pytest.raises(ValueError, match="source_view 'none' .* needs frames"):
+    pipeline.PipelineSpec("none", "answer", task="qa")
+  with pytest.raises(ValueError, match="source_view 'none' .* needs frames and a task"):
+    pipeline.PipelineSpec("none", "summary", **frames_spec)
+  with pytest.raises(ValueError, match="the prompt is text, but source_view is None"):
+    pipeline.PipelineSpec(None, "answer", task="qa", **frames_spec)
