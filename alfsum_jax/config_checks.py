@@ -18,7 +18,7 @@ import jax
 import ml_collections
 
 from alfsum_jax import backends, optim, sharding
-from alfsum_jax.data import pipeline
+from alfsum_jax.data import pipeline, qa_shards
 from alfsum_jax.models import registry, t5
 
 
@@ -129,6 +129,7 @@ def _model_and_data(c: _Checks) -> None:
     c.one_of("data.source_view", pipeline.SOURCE_VIEWS, allow_empty=True)
   if fam is None:
     return
+  _task(c, fam)
   if fam.reads_frames:
     c.buckets("data.frame_buckets")
     c.int_at_least("data.feature_channels", 1)
@@ -136,6 +137,30 @@ def _model_and_data(c: _Checks) -> None:
     _t5_block(c)
   if fam.name != "t5":
     _rnn_block(c, fam)
+
+
+def _task(c: _Checks, fam: registry.Family) -> None:
+  """A QA / joint task's prompt is text: the model must read text, and 'none' needs frames."""
+  task, view = c.get("data.task"), c.get("data.source_view")
+  view = "" if view is _MISSING else view
+  if task not in (_MISSING, "summary") and not fam.reads_text:
+    c.bad(
+      "data.task", task, f"the question is text, and model {fam.name!r} reads frames only: use "
+      "model.name 'multimodal' or 't5_multimodal' (frames + the question: "
+      "configs/frames.py:model=multimodal,task=qa)",
+    )  # fmt: skip
+  elif task not in (_MISSING, "summary") and fam.text_optional and not view:
+    c.bad(
+      "data.source_view", view, f"model {fam.name!r} reads no text without a source view, but "
+      f"data.task={task!r} asks a question: set it to '{qa_shards.NO_CONTEXT}' (the question "
+      "alone) or a context view such as 'pddl'",
+    )  # fmt: skip
+  if view == qa_shards.NO_CONTEXT and not fam.reads_frames:
+    c.bad(
+      "data.source_view", view, f"the prompt without a text context is for models that read "
+      f"frames; model {fam.name!r} would see no trajectory: give it a context view "
+      f"({', '.join(qa_shards.TEXT_CONTEXT_VIEWS)})",
+    )  # fmt: skip
 
 
 def _t5_block(c: _Checks) -> None:

@@ -221,6 +221,52 @@ def apply_smoke(c: ml_collections.ConfigDict) -> None:
   c.decode.max_len = 24
 
 
+QA_TASKS = ("qa", "joint")  # data.task of a run that answers questions (data.qa_shards)
+
+
+def qa_words(qa_dir: str) -> str:
+  """The tokenizer spec of the QA word vocabulary (``words:qa``) that ``qa_shards`` wrote in
+  ``qa_dir`` (''/the data_dir: ``words:qa`` itself)."""
+  return os.path.join(qa_dir, "tokenizers", "words_qa.json") if qa_dir else "words:qa"
+
+
+def qa_source_buckets(view: str) -> tuple[int, ...]:
+  """Source lengths of a QA / joint prompt: the question (about 10-30 tokens) before the context
+  view (``none``: no context)."""
+  if view == "none":
+    return (32, 64)
+  return (192, 320, 576, 832) if view in ("actions", "actions_compact") else (64, 128, 192)
+
+
+def set_qa_task(
+  c: ml_collections.ConfigDict, task: str, qa_dir: str, summary_repeat: int, where: str
+) -> None:
+  """Makes ``c`` train a QA / joint task (``data.qa_shards``): its data fields and targets.
+
+  ``where`` names the config file in the error of an unknown task.
+  """
+  if task not in QA_TASKS:
+    raise ValueError(f"{where}: task={task!r}, expected 'qa' or 'joint'")
+  c.data.task = task
+  c.data.qa_dir = qa_dir
+  c.data.summary_repeat = summary_repeat
+  c.data.target_view = "answer"
+  c.data.target_buckets = (8, 16, 32) if task == "qa" else (16, 32, 48)
+
+
+def set_qa_evals(c: ml_collections.ConfigDict, smoke: bool) -> None:
+  """The evals of a QA / joint run (after :func:`apply_smoke`): ``qa``: valid_seen scored per
+  question type (``qa/*``); ``joint``: that as ``valid_seen_qa`` and the summarize prompt's
+  summaries as ``valid_seen_summary``."""
+  eval_qa = dict(split="valid_seen", dedup=True, max_examples=16 if smoke else 0, task="qa")
+  if c.data.task == "qa":
+    c.evals.valid_seen = eval_qa
+  else:
+    del c.evals["valid_seen"]
+    c.evals.valid_seen_qa = eval_qa
+    c.evals.valid_seen_summary = dict(eval_qa, task="summarize")
+
+
 def hub_offline() -> bool:
   """Whether ``HF_HUB_OFFLINE`` is set, read now and with huggingface_hub's true words."""
   return os.environ.get("HF_HUB_OFFLINE", "0").lower() in ("1", "true", "yes", "on")

@@ -37,28 +37,14 @@ def get_config(arg=None):
     qa_dir="",
     summary_repeat=1,
   )
-  if a.task not in ("qa", "joint"):
-    raise ValueError(f"configs/qa.py: task={a.task!r}, expected 'qa' or 'joint'")
   t5_arg = f"input={a.input},target=summary,data_dir={a.data_dir}"
   for key in ("size", "init_from", "tokenizer"):
     if a[key]:
       t5_arg += f",{key}={a[key]}"
   c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
-  c.data.task = a.task
-  c.data.qa_dir = a.qa_dir
-  c.data.summary_repeat = a.summary_repeat
-  c.data.target_view = "answer"
-  long_input = c.data.source_view in ("actions", "actions_compact")
-  # the question (about 10-30 tokens) comes before the context
-  c.data.source_buckets = (192, 320, 576, 832) if long_input else (64, 128, 192)
-  c.data.target_buckets = (8, 16, 32) if a.task == "qa" else (16, 32, 48)
+  config_lib.set_qa_task(c, a.task, a.qa_dir, a.summary_repeat, "configs/qa.py")
+  c.data.source_buckets = config_lib.qa_source_buckets(c.data.source_view)
   if a.smoke:
     config_lib.apply_smoke(c)
-  eval_qa = dict(split="valid_seen", dedup=True, max_examples=16 if a.smoke else 0, task="qa")
-  if a.task == "qa":
-    c.evals.valid_seen = eval_qa
-  else:
-    del c.evals["valid_seen"]
-    c.evals.valid_seen_qa = eval_qa
-    c.evals.valid_seen_summary = dict(eval_qa, task="summarize")
+  config_lib.set_qa_evals(c, a.smoke)
   return c

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from alfsum_jax import config_lib
+from alfsum_jax import config_checks, config_lib
 from alfsum_jax.data import pipeline, qa, qa_shards, shards, tokenizers
 
 
@@ -189,3 +189,47 @@ def test_the_prompt_alone_for_frames_models(qa_data, synthetic_data):
     pipeline.PipelineSpec("none", "summary", **frames_spec)
   with pytest.raises(ValueError, match="the prompt is text, but source_view is None"):
     pipeline.PipelineSpec(None, "answer", task="qa", **frames_spec)
+
+
+def test_frames_qa_configs(tmp_path):
+  c = config_lib.load_config_file("configs/frames.py:task=qa")
+  assert (c.model.name, c.data.source_view, c.data.task) == ("multimodal", "none", "qa")
+  assert c.data.source_tokenizer == c.data.target_tokenizer == "words:qa"
+  assert c.data.target_view == "answer" and c.evals.valid_seen.task == "qa"
+  qa_dir = str(tmp_path / "qa")
+  c = config_lib.load_config_file(
+    f"configs/frames.py:model=t5_multimodal,input=pddl,task=joint,qa_dir={qa_dir}"
+  )
+  assert (c.model.name, c.data.source_view, c.data.qa_dir) == ("t5_multimodal", "pddl", qa_dir)
+  assert c.data.source_tokenizer == "spm" and set(c.evals) == {
+    "valid_seen_qa",
+    "valid_seen_summary",
+  }
+  c = config_lib.load_config_file(f"configs/frames.py:input=actions,task=qa,qa_dir={qa_dir}")
+  assert c.data.source_tokenizer == os.path.join(qa_dir, "tokenizers", qa_shards.QA_WORDS)
+  assert c.data.source_buckets[-1] == 832
+  with pytest.raises(ValueError, match="model=rnn_frames reads frames only: use model=multimodal"):
+    config_lib.load_config_file("configs/frames.py:model=rnn_frames,task=qa")
+  with pytest.raises(ValueError, match="the target is the answer"):
+    config_lib.load_config_file("configs/frames.py:task=qa,target=pddl")
+  with pytest.raises(ValueError, match="task='quiz', expected 'summary' or one of"):
+    config_lib.load_config_file("configs/frames.py:task=quiz")
+  # configs edited by hand: each problem named by its key
+  bad = config_lib.load_config_file("configs/frames.py:task=qa")
+  bad.model.name = "rnn_frames"
+  with pytest.raises(
+    config_checks.ConfigError, match="config.data.task='qa': .* reads frames only"
+  ):
+    config_checks.validate_config(bad, device_count=1, process_count=1)
+  bad = config_lib.load_config_file("configs/frames.py:model=t5_multimodal,task=qa")
+  bad.data.source_view = ""
+  with pytest.raises(
+    config_checks.ConfigError, match="config.data.source_view='': .* set it to 'none'"
+  ):
+    config_checks.validate_config(bad, device_count=1, process_count=1)
+  bad = config_lib.load_config_file("configs/qa.py:task=qa")
+  bad.data.source_view = "none"
+  with pytest.raises(
+    config_checks.ConfigError, match="config.data.source_view='none': .* would see no"
+  ):
+    config_checks.validate_config(bad, device_count=1, process_count=1)
