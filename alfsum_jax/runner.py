@@ -123,7 +123,9 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
     [row] = rows
     if row.get("rejected"):
       raise ValueError(f"{row['id']}: {row['rejected']}")
-    print(f"input ({exp.spec.source_view}): {row['input']}\n{target}: {row[target]}")
+    # a joint run asked no question summarises: say so rather than "answer"
+    label = "summary" if target == "answer" and not config.get("question", "") else target
+    print(f"input ({exp.spec.source_view}): {row['input']}\n{label}: {row[target]}")
     if row["truncated"]:
       print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
     return {"input": row["input"], target: row[target], "num_tokens": row["num_tokens"],

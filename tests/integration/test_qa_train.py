@@ -65,8 +65,10 @@ def test_predict_answers_a_question_about_a_trajectory(trained, synthetic_data, 
   assert isinstance(result["answer"], str) and f"answer: {result['answer']}" in printed
   if task == "joint":  # no question: the summarize prompt
     config.question = ""
+    capsys.readouterr()
     result = runner.run_predict(config, workdir)
     assert result["input"].startswith("summarize: GotoLocation")
+    assert f"\nsummary: {result['answer']}" in capsys.readouterr().out
   else:
     config.question = ""
     with pytest.raises(ValueError, match="set --config.question"):
