@@ -87,11 +87,20 @@ def biggest_array_file(step_dir) -> str:
   return max(glob.glob(f"{step_dir}/state/ocdbt.process_0/d/*"), key=os.path.getsize)
 
 
-def params_file(workdir, step: int) -> str:
-  """A data file that holds params (the OCDBT tree maps every array to its files)."""
-  where = checkpointing._check_files(str(workdir / "checkpoints" / str(step)))
-  files = sorted({f for name, fs in where.items() if name.startswith("params.") for f in fs})
-  return str(workdir / files[0])
+def rot_array(step_dir, prefix: str = "") -> None:
+  """64 bytes of bit rot inside the bytes of the largest array named ``prefix...`` (the OCDBT
+  tree says where; the arrays' order in a data file changes from run to run)."""
+  state_dir = os.path.join(str(step_dir), "state")
+  refs = checkpointing._ocdbt_files(state_dir)
+  rel, offset, length = max(
+    (ref for name, entries in refs.items() if name and name.startswith(prefix) for ref in entries),
+    key=lambda ref: ref[2],
+  )
+  with open(os.path.join(state_dir, rel), "r+b") as f:
+    f.seek(offset + length // 2)
+    chunk = f.read(64)
+    f.seek(offset + length // 2)
+    f.write(bytes(b ^ 0x5A for b in chunk))
 
 
 def bit_rot(path, count: int = 64) -> None:
@@ -128,7 +137,7 @@ def assert_bitwise_equal(a, b, what: str) -> None:
 # report names: the file, then the reason)
 DAMAGES = {
   "bit rot in an array file (64 bytes, same size)": (
-    lambda d: bit_rot(biggest_array_file(d)), 6, ("state/ocdbt.process_0/d/", "(corrupted)")),
+    rot_array, 6, ("state/ocdbt.process_0/d/", "(corrupted)")),
   "truncated array file": (
     lambda d: truncate(biggest_array_file(d)), 6, ("state/ocdbt.process_0/d/", ": truncated to ")),
   "missing array file": (
@@ -210,7 +219,7 @@ def test_a_checkpoint_without_checksums_is_restored_with_a_warning(trained, tmp_
 
 def test_an_explicit_step_that_fails_is_an_error_not_a_fallback(trained, tmp_path):
   workdir = copy_run(trained, tmp_path)
-  bit_rot(biggest_array_file(workdir / "checkpoints" / "8"))
+  rot_array(workdir / "checkpoints" / "8")
   with pytest.raises(checkpointing.CheckpointError, match=r"\(corrupted\)"):
     restore(trained, workdir, step=8)
 
@@ -235,7 +244,7 @@ def test_resume_over_a_bit_rotted_newest_checkpoint_is_bitwise_the_uninterrupted
   (orbax would never save a step below it), and ends at 8 exactly as the uninterrupted run."""
   workdir = copy_run(trained, tmp_path)
   shutil.rmtree(workdir / "checkpoints" / "8")
-  bit_rot(biggest_array_file(workdir / "checkpoints" / "6"))
+  rot_array(workdir / "checkpoints" / "6")
   capsys.readouterr()
   out = _train(trained["config"], workdir)
   err = capsys.readouterr().err
@@ -264,7 +273,7 @@ def test_the_nan_guard_names_only_a_checkpoint_that_verifies(trained, tmp_path):
   def rot_then_poison(local, mesh):
     calls[0] += 1
     if calls[0] == 7:
-      bit_rot(biggest_array_file(workdir / "checkpoints" / "6"))
+      rot_array(workdir / "checkpoints" / "6")
       local = dict(local, decoder_loss_weights=np.full_like(local["decoder_loss_weights"], np.nan))
     return handed_over(local, mesh)
 
@@ -292,7 +301,7 @@ def test_a_run_whose_every_checkpoint_is_damaged_is_refused(trained, tmp_path, c
 
 def test_init_from_and_inference_fall_back_to_the_newest_good_checkpoint(trained, tmp_path, capsys):
   workdir = copy_run(trained, tmp_path)
-  bit_rot(params_file(workdir, 8))
+  rot_array(workdir / "checkpoints" / "8", "params.")
   before = tree_listing(workdir)
   capsys.readouterr()
   params = checkpointing.restore_params(str(workdir), trained["target"].params)
