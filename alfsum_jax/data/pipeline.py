@@ -258,7 +258,7 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
     return shards.open_split(data_dir, split, fields)
   repeat = spec.summary_repeat if split == "train" else 1
   extra = _FRAME_FIELDS if spec.frame_buckets else ()
-  return qa_shards.task_source(
+  return qa_shards.TaskSource(
     data_dir, split, spec.task, spec.source_view, spec.qa_dir, repeat, extra
   )
 

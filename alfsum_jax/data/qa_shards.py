@@ -20,7 +20,7 @@ drops flagged ones. ``--alfred_root`` (the json_2.1.0 folder or archive) adds
 the scene's ``object_poses``, which ``was_there`` needs; without it that type is
 skipped (and the manifest says so).
 
-Task sources (:func:`task_source`) give the pipeline records whose
+Task sources (:class:`TaskSource`) give the pipeline records whose
 ``source_view`` key holds the model input and whose ``answer`` key the target:
 
 - ``qa``: ``"question: <question> context: <view>"`` -> the answer;
@@ -399,18 +399,6 @@ class TaskSource:
     context = question_source(question, self._context(s))
     return {**self._base(s), "type": kind, "question": question.encode("utf-8"),
             self.view: context.encode("utf-8"), "answer": answer}  # fmt: skip
-
-
-def task_source(
-  data_dir: str,
-  split: str,
-  task: str,
-  view: str,
-  qa_dir: str = "",
-  summary_repeat: int = 1,
-  fields: Sequence[str] = (),
-) -> TaskSource:
-  return TaskSource(data_dir, split, task, view, qa_dir, summary_repeat, fields)
 
 
 # ----------------------------------------------------------------------------- CLI

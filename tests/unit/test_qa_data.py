@@ -66,19 +66,19 @@ def test_task_sources_compose_prompts(qa_data, synthetic_data):
   data_dir = synthetic_data.data_dir
   summary = shards.open_split(data_dir, "valid_seen")
   questions = qa_shards.open_qa_split(qa_dir, "valid_seen")
-  source = qa_shards.task_source(data_dir, "valid_seen", "qa", "pddl", qa_dir)
+  source = qa_shards.TaskSource(data_dir, "valid_seen", "qa", "pddl", qa_dir)
   assert len(source) == len(questions)
   first = source[0]
   pddl = summary[questions[0]["source_index"]]["pddl"].decode()
   assert first["pddl"].decode() == f"question: {questions[0]['question']} context: {pddl}"
   assert first["answer"].decode() == questions[0]["answer"]
-  joint = qa_shards.task_source(data_dir, "valid_seen", "joint", "actions", qa_dir)
+  joint = qa_shards.TaskSource(data_dir, "valid_seen", "joint", "actions", qa_dir)
   assert len(joint) == len(summary) + len(questions)
   assert joint[0]["actions"].decode() == "summarize: " + summary[0]["actions"].decode()
   assert joint[0]["answer"] == summary[0]["summary"] and joint[0]["type"] == b"summary"
   assert joint[len(summary)]["actions"].decode().startswith("question: ")
   with pytest.raises(ValueError, match="a QA context is one of"):
-    qa_shards.task_source(data_dir, "valid_seen", "qa", "summary", qa_dir)
+    qa_shards.TaskSource(data_dir, "valid_seen", "qa", "summary", qa_dir)
 
 
 def test_pipeline_reads_a_task(qa_data, synthetic_data):
@@ -115,7 +115,7 @@ def test_joint_repeats_summaries_and_refuses_foreign_qa_shards(
   data_dir = synthetic_data.data_dir
   n_summary = len(shards.open_split(data_dir, "train", ("example_id",)))
   n_questions = len(qa_shards.open_qa_split(qa_dir, "train"))
-  joint = qa_shards.task_source(data_dir, "train", "joint", "pddl", qa_dir, summary_repeat=3)
+  joint = qa_shards.TaskSource(data_dir, "train", "joint", "pddl", qa_dir, summary_repeat=3)
   assert len(joint) == 3 * n_summary + n_questions
   assert joint[n_summary]["example_id"] == joint[0]["example_id"]  # the second pass
   assert joint[3 * n_summary]["type"] != b"summary"
@@ -123,7 +123,7 @@ def test_joint_repeats_summaries_and_refuses_foreign_qa_shards(
   shifted = [dict(records[0], source_index=records[0]["source_index"] + 1)] + records[1:]
   monkeypatch.setattr(qa_shards, "open_qa_split", lambda *a: shifted)
   with pytest.raises(ValueError, match="QA shards were built from other summary shards"):
-    qa_shards.task_source(data_dir, "train", "qa", "pddl", qa_dir)
+    qa_shards.TaskSource(data_dir, "train", "qa", "pddl", qa_dir)
 
 
 @pytest.mark.parametrize("arg", ["input=pddl,task=qa", "input=actions,task=joint,summary_repeat=4"])
@@ -170,14 +170,14 @@ def test_the_prompt_alone_for_frames_models(qa_data, synthetic_data):
   summary = shards.open_split(data_dir, "valid_seen")
   questions = qa_shards.open_qa_split(qa_dir, "valid_seen")
   fields = ("task", "num_low_actions")
-  joint = qa_shards.task_source(data_dir, "valid_seen", "joint", "none", qa_dir, fields=fields)
+  joint = qa_shards.TaskSource(data_dir, "valid_seen", "joint", "none", qa_dir, fields=fields)
   assert joint[0]["none"] == b"summarize:" and joint[0]["answer"] == summary[0]["summary"]
   first = joint[len(summary)]
   assert first["none"].decode() == f"question: {questions[0]['question']}"
   s = summary[questions[0]["source_index"]]
   assert (first["task"], first["num_low_actions"]) == (s["task"], s["num_low_actions"])
   assert (
-    "num_low_actions" not in qa_shards.task_source(data_dir, "valid_seen", "qa", "pddl", qa_dir)[0]
+    "num_low_actions" not in qa_shards.TaskSource(data_dir, "valid_seen", "qa", "pddl", qa_dir)[0]
   )
   frames_spec = dict(frame_buckets=(16, 32), target_buckets=(8, 16))
   spec = pipeline.PipelineSpec("none", "answer", task="qa", qa_dir=qa_dir, **frames_spec)
