@@ -188,6 +188,8 @@ def test_two_processes_train_exactly_as_one_process_with_two_devices(two_runs):
   assert eval_1 and set(eval_1) == set(eval_2)
   assert eval_2["eval/valid_seen/num_examples"] == 8
   for key, a in eval_1.items():
+    if key.endswith("_seconds_per_example"):  # wall time, not a result
+      continue
     assert abs(a - eval_2[key]) <= 1e-6 * max(1.0, abs(a)), (key, a, eval_2[key])
   print(f"\nlosses {losses}; max |difference| per metric: {worst}")
 
