@@ -203,7 +203,48 @@ def top_k_last(x_NxM: jax.Array, k: int, chunk: int = 256) -> tuple[jax.Array, j
   return values_Nxk, idx_Nxk.astype(jnp.int32)
 
 
-# ------------------------------------------------------------------------ greedy
+# ------------------------------------------------------------------- greedy and sampling
+
+
+def _token_loop(
+  step_fn: StepFn,
+  state: Any,
+  choose: Callable[[jax.Array, jax.Array], jax.Array],
+  *,
+  num_rows: int,
+  max_len: int,
+  eos_id: int,
+  start_id: int,
+  pad_id: int,
+  valid_N: jax.Array | None,
+  no_repeat_ngram: int,
+) -> jax.Array:
+  """One token per row and step, ``choose(logits_NxV, step)``, until every row has EOS -> tokens_NxT.
+
+  Repeated n-grams are banned before ``choose`` sees the logits; finished rows get ``pad_id``.
+  """
+  tokens_NxT = jnp.full((num_rows, max_len), pad_id, dtype=jnp.int32)
+  prev_N = jnp.full((num_rows,), start_id, dtype=jnp.int32)
+  finished_N = ~_valid_or_all(valid_N, num_rows)
+
+  def cond(carry):
+    step, _, _, finished_N, _ = carry
+    return (step < max_len) & ~jnp.all(finished_N)
+
+  def body(carry):
+    step, tokens_NxT, prev_N, finished_N, state = carry
+    logits_NxV, state = step_fn(prev_N, state, step)
+    if no_repeat_ngram:
+      banned_NxV = repeated_ngram_mask(tokens_NxT, step, no_repeat_ngram, logits_NxV.shape[-1])
+      logits_NxV = jnp.where(banned_NxV, NEG_INF, logits_NxV)
+    next_N = choose(logits_NxV, step).astype(jnp.int32)
+    next_N = jnp.where(finished_N, pad_id, next_N)
+    tokens_NxT = tokens_NxT.at[:, step].set(next_N)
+    finished_N = finished_N | (next_N == eos_id)
+    return step + 1, tokens_NxT, next_N, finished_N, state
+
+  carry = (jnp.int32(0), tokens_NxT, prev_N, finished_N, state)
+  return jax.lax.while_loop(cond, body, carry)[1]
 
 
 def greedy_decode(
@@ -220,31 +261,11 @@ def greedy_decode(
   argmax: Callable[[jax.Array], jax.Array] = argmax_last,
 ) -> jax.Array:
   """Argmax decoding; returns tokens_BxT (int32, T = max_len)."""
-  tokens_BxT = jnp.full((batch_size, max_len), pad_id, dtype=jnp.int32)
-  prev_B = jnp.full((batch_size,), start_id, dtype=jnp.int32)
-  finished_B = ~_valid_or_all(valid_B, batch_size)
-
-  def cond(carry):
-    step, _, _, finished_B, _ = carry
-    return (step < max_len) & ~jnp.all(finished_B)
-
-  def body(carry):
-    step, tokens_BxT, prev_B, finished_B, state = carry
-    logits_BxV, state = step_fn(prev_B, state, step)
-    if no_repeat_ngram:
-      banned_BxV = repeated_ngram_mask(tokens_BxT, step, no_repeat_ngram, logits_BxV.shape[-1])
-      logits_BxV = jnp.where(banned_BxV, NEG_INF, logits_BxV)
-    next_B = argmax(logits_BxV).astype(jnp.int32)
-    next_B = jnp.where(finished_B, pad_id, next_B)
-    tokens_BxT = tokens_BxT.at[:, step].set(next_B)
-    finished_B = finished_B | (next_B == eos_id)
-    return step + 1, tokens_BxT, next_B, finished_B, state
-
-  carry = (jnp.int32(0), tokens_BxT, prev_B, finished_B, state)
-  return jax.lax.while_loop(cond, body, carry)[1]
-
-
-# ---------------------------------------------------------------------- sampling
+  return _token_loop(
+    step_fn, state, lambda logits_BxV, _: argmax(logits_BxV), num_rows=batch_size,
+    max_len=max_len, eos_id=eos_id, start_id=start_id, pad_id=pad_id, valid_N=valid_B,
+    no_repeat_ngram=no_repeat_ngram,
+  )  # fmt: skip
 
 
 def sample_decode(
@@ -266,37 +287,22 @@ def sample_decode(
   ``epsilon > 0`` truncates: a token whose probability is below it is never
   drawn (the most likely token stays allowed, so no row is left without one).
   """
-  num_rows = keys_N.shape[0]
-  tokens_NxT = jnp.full((num_rows, max_len), pad_id, dtype=jnp.int32)
-  prev_N = jnp.full((num_rows,), start_id, dtype=jnp.int32)
-  finished_N = ~_valid_or_all(valid_N, num_rows)
   draw = jax.vmap(jax.random.categorical)
   fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
 
-  def cond(carry):
-    step, _, _, finished_N, _ = carry
-    return (step < max_len) & ~jnp.all(finished_N)
-
-  def body(carry):
-    step, tokens_NxT, prev_N, finished_N, state = carry
-    logits_NxV, state = step_fn(prev_N, state, step)
+  def choose(logits_NxV, step):
     logits_NxV = logits_NxV.astype(jnp.float32) / temperature
-    if no_repeat_ngram:
-      banned = repeated_ngram_mask(tokens_NxT, step, no_repeat_ngram, logits_NxV.shape[-1])
-      logits_NxV = jnp.where(banned, NEG_INF, logits_NxV)
     if epsilon > 0.0:
       logp_NxV = jax.nn.log_softmax(logits_NxV, axis=-1)
       best_NxV = logits_NxV >= jnp.max(logits_NxV, axis=-1, keepdims=True)
       keep_NxV = (logp_NxV >= jnp.log(epsilon)) | best_NxV
       logits_NxV = jnp.where(keep_NxV, logits_NxV, NEG_INF)
-    next_N = draw(fold(keys_N, step), logits_NxV).astype(jnp.int32)
-    next_N = jnp.where(finished_N, pad_id, next_N)
-    tokens_NxT = tokens_NxT.at[:, step].set(next_N)
-    finished_N = finished_N | (next_N == eos_id)
-    return step + 1, tokens_NxT, next_N, finished_N, state
+    return draw(fold(keys_N, step), logits_NxV)
 
-  carry = (jnp.int32(0), tokens_NxT, prev_N, finished_N, state)
-  return jax.lax.while_loop(cond, body, carry)[1]
+  return _token_loop(
+    step_fn, state, choose, num_rows=keys_N.shape[0], max_len=max_len, eos_id=eos_id,
+    start_id=start_id, pad_id=pad_id, valid_N=valid_N, no_repeat_ngram=no_repeat_ngram,
+  )  # fmt: skip
 
 
 def row_fingerprints(batch: Mapping[str, Any]) -> jax.Array:
