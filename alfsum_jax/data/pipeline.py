@@ -554,15 +554,12 @@ def truncation_stats(
   """
   records = open_records(data_dir, split, spec, _fields(spec))
   source = _in_memory(records) if spec.task == "summary" else records
-  if split == "train":
-    indices = list(range(len(source)))
-  else:
-    dedup = spec.dedup_eval if dedup is None else dedup
-    indices = eval_indices(source, dedup)
-  indices = _with_frames(data_dir, split, spec, source, indices)
-  counter = TruncationCounter(split, spec)
+  dedup = spec.dedup_eval if dedup is None else dedup
+  indices = _with_frames(
+    data_dir, split, spec, source, eval_indices(source, dedup and split != "train")
+  )  # the rows eval_dataset reads (train: every row)
   tokenize = Tokenize(spec, source_tok, target_tok)
-  stats = counter.stats
+  stats = TruncationCounter(split, spec).stats
   for index in indices:
     t = tokenize.map((index, source[index]))
     stats.examples += 1
