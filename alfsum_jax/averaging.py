@@ -19,10 +19,11 @@ import jax.numpy as jnp
 from alfsum_jax import checkpointing
 
 
-def newest_steps(workdir: str, count: int) -> list[int]:
-  """The newest ``count`` complete checkpoint steps, oldest first; all of them must exist."""
+def newest_steps(workdir: str, count: int, up_to: int | None = None) -> list[int]:
+  """The newest ``count`` complete checkpoint steps (at most ``up_to``), oldest first; all of
+  them must exist."""
   manager = checkpointing.make_manager(workdir, async_save=False, create=False)
-  steps = sorted(manager.all_steps())
+  steps = sorted(s for s in manager.all_steps() if up_to is None or s <= up_to)
   if count > len(steps):
     raise checkpointing.CheckpointError(
       f"{workdir}: average_checkpoints={count} but the run kept {len(steps)} checkpoint(s) "
@@ -47,8 +48,11 @@ def mean_params(trees: list[Any]) -> Any:
   return jax.tree.map(mean, *trees)
 
 
-def average_newest(workdir: str, abstract_params: Any, count: int) -> tuple[Any, list[int]]:
-  """``(params, steps)``: the mean params of the newest ``count`` checkpoints of ``workdir``."""
-  steps = newest_steps(workdir, count)
-  trees = [checkpointing.restore_params(workdir, abstract_params, step) for step in steps]
-  return mean_params(trees), steps
+def average_newest(
+  workdir: str, abstract_params: Any, count: int, newest_step: int, newest_params: Any
+) -> tuple[Any, list[int]]:
+  """``(params, steps)``: the mean params of ``newest_step`` (its ``newest_params``, already
+  restored) and the ``count - 1`` checkpoints of ``workdir`` before it."""
+  steps = newest_steps(workdir, count, up_to=newest_step)
+  older = [checkpointing.restore_params(workdir, abstract_params, step) for step in steps[:-1]]
+  return mean_params([*older, newest_params]), steps

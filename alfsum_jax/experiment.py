@@ -373,7 +373,9 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
   count = config.get("average_checkpoints", 0)
   if count > 1 and step is None:
     abstract_params = checkpointing.abstract_like(abstract.params, shardings.params)
-    params, steps = averaging.average_newest(workdir, abstract_params, count)
+    params, steps = averaging.average_newest(
+      workdir, abstract_params, count, restored_step, state.params
+    )
     print(f"{workdir}: parameters averaged over checkpoints {steps}", flush=True)
     variables = {**variables, "params": params}
   return exp, variables, restored_step
