@@ -18,7 +18,8 @@ import jax
 import ml_collections
 
 from alfsum_jax import backends, optim, sharding
-from alfsum_jax.data import pipeline, qa_shards
+from alfsum_jax.data import mixture, pipeline, qa_shards
+from alfsum_jax.data.pretrain import PRETRAIN_VIEWS, SPAN_CORRUPTION, TEXT_VIEW
 from alfsum_jax.models import registry, t5
 
 
@@ -155,12 +156,56 @@ def _task(c: _Checks, fam: registry.Family) -> None:
       f"data.task={task!r} asks a question: set it to '{qa_shards.NO_CONTEXT}' (the question "
       "alone) or a context view such as 'pddl'",
     )  # fmt: skip
+  if task == SPAN_CORRUPTION:
+    _span_corruption(c, fam)
+  if task == mixture.MIXTURE:
+    _mixture(c)
   if view == qa_shards.NO_CONTEXT and not fam.reads_frames:
     c.bad(
       "data.source_view", view, f"the prompt without a text context is for models that read "
       f"frames; model {fam.name!r} would see no trajectory: give it a context view "
       f"({', '.join(qa_shards.TEXT_CONTEXT_VIEWS)})",
     )  # fmt: skip
+
+
+def _span_corruption(c: _Checks, fam: registry.Family) -> None:
+  """Pretraining (data.pretrain): a T5 on texts only, no eval (its targets are dropped spans)."""
+  if fam.name != "t5":
+    c.bad("model.name", fam.name, f"data.task={SPAN_CORRUPTION!r} pretrains a text T5: use 't5'")
+  for key in ("data.source_view", "data.target_view"):
+    if c.get(key) != TEXT_VIEW:
+      c.bad(key, c.get(key), f"data.task={SPAN_CORRUPTION!r} reads and writes {TEXT_VIEW!r}")
+  evals = c.get("evals")
+  if evals not in (_MISSING, None) and len(evals):
+    c.bad(
+      "evals", sorted(evals), f"data.task={SPAN_CORRUPTION!r} has no references to score "
+      "against: set --config.evals to an empty dict (configs/pretrain.py does)",
+    )  # fmt: skip
+  c.number_in("data.noise_density", 0, 1, low_open=True)
+  if c.get("data.mean_span") is not _MISSING:
+    c.number_in("data.mean_span", 1, 1000)
+  views = c.get("data.pretrain_views")
+  if views is not _MISSING and (
+    not views or any(v not in PRETRAIN_VIEWS for v in views) or len(set(views)) != len(views)
+  ):
+    c.bad("data.pretrain_views", views, f"distinct views among {PRETRAIN_VIEWS}")
+
+
+def _mixture(c: _Checks) -> None:
+  """Multi-task (data.mixture): valid rows and repeats; every eval scores one of the rows."""
+  rows, repeats = c.get("data.mixture_rows"), c.get("data.mixture_repeats")
+  try:
+    mixture.check_rows(rows, repeats)
+  except (TypeError, ValueError) as e:
+    c.bad("data.mixture_rows", rows, str(e))
+    rows = ()
+  evals = c.get("evals")
+  for name, ecfg in ({} if evals in (_MISSING, None) else evals).items():
+    if ecfg.get("row") not in rows:
+      c.bad(
+        f"evals.{name}.row", ecfg.get("row"), f"a multi-task model is scored one row at a "
+        f"time: one of {tuple(rows)}",
+      )  # fmt: skip
 
 
 def _t5_block(c: _Checks) -> None:

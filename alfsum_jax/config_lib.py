@@ -192,6 +192,7 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval_split = "valid_seen"
   c.eval_dedup = True
   c.eval_task = ""  # a QA / joint run (configs/qa.py): 'qa' or 'summarize' ('' = its own task)
+  c.eval_row = ""  # a multi-task run (configs/multitask.py): the row --mode=eval scores
   c.predict_input = ""
   c.predict_output = ""  # several inputs: the JSONL to write ('' = workdir/predict/...)
   c.question = ""  # a QA / joint run (configs/qa.py): the question asked of predict_input

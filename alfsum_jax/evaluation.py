@@ -23,7 +23,7 @@ import tqdm
 
 from alfsum_jax import decoding, metrics, qa_metrics, sharding, steps
 from alfsum_jax.contract import model_inputs
-from alfsum_jax.data import pipeline
+from alfsum_jax.data import mixture, pipeline, qa_shards
 from alfsum_jax.experiment import Experiment
 
 
@@ -67,15 +67,24 @@ class Evaluator:
     max_examples: int = 0,
     decode: decoding.DecodeSettings | None = None,
     task: str | None = None,
+    row: str | None = None,
   ) -> tuple[dict, list[dict]]:
     """``(metrics, rows)``: rows hold id, input, reference and prediction per example.
 
     ``variables``: ``{'params': ..., **model_state}`` (``TrainState.variables``);
     ``decode``: the experiment's settings unless given; ``task``: another task of the
-    experiment's data (a joint model on ``summarize`` or ``qa``; ``data.qa_shards``).
+    experiment's data (a joint model on ``summarize`` or ``qa``; ``data.qa_shards``);
+    ``row``: the one row of a multi-task model to score (``data.mixture``).
     """
     exp = self.exp
     spec = dataclasses.replace(exp.spec, task=task) if task else exp.spec
+    if spec.task == mixture.MIXTURE:
+      if row not in spec.mixture_rows:
+        raise ValueError(
+          f"eval {split}: a multi-task model is scored one row at a time: set the eval's row to "
+          f"one of {spec.mixture_rows} (got {row!r})"
+        )
+      spec = dataclasses.replace(spec, mixture_rows=(row,), mixture_repeats=(1,))
     settings = decode or exp.decode
     data_dir = exp.config.data.data_dir
     ds = pipeline.eval_dataset(
@@ -123,7 +132,7 @@ class Evaluator:
           "reference": text(record[exp.spec.target_view]),
           "prediction": exp.target_tok.decode(predicted[index]),
           **({"type": text(record["type"]), "question": text(record["question"])}
-             if spec.task != "summary" else {}),
+             if spec.task in qa_shards.TASKS[1:] else {}),
         }
       )  # fmt: skip
     seconds = time.perf_counter() - start
@@ -167,6 +176,7 @@ class Evaluator:
         max_examples=ecfg.max_examples,
         decode=settings,
         task=ecfg.get("task"),
+        row=ecfg.get("row"),
       )
       writer.write_scalars(step, result, prefix=f"eval/{name}/")
       writer.write_samples(step, name, rows[: config.num_samples_logged])

@@ -24,13 +24,14 @@ from alfsum_jax import (
   backends,
   checkpointing,
   config_lib,
+  contract,
   decoding,
   optim,
   sharding,
   steps,
 )
 from alfsum_jax.config_checks import ConfigError, validate_config
-from alfsum_jax.data import frames, pipeline, tokenizers
+from alfsum_jax.data import frames, mixture, pipeline, tokenizers
 from alfsum_jax.models import registry, t5, t5_hf
 
 
@@ -166,6 +167,18 @@ def _vocab_sizes(config, family, load_tokenizers: bool, pretrained):
   )
 
 
+def _check_prefixes(tok, spec: str) -> None:
+  """A multi-task prefix read as unknown words would not tell the rows apart."""
+  for target, prefix in mixture.PREFIXES.items():
+    ids = tok.encode(prefix)
+    if not ids or contract.UNK_ID in ids:
+      raise ConfigError(
+        f"data.source_tokenizer={spec!r} reads the {target} prefix {prefix!r} as "
+        f"{ids} (unknown words, id {contract.UNK_ID}): use a vocabulary built on ALFRED's "
+        "text (words:all) or a SentencePiece model"
+      )
+
+
 def build(
   config: ml_collections.ConfigDict,
   *,
@@ -234,7 +247,14 @@ def build(
     task=data.get("task", "summary"),
     qa_dir=data.get("qa_dir", ""),
     summary_repeat=data.get("summary_repeat", 1),
+    pretrain_views=tuple(data.get("pretrain_views", pipeline.PipelineSpec.pretrain_views)),
+    noise_density=data.get("noise_density", pipeline.PipelineSpec.noise_density),
+    mean_span=data.get("mean_span", pipeline.PipelineSpec.mean_span),
+    mixture_rows=tuple(data.get("mixture_rows", ())),
+    mixture_repeats=tuple(data.get("mixture_repeats", ())),
   )
+  if spec.task == mixture.MIXTURE and source_tok is not None:
+    _check_prefixes(source_tok, data.source_tokenizer)
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp, devices)
   decode = decoding.DecodeSettings.from_config(config.decode, spec.target_buckets, kernels)
   return Experiment(

@@ -127,6 +127,27 @@ def _last_metrics(workdir: str) -> tuple[str, dict] | None:
 
 def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_class: str) -> str:
   data = config.data
+  task = data.get("task", "summary")
+  if task == "span_corruption":  # data.pretrain
+    what = (
+      "A T5 pretrained with alfsum_jax by span corruption on the distinct texts of ALFRED's "
+      f"train split ({', '.join(data.pretrain_views)}): it fills dropped spans, each marked by "
+      "the unknown-word id. Fine-tune it with `--config.init_from=<this folder>` "
+      "(configs/pretrain.py)."
+    )
+  elif task == "mixture":  # data.mixture
+    what = (
+      "A T5 trained with alfsum_jax on several rows at once "
+      f"({', '.join(data.mixture_rows)}) of the ALFRED dataset: the input is the row's view "
+      "after a prefix naming the target (`what did you do` for a summary, `what did you do "
+      "step by step` for instructions)."
+    )
+  else:
+    what = (
+      f"A T5 trained with alfsum_jax to turn a robot's `{data.source_view}` record into its "
+      f"`{data.target_view}`, on the ALFRED dataset (train split; the paper: *Summarizing a "
+      "virtual robot's past actions in natural language*)."
+    )
   lines = [
     "---",
     "library_name: transformers",
@@ -136,12 +157,12 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
     "",
     f"# {os.path.basename(os.path.abspath(workdir))}",
     "",
-    f"A T5 trained with alfsum_jax to turn a robot's `{data.source_view}` record into its "
-    f"`{data.target_view}`, on the ALFRED dataset (train split; the paper: *Summarizing a "
-    "virtual robot's past actions in natural language*).",
+    what,
     "",
     f"- checkpoint step {step}; tokenizer `{tok_class}` from `{data.source_tokenizer}`",
-    "- inputs as the project's views write them (no task prefix); outputs generated with "
+    "- inputs as the project's views write them"
+    + (" (no task prefix)" if task == "summary" else "")
+    + "; outputs generated with "
     "`generation_config.json` (the run's decode settings)",
     "",
     "```python",

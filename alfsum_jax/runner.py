@@ -56,11 +56,15 @@ def run_eval(
   dedup = config.eval_dedup if dedup is None else dedup
   exp, variables, step = experiment.load_for_inference(config, workdir)
   task = config.get("eval_task", "") or None  # a joint run: summarize or qa (configs/qa.py)
-  result, rows = evaluation.Evaluator(exp).evaluate(variables, split, dedup=dedup, task=task)
+  row = config.get("eval_row", "") or None  # a multi-task run: the row (configs/multitask.py)
+  result, rows = evaluation.Evaluator(exp).evaluate(
+    variables, split, dedup=dedup, task=task, row=row
+  )
   result["checkpoint_step"] = step
   averaged = config.get("average_checkpoints", 0)
   result["average_checkpoints"] = max(averaged, 1)
   name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
+  name += f"_{row.replace(':', '_to_')}" if row else ""
   tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "")
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(

@@ -41,7 +41,12 @@ import grain
 import numpy as np
 
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import frames, qa_shards, shards
+from alfsum_jax.data import frames, mixture, pretrain, qa_shards, shards
+
+# summary: the summary shards; summarize / qa / joint: data.qa_shards.TaskSource;
+# span_corruption: data.pretrain (self-supervised pretraining, source and target view 'text');
+# mixture: data.mixture (several Table 1 rows at once, views 'prompt' -> 'response')
+TASKS = qa_shards.TASKS + (pretrain.SPAN_CORRUPTION, mixture.MIXTURE)
 
 # "none": a QA / joint task's prompt without a text context (models that read frames beside it)
 SOURCE_VIEWS = (
@@ -51,9 +56,20 @@ SOURCE_VIEWS = (
   "summary",
   "instructions",
   qa_shards.NO_CONTEXT,
+  pretrain.TEXT_VIEW,
+  mixture.SOURCE_VIEW,
 )
 # "answer": the target of a QA / joint task's records (data.qa_shards.TaskSource)
-TARGET_VIEWS = ("summary", "instructions", "pddl", "actions", "actions_compact", "answer")
+TARGET_VIEWS = (
+  "summary",
+  "instructions",
+  "pddl",
+  "actions",
+  "actions_compact",
+  "answer",
+  pretrain.TEXT_VIEW,
+  mixture.TARGET_VIEW,
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,6 +95,15 @@ class PipelineSpec:
   task: str = "summary"
   qa_dir: str = ""  # where the QA shards are ('' = the data_dir)
   summary_repeat: int = 1  # joint: each summary record this many times per epoch
+  # span_corruption (data.pretrain): the views whose distinct texts are the corpus, the share of
+  # tokens dropped and the mean length of a dropped span
+  pretrain_views: tuple[str, ...] = pretrain.PRETRAIN_VIEWS
+  noise_density: float = 0.15
+  mean_span: float = 3.0
+  # mixture (data.mixture): the rows trained together and how many times each per epoch
+  # (an eval reads one row: Evaluator.evaluate(row=...))
+  mixture_rows: tuple[str, ...] = ()
+  mixture_repeats: tuple[int, ...] = ()
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -95,31 +120,45 @@ class PipelineSpec:
         raise ValueError(f"{name}: expected increasing lengths >= 2, got {buckets}")
     if self.length_grouping < 0:
       raise ValueError(f"length_grouping: expected >= 0 (0 = off), got {self.length_grouping}")
-    if self.task not in qa_shards.TASKS:
-      raise ValueError(f"task: expected one of {qa_shards.TASKS}, got {self.task!r}")
-    if self.task != "summary" and self.source_view is None:
+    if self.task not in TASKS:
+      raise ValueError(f"task: expected one of {TASKS}, got {self.task!r}")
+    text = pretrain.TEXT_VIEW
+    if (self.task == pretrain.SPAN_CORRUPTION) != (self.source_view == text == self.target_view):
+      raise ValueError(
+        f"task {pretrain.SPAN_CORRUPTION!r} and source_view = target_view = {text!r} go "
+        f"together (a text is its own corrupted input and target), got task {self.task!r}, "
+        f"views {self.source_view!r} -> {self.target_view!r}"
+      )
+    views = (mixture.SOURCE_VIEW, mixture.TARGET_VIEW)
+    if (self.task == mixture.MIXTURE) != ((self.source_view, self.target_view) == views):
+      raise ValueError(
+        f"task {mixture.MIXTURE!r} and views {views[0]!r} -> {views[1]!r} go together, got "
+        f"task {self.task!r}, views {self.source_view!r} -> {self.target_view!r}"
+      )
+    if self.task == mixture.MIXTURE:
+      mixture.check_rows(self.mixture_rows, self.mixture_repeats)
+    qa_task = self.task in qa_shards.TASKS[1:]
+    if qa_task and self.source_view is None:
       raise ValueError(
         f"task {self.task!r}: the prompt is text, but source_view is None (frames only): a "
         "model that reads frames and text takes it, with source_view 'none' for the prompt "
         "alone (configs/frames.py:model=multimodal,task=qa)"
       )
-    if self.task != "summary" and (
+    if qa_task and (
       self.target_view != "answer" or self.source_view not in qa_shards.CONTEXT_VIEWS
     ):
       raise ValueError(
         f"task {self.task!r}: expected target_view 'answer' and a source_view of "
         f"{qa_shards.CONTEXT_VIEWS}, got {self.target_view!r}, {self.source_view!r}"
       )
-    if self.source_view == qa_shards.NO_CONTEXT and (
-      self.task == "summary" or not self.frame_buckets
-    ):
+    if self.source_view == qa_shards.NO_CONTEXT and (not qa_task or not self.frame_buckets):
       raise ValueError(
         f"source_view {qa_shards.NO_CONTEXT!r} (a QA / joint prompt without a text context) "
         "needs frames and a task of "
         f"{qa_shards.TASKS[1:]}, got task {self.task!r}, frame_buckets {self.frame_buckets}: "
         "a text-only model would see no trajectory (give it a context view such as 'pddl')"
       )
-    if self.task == "summary" and self.target_view == "answer":
+    if not qa_task and self.target_view == "answer":
       raise ValueError("target_view 'answer' is the target of the summarize / qa / joint tasks")
     if self.read_threads < 0 or self.prefetch_batches < 0:
       raise ValueError(
@@ -165,15 +204,18 @@ class Tokenize(grain.transforms.Map):
     out = {"index": index}
     if self.spec.frame_buckets:
       out.update(task=record["task"], num_frames=int(record["num_low_actions"]) + 1)
-    target, out["target_truncated"] = with_eos(
-      self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1]
-    )
-    out["target"] = np.asarray(target, np.int32)
     if self.spec.source_view is not None:
       source, out["source_truncated"] = with_eos(
         self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1]
       )
       out["source"] = np.asarray(source, np.int32)
+    if self.spec.task == pretrain.SPAN_CORRUPTION:  # pretrain.SpanCorrupt makes the target
+      out.update(target=out["source"], target_truncated=False)
+      return out
+    target, out["target_truncated"] = with_eos(
+      self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1]
+    )
+    out["target"] = np.asarray(target, np.int32)
     return out
 
 
@@ -256,6 +298,11 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
   """The random-access records of a split: the summary shards, or a task's QA records."""
   if spec.task == "summary":
     return shards.open_split(data_dir, split, fields)
+  if spec.task == pretrain.SPAN_CORRUPTION:
+    return pretrain.TextSource(data_dir, split, spec.pretrain_views)
+  if spec.task == mixture.MIXTURE:
+    repeats = spec.mixture_repeats if split == "train" else None
+    return mixture.MixtureSource(data_dir, split, spec.mixture_rows, repeats)
   repeat = spec.summary_repeat if split == "train" else 1
   extra = _FRAME_FIELDS if spec.frame_buckets else ()
   return qa_shards.TaskSource(
@@ -403,6 +450,9 @@ def train_dataset(
   else:
     ds = grain.MapDataset.source(_Indexed(source, indices if spec.frame_buckets else None))
     ds = ds.shuffle(seed=seed).repeat().map(tokenize)
+  if spec.task == pretrain.SPAN_CORRUPTION:  # new spans at every position of the order
+    corrupt = pretrain.SpanCorrupt(spec.noise_density, spec.mean_span, spec.target_buckets[-1])
+    ds = ds.random_map(corrupt, seed=seed)
   ds = ds.batch(
     spec.batch_size, drop_remainder=True, batch_fn=PadBatch(spec, process_index, process_count)
   )

@@ -1,0 +1,63 @@
+r"""One T5 for the four Table 1 text rows at once, the row named by a task prefix (issue 18).
+
+    python -m alfsum_jax.main --workdir runs/multitask \
+      --config configs/multitask.py:size=cpu_small,tokenizer=words:all
+    # one row of it on any split by name
+    python -m alfsum_jax.main --mode=eval --workdir runs/multitask \
+      --config.eval_row=pddl:summary --config.eval_split=valid_seen
+
+``rows``: the rows trained together, joined by ``+`` (``data.mixture.ROWS``: ``pddl:summary``,
+``pddl:instructions``, ``actions_compact:summary``, ``actions_compact:instructions``);
+``repeats``: how many times each row's annotations are in an epoch, joined by ``+`` (the
+mixing rates; default each once). The input is the row's source view after a prefix that
+names the target (``data.mixture.PREFIXES``). Every row is evaluated on valid_seen (dedup) as
+its own ``evals.<row>`` entry, with the paper's metrics of that row. Every other argument is
+``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
+"""
+
+import os
+
+from alfsum_jax import config_lib
+
+
+def get_config(arg=None):
+  a = config_lib.parse_arg(
+    arg,
+    size="cpu_small",
+    smoke=False,
+    init_from="",
+    tokenizer="words:all",
+    data_dir="data/alfred",
+    rows="pddl:summary+pddl:instructions+actions_compact:summary+actions_compact:instructions",
+    repeats="",
+  )
+  t5_arg = f"input=pddl,target=summary,data_dir={a.data_dir},tokenizer={a.tokenizer}"
+  for key in ("size", "init_from"):
+    if a[key]:
+      t5_arg += f",{key}={a[key]}"
+  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  rows = tuple(a.rows.split("+"))
+  c.data.task = "mixture"
+  c.data.source_view, c.data.target_view = "prompt", "response"
+  c.data.mixture_rows = rows
+  c.data.mixture_repeats = (
+    tuple(int(r) for r in a.repeats.split("+")) if a.repeats else (1,) * len(rows)
+  )
+  # plans are short, compact actions up to ~200 words; summaries ~10 words, instructions ~80
+  c.data.source_buckets = (48, 96, 192)
+  c.data.target_buckets = (24, 96, 160)
+  if a.smoke:
+    config_lib.apply_smoke(c)
+  smoke_cap = 16 if a.smoke else 0
+  c.evals = {
+    row.replace(":", "_to_"): dict(
+      split="valid_seen",
+      dedup=True,
+      max_examples=smoke_cap,
+      row=row,
+      max_decode_len=40 if row.endswith(":summary") else 160,
+    )  # fmt: skip
+    for row in rows
+  }
+  c.eval_row = rows[0]
+  return c

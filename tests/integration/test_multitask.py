@@ -1,0 +1,58 @@
+"""A multi-task T5 (configs/multitask.py) trained on the four text rows and scored row by row."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+
+import pytest
+
+from alfsum_jax import config_lib, evaluation, experiment, runner, train
+from alfsum_jax.data import mixture, pipeline
+
+
+@pytest.fixture(scope="module")
+def multitask_run(synthetic_data, tmp_path_factory):
+  workdir = str(tmp_path_factory.mktemp("multitask"))
+  # the synthetic word vocabulary lacks the prefix words; its SentencePiece model spells them
+  c = config_lib.load_config_file(
+    f"configs/multitask.py:smoke,tokenizer=spm,data_dir={synthetic_data.data_dir},repeats=2+1+1+1"
+  )
+  c.progress_bar = False
+  c.decode.max_len = 24
+  for e in c.evals.values():
+    e.max_decode_len = 24
+  with contextlib.redirect_stdout(io.StringIO()):
+    result = train.train_and_evaluate(c, workdir)
+  return c, workdir, result
+
+
+def test_every_row_is_scored_on_its_own_references(multitask_run, synthetic_data):
+  c, workdir, result = multitask_run
+  assert sorted(result) == sorted(r.replace(":", "_to_") for r in mixture.ROWS)
+  for name, values in result.items():
+    assert values["num_examples"] == 16 and "paper/rougeL_f1" in values, name
+  exp, variables, _ = experiment.load_for_inference(c, workdir)
+  _, plain = pipeline.eval_records(synthetic_data.data_dir, "valid_seen", True)
+  for row in ("pddl:instructions", "actions_compact:summary"):
+    source, target = mixture.row_views(row)
+    _, rows = evaluation.Evaluator(exp).evaluate(variables, "valid_seen", max_examples=4, row=row)
+    for got, want in zip(rows, plain):
+      assert got["reference"] == want[target].decode()
+      assert got["input"] == mixture.prompt(target, want[source].decode())
+  with pytest.raises(ValueError, match="one row at a time"):
+    evaluation.Evaluator(exp).evaluate(variables, "valid_seen", max_examples=4)
+
+
+def test_eval_mode_scores_the_row_it_is_given(multitask_run):
+  c, workdir, _ = multitask_run
+  c = c.copy_and_resolve_references()
+  c.eval_row = "actions_compact:instructions"
+  with contextlib.redirect_stdout(io.StringIO()) as out:
+    result = runner.run_eval(c, workdir)
+  assert "valid_seen_dedup_actions_compact_to_instructions" in out.getvalue()
+  assert any(
+    "actions_compact_to_instructions" in f for f in os.listdir(os.path.join(workdir, "eval"))
+  )
+  assert result["num_examples"] > 0
