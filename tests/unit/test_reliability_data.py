@@ -1774,7 +1774,10 @@ def test_load_config_file_gives_what_config_gives_main(tmp_path, monkeypatch):
   assert config_lib.load_config_file("configs/t5.py").model.t5.size == "small"
   with pytest.raises(ValueError, match="smoke='ture'"):
     config_lib.load_config_file("configs/t5.py:smoke=ture")
-  with pytest.raises(FileNotFoundError, match="configs/nope.py.*shipped configs: frames, pipeline"):
+  with pytest.raises(
+    FileNotFoundError,
+    match="configs/nope.py.*shipped configs: frames, multitask, pipeline, pretrain",
+  ):
     config_lib.load_config_file("configs/nope.py:smoke")
   # a shipped config by name; another folder's t5.py is not the shipped one
   assert config_lib.load_config_file("t5:smoke").to_dict() == config.to_dict()
