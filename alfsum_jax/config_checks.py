@@ -18,8 +18,8 @@ import jax
 import ml_collections
 
 from alfsum_jax import backends, optim, sharding
-from alfsum_jax.data import mixture, pipeline, qa_shards
-from alfsum_jax.data.pretrain import PRETRAIN_VIEWS, SPAN_CORRUPTION, TEXT_VIEW
+from alfsum_jax.data import mixture, pipeline, pretrain, qa_shards
+from alfsum_jax.data.pretrain import SPAN_CORRUPTION, TEXT_VIEW
 from alfsum_jax.models import registry, t5
 
 
@@ -185,10 +185,11 @@ def _span_corruption(c: _Checks, fam: registry.Family) -> None:
   if c.get("data.mean_span") is not _MISSING:
     c.number_in("data.mean_span", 1, 1000)
   views = c.get("data.pretrain_views")
-  if views is not _MISSING and (
-    not views or any(v not in PRETRAIN_VIEWS for v in views) or len(set(views)) != len(views)
-  ):
-    c.bad("data.pretrain_views", views, f"distinct views among {PRETRAIN_VIEWS}")
+  if views is not _MISSING:
+    try:
+      pretrain.check_views(views)
+    except (TypeError, ValueError) as e:
+      c.bad("data.pretrain_views", views, str(e))
 
 
 def _mixture(c: _Checks) -> None:

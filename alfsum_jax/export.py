@@ -30,7 +30,7 @@ import ml_collections
 from alfsum_jax import config_lib, decoding, experiment, metrics
 from alfsum_jax.config_checks import ConfigError
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
-from alfsum_jax.data import tokenizers
+from alfsum_jax.data import mixture, pretrain, tokenizers
 from alfsum_jax.models import t5_hf
 
 _SPECIAL = {"pad_token": "<pad>", "eos_token": "</s>", "unk_token": "<unk>"}
@@ -128,19 +128,19 @@ def _last_metrics(workdir: str) -> tuple[str, dict] | None:
 def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_class: str) -> str:
   data = config.data
   task = data.get("task", "summary")
-  if task == "span_corruption":  # data.pretrain
+  if task == pretrain.SPAN_CORRUPTION:
     what = (
       "A T5 pretrained with alfsum_jax by span corruption on the distinct texts of ALFRED's "
       f"train split ({', '.join(data.pretrain_views)}): it fills dropped spans, each marked by "
       "the unknown-word id. Fine-tune it with `--config.init_from=<this folder>` "
       "(configs/pretrain.py)."
     )
-  elif task == "mixture":  # data.mixture
+  elif task == mixture.MIXTURE:
+    prefixes = ", ".join(f"`{p}` for {t}" for t, p in mixture.PREFIXES.items())
     what = (
       "A T5 trained with alfsum_jax on several rows at once "
       f"({', '.join(data.mixture_rows)}) of the ALFRED dataset: the input is the row's view "
-      "after a prefix naming the target (`what did you do` for a summary, `what did you do "
-      "step by step` for instructions)."
+      f"after a prefix naming the target ({prefixes})."
     )
   else:
     what = (

@@ -35,6 +35,16 @@ TEXT_VIEW = "text"  # the one field of a TextSource record (source and target vi
 PRETRAIN_VIEWS = ("pddl", "actions_compact", "summary", "instructions")
 
 
+def check_views(views: Sequence[str]) -> None:
+  """The views of a pretraining corpus: distinct names among :data:`PRETRAIN_VIEWS`."""
+  views = tuple(views)
+  if not views or len(set(views)) != len(views):
+    raise ValueError(f"pretrain views: expected distinct view names, got {views}")
+  unknown = [v for v in views if v not in PRETRAIN_VIEWS]
+  if unknown:
+    raise ValueError(f"pretrain views: {unknown} not among {PRETRAIN_VIEWS}")
+
+
 class TextSource:
   """Random access to the distinct texts of ``views`` in a split, view by view, first seen first.
 
@@ -44,11 +54,7 @@ class TextSource:
 
   def __init__(self, data_dir: str, split: str, views: Sequence[str] = PRETRAIN_VIEWS):
     views = tuple(views)
-    if not views or len(set(views)) != len(views):
-      raise ValueError(f"pretrain views: expected distinct view names, got {views}")
-    unknown = [v for v in views if v not in PRETRAIN_VIEWS]
-    if unknown:
-      raise ValueError(f"pretrain views: {unknown} not among {PRETRAIN_VIEWS}")
+    check_views(views)
     records = shards.open_split(data_dir, split, views)
     self.views = views
     self.counts = {v: 0 for v in views}
