@@ -23,7 +23,7 @@ import json
 import os
 
 from alfsum_jax import predict
-from alfsum_jax.data import qa_shards
+from alfsum_jax.data import qa_shards, stepwise
 
 
 def is_question_jsonl(spec: str) -> bool:
@@ -87,10 +87,11 @@ def collect(spec: str, view: str, question: str = "", task: str = "summary") -> 
   """The inputs of ``--mode=predict`` with the run's task prompt (module docstring)."""
   question = (question or "").strip()
   batch = is_question_jsonl(spec)
-  if task == "summary":
+  if task in ("summary", stepwise.STEPWISE):
     if question or batch:
+      does = "summarises" if task == "summary" else "writes step instructions"
       raise ValueError(
-        "this run summarises (data.task='summary'): it was not trained to answer questions; "
+        f"this run {does} (data.task={task!r}): it was not trained to answer questions; "
         "use a run of configs/qa.py"
       )
     return predict.collect_inputs(spec, view)

@@ -18,7 +18,7 @@ import jax
 import ml_collections
 
 from alfsum_jax import backends, optim, sharding
-from alfsum_jax.data import mixture, pipeline, pretrain, qa_shards
+from alfsum_jax.data import mixture, pipeline, pretrain, qa_shards, stepwise
 from alfsum_jax.data.pretrain import SPAN_CORRUPTION, TEXT_VIEW
 from alfsum_jax.models import registry, t5
 
@@ -160,6 +160,8 @@ def _task(c: _Checks, fam: registry.Family) -> None:
     _span_corruption(c, fam)
   if task == mixture.MIXTURE:
     _mixture(c)
+  if task == stepwise.STEPWISE:
+    _stepwise(c, fam)
   if view == qa_shards.NO_CONTEXT and not fam.reads_frames:
     c.bad(
       "data.source_view", view, f"the prompt without a text context is for models that read "
@@ -206,6 +208,19 @@ def _mixture(c: _Checks) -> None:
       c.bad(
         f"evals.{name}.row", ecfg.get("row"), f"a multi-task model is scored one row at a "
         f"time: one of {tuple(rows)}",
+      )  # fmt: skip
+
+
+def _stepwise(c: _Checks, fam: registry.Family) -> None:
+  """Step-wise instructions (data.stepwise): a text T5 reading marked plans."""
+  if fam.name != "t5":
+    c.bad("model.name", fam.name, f"data.task={stepwise.STEPWISE!r} reads plans: use 't5'")
+  views = {"data.source_view": mixture.SOURCE_VIEW, "data.target_view": mixture.TARGET_VIEW}
+  for key, want in views.items():
+    if c.get(key) != want:
+      c.bad(
+        key, c.get(key), f"data.task={stepwise.STEPWISE!r} reads {mixture.SOURCE_VIEW!r} (a "
+        f"marked plan) and writes {mixture.TARGET_VIEW!r} (that step's instruction)",
       )  # fmt: skip
 
 

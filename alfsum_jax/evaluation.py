@@ -23,7 +23,7 @@ import tqdm
 
 from alfsum_jax import decoding, metrics, qa_metrics, sharding, steps
 from alfsum_jax.contract import model_inputs
-from alfsum_jax.data import mixture, pipeline, qa_shards
+from alfsum_jax.data import mixture, pipeline, qa_shards, stepwise
 from alfsum_jax.experiment import Experiment
 
 
@@ -87,12 +87,14 @@ class Evaluator:
       spec = dataclasses.replace(spec, mixture_rows=(row,), mixture_repeats=(1,))
     settings = decode or exp.decode
     data_dir = exp.config.data.data_dir
+    indices, records = pipeline.eval_records(data_dir, split, dedup, spec)
+    if spec.task == stepwise.STEPWISE and max_examples:  # a cap counts annotations, not steps
+      max_examples = _steps_of_first(records, max_examples)
     ds = pipeline.eval_dataset(
       data_dir, spec, exp.source_tok, exp.target_tok, split=split, dedup=dedup,
       max_examples=max_examples, process_index=jax.process_index(),
       process_count=jax.process_count(), batch_maps=exp.batch_maps(split),
     )  # fmt: skip
-    indices, records = pipeline.eval_records(data_dir, split, dedup, spec)
     position = {index: i for i, index in enumerate(indices)}
     chosen = indices[: max_examples or len(indices)]
     sums: dict[str, float] = {}
@@ -135,11 +137,16 @@ class Evaluator:
              if spec.task in qa_shards.TASKS[1:] else {}),
         }
       )  # fmt: skip
+    references = references_by_trajectory(records, exp.spec.target_view)
+    if spec.task == stepwise.STEPWISE:  # one row per annotation, its steps' outputs joined
+      rows = join_steps(rows, [records[position[i]] for i in chosen])
+      first = {text(r["example_id"]): r for r in records}.values()
+      references = references_by_trajectory(list(first), "instructions")
     seconds = time.perf_counter() - start
     if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
       print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "
             f"({len(rows) / max(seconds, 1e-9):.1f}/s, {settings.tag})", flush=True)  # fmt: skip
-    result = metrics.score_protocols(rows, references_by_trajectory(records, exp.spec.target_view))
+    result = metrics.score_protocols(rows, references)
     if spec.task in ("qa", "joint"):
       result.update(qa_metrics.score(rows))
     weight = max(sums.get("weight_sum", 0.0), 1.0)
@@ -184,6 +191,38 @@ class Evaluator:
       if jax.process_index() == 0:
         print(f"\n[step {step}] eval {name}: " + format_brief(result), flush=True)
     return out
+
+
+def _steps_of_first(records: list[dict], annotations: int) -> int:
+  """How many step records the first ``annotations`` annotations of ``records`` hold."""
+  seen: set[str] = set()
+  for i, record in enumerate(records):
+    seen.add(text(record["example_id"]))
+    if len(seen) > annotations:
+      return i
+  return len(records)
+
+
+def join_steps(step_rows: list[dict], step_records: list[dict]) -> list[dict]:
+  """A step-wise eval's rows (data.stepwise): one per annotation, in order, its ``prediction``
+  the steps' outputs joined, ``reference`` the annotation's instructions, ``input`` the plan,
+  ``step_predictions`` each step's output. Raises if an annotation's steps are incomplete."""
+  joined: dict[str, dict] = {}
+  for row, record in zip(step_rows, step_records):
+    entry = joined.setdefault(row["example_id"], {
+      **row, "input": text(record["source"]), "reference": text(record["instructions"]),
+      "num_steps": int(record["num_steps"]), "step_predictions": {},
+    })  # fmt: skip
+    entry["step_predictions"][int(record["step"])] = row["prediction"]
+  for key, entry in joined.items():
+    if sorted(entry["step_predictions"]) != list(range(entry["num_steps"])):
+      raise RuntimeError(
+        f"step-wise eval: annotation {key} has steps {sorted(entry['step_predictions'])} of "
+        f"{entry['num_steps']}"
+      )
+    outputs = [entry["step_predictions"][j] for j in range(entry["num_steps"])]
+    entry.update(step_predictions=outputs, prediction=stepwise.join(outputs))
+  return list(joined.values())
 
 
 def choose_candidates(exp: Experiment, tokens: np.ndarray, settings) -> np.ndarray:

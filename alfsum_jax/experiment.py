@@ -31,7 +31,7 @@ from alfsum_jax import (
   steps,
 )
 from alfsum_jax.config_checks import ConfigError, validate_config
-from alfsum_jax.data import frames, mixture, pipeline, tokenizers
+from alfsum_jax.data import frames, mixture, pipeline, stepwise, tokenizers
 from alfsum_jax.models import registry, t5, t5_hf
 
 
@@ -167,9 +167,9 @@ def _vocab_sizes(config, family, load_tokenizers: bool, pretrained):
   )
 
 
-def _check_prefixes(tok, spec: str) -> None:
-  """A multi-task prefix read as unknown words would not tell the rows apart."""
-  for target, prefix in mixture.PREFIXES.items():
+def _check_prefixes(tok, spec: str, prefixes: dict[str, str]) -> None:
+  """A multi-task prefix (or the step-wise mark) read as unknown words would tell nothing."""
+  for target, prefix in prefixes.items():
     ids = tok.encode(prefix)
     if not ids or contract.UNK_ID in ids:
       raise ConfigError(
@@ -254,7 +254,9 @@ def build(
     mixture_repeats=tuple(data.get("mixture_repeats", ())),
   )
   if spec.task == mixture.MIXTURE and source_tok is not None:
-    _check_prefixes(source_tok, data.source_tokenizer)
+    _check_prefixes(source_tok, data.source_tokenizer, mixture.PREFIXES)
+  if spec.task == stepwise.STEPWISE and source_tok is not None:
+    _check_prefixes(source_tok, data.source_tokenizer, {"step-wise": stepwise.MARK})
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp, devices)
   decode = decoding.DecodeSettings.from_config(config.decode, spec.target_buckets, kernels)
   return Experiment(

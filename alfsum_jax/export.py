@@ -30,7 +30,7 @@ import ml_collections
 from alfsum_jax import config_lib, decoding, experiment, metrics
 from alfsum_jax.config_checks import ConfigError
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
-from alfsum_jax.data import mixture, pretrain, tokenizers
+from alfsum_jax.data import mixture, pretrain, stepwise, tokenizers
 from alfsum_jax.models import t5_hf
 
 _SPECIAL = {"pad_token": "<pad>", "eos_token": "</s>", "unk_token": "<unk>"}
@@ -141,6 +141,14 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
       "A T5 trained with alfsum_jax on several rows at once "
       f"({', '.join(data.mixture_rows)}) of the ALFRED dataset: the input is the row's view "
       f"after a prefix naming the target ({prefixes})."
+    )
+  elif task == stepwise.STEPWISE:
+    what = (
+      "A T5 trained with alfsum_jax to write a robot's step instructions one plan step at a "
+      "time, on the ALFRED dataset: the input is the whole high-level PDDL plan with "
+      f"`{stepwise.MARK}` before the step to describe (`GotoLocation dresser, {stepwise.MARK} "
+      "PickupObject alarmclock, ...`), the output that step's instruction; a trajectory's "
+      "instructions are its steps' outputs joined with a space."
     )
   else:
     what = (

@@ -16,7 +16,7 @@ import tqdm
 
 from alfsum_jax import decoding, evaluation, metric_writers
 from alfsum_jax.contract import EOS_ID, model_inputs
-from alfsum_jax.data import alfred, pipeline, views
+from alfsum_jax.data import alfred, pipeline, stepwise, views
 from alfsum_jax.experiment import Experiment
 
 PLAN_STEPS = ("GotoLocation",)  # only the high-level plan moves by locations
@@ -270,16 +270,38 @@ def echo_row(inp: Input) -> dict:
   }
 
 
+def _outputs(exp: Experiment, variables, texts: list[str], progress: bool):
+  """Per input text: (output text, generated tokens, whether the input was cut). A step-wise
+  run (data.stepwise) decodes one marked plan per step and joins the steps' outputs."""
+  groups = [stepwise.prompts(t) for t in texts] if exp.spec.task == stepwise.STEPWISE else None
+  sources = [p for g in groups for p in g] if groups is not None else texts
+  encoded = encode_sources(exp, sources)
+  tokens = decode_sources(exp, variables, [ids for ids, _ in encoded], progress=progress)
+  decoded = [(exp.target_tok.decode(t), len(t), cut) for t, (_, cut) in zip(tokens, encoded)]
+  if groups is None:
+    return decoded
+  out, start = [], 0
+  for group in groups:
+    parts, start = decoded[start : start + len(group)], start + len(group)
+    out.append((stepwise.join([p[0] for p in parts]), sum(p[1] for p in parts),
+                any(p[2] for p in parts)))  # fmt: skip
+  return out
+
+
+def output_texts(exp: Experiment, variables, texts: list[str]) -> list[str]:
+  """One output per input text, as ``--mode=predict`` writes it (a step-wise run: the steps'
+  outputs joined)."""
+  return [text for text, _, _ in _outputs(exp, variables, texts, progress=False)]
+
+
 def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bool = False):
   """``(rows, report)``: one output row per input (rejected ones included, with the reason)
   and per input kind how many were read, summarised, truncated and rejected."""
-  target, longest = exp.spec.target_view, exp.spec.source_buckets[-1]
+  target, longest = pipeline.row_views(exp.spec)[1], exp.spec.source_buckets[-1]
   ok = [inp for inp in inputs if not inp.rejected]
-  encoded = encode_sources(exp, [inp.text for inp in ok])
   start = time.perf_counter()
-  tokens = decode_sources(exp, variables, [ids for ids, _ in encoded], progress=progress)
+  outputs = iter(_outputs(exp, variables, [inp.text for inp in ok], progress))
   seconds = time.perf_counter() - start
-  outputs = iter(zip(tokens, (cut for _, cut in encoded)))
   rows, report = [], {}
   for inp in inputs:
     counts = report.setdefault(
@@ -291,12 +313,10 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
       counts["rejected"] += 1
       rows.append({**row, target: None, "rejected": views.printable(inp.rejected, ECHO_CHARS)})
       continue
-    ids, truncated = next(outputs)
+    text, num_tokens, truncated = next(outputs)
     counts["summarised"] += 1
     counts["truncated"] += int(truncated)
-    rows.append(
-      {**row, target: exp.target_tok.decode(ids), "num_tokens": len(ids), "truncated": truncated}
-    )
+    rows.append({**row, target: text, "num_tokens": num_tokens, "truncated": truncated})
   summary = {
     "kinds": report,
     "seconds": round(seconds, 2),

@@ -22,6 +22,7 @@ from alfsum_jax import (
   report,
   train,
 )  # fmt: skip
+from alfsum_jax.data import pipeline
 
 MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
@@ -80,10 +81,11 @@ def run_eval(
 
 def table1_row(exp: experiment.Experiment) -> tuple[str, str]:
   """The paper's Table 1 row an experiment is: (input, target), input ``images[+view]``."""
-  source = exp.spec.source_view or ""
+  source, target = pipeline.row_views(exp.spec)
+  source = source or ""
   if exp.family.reads_frames:
     source = "images" + (f"+{source}" if source and exp.source_tok is not None else "")
-  return source, exp.spec.target_view
+  return source, target
 
 
 def write_report(exp, result: dict, rows: list[dict], split: str, out_dir: str, name: str) -> str:
@@ -116,11 +118,9 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       "a glob or the text itself"
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
-  target = exp.spec.target_view
+  source, target = pipeline.row_views(exp.spec)
   # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
-  inputs = ask.collect(
-    config.predict_input, exp.spec.source_view, config.get("question", ""), exp.spec.task
-  )
+  inputs = ask.collect(config.predict_input, source, config.get("question", ""), exp.spec.task)
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar
   rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
   if len(rows) == 1 and not config.get("predict_output", ""):
@@ -129,7 +129,7 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       raise ValueError(f"{row['id']}: {row['rejected']}")
     # a joint run asked no question summarises: say so rather than "answer"
     label = "summary" if target == "answer" and not config.get("question", "") else target
-    print(f"input ({exp.spec.source_view}): {row['input']}\n{label}: {row[target]}")
+    print(f"input ({source}): {row['input']}\n{label}: {row[target]}")
     if row["truncated"]:
       print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
     return {"input": row["input"], target: row[target], "num_tokens": row["num_tokens"],

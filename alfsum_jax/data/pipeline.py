@@ -41,12 +41,14 @@ import grain
 import numpy as np
 
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import frames, mixture, pretrain, qa_shards, shards
+from alfsum_jax.data import frames, mixture, pretrain, qa_shards, shards, stepwise
 
 # summary: the summary shards; summarize / qa / joint: data.qa_shards.TaskSource;
 # span_corruption: data.pretrain (self-supervised pretraining, source and target view 'text');
-# mixture: data.mixture (several Table 1 rows at once, views 'prompt' -> 'response')
-TASKS = qa_shards.TASKS + (pretrain.SPAN_CORRUPTION, mixture.MIXTURE)
+# mixture: data.mixture (several Table 1 rows at once, views 'prompt' -> 'response');
+# stepwise: data.stepwise (PDDL -> instructions one plan step at a time, the same views)
+TASKS = qa_shards.TASKS + (pretrain.SPAN_CORRUPTION, mixture.MIXTURE, stepwise.STEPWISE)
+PROMPTED = (mixture.MIXTURE, stepwise.STEPWISE)  # the tasks whose views are 'prompt' -> 'response'
 
 # "none": a QA / joint task's prompt without a text context (models that read frames beside it)
 SOURCE_VIEWS = (
@@ -130,9 +132,9 @@ class PipelineSpec:
         f"views {self.source_view!r} -> {self.target_view!r}"
       )
     views = (mixture.SOURCE_VIEW, mixture.TARGET_VIEW)
-    if (self.task == mixture.MIXTURE) != ((self.source_view, self.target_view) == views):
+    if (self.task in PROMPTED) != ((self.source_view, self.target_view) == views):
       raise ValueError(
-        f"task {mixture.MIXTURE!r} and views {views[0]!r} -> {views[1]!r} go together, got "
+        f"tasks {PROMPTED} and views {views[0]!r} -> {views[1]!r} go together, got "
         f"task {self.task!r}, views {self.source_view!r} -> {self.target_view!r}"
       )
     if self.task == mixture.MIXTURE:
@@ -165,6 +167,14 @@ class PipelineSpec:
         f"read_threads / prefetch_batches: expected >= 0, got {self.read_threads} / "
         f"{self.prefetch_batches}"
       )
+
+
+def row_views(spec: PipelineSpec) -> tuple[str | None, str]:
+  """The trajectory views a run reads and writes: its spec's, but a step-wise run's marked
+  plans and step instructions are ``pddl`` -> ``instructions`` (what a user gives and gets)."""
+  if spec.task == stepwise.STEPWISE:
+    return stepwise.SOURCE_VIEWS[0], "instructions"
+  return spec.source_view, spec.target_view
 
 
 def _text(record: dict, field: str) -> str:
@@ -303,6 +313,8 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
   if spec.task == mixture.MIXTURE:
     repeats = spec.mixture_repeats if split == "train" else None
     return mixture.MixtureSource(data_dir, split, spec.mixture_rows, repeats)
+  if spec.task == stepwise.STEPWISE:
+    return stepwise.StepSource(data_dir, split, train=split == "train")
   repeat = spec.summary_repeat if split == "train" else 1
   extra = _FRAME_FIELDS if spec.frame_buckets else ()
   return qa_shards.TaskSource(

@@ -214,36 +214,43 @@ def shard_dir(out_dir: str) -> str:
 
 
 SCALAR_INT_FIELDS = ("repeat_idx", "scene", "num_images", "num_low_actions", "pddl_in_train")
+TEXT_LIST_FIELDS = ("high_descs",)  # a tuple of bytes per record
 
 
 class FieldSource:
-  """Random access to a few scalar fields of each record, without full decoding.
+  """Random access to a few scalar (or ``TEXT_LIST_FIELDS``) fields of each record, without full
+  decoding.
 
   Parsing the stored ``tf.train.Example`` and reading only the fields a
   pipeline needs is much faster than TFDS's decoding of whole records
   (docs/PERFORMANCE.md). Values are exactly TFDS's: text as bytes, ints as
-  Python ints (bools as 0/1).
+  Python ints (bools as 0/1), a text list as a tuple of bytes.
   """
 
   def __init__(self, tfds_source, fields: tuple[str, ...]):
-    unknown = [f for f in fields if f not in TEXT_FIELDS + SCALAR_INT_FIELDS]
+    known = TEXT_FIELDS + SCALAR_INT_FIELDS + TEXT_LIST_FIELDS
+    unknown = [f for f in fields if f not in known]
     if unknown:
-      raise KeyError(
-        f"not scalar record fields: {unknown} (have {TEXT_FIELDS + SCALAR_INT_FIELDS})"
-      )
+      raise KeyError(f"not scalar record fields: {unknown} (have {known})")
     self._raw = tfds_source.data_source
     self._parse = tf_example_pb2.Example.FromString
-    self._fields = tuple((f, f in TEXT_FIELDS) for f in fields)
+    kinds = {**dict.fromkeys(TEXT_FIELDS, "text"), **dict.fromkeys(TEXT_LIST_FIELDS, "list")}
+    self._fields = tuple((f, kinds.get(f, "int")) for f in fields)
 
   def __len__(self) -> int:
     return len(self._raw)
 
   def __getitem__(self, index: int) -> dict:
     feature = self._parse(self._raw[index]).features.feature
-    return {
-      name: (feature[name].bytes_list.value[0] if is_text else feature[name].int64_list.value[0])
-      for name, is_text in self._fields
-    }
+    out = {}
+    for name, kind in self._fields:
+      if kind == "text":
+        out[name] = feature[name].bytes_list.value[0]
+      elif kind == "list":
+        out[name] = tuple(feature[name].bytes_list.value)
+      else:
+        out[name] = feature[name].int64_list.value[0]
+    return out
 
 
 def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):

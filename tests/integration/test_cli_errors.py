@@ -149,7 +149,8 @@ def test_an_unknown_config_name_lists_the_shipped_ones(tmp_path):
   last = proc.stderr.strip().splitlines()[-1]
   assert last.startswith("--config: config file 't6' not found"), last
   assert (
-    "shipped configs: frames, multitask, pipeline, pretrain, qa, quickstart, run, t5" in last
+    "shipped configs: frames, multitask, pipeline, pretrain, qa, quickstart, run, stepwise, t5"
+    in last
     and "Traceback" not in proc.stderr
   )
 

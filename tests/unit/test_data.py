@@ -700,7 +700,7 @@ def test_shards_hold_every_example_exactly(synthetic_data, synthetic_alfred):
 
 
 def test_field_source_equals_full_records(synthetic_data):
-  fields = shards.TEXT_FIELDS + shards.SCALAR_INT_FIELDS
+  fields = shards.TEXT_FIELDS + shards.SCALAR_INT_FIELDS + shards.TEXT_LIST_FIELDS
   for split in ("train", "valid_seen"):
     full = shards.open_split(synthetic_data.data_dir, split)
     fast = shards.open_split(synthetic_data.data_dir, split, fields)
@@ -709,7 +709,9 @@ def test_field_source_equals_full_records(synthetic_data):
       record, light = full[i], fast[i]
       assert set(light) == set(fields)
       for f in fields:
-        assert light[f] == record[f], (i, f)
+        want = tuple(record[f]) if f in shards.TEXT_LIST_FIELDS else record[f]
+        assert light[f] == want, (i, f)
+      assert len(light["high_descs"]) >= 1 and isinstance(light["high_descs"][0], bytes)
 
 
 def test_open_split_errors(synthetic_data, tmp_path):
@@ -718,7 +720,7 @@ def test_open_split_errors(synthetic_data, tmp_path):
   with pytest.raises(KeyError, match="not preprocessed"):
     shards.open_split(synthetic_data.data_dir, "tests_seen")
   with pytest.raises(KeyError, match="not scalar record fields"):
-    shards.open_split(synthetic_data.data_dir, "train", ("summary", "high_descs"))
+    shards.open_split(synthetic_data.data_dir, "train", ("summary", "frame_indices"))
 
 
 def test_example_from_json_bytes_without_annotations():
