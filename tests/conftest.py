@@ -163,3 +163,25 @@ def synthetic_data(synthetic_alfred, tmp_path_factory) -> Preprocessed:
   out = str(tmp_path_factory.mktemp("synthetic_data"))
   manifest = preprocess.preprocess(root, split_file, out, spm_vocab_size=300, show_progress=False)
   return Preprocessed(out, manifest, root, split_file)
+
+
+def _train_quietly(config_spec: str, workdir: str, **overrides):
+  """``(config, results)`` of a run of ``config_spec`` (``path:args``) trained in ``workdir``
+  without its output, ``overrides`` set on the config first (dotted keys as ``a__b``)."""
+  import contextlib
+  import io
+
+  from alfsum_jax import config_lib, train
+
+  config = config_lib.load_config_file(config_spec)
+  config.progress_bar = False
+  config.update_from_flattened_dict({k.replace("__", "."): v for k, v in overrides.items()})
+  with contextlib.redirect_stdout(io.StringIO()):
+    return config, train.train_and_evaluate(config, workdir)
+
+
+@pytest.fixture(scope="session")
+def train_quietly():
+  """Trains a config in a workdir without its output: ``train_quietly(spec, workdir, **set)``
+  -> ``(config, results)``."""
+  return _train_quietly

@@ -8,23 +8,17 @@ import os
 
 import pytest
 
-from alfsum_jax import config_lib, evaluation, experiment, runner, train
+from alfsum_jax import evaluation, experiment, runner
 from alfsum_jax.data import mixture, pipeline
 
 
 @pytest.fixture(scope="module")
-def multitask_run(synthetic_data, tmp_path_factory):
+def multitask_run(synthetic_data, tmp_path_factory, train_quietly):
   workdir = str(tmp_path_factory.mktemp("multitask"))
   # the synthetic word vocabulary lacks the prefix words; its SentencePiece model spells them
-  c = config_lib.load_config_file(
-    f"configs/multitask.py:smoke,tokenizer=spm,data_dir={synthetic_data.data_dir},repeats=2+1+1+1"
-  )
-  c.progress_bar = False
-  c.decode.max_len = 24
-  for e in c.evals.values():
-    e.max_decode_len = 24
-  with contextlib.redirect_stdout(io.StringIO()):
-    result = train.train_and_evaluate(c, workdir)
+  spec = f"configs/multitask.py:smoke,tokenizer=spm,data_dir={synthetic_data.data_dir}"
+  evals = {f"evals__{r.replace(':', '_to_')}__max_decode_len": 24 for r in mixture.ROWS}
+  c, result = train_quietly(spec + ",repeats=2+1+1+1", workdir, decode__max_len=24, **evals)
   return c, workdir, result
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from alfsum_jax import config_checks, config_lib, experiment
-from alfsum_jax.data import mixture, pipeline, shards, tokenizers
+from alfsum_jax import config_checks, config_lib
+from alfsum_jax.data import mixture, pipeline, shards
 
 
 def test_records_are_each_rows_prompt_and_target_repeated_as_asked(synthetic_data):
@@ -52,14 +52,3 @@ def test_a_multitask_config_evaluates_each_row_and_checks_its_rows():
   with pytest.raises(ValueError, match="go together"):
     pipeline.PipelineSpec("pddl", "response", task="mixture", mixture_rows=mixture.ROWS[:1],
                           mixture_repeats=(1,))  # fmt: skip
-
-
-def test_a_vocabulary_without_the_prefix_words_is_refused(synthetic_data, tmp_path):
-  data_dir = synthetic_data.data_dir
-  narrow = tokenizers.WordTokenizer.build(["GotoLocation countertop , PickupObject apple"])
-  path = tmp_path / "narrow.json"
-  narrow.save(str(path))
-  c = config_lib.load_config_file(f"configs/multitask.py:smoke,data_dir={data_dir}")
-  c.data.source_tokenizer = c.data.target_tokenizer = str(path)
-  with pytest.raises(experiment.ConfigError, match="reads the summary prefix 'what did you do'"):
-    experiment.build(c)

@@ -104,11 +104,17 @@ def test_a_stepwise_config_checks_its_views_and_the_spec_its_task():
   assert pipeline.row_views(spec) == ("pddl", "instructions")
 
 
-def test_a_vocabulary_without_the_mark_is_refused(synthetic_data, tmp_path):
+@pytest.mark.parametrize(
+  "config, match",
+  [("multitask", "reads the summary prefix 'what did you do'"), ("stepwise", "prefix 'now'")],
+)
+def test_a_vocabulary_without_the_prefix_or_mark_words_is_refused(
+  synthetic_data, tmp_path, config, match
+):
   narrow = tokenizers.WordTokenizer.build(["GotoLocation countertop , PickupObject apple"])
   path = tmp_path / "narrow.json"
   narrow.save(str(path))
-  c = config_lib.load_config_file(f"configs/stepwise.py:smoke,data_dir={synthetic_data.data_dir}")
+  c = config_lib.load_config_file(f"configs/{config}.py:smoke,data_dir={synthetic_data.data_dir}")
   c.data.source_tokenizer = c.data.target_tokenizer = str(path)
-  with pytest.raises(experiment.ConfigError, match="prefix 'now'"):
+  with pytest.raises(experiment.ConfigError, match=match):
     experiment.build(c)

@@ -10,21 +10,16 @@ import os
 
 import pytest
 
-from alfsum_jax import config_lib, evaluation, experiment, export, predict, runner, train
+from alfsum_jax import config_lib, evaluation, experiment, export, predict, runner
 from alfsum_jax.data import pipeline, stepwise
 
 
 @pytest.fixture(scope="module")
-def stepwise_run(synthetic_data, tmp_path_factory):
+def stepwise_run(synthetic_data, tmp_path_factory, train_quietly):
   workdir = str(tmp_path_factory.mktemp("stepwise"))
   # the synthetic word vocabulary lacks the mark; its SentencePiece model spells it
-  c = config_lib.load_config_file(
-    f"configs/stepwise.py:smoke,tokenizer=spm,data_dir={synthetic_data.data_dir}"
-  )
-  c.progress_bar = False
-  c.num_train_steps = 10
-  with contextlib.redirect_stdout(io.StringIO()):
-    result = train.train_and_evaluate(c, workdir)
+  spec = f"configs/stepwise.py:smoke,tokenizer=spm,data_dir={synthetic_data.data_dir}"
+  c, result = train_quietly(spec, workdir, num_train_steps=10)
   return c, workdir, result
 
 
@@ -83,17 +78,13 @@ def test_the_model_card_says_how_the_input_is_marked(stepwise_run):
 
 
 def test_the_pipeline_mode_chains_an_actions_to_pddl_run_into_it(
-  stepwise_run, synthetic_data, tmp_path
+  stepwise_run, synthetic_data, tmp_path, train_quietly
 ):
   _, step_dir, _ = stepwise_run
   data_dir = synthetic_data.data_dir
-  first = config_lib.load_config_file(
-    f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}"
-  )
-  first.progress_bar = False
   first_dir = str(tmp_path / "actions_pddl")
-  with contextlib.redirect_stdout(io.StringIO()):
-    train.train_and_evaluate(first, first_dir)
+  spec = f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}"
+  train_quietly(spec, first_dir)
   config = config_lib.load_config_file("configs/pipeline.py:max_examples=4")
   config.pipeline.frames_workdir, config.pipeline.text_workdir = first_dir, step_dir
   with contextlib.redirect_stdout(io.StringIO()) as out:
