@@ -215,6 +215,8 @@ def _stepwise(c: _Checks, fam: registry.Family) -> None:
   """Step-wise instructions (data.stepwise): a text T5 reading marked plans."""
   if fam.name != "t5":
     c.bad("model.name", fam.name, f"data.task={stepwise.STEPWISE!r} reads plans: use 't5'")
+  if c.get("data.step_context") is not _MISSING:
+    c.one_of("data.step_context", stepwise.CONTEXTS)
   views = {"data.source_view": mixture.SOURCE_VIEW, "data.target_view": mixture.TARGET_VIEW}
   for key, want in views.items():
     if c.get(key) != want:

@@ -252,6 +252,7 @@ def build(
     mean_span=data.get("mean_span", pipeline.PipelineSpec.mean_span),
     mixture_rows=tuple(data.get("mixture_rows", ())),
     mixture_repeats=tuple(data.get("mixture_repeats", ())),
+    step_context=data.get("step_context", pipeline.PipelineSpec.step_context),
   )
   if spec.task == mixture.MIXTURE and source_tok is not None:
     _check_prefixes(source_tok, data.source_tokenizer, mixture.PREFIXES)

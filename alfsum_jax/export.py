@@ -143,12 +143,17 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
       f"after a prefix naming the target ({prefixes})."
     )
   elif task == stepwise.STEPWISE:
+    mark = stepwise.MARK
+    if data.get("step_context", "local") == "plan":
+      given = (f"the whole high-level PDDL plan with `{mark}` before the step to describe "
+               f"(`GotoLocation dresser, {mark} PickupObject alarmclock, ...`)")  # fmt: skip
+    else:
+      given = (f"one high-level PDDL step, then `{mark}` and the previous step's arguments "
+               f"(`PickupObject alarmclock {mark} dresser`)")  # fmt: skip
     what = (
       "A T5 trained with alfsum_jax to write a robot's step instructions one plan step at a "
-      "time, on the ALFRED dataset: the input is the whole high-level PDDL plan with "
-      f"`{stepwise.MARK}` before the step to describe (`GotoLocation dresser, {stepwise.MARK} "
-      "PickupObject alarmclock, ...`), the output that step's instruction; a trajectory's "
-      "instructions are its steps' outputs joined with a space."
+      f"time, on the ALFRED dataset: the input is {given}, the output that step's "
+      "instruction; a trajectory's instructions are its steps' outputs joined with a space."
     )
   else:
     what = (

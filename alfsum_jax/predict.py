@@ -273,7 +273,8 @@ def echo_row(inp: Input) -> dict:
 def _outputs(exp: Experiment, variables, texts: list[str], progress: bool):
   """Per input text: (output text, generated tokens, whether the input was cut). A step-wise
   run (data.stepwise) decodes one marked plan per step and joins the steps' outputs."""
-  groups = [stepwise.prompts(t) for t in texts] if exp.spec.task == stepwise.STEPWISE else None
+  stepped = exp.spec.task == stepwise.STEPWISE
+  groups = [stepwise.prompts(t, exp.spec.step_context) for t in texts] if stepped else None
   sources = [p for g in groups for p in g] if groups is not None else texts
   encoded = encode_sources(exp, sources)
   tokens = decode_sources(exp, variables, [ids for ids, _ in encoded], progress=progress)

@@ -106,6 +106,8 @@ class PipelineSpec:
   # (an eval reads one row: Evaluator.evaluate(row=...))
   mixture_rows: tuple[str, ...] = ()
   mixture_repeats: tuple[int, ...] = ()
+  # stepwise (data.stepwise): what a step's input holds (data.stepwise.CONTEXTS)
+  step_context: str = "local"
 
   def __post_init__(self):
     if self.source_view is not None and self.source_view not in SOURCE_VIEWS:
@@ -139,6 +141,10 @@ class PipelineSpec:
       )
     if self.task == mixture.MIXTURE:
       mixture.check_rows(self.mixture_rows, self.mixture_repeats)
+    if self.step_context not in stepwise.CONTEXTS:
+      raise ValueError(
+        f"step_context: expected one of {stepwise.CONTEXTS}, got {self.step_context!r}"
+      )
     qa_task = self.task in qa_shards.TASKS[1:]
     if qa_task and self.source_view is None:
       raise ValueError(
@@ -314,7 +320,7 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
     repeats = spec.mixture_repeats if split == "train" else None
     return mixture.MixtureSource(data_dir, split, spec.mixture_rows, repeats)
   if spec.task == stepwise.STEPWISE:
-    return stepwise.StepSource(data_dir, split, train=split == "train")
+    return stepwise.StepSource(data_dir, split, train=split == "train", context=spec.step_context)
   repeat = spec.summary_repeat if split == "train" else 1
   extra = _FRAME_FIELDS if spec.frame_buckets else ()
   return qa_shards.TaskSource(

@@ -74,6 +74,10 @@ def test_predict_writes_a_trajectorys_instructions_step_by_step(
 def test_the_model_card_says_how_the_input_is_marked(stepwise_run):
   c, workdir, _ = stepwise_run
   card = export.model_card(c, workdir, 10, "T5TokenizerFast")
+  assert f"then `{stepwise.MARK}` and the previous step's arguments" in card
+  c = c.copy_and_resolve_references()
+  c.data.step_context = "plan"
+  card = export.model_card(c, workdir, 10, "T5TokenizerFast")
   assert f"`{stepwise.MARK}` before the step to describe" in card
 
 

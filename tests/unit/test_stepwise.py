@@ -10,9 +10,24 @@ from alfsum_jax.data import pipeline, shards, stepwise, tokenizers
 PLAN = "GotoLocation dresser, PickupObject alarmclock, GotoLocation desklamp, ToggleObject desklamp"
 
 
-def test_each_prompt_is_the_whole_plan_with_one_step_marked():
+def test_a_local_prompt_is_the_step_then_the_mark_and_the_previous_steps_arguments():
   assert stepwise.steps(PLAN)[1] == "PickupObject alarmclock"
-  got = stepwise.prompts(PLAN)
+  assert stepwise.prompts(PLAN) == [
+    "GotoLocation dresser",
+    "PickupObject alarmclock now dresser",
+    "GotoLocation desklamp now alarmclock",
+    "ToggleObject desklamp now desklamp",
+  ]
+  assert stepwise.prompts("PutObject knife sidetable, GotoLocation sink") == [
+    "PutObject knife sidetable", "GotoLocation sink now knife sidetable",
+  ]  # fmt: skip
+  assert stepwise.prompts("") == []
+  with pytest.raises(ValueError, match="context 'window'"):
+    stepwise.prompts(PLAN, "window")
+
+
+def test_a_plan_prompt_is_the_whole_plan_with_one_step_marked():
+  got = stepwise.prompts(PLAN, "plan")
   assert len(got) == 4
   assert got[0] == "now " + PLAN
   assert got[2] == (
@@ -21,7 +36,6 @@ def test_each_prompt_is_the_whole_plan_with_one_step_marked():
   )
   for prompt in got:  # the mark is the one word added
     assert prompt.replace("now ", "", 1) == PLAN
-  assert stepwise.prompts("") == []
   assert stepwise.join(["Go to the desk. ", "", "Turn on the lamp."]) == (
     "Go to the desk. Turn on the lamp."
   )
@@ -32,6 +46,12 @@ def test_records_are_the_steps_of_every_annotation_with_its_instruction(syntheti
   plain = shards.open_split(data_dir, "train", ("example_id", "pddl", "high_descs", "instructions"))
   source = stepwise.StepSource(data_dir, "train", train=True)
   assert source.annotations == len(plain) and source.unaligned == []
+  whole = stepwise.StepSource(data_dir, "train", train=True, context="plan")
+  assert len(whole) == len(source) and whole[3]["response"] == source[3]["response"]
+  assert (
+    whole[3]["prompt"].decode()
+    == stepwise.prompts(whole[3]["source"].decode(), "plan")[whole[3]["step"]]
+  )
   counts = [len(stepwise.steps(plain[i]["pddl"].decode())) for i in range(len(plain))]
   assert len(source) == sum(counts)
   index = 0
@@ -95,9 +115,12 @@ def test_a_stepwise_config_checks_its_views_and_the_spec_its_task():
   c = config_lib.load_config_file("configs/stepwise.py:smoke")
   config_checks.validate_config(c)
   assert c.data.task == "stepwise" and c.evals.valid_seen.max_decode_len == 48
-  c.data.target_view = "instructions"
-  with pytest.raises(config_checks.ConfigError, match="data.target_view"):
+  c.data.target_view, c.data.step_context = "instructions", "window"
+  with pytest.raises(config_checks.ConfigError) as e:
     config_checks.validate_config(c)
+  assert "data.target_view" in str(e.value) and "data.step_context" in str(e.value)
+  with pytest.raises(ValueError, match="step_context"):
+    pipeline.PipelineSpec("prompt", "response", task="stepwise", step_context="window")
   with pytest.raises(ValueError, match="go together"):
     pipeline.PipelineSpec("pddl", "instructions", task="stepwise")
   spec = pipeline.PipelineSpec("prompt", "response", task="stepwise")
