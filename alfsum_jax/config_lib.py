@@ -317,6 +317,24 @@ def resolve_config_path(path_and_arg: str) -> str:
   )
 
 
+# The arguments that configs built on configs/t5.py for this CPU take (multitask, stepwise), with
+# their defaults: the 6.2M T5 and the word vocabulary shared by every view.
+CPU_T5_ARGS = dict(
+  size="cpu_small", smoke=False, init_from="", tokenizer="words:all", data_dir="data/alfred"
+)
+
+
+def t5_config(a: ml_collections.ConfigDict, source: str, target: str) -> ml_collections.ConfigDict:
+  """``configs/t5.py``'s config for a config built on it (qa, multitask, pretrain, stepwise):
+  views ``source`` -> ``target``, ``a.data_dir``, and ``a``'s ``size``, ``init_from`` and
+  ``tokenizer`` where it has them set."""
+  arg = f"input={source},target={target},data_dir={a.data_dir}"
+  for key in ("size", "init_from", "tokenizer"):
+    if a.get(key):
+      arg += f",{key}={a[key]}"
+  return load_config_file("t5:" + arg)
+
+
 def load_config_file(path_and_arg: str) -> ml_collections.ConfigDict:
   """``get_config(arg)`` of ``path[:arg]``, as ``--config path:arg`` gives it to main.
 

@@ -15,27 +15,17 @@ its own ``evals.<row>`` entry, with the paper's metrics of that row. Every other
 ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
 """
 
-import os
-
 from alfsum_jax import config_lib
 
 
 def get_config(arg=None):
   a = config_lib.parse_arg(
     arg,
-    size="cpu_small",
-    smoke=False,
-    init_from="",
-    tokenizer="words:all",
-    data_dir="data/alfred",
+    **config_lib.CPU_T5_ARGS,
     rows="pddl:summary+pddl:instructions+actions_compact:summary+actions_compact:instructions",
     repeats="",
   )
-  t5_arg = f"input=pddl,target=summary,data_dir={a.data_dir},tokenizer={a.tokenizer}"
-  for key in ("size", "init_from"):
-    if a[key]:
-      t5_arg += f",{key}={a[key]}"
-  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  c = config_lib.t5_config(a, "pddl", "summary")
   rows = tuple(a.rows.split("+"))
   c.data.task = "mixture"
   c.data.source_view, c.data.target_view = "prompt", "response"

@@ -19,8 +19,6 @@ dropped spans, not summaries; the train loss (metrics.jsonl) is the curve to wat
 other argument is ``configs/t5.py``'s (``size``, ``tokenizer``, ``data_dir``, ``smoke``).
 """
 
-import os
-
 from alfsum_jax import config_lib
 
 
@@ -35,8 +33,7 @@ def get_config(arg=None):
     noise_density=0.15,
     mean_span=3.0,
   )
-  t5_arg = f"input=pddl,target=summary,data_dir={a.data_dir},size={a.size},tokenizer={a.tokenizer}"
-  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  c = config_lib.t5_config(a, "pddl", "summary")
   c.data.task = "span_corruption"
   c.data.source_view = c.data.target_view = "text"
   c.data.pretrain_views = tuple(a.views.split("+"))

@@ -19,8 +19,6 @@ the follow-up trains it); evaluated twice on valid_seen: ``valid_seen_qa``
 is ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``smoke``).
 """
 
-import os
-
 from alfsum_jax import config_lib
 
 
@@ -37,11 +35,7 @@ def get_config(arg=None):
     qa_dir="",
     summary_repeat=1,
   )
-  t5_arg = f"input={a.input},target=summary,data_dir={a.data_dir}"
-  for key in ("size", "init_from", "tokenizer"):
-    if a[key]:
-      t5_arg += f",{key}={a[key]}"
-  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  c = config_lib.t5_config(a, a.input, "summary")
   config_lib.set_qa_task(c, a.task, a.qa_dir, a.summary_repeat, "configs/qa.py")
   c.data.source_buckets = config_lib.qa_source_buckets(c.data.source_view)
   if a.smoke:

@@ -12,26 +12,12 @@ annotation's steps and scores them against its whole ``instructions``. Every arg
 ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
 """
 
-import os
-
 from alfsum_jax import config_lib
 
 
 def get_config(arg=None):
-  a = config_lib.parse_arg(
-    arg,
-    size="cpu_small",
-    smoke=False,
-    init_from="",
-    tokenizer="words:all",
-    data_dir="data/alfred",
-    context="local",
-  )
-  t5_arg = f"input=pddl,target=instructions,data_dir={a.data_dir},tokenizer={a.tokenizer}"
-  for key in ("size", "init_from"):
-    if a[key]:
-      t5_arg += f",{key}={a[key]}"
-  c = config_lib.load_config_file(os.path.join(os.path.dirname(__file__), "t5.py") + ":" + t5_arg)
+  a = config_lib.parse_arg(arg, **config_lib.CPU_T5_ARGS, context="local")
+  c = config_lib.t5_config(a, "pddl", "instructions")
   c.data.task = "stepwise"
   c.data.step_context = a.context
   c.data.source_view, c.data.target_view = "prompt", "response"
