@@ -137,11 +137,12 @@ class Evaluator:
              if spec.task in qa_shards.TASKS[1:] else {}),
         }
       )  # fmt: skip
-    references = references_by_trajectory(records, exp.spec.target_view)
     if spec.task == stepwise.STEPWISE:  # one row per annotation, its steps' outputs joined
       rows = join_steps(rows, [records[position[i]] for i in chosen])
-      first = {text(r["example_id"]): r for r in records}.values()
-      references = references_by_trajectory(list(first), "instructions")
+      one_each = {text(r["example_id"]): r for r in records}.values()  # one record per annotation
+      references = references_by_trajectory(list(one_each), "instructions")
+    else:
+      references = references_by_trajectory(records, exp.spec.target_view)
     seconds = time.perf_counter() - start
     if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
       print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "

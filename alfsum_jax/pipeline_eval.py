@@ -4,8 +4,9 @@
 is a trained frames -> PDDL (or actions) run, ``pipeline.text_workdir`` a
 trained PDDL (or actions) -> summary/instructions run (a step-wise one included),
 each rebuilt from the ``config.json`` it saved. The first run may read text as well
-(e.g. compact actions -> PDDL, then PDDL -> instructions step by step). Both stages are scored in both protocols (the
-intermediate text against the gold PDDL/actions) and their predictions written.
+(e.g. compact actions -> PDDL, then PDDL -> instructions step by step). Both stages
+are scored in both protocols (the intermediate text against the gold PDDL/actions)
+and their predictions written.
 """
 
 from __future__ import annotations
@@ -19,20 +20,25 @@ from alfsum_jax import evaluation, experiment, metrics, predict
 from alfsum_jax.data import pipeline
 
 
+def _views(run_config: ml_collections.ConfigDict) -> tuple[str | None, str]:
+  data = run_config.data
+  return pipeline.row_views(data.get("task", "summary"), data.source_view, data.target_view)
+
+
 def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
   pcfg = config.pipeline
   frames_cfg = experiment.load_run_config(pcfg.frames_workdir)
   text_cfg = experiment.load_run_config(pcfg.text_workdir)
   split, dedup = config.eval_split, config.eval_dedup
-  exp1, variables1, _ = experiment.load_for_inference(frames_cfg, pcfg.frames_workdir)
-  exp2, variables2, _ = experiment.load_for_inference(text_cfg, pcfg.text_workdir)
-  first, middle = pipeline.row_views(exp1.spec)
-  reads, target = pipeline.row_views(exp2.spec)  # a step-wise text run reads pddl plans
-  if reads != middle:
+  first, middle = _views(frames_cfg)
+  reads, target = _views(text_cfg)  # a step-wise text run reads pddl plans
+  if reads != middle:  # checked on the saved configs, before either checkpoint is read
     raise ValueError(
       f"pipeline: the first model generates {middle!r} but the text model reads {reads!r} "
       f"({pcfg.frames_workdir} -> {pcfg.text_workdir})"
     )
+  exp1, variables1, _ = experiment.load_for_inference(frames_cfg, pcfg.frames_workdir)
+  exp2, variables2, _ = experiment.load_for_inference(text_cfg, pcfg.text_workdir)
   stage1, rows1 = evaluation.Evaluator(exp1).evaluate(
     variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples
   )

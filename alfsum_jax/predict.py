@@ -298,7 +298,9 @@ def output_texts(exp: Experiment, variables, texts: list[str]) -> list[str]:
 def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bool = False):
   """``(rows, report)``: one output row per input (rejected ones included, with the reason)
   and per input kind how many were read, summarised, truncated and rejected."""
-  target, longest = pipeline.row_views(exp.spec)[1], exp.spec.source_buckets[-1]
+  spec = exp.spec
+  target = pipeline.row_views(spec.task, spec.source_view, spec.target_view)[1]
+  longest = spec.source_buckets[-1]
   ok = [inp for inp in inputs if not inp.rejected]
   start = time.perf_counter()
   outputs = iter(_outputs(exp, variables, [inp.text for inp in ok], progress))

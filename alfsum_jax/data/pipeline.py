@@ -175,12 +175,13 @@ class PipelineSpec:
       )
 
 
-def row_views(spec: PipelineSpec) -> tuple[str | None, str]:
-  """The trajectory views a run reads and writes: its spec's, but a step-wise run's marked
-  plans and step instructions are ``pddl`` -> ``instructions`` (what a user gives and gets)."""
-  if spec.task == stepwise.STEPWISE:
+def row_views(task: str, source_view: str | None, target_view: str) -> tuple[str | None, str]:
+  """The trajectory views a run reads and writes: its spec's (or its config's ``data``), but a
+  step-wise run's step inputs and step instructions are ``pddl`` -> ``instructions`` (what a
+  user gives and gets)."""
+  if task == stepwise.STEPWISE:
     return stepwise.SOURCE_VIEWS[0], "instructions"
-  return spec.source_view, spec.target_view
+  return source_view, target_view
 
 
 def _text(record: dict, field: str) -> str:

@@ -79,8 +79,9 @@ class StepSource:
 
   A record holds the annotation's ``example_id, task, repeat_idx, pddl_in_train,
   instructions`` and ``source`` (the plan), plus ``step`` / ``num_steps``, ``prompt`` (the
-  step's input, :func:`prompts` of ``context``) and ``response`` (that step's instruction). ``train=True`` leaves out (and
-  counts in ``unaligned``) annotations whose instructions do not align with the plan's steps.
+  step's input, :func:`prompts` of ``context``) and ``response`` (that step's instruction).
+  ``train=True`` leaves out (and counts in ``unaligned``) annotations whose instructions do
+  not align with the plan's steps.
   """
 
   def __init__(
@@ -94,14 +95,13 @@ class StepSource:
     if source_view not in SOURCE_VIEWS:
       raise ValueError(f"stepwise: source view {source_view!r}: expected one of {SOURCE_VIEWS}")
     records = shards.open_split(data_dir, split, _BASE + (source_view, "high_descs"))
-    self.annotations = 0
+    self.annotations = len(records)
     self.unaligned: list[str] = []  # example ids left out of train
     self._steps: list[tuple[dict, int, str, bytes, int]] = []  # base, step, prompt, target, count
     for i in range(len(records)):
       record = records[i]
       plan = record[source_view].decode("utf-8")
       marked, descs = prompts(plan, context), record["high_descs"]
-      self.annotations += 1
       if len(descs) != len(marked):
         if train:
           self.unaligned.append(record["example_id"].decode("utf-8"))
