@@ -11,47 +11,20 @@ can be read against what retrieval alone achieves.
 
 from __future__ import annotations
 
-import collections
-
 from absl import app, flags
 
-from alfsum_jax import evaluation, metrics
-from alfsum_jax.data import pipeline, shards
-
-
-def _bag(text: str) -> collections.Counter:
-  return collections.Counter(text.replace(",", " ").split())
+from alfsum_jax import evaluation, metrics, retrieval
+from alfsum_jax.data import pipeline
 
 
 def nearest_neighbour_rows(
   data_dir: str, source: str, target: str, split: str = "valid_seen", dedup: bool = True
 ) -> tuple[list[dict], list[dict]]:
-  train = shards.open_split(data_dir, "train", ("task", "repeat_idx", source, target))
-  first: dict[str, tuple[collections.Counter, str]] = {}
-  for i in range(len(train)):
-    rec = train[i]
-    task = evaluation.text(rec["task"])
-    if task not in first or rec["repeat_idx"] < first[task][2]:
-      first[task] = (
-        _bag(evaluation.text(rec[source])),
-        evaluation.text(rec[target]),
-        rec["repeat_idx"],
-      )
-  candidates = [(bag, text) for bag, text, _ in first.values()]
+  index = retrieval.TrainIndex.open(data_dir, source, target)
   _, records = pipeline.eval_records(data_dir, split, dedup)
-  cache: dict[str, str] = {}
   rows = []
   for rec in records:
     query = evaluation.text(rec[source])
-    if query not in cache:
-      q = _bag(query)
-      best, best_score = "", -1.0
-      for bag, text in candidates:
-        inter = sum((q & bag).values())
-        score = inter / max(sum((q | bag).values()), 1)
-        if score > best_score:
-          best, best_score = text, score
-      cache[query] = best
     rows.append(
       {
         "example_id": evaluation.text(rec["example_id"]),
@@ -59,7 +32,7 @@ def nearest_neighbour_rows(
         "repeat_idx": int(rec["repeat_idx"]),
         "input": query,
         "reference": evaluation.text(rec[target]),
-        "prediction": cache[query],
+        "prediction": index.nearest(query, 1)[0].targets[0],
       }
     )
   return rows, records

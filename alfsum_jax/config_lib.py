@@ -61,6 +61,29 @@ def view(name: str) -> str | None:
   return VIEW_ALIASES[name]
 
 
+_DECODE = dict(
+  beam_size=1,
+  length_penalty=0.6,
+  max_len=0,
+  no_repeat_ngram=0,
+  mbr_samples=0,
+  epsilon=0.02,
+  temperature=1.0,
+  mbr_utility="rougeL",
+  retrieved=0,
+  mbr_references="samples",
+  seed=0,
+)
+
+
+def decode_overrides() -> ml_collections.ConfigDict:
+  """A ``decode`` block with every field unset (None): the ones set replace a saved run's own
+  (e.g. ``--config.pipeline.text_decode.beam_size=4``)."""
+  return ml_collections.ConfigDict(
+    {k: config_dict.placeholder(type(v)) for k, v in _DECODE.items()}
+  )
+
+
 def base_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.seed = 0
@@ -153,20 +176,11 @@ def base_config() -> ml_collections.ConfigDict:
 
   # no_repeat_ngram > 0: never repeat an n-gram of the output (transformers' no_repeat_ngram_size);
   # mbr_samples > 0: minimum-Bayes-risk decoding over the usual output and that many samples
-  # (epsilon sampling at this temperature), keeping the highest expected mbr_utility
-  c.decode = ml_collections.ConfigDict(
-    dict(
-      beam_size=1,
-      length_penalty=0.6,
-      max_len=0,
-      no_repeat_ngram=0,
-      mbr_samples=0,
-      epsilon=0.02,
-      temperature=1.0,
-      mbr_utility="rougeL",
-      seed=0,
-    )
-  )
+  # (epsilon sampling at this temperature), keeping the highest expected mbr_utility;
+  # retrieved = K > 0: the annotations of the K train trajectories with the most similar input
+  # join the candidates (alfsum_jax.retrieval); mbr_references: what the expected utility is
+  # taken over ('samples', the 'retrieved' annotations, or 'both')
+  c.decode = ml_collections.ConfigDict(dict(_DECODE))
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(
     dict(split="valid_seen", dedup=True, max_examples=0)

@@ -28,7 +28,11 @@ returns, per example, the usual output (greedy or the best beam) followed by N
 ancestral samples (epsilon sampling: tokens of probability below ``epsilon`` are
 never drawn, the most likely one always may be). The caller keeps the candidate
 with the highest expected utility against the samples
-(:func:`alfsum_jax.metrics.mbr_choose`). Each row's random stream is a function
+(:func:`alfsum_jax.metrics.mbr_choose`); with ``retrieved = K`` the train
+annotations of the K trajectories nearest in input words are hypotheses too
+(:mod:`alfsum_jax.retrieval`), judged against the samples, against those
+annotations (``mbr_references = 'retrieved'``: people's phrasings of similar
+plans) or against both. Each row's random stream is a function
 of ``seed`` and of that row's inputs alone, so an example gets the same samples
 in any batch, at any position.
 """
@@ -72,6 +76,8 @@ class DecodeSettings:
   epsilon: float = 0.02
   temperature: float = 1.0
   mbr_utility: str = "rougeL"
+  retrieved: int = 0
+  mbr_references: str = "samples"
   seed: int = 0
 
   def __post_init__(self):
@@ -81,6 +87,19 @@ class DecodeSettings:
       raise ValueError(
         f"decode settings out of range: mbr_samples {self.mbr_samples} (>= 0), epsilon "
         f"{self.epsilon} (in [0, 1)), temperature {self.temperature} (> 0)"
+      )
+    if self.retrieved < 0 or (self.retrieved and not self.mbr_samples):
+      raise ValueError(
+        f"decode.retrieved {self.retrieved}: expected 0, or K > 0 with decode.mbr_samples > 0 "
+        f"(retrieved hypotheses join the candidates of MBR decoding; got mbr_samples "
+        f"{self.mbr_samples})"
+      )
+    if self.mbr_references not in MBR_REFERENCES or (
+      self.mbr_references != "samples" and not self.retrieved
+    ):
+      raise ValueError(
+        f"decode.mbr_references {self.mbr_references!r}: expected one of {list(MBR_REFERENCES)}"
+        f" ('retrieved' and 'both' need decode.retrieved > 0, got {self.retrieved})"
       )
     if self.mbr_utility not in MBR_UTILITIES:
       raise ValueError(
@@ -120,13 +139,19 @@ class DecodeSettings:
       tag += f"_mbr{self.mbr_samples}_eps{self.epsilon:g}"
       tag += f"_t{self.temperature:g}" if self.temperature != 1.0 else ""
       tag += f"_{self.mbr_utility}" if self.mbr_utility != "rougeL" else ""
+      tag += f"_ret{self.retrieved}" if self.retrieved else ""
+      tag += f"_vs{self.mbr_references}" if self.mbr_references != "samples" else ""
       tag += f"_seed{self.seed}" if self.seed else ""
     return tag
 
 
 # Utilities MBR can maximise (alfsum_jax.metrics.mbr_choose computes them).
 MBR_UTILITIES = ("rougeL", "rouge1", "rouge2")
-_MBR_FIELDS = ("mbr_samples", "epsilon", "temperature", "mbr_utility", "seed")
+# What MBR's expectation is over: the model's samples, the retrieved train annotations, or both.
+MBR_REFERENCES = ("samples", "retrieved", "both")
+_MBR_FIELDS = (
+  "mbr_samples", "epsilon", "temperature", "mbr_utility", "retrieved", "mbr_references", "seed",
+)  # fmt: skip
 
 
 def _valid_or_all(valid_B: jax.Array | None, batch_size: int) -> jax.Array:

@@ -11,6 +11,7 @@ compare with the paper; :mod:`alfsum_jax.metrics`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 import dataclasses
 import json
 import os
@@ -21,8 +22,8 @@ from jax.experimental import multihost_utils
 import numpy as np
 import tqdm
 
-from alfsum_jax import decoding, metrics, qa_metrics, sharding, steps
-from alfsum_jax.contract import model_inputs
+from alfsum_jax import decoding, metrics, qa_metrics, retrieval, sharding, steps
+from alfsum_jax.contract import EOS_ID, model_inputs
 from alfsum_jax.data import mixture, pipeline, qa_shards, stepwise
 from alfsum_jax.experiment import Experiment
 
@@ -99,6 +100,8 @@ class Evaluator:
     chosen = indices[: max_examples or len(indices)]
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
+    origins: dict[int, str] = {}  # which MBR candidate each example kept
+    check_retrieval(exp, settings)
     decoder = self.decoder(settings)
     batches = -(-len(chosen) // exp.spec.batch_size)
     show = jax.process_index() == 0 and exp.config.progress_bar
@@ -110,12 +113,17 @@ class Evaluator:
       for k, v in jax.device_get(self.eval_step(variables, gbatch)).items():
         sums[k] = sums.get(k, 0.0) + float(v)
       tokens = np.asarray(multihost_utils.process_allgather(decoder(variables, gbatch), tiled=True))
-      tokens = choose_candidates(exp, tokens, settings)
       example_index = sharding.global_batch({"i": local["example_index"]}, exp.mesh)["i"]
       example_index = np.asarray(multihost_utils.process_allgather(example_index, tiled=True))
-      for row, index in zip(tokens, example_index):
+      sources = None
+      if settings.retrieved:  # each row's input text: the retrieval query
+        view = exp.spec.source_view
+        sources = [text(records[position[i]][view]) if i >= 0 else "" for i in example_index]
+      tokens, kept = choose_candidates(exp, tokens, settings, sources)
+      for row, index, origin in zip(tokens, example_index, kept):
         if index >= 0:
           predicted[int(index)] = row
+          origins[int(index)] = origin
     missing = [i for i in chosen if i not in predicted]
     if missing:
       raise RuntimeError(
@@ -133,6 +141,7 @@ class Evaluator:
           "input": text(record[source]) if source else "(frames)",
           "reference": text(record[exp.spec.target_view]),
           "prediction": exp.target_tok.decode(predicted[index]),
+          **({"mbr_kept": origins[index]} if settings.mbr_samples else {}),
           **({"type": text(record["type"]), "question": text(record["question"])}
              if spec.task in qa_shards.TASKS[1:] else {}),
         }
@@ -165,8 +174,13 @@ class Evaluator:
       length_penalty=settings.length_penalty,
       no_repeat_ngram=settings.no_repeat_ngram,
       mbr_samples=settings.mbr_samples,
+      retrieved=settings.retrieved,
       decode_tag=settings.tag,
     )
+    if settings.mbr_samples:  # how often MBR kept the usual output, a sample, a train annotation
+      kept = [origins[i] for i in chosen]
+      result.update({f"mbr_kept_{k}": kept.count(k) / max(len(kept), 1)
+                     for k in ("output", "sample", "retrieved")})  # fmt: skip
     return result, rows
 
   def run_all(self, variables, step: int, writer) -> dict:
@@ -226,15 +240,73 @@ def join_steps(step_rows: list[dict], step_records: list[dict]) -> list[dict]:
   return list(joined.values())
 
 
-def choose_candidates(exp: Experiment, tokens: np.ndarray, settings) -> np.ndarray:
-  """tokens_BxT as they are; MBR's tokens_BxCxT -> the candidate each row keeps, tokens_BxT."""
+def check_retrieval(exp: Experiment, settings) -> None:
+  """Raises unless ``settings.retrieved`` can run on ``exp``: a plain text row (a trajectory's
+  input view -> its target view), whose train split lends the hypotheses."""
+  if not settings.retrieved:
+    return
+  spec = exp.spec
+  if spec.task != qa_shards.TASKS[0] or not spec.source_view:
+    raise ValueError(
+      f"decode.retrieved {settings.retrieved}: retrieved hypotheses need a text row (task "
+      f"{qa_shards.TASKS[0]!r} with a text input view); this run has task {spec.task!r}, input "
+      f"view {spec.source_view or '(frames)'!r}: set decode.retrieved=0"
+    )
+
+
+def choose_candidates(
+  exp: Experiment, tokens: np.ndarray, settings, sources: Sequence[str] | None = None
+) -> tuple[np.ndarray, list[str]]:
+  """``(tokens_BxT, origins)``: the output each row keeps and where it came from.
+
+  Plain decoding's tokens_BxT are kept as they are (``output``). MBR's
+  tokens_BxCxT (the usual output, then the samples) -> the candidate with the
+  highest expected utility against the samples: ``output``, ``sample`` or, with
+  ``settings.retrieved = K``, ``retrieved``: one of the train annotations of the
+  K trajectories nearest to the row's input text (``sources``, one per row),
+  encoded with the target tokenizer. A retrieved text longer than the decode
+  length is not a candidate (the model could not have written it either).
+  ``settings.mbr_references`` says what the expectation is taken over: the
+  model's ``samples``, the ``retrieved`` annotations (people's phrasings of
+  similar plans) or ``both``; without retrieved texts, the samples.
+  """
   if tokens.ndim == 2:
-    return tokens
-  chosen = []
-  for candidates in tokens:
+    return tokens, ["output"] * len(tokens)
+  if settings.retrieved and (sources is None or len(sources) != len(tokens)):
+    raise ValueError(
+      f"decode.retrieved: {len(tokens)} rows need their input texts, got "
+      f"{'none' if sources is None else len(sources)}"
+    )
+  index = None
+  if settings.retrieved:
+    check_retrieval(exp, settings)
+    data = exp.config.data
+    index = retrieval.train_index(data.data_dir, exp.spec.source_view, exp.spec.target_view)
+  length = tokens.shape[-1]
+  chosen, origins = [], []
+  for b, candidates in enumerate(tokens):
     texts = [exp.target_tok.decode(c) for c in candidates]
-    chosen.append(candidates[metrics.mbr_choose(texts, settings.mbr_samples, settings.mbr_utility)])
-  return np.stack(chosen)
+    extra = []
+    if index is not None and sources[b]:
+      for target in index.targets(sources[b], settings.retrieved):
+        ids = [*exp.target_tok.encode(target), EOS_ID]
+        if len(ids) <= length:
+          extra.append(np.pad(np.asarray(ids, candidates.dtype), (0, length - len(ids))))
+    extra_texts = [exp.target_tok.decode(e) for e in extra]
+    samples, sample_texts = list(candidates[1:]), texts[1:]
+    # the pseudo-references come last (metrics.mbr_choose); ties go to the model's own output
+    if settings.mbr_references == "samples" or not extra:
+      pool, texts = [candidates[0], *extra, *samples], [texts[0], *extra_texts, *sample_texts]
+      names = ["output"] + ["retrieved"] * len(extra) + ["sample"] * len(samples)
+      references = len(samples)
+    else:
+      pool, texts = [candidates[0], *samples, *extra], [texts[0], *sample_texts, *extra_texts]
+      names = ["output"] + ["sample"] * len(samples) + ["retrieved"] * len(extra)
+      references = len(extra) + (len(samples) if settings.mbr_references == "both" else 0)
+    pick = metrics.mbr_choose(texts, references, settings.mbr_utility)
+    chosen.append(pool[pick])
+    origins.append(names[pick])
+  return np.stack(chosen), origins
 
 
 def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) -> tuple[str, str]:

@@ -39,10 +39,13 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
     )
   exp1, variables1, _ = experiment.load_for_inference(frames_cfg, pcfg.frames_workdir)
   exp2, variables2, _ = experiment.load_for_inference(text_cfg, pcfg.text_workdir)
+  decode1 = exp1.decode_settings(**pcfg.get("frames_decode", {}))
+  decode2 = exp2.decode_settings(**pcfg.get("text_decode", {}))
   stage1, rows1 = evaluation.Evaluator(exp1).evaluate(
-    variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples
-  )
-  outputs = predict.output_texts(exp2, variables2, [r["prediction"] for r in rows1])
+    variables1, split, dedup=dedup, max_examples=config.evals.valid_seen.max_examples,
+    decode=decode1,
+  )  # fmt: skip
+  outputs = predict.output_texts(exp2, variables2, [r["prediction"] for r in rows1], decode2)
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
   by_id = {evaluation.text(r["example_id"]): r for r in records}
   rows2 = [
@@ -58,10 +61,13 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
     for r, out in zip(rows1, outputs)
   ]
   final = metrics.score_protocols(rows2, evaluation.references_by_trajectory(records, target))
+  final.update(decode_tag=decode2.tag, first_decode_tag=decode1.tag)
   result = {"intermediate": stage1, "final": final, "split": split, "dedup": dedup}
   if jax.process_index() == 0:
     out_dir = os.path.join(workdir, "eval")
     name = f"pipeline_{split}{'_dedup' if dedup else ''}"
+    if decode1 != exp1.decode or decode2 != exp2.decode:  # not the runs' own: say which
+      name += f"_{decode1.tag}_then_{decode2.tag}"
     evaluation.write_eval_outputs(out_dir, name + "_intermediate", stage1, rows1)
     evaluation.write_eval_outputs(out_dir, name, final, rows2)
     print(metrics.protocol_table(stage1, name=f"{first or 'frames'} -> {middle}"))

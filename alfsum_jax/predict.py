@@ -221,7 +221,7 @@ def predict_tokens(
   ``settings``: the experiment's decode settings unless given.
   """
   sources = [ids for ids, _ in encode_sources(exp, texts)]
-  return decode_sources(exp, variables, sources, settings, progress)
+  return decode_sources(exp, variables, sources, settings, progress, texts=texts)
 
 
 def decode_sources(
@@ -230,10 +230,13 @@ def decode_sources(
   sources: list[list[int]],
   settings: decoding.DecodeSettings | None = None,
   progress: bool = False,
+  texts: list[str] | None = None,
 ) -> list[np.ndarray]:
-  """:func:`predict_tokens` of already encoded sources (:func:`encode_sources`)."""
+  """:func:`predict_tokens` of already encoded sources (:func:`encode_sources`); ``texts``:
+  the sources' input texts, which retrieved MBR hypotheses (``decode.retrieved``) need."""
   spec = exp.spec
   settings = settings or exp.decode
+  evaluation.check_retrieval(exp, settings)
   fn = jax.jit(decoding.batch_decoder(exp.module, settings))
   rows = spec.batch_size
   outputs = []
@@ -245,7 +248,12 @@ def decode_sources(
     elements = [_element(i, ids) for i, ids in enumerate(chunk)]
     elements += [_element(-1, [])] * (rows - len(chunk))
     batch = model_inputs(pipeline.PadBatch(spec)(elements))
-    tokens = evaluation.choose_candidates(exp, np.asarray(fn(variables, batch)), settings)
+    queries = None
+    if texts is not None:
+      queries = texts[start : start + rows] + [""] * (rows - len(chunk))
+    tokens, _ = evaluation.choose_candidates(
+      exp, np.asarray(fn(variables, batch)), settings, queries
+    )
     for row in tokens[: len(chunk)]:
       ends = np.flatnonzero(row == EOS_ID)
       outputs.append(row[: ends[0] + 1] if len(ends) else row)
@@ -270,14 +278,22 @@ def echo_row(inp: Input) -> dict:
   }
 
 
-def _outputs(exp: Experiment, variables, texts: list[str], progress: bool):
+def _outputs(
+  exp: Experiment,
+  variables,
+  texts: list[str],
+  progress: bool,
+  settings: decoding.DecodeSettings | None = None,
+):
   """Per input text: (output text, generated tokens, whether the input was cut). A step-wise
   run (data.stepwise) decodes one marked plan per step and joins the steps' outputs."""
   stepped = exp.spec.task == stepwise.STEPWISE
   groups = [stepwise.prompts(t, exp.spec.step_context) for t in texts] if stepped else None
   sources = [p for g in groups for p in g] if groups is not None else texts
   encoded = encode_sources(exp, sources)
-  tokens = decode_sources(exp, variables, [ids for ids, _ in encoded], progress=progress)
+  tokens = decode_sources(
+    exp, variables, [ids for ids, _ in encoded], settings, progress=progress, texts=sources
+  )
   decoded = [(exp.target_tok.decode(t), len(t), cut) for t, (_, cut) in zip(tokens, encoded)]
   if groups is None:
     return decoded
@@ -289,10 +305,12 @@ def _outputs(exp: Experiment, variables, texts: list[str], progress: bool):
   return out
 
 
-def output_texts(exp: Experiment, variables, texts: list[str]) -> list[str]:
+def output_texts(
+  exp: Experiment, variables, texts: list[str], settings: decoding.DecodeSettings | None = None
+) -> list[str]:
   """One output per input text, as ``--mode=predict`` writes it (a step-wise run: the steps'
-  outputs joined)."""
-  return [text for text, _, _ in _outputs(exp, variables, texts, progress=False)]
+  outputs joined); ``settings``: the run's decode settings unless given."""
+  return [text for text, _, _ in _outputs(exp, variables, texts, False, settings)]
 
 
 def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bool = False):

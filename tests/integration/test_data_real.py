@@ -16,6 +16,7 @@ import grain
 import numpy as np
 import pytest
 
+from alfsum_jax import baselines, evaluation, metrics, retrieval
 from alfsum_jax.contract import EOS_ID, UNK_ID
 from alfsum_jax.data import alfred, pipeline, shards, tokenizers
 
@@ -588,6 +589,20 @@ def test_real_eval_pipeline_covers_the_dedup_subset(real_preprocessed):
     index.tolist() == pipeline.eval_records(real_preprocessed.data_dir, "valid_seen", dedup=True)[0]
   )
   assert len(index) == DEDUP_EXAMPLES
+
+
+def test_retrieval_index_and_the_floor_on_real_data(real_preprocessed, real_loaded):
+  results, _ = real_loaded
+  index = retrieval.TrainIndex.open(real_preprocessed.data_dir, "pddl", "summary")
+  assert len(index.trajectories) == TRAIN_TRAJECTORIES
+  assert {t.task for t in index.trajectories} == {e.task for e in results["train"].examples}
+  assert sum(len(t.targets) for t in index.trajectories) == TRAIN_ENTRIES
+  # the floor of docs/RESULTS.md (PDDL -> summary, dedup valid_seen, paper protocol)
+  rows, records = baselines.nearest_neighbour_rows(real_preprocessed.data_dir, "pddl", "summary")
+  assert len(rows) == DEDUP_EXAMPLES
+  got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
+  keys = ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision")
+  assert [round(got[f"paper/{k}"], 3) for k in keys] == [0.503, 0.222, 0.440, 0.329, 0.691]
 
 
 def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_loaded):

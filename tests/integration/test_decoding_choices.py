@@ -18,7 +18,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from alfsum_jax import averaging, checkpointing, config_lib, experiment, runner, train
+from alfsum_jax import averaging, checkpointing, config_lib, experiment, retrieval, runner, train
 from alfsum_jax.data import pipeline
 
 
@@ -79,6 +79,31 @@ def test_eval_with_averaging_and_mbr_writes_its_own_files(trained):
     assert 0.0 <= written[f"paper/{key}"] <= 1.0
   assert written["num_examples"] == result["num_examples"] > 0
   assert "averaged over checkpoints [2, 4, 6]" in out.getvalue()
+
+
+def test_eval_with_retrieved_hypotheses_keeps_train_annotations_of_similar_plans(trained):
+  config, workdir, _ = trained
+  c = config.copy_and_resolve_references()
+  c.decode.update(dict(mbr_samples=4, retrieved=2, mbr_references="retrieved"))
+  with contextlib.redirect_stdout(io.StringIO()):
+    result = runner.run_eval(c, workdir)
+  tag = "greedy_mbr4_eps0.02_ret2_vsretrieved"
+  assert result["decode_tag"] == tag and result["retrieved"] == 2
+  kept = [result[f"mbr_kept_{k}"] for k in ("output", "sample", "retrieved")]
+  assert sum(kept) == pytest.approx(1.0)
+  with open(os.path.join(workdir, "eval", f"predictions_valid_seen_dedup_{tag}.jsonl")) as f:
+    rows = [json.loads(line) for line in f]
+  assert len(rows) == result["num_examples"]
+  assert sum(r["mbr_kept"] == "retrieved" for r in rows) == round(kept[2] * len(rows))
+  # what was kept from retrieval is an annotation of one of the two nearest train trajectories
+  exp = experiment.build(c)
+  index = retrieval.TrainIndex.open(c.data.data_dir, "pddl", "summary")
+  for row in rows:
+    if row["mbr_kept"] == "retrieved":
+      targets = index.targets(row["input"], 2)
+      assert row["prediction"] in {exp.target_tok.decode(exp.target_tok.encode(t)) for t in targets}
+  # against the retrieved annotations alone, a tiny 6-step model's own outputs rarely win
+  assert kept[2] > 0
 
 
 def test_truncation_is_counted_at_train_start_and_in_every_eval(trained):

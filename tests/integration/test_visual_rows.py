@@ -16,7 +16,7 @@ import os
 
 import pytest
 
-from alfsum_jax import config_lib, evaluation, experiment, metric_writers, runner
+from alfsum_jax import config_lib, evaluation, experiment, metric_writers, predict, runner
 from alfsum_jax.data import preprocess, synthetic, synthetic_features
 
 FAMILIES = {  # config argument of configs/frames.py -> model family
@@ -115,6 +115,22 @@ def test_generated_pddl_feeds_the_text_model(trained, tmp_path):
   )
   for part in ("intermediate", "final"):
     assert {"paper/rougeL_f1", "paper/bleu", "single/rougeL_f1", "multi/bleu"} <= set(result[part])
+  assert (result["final"]["decode_tag"], result["final"]["first_decode_tag"]) == ("greedy",) * 2
+  # the second stage with other decode settings than its run's: they reach it, and the files
+  # say which
+  text = config.pipeline.text_decode
+  text.mbr_samples, text.retrieved, text.mbr_references = 4, 2, "retrieved"
+  again = runner.run("pipeline", config, pipe_dir)
+  tag = "greedy_mbr4_eps0.02_ret2_vsretrieved"
+  assert again["final"]["decode_tag"] == tag
+  with open(
+    os.path.join(eval_dir, f"predictions_pipeline_valid_seen_dedup_greedy_then_{tag}.jsonl")
+  ) as f:
+    rows = [json.loads(line) for line in f]
+  exp, variables, _ = experiment.load_for_inference(experiment.load_run_config(text_dir), text_dir)
+  settings = exp.decode_settings(mbr_samples=4, retrieved=2, mbr_references="retrieved")
+  want = predict.output_texts(exp, variables, [r["input"] for r in rows], settings)
+  assert [r["prediction"] for r in rows] == want
 
 
 def test_pipeline_refuses_mismatched_stages(trained, tmp_path):

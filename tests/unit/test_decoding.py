@@ -521,12 +521,26 @@ def test_decode_settings_from_config():
   settings = D.DecodeSettings.from_config(block, (16, 48), "xla")
   assert settings.as_dict() == dict(
     max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla",
-    mbr_samples=0, epsilon=0.02, temperature=1.0, mbr_utility="rougeL", seed=0,
+    mbr_samples=0, epsilon=0.02, temperature=1.0, mbr_utility="rougeL", retrieved=0,
+    mbr_references="samples", seed=0,
   )  # fmt: skip
   block.update(dict(mbr_samples=8, epsilon=0.05, seed=3))
   mbr = D.DecodeSettings.from_config(block, (16, 48), "xla")
   assert (mbr.mbr_samples, mbr.epsilon, mbr.seed) == (8, 0.05, 3)
   assert mbr.tag == "beam4_lp1_norep3_mbr8_eps0.05_seed3"
+  block.update(dict(retrieved=5, mbr_references="retrieved"))
+  retrieved = D.DecodeSettings.from_config(block, (16, 48), "xla")
+  assert (retrieved.retrieved, retrieved.mbr_references) == (5, "retrieved")
+  assert retrieved.tag == "beam4_lp1_norep3_mbr8_eps0.05_ret5_vsretrieved_seed3"
+  # retrieved hypotheses are MBR candidates: no MBR, no retrieval; no retrieval, no references
+  with pytest.raises(ValueError, match=r"decode.retrieved 3: .* got mbr_samples 0"):
+    D.DecodeSettings(max_len=8, retrieved=3)
+  with pytest.raises(ValueError, match=r"decode.retrieved -1"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, retrieved=-1)
+  with pytest.raises(ValueError, match=r"mbr_references 'both'.*need decode.retrieved > 0"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, mbr_references="both")
+  with pytest.raises(ValueError, match=r"mbr_references 'people': expected one of"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, retrieved=2, mbr_references="people")
   with pytest.raises(ValueError, match="mbr_utility 'bleu'"):
     D.DecodeSettings(max_len=8, mbr_samples=4, mbr_utility="bleu")
   with pytest.raises(ValueError, match="epsilon 1.0"):

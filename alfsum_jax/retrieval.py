@@ -1,0 +1,97 @@
+"""Train trajectories indexed by the words of their input view.
+
+A query text (a plan, a compact action list) finds the train trajectories whose
+same view shares the most words with it: Jaccard overlap of the word multisets
+(commas are separators), ties to the first trajectory in record order. Two
+users: the retrieval floor (:mod:`alfsum_jax.baselines`: the nearest
+trajectory's first annotation) and minimum-Bayes-risk decoding with retrieved
+hypotheses (``decode.retrieved = K``: the annotations of the K nearest train
+trajectories join the model's candidates, and the model's own samples still
+decide; :func:`alfsum_jax.evaluation.choose_candidates`).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import functools
+
+from alfsum_jax.data import shards
+
+__all__ = ["TrainIndex", "Trajectory", "bag", "overlap", "train_index"]
+
+
+def _text(value) -> str:
+  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
+def bag(text: str) -> collections.Counter:
+  """The word multiset of a view's text (commas separate words, as in the PDDL view)."""
+  return collections.Counter(text.replace(",", " ").split())
+
+
+def overlap(a: collections.Counter, b: collections.Counter) -> float:
+  """Jaccard overlap of two word multisets (0 when both are empty)."""
+  inter = sum((a & b).values())
+  return inter / max(sum((a | b).values()), 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Trajectory:
+  """One train trajectory: its input's words and its annotations' targets by ``repeat_idx``."""
+
+  task: str
+  words: collections.Counter
+  targets: tuple[str, ...]
+
+
+class TrainIndex:
+  """The trajectories of a split, searchable by input words (see the module docstring)."""
+
+  def __init__(self, trajectories: list[Trajectory], name: str = "<memory>"):
+    if not trajectories:
+      raise ValueError(f"retrieval index {name}: no trajectories")
+    self.trajectories = trajectories
+    self.name = name
+    self._cache: dict[tuple[str, int], list[Trajectory]] = {}
+
+  @classmethod
+  def open(
+    cls, data_dir: str, source_view: str, target_view: str, split: str = "train"
+  ) -> TrainIndex:
+    """The ``split`` shards of ``data_dir``, ``source_view`` -> ``target_view``."""
+    data = shards.open_split(data_dir, split, ("task", "repeat_idx", source_view, target_view))
+    by_task: dict[str, tuple[str, list[tuple[int, str]]]] = {}
+    for i in range(len(data)):
+      record = data[i]
+      task = _text(record["task"])
+      source = _text(record[source_view])
+      entry = by_task.setdefault(task, (source, []))
+      entry[1].append((int(record["repeat_idx"]), _text(record[target_view])))
+    trajectories = [
+      Trajectory(task, bag(source), tuple(t for _, t in sorted(annotations, key=lambda a: a[0])))
+      for task, (source, annotations) in by_task.items()
+    ]
+    return cls(trajectories, name=f"{data_dir}/{split} ({source_view} -> {target_view})")
+
+  def nearest(self, text: str, k: int) -> list[Trajectory]:
+    """The ``k`` trajectories most like ``text``, nearest first (ties in record order)."""
+    if k < 1:
+      raise ValueError(f"retrieval index {self.name}: k must be >= 1, got {k}")
+    key = (text, k)
+    if key not in self._cache:
+      query = bag(text)
+      scores = [overlap(query, t.words) for t in self.trajectories]
+      order = sorted(range(len(scores)), key=lambda i: -scores[i])  # stable: ties in order
+      self._cache[key] = [self.trajectories[i] for i in order[:k]]
+    return self._cache[key]
+
+  def targets(self, text: str, k: int) -> list[str]:
+    """The distinct annotation targets of the ``k`` nearest trajectories, nearest first."""
+    return list(dict.fromkeys(t for traj in self.nearest(text, k) for t in traj.targets))
+
+
+@functools.lru_cache(maxsize=4)
+def train_index(data_dir: str, source_view: str, target_view: str) -> TrainIndex:
+  """:meth:`TrainIndex.open` of ``data_dir``'s train split, opened once per process."""
+  return TrainIndex.open(data_dir, source_view, target_view)

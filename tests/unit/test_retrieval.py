@@ -1,0 +1,133 @@
+"""The train-trajectory index (alfsum_jax.retrieval) and MBR decoding with retrieved hypotheses
+(evaluation.choose_candidates), on hand-made trajectories with hand-computed choices."""
+
+from __future__ import annotations
+
+import collections
+import types
+
+import ml_collections
+import numpy as np
+import pytest
+
+from alfsum_jax import decoding, evaluation, retrieval
+from alfsum_jax.contract import EOS_ID
+from alfsum_jax.data import tokenizers
+
+
+def test_bag_and_overlap_by_hand():
+  assert retrieval.bag("GotoLocation desk, PutObject book desk") == collections.Counter(
+    {"GotoLocation": 1, "desk": 2, "PutObject": 1, "book": 1}
+  )
+  a, b = collections.Counter(a=2, b=1), collections.Counter(a=1, c=1)
+  assert retrieval.overlap(a, b) == 1 / 4  # min counts 1; max counts a 2, b 1, c 1
+  assert retrieval.overlap(a, a) == 1.0
+  assert retrieval.overlap(collections.Counter(), collections.Counter()) == 0.0
+
+
+def _traj(task, plan, *targets):
+  return retrieval.Trajectory(task, retrieval.bag(plan), targets)
+
+
+TABLE = _traj("t0", "PutObject knife table", "put a knife on a table", "place the knife on a table")
+DESK = _traj("t1", "PutObject knife desk", "put a knife on a desk", "put a knife on a table")
+TWIN = _traj("t2", "PutObject knife desk", "a twin of t1")  # same words as t1: ties go to t1
+
+
+def test_nearest_ranks_by_overlap_with_ties_in_record_order():
+  index = retrieval.TrainIndex([TWIN, TABLE, DESK], name="hand")
+  assert [t.task for t in index.nearest("GotoLocation desk, PutObject knife desk", 3)] == [
+    "t2",
+    "t1",
+    "t0",
+  ]  # t2 and t1 tie (3/5 each): record order; t0 shares 2 of 6
+  index = retrieval.TrainIndex([TABLE, DESK, TWIN])
+  assert [t.task for t in index.nearest("PutObject knife desk", 2)] == ["t1", "t2"]
+  # distinct targets, nearest first: t1's second target is t0's first
+  assert index.targets("PutObject knife desk", 3) == [
+    "put a knife on a desk",
+    "put a knife on a table",
+    "a twin of t1",
+    "place the knife on a table",
+  ]
+  with pytest.raises(ValueError, match="k must be >= 1, got 0"):
+    index.nearest("PutObject", 0)
+  with pytest.raises(ValueError, match="retrieval index empty: no trajectories"):
+    retrieval.TrainIndex([], name="empty")
+
+
+SAMPLES = ["put a knife on the bed", "put a knife on the bed", "put the knife in the bed"]
+
+
+def _fake(monkeypatch, trajectories, task="summary", source_view="pddl"):
+  tok = tokenizers.WordTokenizer.build(SAMPLES + [t for traj in trajectories for t in traj.targets])
+  monkeypatch.setattr(
+    retrieval, "train_index", lambda *views: retrieval.TrainIndex(list(trajectories))
+  )
+  spec = types.SimpleNamespace(task=task, source_view=source_view, target_view="summary")
+  config = ml_collections.ConfigDict({"data": {"data_dir": "unused"}})
+  return types.SimpleNamespace(target_tok=tok, spec=spec, config=config)
+
+
+def _candidates(tok, texts, length):
+  rows = []
+  for t in texts:
+    ids = [*tok.encode(t), EOS_ID]
+    rows.append(ids + [0] * (length - len(ids)))
+  return np.asarray([rows], np.int32)  # 1 x C x T
+
+
+def _choose(exp, settings, length=10, query="GotoLocation table, PutObject knife table"):
+  tokens = _candidates(exp.target_tok, [SAMPLES[0], *SAMPLES], length)  # output, 3 samples
+  out, origins = evaluation.choose_candidates(exp, tokens, settings, [query])
+  return exp.target_tok.decode(out[0]), origins[0]
+
+
+def test_mbr_over_retrieved_references_keeps_the_consensus_of_similar_plans(monkeypatch):
+  exp = _fake(monkeypatch, [TABLE, DESK])
+  mbr = decoding.DecodeSettings(max_len=10, mbr_samples=3)
+  # against the samples, the output (equal to two of them) wins
+  assert _choose(exp, mbr) == ("put a knife on the bed", "output")
+  assert _choose(exp, decoding.DecodeSettings(max_len=10, mbr_samples=3, retrieved=1)) == (
+    "put a knife on the bed",
+    "output",
+  )
+  # against t0's two annotations: each annotation scores ROUGE-L F1 4/6 against the other,
+  # the output 4/6 and 2/6 (mean 1/2), the third sample 2/6 and 2/6: the first annotation,
+  # a retrieved text, is kept
+  settings = decoding.DecodeSettings(
+    max_len=10, mbr_samples=3, retrieved=1, mbr_references="retrieved"
+  )
+  assert _choose(exp, settings) == ("put a knife on a table", "retrieved")
+  # a row without an input text (padding) gets no retrieved texts: the samples decide
+  tokens = _candidates(exp.target_tok, [SAMPLES[0], *SAMPLES], 10)
+  _, origins = evaluation.choose_candidates(exp, tokens, settings, [""])
+  assert origins == ["output"]
+  with pytest.raises(ValueError, match="1 rows need their input texts, got none"):
+    evaluation.choose_candidates(exp, tokens, settings)
+
+
+def test_retrieved_texts_longer_than_the_decode_length_are_not_candidates(monkeypatch):
+  long = "put a knife on a table put a knife on a table"  # 13 tokens with EOS
+  short = "put a knife on a table"
+  exp = _fake(monkeypatch, [_traj("t0", "PutObject knife table", long, short)])
+  settings = decoding.DecodeSettings(
+    max_len=10, mbr_samples=3, retrieved=1, mbr_references="retrieved"
+  )
+  # 10 tokens: the short text is the only reference; it cannot score against itself, the
+  # output scores 4/6 (LCS 'put a knife on'): the output is kept
+  assert _choose(exp, settings, length=10) == ("put a knife on the bed", "output")
+  # 14 tokens: both are candidates and references; each scores 2/3 against the other (the
+  # short one is the long one's first half), the output (4/9 + 4/6) / 2: the first is kept
+  assert _choose(exp, settings, length=14) == (long, "retrieved")
+
+
+@pytest.mark.parametrize(
+  "task, view", [("stepwise", "source"), ("mixture", "source"), ("summary", None)]
+)
+def test_retrieval_needs_a_plain_text_row(monkeypatch, task, view):
+  exp = _fake(monkeypatch, [TABLE], task=task, source_view=view)
+  settings = decoding.DecodeSettings(max_len=10, mbr_samples=3, retrieved=1)
+  with pytest.raises(ValueError, match=rf"need a text row .* this run has task '{task}'"):
+    evaluation.check_retrieval(exp, settings)
+  evaluation.check_retrieval(exp, decoding.DecodeSettings(max_len=10, mbr_samples=3))
