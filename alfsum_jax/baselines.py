@@ -1,12 +1,18 @@
-r"""A non-learned floor: the nearest train plan's first annotation.
+r"""Non-learned comparators: the nearest train plan's first annotation (the floor), or the
+consensus of the K nearest plans' annotations.
 
     python -m alfsum_jax.baselines --data_dir data/alfred --source pddl --target summary
+    python -m alfsum_jax.baselines ... --consensus_of 5
 
 For every evaluation example, the train trajectory whose ``source`` text (PDDL
 or actions) is most similar (Jaccard overlap of the word multisets; ties to
-the first in record order) lends its first annotation's ``target`` text as
-the prediction. Scored like the models (both protocols), so a model's figures
-can be read against what retrieval alone achieves.
+the first in record order; :mod:`alfsum_jax.retrieval`) lends its first
+annotation's ``target`` text as the prediction. With ``consensus_of = K`` the
+prediction is instead the most central of the K nearest trajectories'
+distinct annotations (the highest mean ROUGE-L F1 against the others): what
+MBR decoding with retrieved references (``decode.retrieved``) does without a
+model's candidates. Scored like the models (both protocols), so a model's
+figures can be read against what retrieval alone achieves.
 """
 
 from __future__ import annotations
@@ -17,8 +23,19 @@ from alfsum_jax import evaluation, metrics, retrieval
 from alfsum_jax.data import pipeline
 
 
+def consensus(index: retrieval.TrainIndex, text: str, k: int) -> str:
+  """The most central of the distinct annotations of the ``k`` trajectories nearest ``text``."""
+  targets = index.targets(text, k)
+  return targets[metrics.mbr_choose(targets, len(targets))]
+
+
 def nearest_neighbour_rows(
-  data_dir: str, source: str, target: str, split: str = "valid_seen", dedup: bool = True
+  data_dir: str,
+  source: str,
+  target: str,
+  split: str = "valid_seen",
+  dedup: bool = True,
+  consensus_of: int = 0,
 ) -> tuple[list[dict], list[dict]]:
   index = retrieval.TrainIndex.open(data_dir, source, target)
   _, records = pipeline.eval_records(data_dir, split, dedup)
@@ -32,7 +49,11 @@ def nearest_neighbour_rows(
         "repeat_idx": int(rec["repeat_idx"]),
         "input": query,
         "reference": evaluation.text(rec[target]),
-        "prediction": index.nearest(query, 1)[0].targets[0],
+        "prediction": (
+          consensus(index, query, consensus_of)
+          if consensus_of
+          else index.nearest(query, 1)[0].targets[0]
+        ),
       }
     )
   return rows, records
@@ -44,14 +65,18 @@ def _define_flags() -> None:
   flags.DEFINE_string("source", "pddl", "Source view.")
   flags.DEFINE_string("target", "summary", "Target view.")
   flags.DEFINE_string("split", "valid_seen", "Split to score.")
+  flags.DEFINE_integer("consensus_of", 0, "K > 0: the consensus of the K nearest trajectories.")
 
 
 def main(argv):
   del argv
   f = flags.FLAGS
-  rows, records = nearest_neighbour_rows(f.data_dir, f.source, f.target, f.split)
+  rows, records = nearest_neighbour_rows(
+    f.data_dir, f.source, f.target, f.split, consensus_of=f.consensus_of
+  )
   result = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, f.target))
-  print(metrics.protocol_table(result, name=f"nearest train {f.source} -> {f.target}"))
+  what = f"consensus of {f.consensus_of} nearest" if f.consensus_of else "nearest"
+  print(metrics.protocol_table(result, name=f"{what} train {f.source} -> {f.target}"))
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 
 

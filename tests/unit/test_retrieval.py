@@ -10,7 +10,7 @@ import ml_collections
 import numpy as np
 import pytest
 
-from alfsum_jax import decoding, evaluation, retrieval
+from alfsum_jax import baselines, decoding, evaluation, retrieval
 from alfsum_jax.contract import EOS_ID
 from alfsum_jax.data import tokenizers
 
@@ -54,6 +54,14 @@ def test_nearest_ranks_by_overlap_with_ties_in_record_order():
     index.nearest("PutObject", 0)
   with pytest.raises(ValueError, match="retrieval index empty: no trajectories"):
     retrieval.TrainIndex([], name="empty")
+
+
+def test_consensus_is_the_most_central_annotation_of_the_nearest():
+  index = retrieval.TrainIndex([TABLE, DESK])
+  # t1 then t0: 'put a knife on a desk', 'put a knife on a table', 'place the knife on a table';
+  # mean ROUGE-L F1 against the other two: (5/6 + 3/6) / 2, (5/6 + 4/6) / 2, (3/6 + 4/6) / 2
+  assert baselines.consensus(index, "PutObject knife desk", 2) == "put a knife on a table"
+  assert baselines.consensus(index, "PutObject knife desk", 1) == "put a knife on a desk"  # tie
 
 
 SAMPLES = ["put a knife on the bed", "put a knife on the bed", "put the knife in the bed"]
