@@ -22,7 +22,7 @@ from alfsum_jax.data import pipeline
 
 def _views(run_config: ml_collections.ConfigDict) -> tuple[str | None, str]:
   data = run_config.data
-  return pipeline.row_views(data.get("task", "summary"), data.source_view, data.target_view)
+  return pipeline.run_views(data.get("task", "summary"), data.source_view, data.target_view)
 
 
 def run(config: ml_collections.ConfigDict, workdir: str) -> dict:

@@ -317,7 +317,7 @@ def predict_inputs(exp: Experiment, variables, inputs: list[Input], progress: bo
   """``(rows, report)``: one output row per input (rejected ones included, with the reason)
   and per input kind how many were read, summarised, truncated and rejected."""
   spec = exp.spec
-  target = pipeline.row_views(spec.task, spec.source_view, spec.target_view)[1]
+  target = pipeline.run_views(spec.task, spec.source_view, spec.target_view)[1]
   longest = spec.source_buckets[-1]
   ok = [inp for inp in inputs if not inp.rejected]
   start = time.perf_counter()

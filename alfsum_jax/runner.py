@@ -82,7 +82,7 @@ def run_eval(
 def table1_row(exp: experiment.Experiment) -> tuple[str, str]:
   """The paper's Table 1 row an experiment is: (input, target), input ``images[+view]``."""
   spec = exp.spec
-  source, target = pipeline.row_views(spec.task, spec.source_view, spec.target_view)
+  source, target = pipeline.run_views(spec.task, spec.source_view, spec.target_view)
   source = source or ""
   if exp.family.reads_frames:
     source = "images" + (f"+{source}" if source and exp.source_tok is not None else "")
@@ -119,7 +119,7 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       "a glob or the text itself"
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
-  source, target = pipeline.row_views(exp.spec.task, exp.spec.source_view, exp.spec.target_view)
+  source, target = pipeline.run_views(exp.spec.task, exp.spec.source_view, exp.spec.target_view)
   # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
   inputs = ask.collect(config.predict_input, source, config.get("question", ""), exp.spec.task)
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar

@@ -175,7 +175,7 @@ class PipelineSpec:
       )
 
 
-def row_views(task: str, source_view: str | None, target_view: str) -> tuple[str | None, str]:
+def run_views(task: str, source_view: str | None, target_view: str) -> tuple[str | None, str]:
   """The trajectory views a run reads and writes: its spec's (or its config's ``data``), but a
   step-wise run's step inputs and step instructions are ``pddl`` -> ``instructions`` (what a
   user gives and gets)."""

@@ -124,7 +124,7 @@ def test_a_stepwise_config_checks_its_views_and_the_spec_its_task():
   with pytest.raises(ValueError, match="go together"):
     pipeline.PipelineSpec("pddl", "instructions", task="stepwise")
   spec = pipeline.PipelineSpec("prompt", "response", task="stepwise")
-  assert pipeline.row_views(spec.task, spec.source_view, spec.target_view) == (
+  assert pipeline.run_views(spec.task, spec.source_view, spec.target_view) == (
     "pddl", "instructions",
   )  # fmt: skip
 
