@@ -101,7 +101,7 @@ class Evaluator:
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
     origins: dict[int, str] = {}  # which MBR candidate each example kept
-    check_retrieval(exp, settings)
+    check_retrieval(exp, settings, spec)
     decoder = self.decoder(settings)
     batches = -(-len(chosen) // exp.spec.batch_size)
     show = jax.process_index() == 0 and exp.config.progress_bar
@@ -117,9 +117,10 @@ class Evaluator:
       example_index = np.asarray(multihost_utils.process_allgather(example_index, tiled=True))
       sources = None
       if settings.retrieved:  # each row's input text: the retrieval query
-        view = exp.spec.source_view
-        sources = [text(records[position[i]][view]) if i >= 0 else "" for i in example_index]
-      tokens, kept = choose_candidates(exp, tokens, settings, sources)
+        sources = [
+          retrieval_query(spec, records[position[i]]) if i >= 0 else "" for i in example_index
+        ]
+      tokens, kept = choose_candidates(exp, tokens, settings, sources, spec)
       for row, index, origin in zip(tokens, example_index, kept):
         if index >= 0:
           predicted[int(index)] = row
@@ -240,22 +241,43 @@ def join_steps(step_rows: list[dict], step_records: list[dict]) -> list[dict]:
   return list(joined.values())
 
 
-def check_retrieval(exp: Experiment, settings) -> None:
-  """Raises unless ``settings.retrieved`` can run on ``exp``: a plain text row (a trajectory's
-  input view -> its target view), whose train split lends the hypotheses."""
-  if not settings.retrieved:
-    return
-  spec = exp.spec
-  if spec.task != qa_shards.TASKS[0] or not spec.source_view:
+def retrieval_views(spec) -> tuple[str, str] | None:
+  """The (input, target) views whose train pairs lend retrieved hypotheses to ``spec``'s
+  outputs: a plain text row's, or the one row of a multi-task spec; None for any other."""
+  if spec.task == qa_shards.TASKS[0] and spec.source_view:
+    return spec.source_view, spec.target_view
+  if spec.task == mixture.MIXTURE and len(spec.mixture_rows) == 1:
+    return mixture.row_views(spec.mixture_rows[0])
+  return None
+
+
+def retrieval_query(spec, record: dict) -> str:
+  """A record's input text as :func:`retrieval_views`' input view holds it (no task prefix)."""
+  if spec.task == mixture.MIXTURE:
+    return mixture.unprompt(retrieval_views(spec)[1], text(record[mixture.SOURCE_VIEW]))
+  return text(record[spec.source_view])
+
+
+def check_retrieval(exp: Experiment, settings, spec=None) -> None:
+  """Raises unless ``settings.retrieved`` can run on ``spec`` (the experiment's unless given):
+  a text row (a trajectory's input view -> its target view), whose train split lends the
+  hypotheses; a multi-task model one row at a time."""
+  spec = spec or exp.spec
+  if settings.retrieved and retrieval_views(spec) is None:
     raise ValueError(
       f"decode.retrieved {settings.retrieved}: retrieved hypotheses need a text row (task "
-      f"{qa_shards.TASKS[0]!r} with a text input view); this run has task {spec.task!r}, input "
-      f"view {spec.source_view or '(frames)'!r}: set decode.retrieved=0"
+      f"{qa_shards.TASKS[0]!r} with a text input view, or one row of a multi-task model); this "
+      f"run has task {spec.task!r}, input view {spec.source_view or '(frames)'!r}: set "
+      f"decode.retrieved=0"
     )
 
 
 def choose_candidates(
-  exp: Experiment, tokens: np.ndarray, settings, sources: Sequence[str] | None = None
+  exp: Experiment,
+  tokens: np.ndarray,
+  settings,
+  sources: Sequence[str] | None = None,
+  spec=None,
 ) -> tuple[np.ndarray, list[str]]:
   """``(tokens_BxT, origins)``: the output each row keeps and where it came from.
 
@@ -263,7 +285,8 @@ def choose_candidates(
   tokens_BxCxT (the usual output, then the samples) -> the candidate with the
   highest expected utility against the samples: ``output``, ``sample`` or, with
   ``settings.retrieved = K``, ``retrieved``: one of the train annotations of the
-  K trajectories nearest to the row's input text (``sources``, one per row),
+  K trajectories nearest to the row's input text (``sources``, one per row; the
+  views of ``spec``, the experiment's unless given: :func:`retrieval_views`),
   encoded with the target tokenizer. A retrieved text longer than the decode
   length is not a candidate (the model could not have written it either).
   ``settings.mbr_references`` says what the expectation is taken over: the
@@ -279,9 +302,8 @@ def choose_candidates(
     )
   index = None
   if settings.retrieved:
-    check_retrieval(exp, settings)
-    data = exp.config.data
-    index = retrieval.train_index(data.data_dir, exp.spec.source_view, exp.spec.target_view)
+    check_retrieval(exp, settings, spec)
+    index = retrieval.train_index(exp.config.data.data_dir, *retrieval_views(spec or exp.spec))
   length = tokens.shape[-1]
   chosen, origins = [], []
   for b, candidates in enumerate(tokens):

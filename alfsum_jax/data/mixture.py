@@ -46,6 +46,14 @@ def prompt(target_view: str, source_text: str) -> str:
   return f"{PREFIXES[target_view]} {source_text}"
 
 
+def unprompt(target_view: str, prompt_text: str) -> str:
+  """The source text of a :func:`prompt` (raises if it lacks the row's prefix)."""
+  head = f"{PREFIXES[target_view]} "
+  if not prompt_text.startswith(head):
+    raise ValueError(f"multi-task prompt {prompt_text[:60]!r}: expected it to start {head!r}")
+  return prompt_text[len(head) :]
+
+
 def check_rows(rows: Sequence[str], repeats: Sequence[int]) -> None:
   rows, repeats = tuple(rows), tuple(repeats)
   if not rows or len(set(rows)) != len(rows):

@@ -8,7 +8,7 @@ import os
 
 import pytest
 
-from alfsum_jax import evaluation, experiment, runner
+from alfsum_jax import evaluation, experiment, retrieval, runner
 from alfsum_jax.data import mixture, pipeline
 
 
@@ -50,3 +50,25 @@ def test_eval_mode_scores_the_row_it_is_given(multitask_run):
     "actions_compact_to_instructions" in f for f in os.listdir(os.path.join(workdir, "eval"))
   )
   assert result["num_examples"] > 0
+
+
+def test_one_row_decodes_with_annotations_retrieved_by_its_own_input_view(
+  multitask_run, synthetic_data
+):
+  c, workdir, _ = multitask_run
+  exp, variables, _ = experiment.load_for_inference(c, workdir)
+  settings = exp.decode_settings(mbr_samples=3, retrieved=2, mbr_references="retrieved")
+  row = "actions_compact:summary"
+  result, rows = evaluation.Evaluator(exp).evaluate(
+    variables, "valid_seen", max_examples=6, row=row, decode=settings
+  )
+  assert result["retrieved"] == 2 and len(rows) == 6
+  index = retrieval.TrainIndex.open(synthetic_data.data_dir, "actions_compact", "summary")
+  for got in rows:
+    if got["mbr_kept"] == "retrieved":  # an annotation of a train trajectory near its actions
+      targets = index.targets(mixture.unprompt("summary", got["input"]), 2)
+      assert got["prediction"] in {exp.target_tok.decode(exp.target_tok.encode(t)) for t in targets}
+  assert result["mbr_kept_retrieved"] > 0
+  # the whole mixture at once has no one pair of views to retrieve by
+  with pytest.raises(ValueError, match="or one row of a multi-task model"):
+    evaluation.check_retrieval(exp, settings)

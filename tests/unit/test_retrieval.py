@@ -12,7 +12,7 @@ import pytest
 
 from alfsum_jax import baselines, decoding, evaluation, retrieval
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import tokenizers
+from alfsum_jax.data import mixture, tokenizers
 
 
 def test_bag_and_overlap_by_hand():
@@ -131,11 +131,27 @@ def test_retrieved_texts_longer_than_the_decode_length_are_not_candidates(monkey
 
 
 @pytest.mark.parametrize(
-  "task, view", [("stepwise", "source"), ("mixture", "source"), ("summary", None)]
+  "task, view, rows",
+  [("stepwise", "source", ()), ("mixture", "prompt", mixture.ROWS[:2]), ("summary", None, ())],
 )
-def test_retrieval_needs_a_plain_text_row(monkeypatch, task, view):
+def test_retrieval_needs_a_text_row(monkeypatch, task, view, rows):
   exp = _fake(monkeypatch, [TABLE], task=task, source_view=view)
+  exp.spec.mixture_rows = rows
   settings = decoding.DecodeSettings(max_len=10, mbr_samples=3, retrieved=1)
   with pytest.raises(ValueError, match=rf"need a text row .* this run has task '{task}'"):
     evaluation.check_retrieval(exp, settings)
   evaluation.check_retrieval(exp, decoding.DecodeSettings(max_len=10, mbr_samples=3))
+
+
+def test_one_row_of_a_multitask_model_retrieves_by_its_own_views():
+  spec = types.SimpleNamespace(
+    task=mixture.MIXTURE, source_view=mixture.SOURCE_VIEW, mixture_rows=("actions_compact:summary",)
+  )
+  assert evaluation.retrieval_views(spec) == ("actions_compact", "summary")
+  record = {mixture.SOURCE_VIEW: mixture.prompt("summary", "PickupObject knife").encode()}
+  assert evaluation.retrieval_query(spec, record) == "PickupObject knife"
+  with pytest.raises(ValueError, match="expected it to start 'what did you do '"):
+    mixture.unprompt("summary", "PickupObject knife")
+  plain = types.SimpleNamespace(task="summary", source_view="pddl", target_view="summary")
+  assert evaluation.retrieval_views(plain) == ("pddl", "summary")
+  assert evaluation.retrieval_query(plain, {"pddl": b"GotoLocation desk"}) == "GotoLocation desk"
