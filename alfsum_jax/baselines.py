@@ -39,9 +39,16 @@ def nearest_neighbour_rows(
 ) -> tuple[list[dict], list[dict]]:
   index = retrieval.TrainIndex.open(data_dir, source, target)
   _, records = pipeline.eval_records(data_dir, split, dedup)
+  chosen: dict[str, str] = {}  # per input: a trajectory's annotations share it
   rows = []
   for rec in records:
     query = evaluation.text(rec[source])
+    if query not in chosen:
+      chosen[query] = (
+        consensus(index, query, consensus_of)
+        if consensus_of
+        else index.nearest(query, 1)[0].targets[0]
+      )
     rows.append(
       {
         "example_id": evaluation.text(rec["example_id"]),
@@ -49,11 +56,7 @@ def nearest_neighbour_rows(
         "repeat_idx": int(rec["repeat_idx"]),
         "input": query,
         "reference": evaluation.text(rec[target]),
-        "prediction": (
-          consensus(index, query, consensus_of)
-          if consensus_of
-          else index.nearest(query, 1)[0].targets[0]
-        ),
+        "prediction": chosen[query],
       }
     )
   return rows, records

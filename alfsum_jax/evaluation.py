@@ -24,13 +24,10 @@ import tqdm
 
 from alfsum_jax import decoding, metrics, qa_metrics, retrieval, sharding, steps
 from alfsum_jax.contract import EOS_ID, model_inputs
-from alfsum_jax.data import mixture, pipeline, qa_shards, stepwise
+from alfsum_jax.data import mixture, pipeline, qa_shards, stepwise, views
 from alfsum_jax.experiment import Experiment
 
-
-def text(value) -> str:
-  """A record field as str (shards hold bytes)."""
-  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+text = views.as_text  # a record field as str (shards hold bytes)
 
 
 def references_by_trajectory(records: list[dict], target_view: str) -> dict[str, list[str]]:
@@ -295,13 +292,13 @@ def choose_candidates(
   """
   if tokens.ndim == 2:
     return tokens, ["output"] * len(tokens)
-  if settings.retrieved and (sources is None or len(sources) != len(tokens)):
-    raise ValueError(
-      f"decode.retrieved: {len(tokens)} rows need their input texts, got "
-      f"{'none' if sources is None else len(sources)}"
-    )
   index = None
   if settings.retrieved:
+    if sources is None or len(sources) != len(tokens):
+      raise ValueError(
+        f"decode.retrieved: {len(tokens)} rows need their input texts, got "
+        f"{'none' if sources is None else len(sources)}"
+      )
     check_retrieval(exp, settings, spec)
     index = retrieval.train_index(exp.config.data.data_dir, *retrieval_views(spec or exp.spec))
   length = tokens.shape[-1]

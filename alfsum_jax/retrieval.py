@@ -16,13 +16,9 @@ import collections
 import dataclasses
 import functools
 
-from alfsum_jax.data import shards
+from alfsum_jax.data import shards, views
 
 __all__ = ["TrainIndex", "Trajectory", "bag", "overlap", "train_index"]
-
-
-def _text(value) -> str:
-  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
 
 
 def bag(text: str) -> collections.Counter:
@@ -64,10 +60,10 @@ class TrainIndex:
     by_task: dict[str, tuple[str, list[tuple[int, str]]]] = {}
     for i in range(len(data)):
       record = data[i]
-      task = _text(record["task"])
-      source = _text(record[source_view])
+      task = views.as_text(record["task"])
+      source = views.as_text(record[source_view])
       entry = by_task.setdefault(task, (source, []))
-      entry[1].append((int(record["repeat_idx"]), _text(record[target_view])))
+      entry[1].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
     trajectories = [
       Trajectory(task, bag(source), tuple(t for _, t in sorted(annotations, key=lambda a: a[0])))
       for task, (source, annotations) in by_task.items()

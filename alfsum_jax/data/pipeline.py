@@ -41,7 +41,7 @@ import grain
 import numpy as np
 
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import frames, mixture, pretrain, qa_shards, shards, stepwise
+from alfsum_jax.data import frames, mixture, pretrain, qa_shards, shards, stepwise, views
 
 # summary: the summary shards; summarize / qa / joint: data.qa_shards.TaskSource;
 # span_corruption: data.pretrain (self-supervised pretraining, source and target view 'text');
@@ -133,10 +133,10 @@ class PipelineSpec:
         f"together (a text is its own corrupted input and target), got task {self.task!r}, "
         f"views {self.source_view!r} -> {self.target_view!r}"
       )
-    views = (mixture.SOURCE_VIEW, mixture.TARGET_VIEW)
-    if (self.task in PROMPTED) != ((self.source_view, self.target_view) == views):
+    prompted = (mixture.SOURCE_VIEW, mixture.TARGET_VIEW)
+    if (self.task in PROMPTED) != ((self.source_view, self.target_view) == prompted):
       raise ValueError(
-        f"tasks {PROMPTED} and views {views[0]!r} -> {views[1]!r} go together, got "
+        f"tasks {PROMPTED} and views {prompted[0]!r} -> {prompted[1]!r} go together, got "
         f"task {self.task!r}, views {self.source_view!r} -> {self.target_view!r}"
       )
     if self.task == mixture.MIXTURE:
@@ -184,11 +184,6 @@ def run_views(task: str, source_view: str | None, target_view: str) -> tuple[str
   return source_view, target_view
 
 
-def _text(record: dict, field: str) -> str:
-  value = record[field]
-  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
-
-
 def _bucket(length: int, buckets: Sequence[int]) -> int:
   for b in buckets:
     if length <= b:
@@ -223,14 +218,16 @@ class Tokenize(grain.transforms.Map):
       out.update(task=record["task"], num_frames=int(record["num_low_actions"]) + 1)
     if self.spec.source_view is not None:
       source, out["source_truncated"] = with_eos(
-        self.source_tok.encode(_text(record, self.spec.source_view)), self.spec.source_buckets[-1]
+        self.source_tok.encode(views.as_text(record[self.spec.source_view])),
+        self.spec.source_buckets[-1],
       )
       out["source"] = np.asarray(source, np.int32)
     if self.spec.task == pretrain.SPAN_CORRUPTION:  # pretrain.SpanCorrupt makes the target
       out.update(target=out["source"], target_truncated=False)
       return out
     target, out["target_truncated"] = with_eos(
-      self.target_tok.encode(_text(record, self.spec.target_view)), self.spec.target_buckets[-1]
+      self.target_tok.encode(views.as_text(record[self.spec.target_view])),
+      self.spec.target_buckets[-1],
     )
     out["target"] = np.asarray(target, np.int32)
     return out
@@ -306,9 +303,9 @@ _FRAME_FIELDS = ("task", "num_low_actions")  # what Tokenize hands the frame bat
 
 
 def _fields(spec: PipelineSpec) -> tuple[str, ...]:
-  views = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
+  named = (spec.source_view, spec.target_view) if spec.source_view else (spec.target_view,)
   extra = _FRAME_FIELDS if spec.frame_buckets else ()
-  return tuple(dict.fromkeys(views + ("pddl_in_train",) + extra))
+  return tuple(dict.fromkeys(named + ("pddl_in_train",) + extra))
 
 
 def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):

@@ -197,10 +197,7 @@ def parse_pddl_text(text: str, field: str = "pddl") -> tuple[Step, ...]:
 def episode_from_example(example, source_index: int = -1, scene_objects=None) -> Episode:
   """An :class:`alfred.Example` (or a decoded shard record as a dict) as an :class:`Episode`."""
   get = (lambda k: example[k]) if isinstance(example, dict) else (lambda k: getattr(example, k))
-
-  def text(value) -> str:
-    return value.decode("utf-8") if isinstance(value, bytes) else str(value)
-
+  text = views.as_text
   actions = text(get("actions"))
   return Episode(
     example_id=text(get("example_id")),

@@ -101,6 +101,11 @@ def shorten(value, limit: int = SHOWN_CHARS) -> str:
   return printable(text, limit)
 
 
+def as_text(value) -> str:
+  """A record field as str (shards hold bytes)."""
+  return value.decode("utf-8") if isinstance(value, bytes) else str(value)
+
+
 class FieldError(ValueError):
   """A trajectory field is missing or has the wrong type / value."""
 
