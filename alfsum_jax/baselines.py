@@ -3,10 +3,12 @@ consensus of the K nearest plans' annotations.
 
     python -m alfsum_jax.baselines --data_dir data/alfred --source pddl --target summary
     python -m alfsum_jax.baselines ... --consensus_of 5
+    python -m alfsum_jax.baselines ... --source actions_compact --navigation
 
 For every evaluation example, the train trajectory whose ``source`` text (PDDL
-or actions) is most similar (Jaccard overlap of the word multisets; ties to
-the first in record order; :mod:`alfsum_jax.retrieval`) lends its first
+or actions) is most similar (Jaccard overlap of the word multisets,
+navigation steps left out unless ``--navigation``; ties to the first in
+record order; :mod:`alfsum_jax.retrieval`) lends its first
 annotation's ``target`` text as the prediction. With ``consensus_of = K`` the
 prediction is instead the most central of the K nearest trajectories'
 distinct annotations (the highest mean ROUGE-L F1 against the others): what
@@ -36,8 +38,9 @@ def nearest_neighbour_rows(
   split: str = "valid_seen",
   dedup: bool = True,
   consensus_of: int = 0,
+  navigation: bool = False,
 ) -> tuple[list[dict], list[dict]]:
-  index = retrieval.TrainIndex.open(data_dir, source, target)
+  index = retrieval.TrainIndex.open(data_dir, source, target, navigation=navigation)
   _, records = pipeline.eval_records(data_dir, split, dedup)
   chosen: dict[str, str] = {}  # per input: a trajectory's annotations share it
   rows = []
@@ -69,16 +72,21 @@ def _define_flags() -> None:
   flags.DEFINE_string("target", "summary", "Target view.")
   flags.DEFINE_string("split", "valid_seen", "Split to score.")
   flags.DEFINE_integer("consensus_of", 0, "K > 0: the consensus of the K nearest trajectories.")
+  flags.DEFINE_bool(
+    "navigation", False, "Count navigation steps (MoveAhead, ...) in the retrieval key too."
+  )
 
 
 def main(argv):
   del argv
   f = flags.FLAGS
   rows, records = nearest_neighbour_rows(
-    f.data_dir, f.source, f.target, f.split, consensus_of=f.consensus_of
-  )
+    f.data_dir, f.source, f.target, f.split, consensus_of=f.consensus_of,
+    navigation=f.navigation,
+  )  # fmt: skip
   result = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, f.target))
   what = f"consensus of {f.consensus_of} nearest" if f.consensus_of else "nearest"
+  what += " (navigation counted)" if f.navigation else ""
   print(metrics.protocol_table(result, name=f"{what} train {f.source} -> {f.target}"))
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 

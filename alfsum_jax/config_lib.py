@@ -72,6 +72,7 @@ _DECODE = dict(
   mbr_utility="rougeL",
   retrieved=0,
   mbr_references="samples",
+  mbr_sample_weight=0.5,
   seed=0,
 )
 
@@ -179,7 +180,8 @@ def base_config() -> ml_collections.ConfigDict:
   # (epsilon sampling at this temperature), keeping the highest expected mbr_utility;
   # retrieved = K > 0: the annotations of the K train trajectories with the most similar input
   # join the candidates (alfsum_jax.retrieval); mbr_references: what the expected utility is
-  # taken over ('samples', the 'retrieved' annotations, or 'both')
+  # taken over ('samples', the 'retrieved' annotations, or 'both': mbr_sample_weight of it over
+  # the samples, the rest over the annotations)
   c.decode = ml_collections.ConfigDict(dict(_DECODE))
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(

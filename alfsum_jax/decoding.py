@@ -32,7 +32,8 @@ with the highest expected utility against the samples
 annotations of the K trajectories nearest in input words are hypotheses too
 (:mod:`alfsum_jax.retrieval`), judged against the samples, against those
 annotations (``mbr_references = 'retrieved'``: people's phrasings of similar
-plans) or against both. Each row's random stream is a function
+plans) or against both (``mbr_sample_weight`` of the expectation over the
+samples, the rest over the annotations). Each row's random stream is a function
 of ``seed`` and of that row's inputs alone, so an example gets the same samples
 in any batch, at any position.
 """
@@ -78,6 +79,7 @@ class DecodeSettings:
   mbr_utility: str = "rougeL"
   retrieved: int = 0
   mbr_references: str = "samples"
+  mbr_sample_weight: float = 0.5
   seed: int = 0
 
   def __post_init__(self):
@@ -100,6 +102,11 @@ class DecodeSettings:
       raise ValueError(
         f"decode.mbr_references {self.mbr_references!r}: expected one of {list(MBR_REFERENCES)}"
         f" ('retrieved' and 'both' need decode.retrieved > 0, got {self.retrieved})"
+      )
+    if not 0.0 <= self.mbr_sample_weight <= 1.0:
+      raise ValueError(
+        f"decode.mbr_sample_weight {self.mbr_sample_weight}: expected a share in [0, 1] (how much"
+        f" of the expectation, with mbr_references 'both', is over the model's samples)"
       )
     if self.mbr_utility not in MBR_UTILITIES:
       raise ValueError(
@@ -141,6 +148,8 @@ class DecodeSettings:
       tag += f"_{self.mbr_utility}" if self.mbr_utility != "rougeL" else ""
       tag += f"_ret{self.retrieved}" if self.retrieved else ""
       tag += f"_vs{self.mbr_references}" if self.mbr_references != "samples" else ""
+      if self.mbr_references == "both" and self.mbr_sample_weight != 0.5:
+        tag += f"_sw{self.mbr_sample_weight:g}"
       tag += f"_seed{self.seed}" if self.seed else ""
     return tag
 
@@ -150,7 +159,8 @@ MBR_UTILITIES = ("rougeL", "rouge1", "rouge2")
 # What MBR's expectation is over: the model's samples, the retrieved train annotations, or both.
 MBR_REFERENCES = ("samples", "retrieved", "both")
 _MBR_FIELDS = (
-  "mbr_samples", "epsilon", "temperature", "mbr_utility", "retrieved", "mbr_references", "seed",
+  "mbr_samples", "epsilon", "temperature", "mbr_utility", "retrieved", "mbr_references",
+  "mbr_sample_weight", "seed",
 )  # fmt: skip
 
 

@@ -288,7 +288,9 @@ def choose_candidates(
   length is not a candidate (the model could not have written it either).
   ``settings.mbr_references`` says what the expectation is taken over: the
   model's ``samples``, the ``retrieved`` annotations (people's phrasings of
-  similar plans) or ``both``; without retrieved texts, the samples.
+  similar plans) or ``both`` (``settings.mbr_sample_weight`` of the expectation
+  over the samples, the rest over the annotations); without retrieved texts,
+  the samples.
   """
   if tokens.ndim == 2:
     return tokens, ["output"] * len(tokens)
@@ -317,12 +319,16 @@ def choose_candidates(
     if settings.mbr_references == "samples" or not extra:
       pool, texts = [candidates[0], *extra, *samples], [texts[0], *extra_texts, *sample_texts]
       names = ["output"] + ["retrieved"] * len(extra) + ["sample"] * len(samples)
-      references = len(samples)
+      references, weights = len(samples), None
     else:
       pool, texts = [candidates[0], *samples, *extra], [texts[0], *sample_texts, *extra_texts]
       names = ["output"] + ["sample"] * len(samples) + ["retrieved"] * len(extra)
-      references = len(extra) + (len(samples) if settings.mbr_references == "both" else 0)
-    pick = metrics.mbr_choose(texts, references, settings.mbr_utility)
+      references, weights = len(extra), None
+      if settings.mbr_references == "both":  # mbr_sample_weight of the expectation on the samples
+        share = settings.mbr_sample_weight
+        references += len(samples)
+        weights = [share / len(samples)] * len(samples) + [(1 - share) / len(extra)] * len(extra)
+    pick = metrics.mbr_choose(texts, references, settings.mbr_utility, weights)
     chosen.append(pool[pick])
     origins.append(names[pick])
   return np.stack(chosen), origins

@@ -490,30 +490,42 @@ def rouge_f1_tokens(candidate: Sequence[str], reference: Sequence[str], kind: st
   raise ValueError(f"unknown ROUGE kind {kind!r}; expected rougeL, rouge1 or rouge2")
 
 
-def mbr_choose(candidates: Sequence[str], num_samples: int, utility: str = "rougeL") -> int:
+def mbr_choose(
+  candidates: Sequence[str],
+  num_samples: int,
+  utility: str = "rougeL",
+  weights: Sequence[float] | None = None,
+) -> int:
   """Index of the candidate with the highest expected ``utility`` against the samples.
 
   ``candidates``: any leading candidates (e.g. the greedy or beam output), then
   the ``num_samples`` samples, which also serve as the pseudo-references of the
   model's distribution. A sample is not compared with itself (leave one out),
   so it gains nothing from being one; ties go to the earliest candidate.
+  ``weights`` (one per sample, >= 0; default equal): a weighted expectation, the
+  left-out sample's weight taken out of the normaliser.
   """
   if not 1 <= num_samples <= len(candidates):
     raise ValueError(f"{num_samples} samples among {len(candidates)} candidates")
+  if weights is None:
+    weights = [1.0] * num_samples
+  if len(weights) != num_samples or min(weights) < 0:
+    raise ValueError(f"mbr weights: expected {num_samples} weights >= 0, got {list(weights)}")
   tokens = [tuple(_ROUGE_TOKENIZER.tokenize(c)) for c in candidates]
   first_sample = len(candidates) - num_samples
   cache: dict[tuple[tuple[str, ...], tuple[str, ...]], float] = {}  # F1 is symmetric
   best, best_score = 0, -1.0
   for i, cand in enumerate(tokens):
-    total, count = 0.0, 0
+    total, mass = 0.0, 0.0
     for j in range(first_sample, len(candidates)):
-      if j == i:
+      w = weights[j - first_sample]
+      if j == i or not w:
         continue
       key = (cand, tokens[j]) if cand <= tokens[j] else (tokens[j], cand)
       if key not in cache:
         cache[key] = rouge_f1_tokens(cand, tokens[j], utility)
-      total, count = total + cache[key], count + 1
-    score = total / count if count else 0.0
+      total, mass = total + w * cache[key], mass + w
+    score = total / mass if mass else 0.0
     if score > best_score:
       best, best_score = i, score
   return best

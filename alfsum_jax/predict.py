@@ -20,7 +20,7 @@ from alfsum_jax.data import alfred, pipeline, stepwise, views
 from alfsum_jax.experiment import Experiment
 
 PLAN_STEPS = ("GotoLocation",)  # only the high-level plan moves by locations
-LOW_STEPS = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp")
+LOW_STEPS = views.NAVIGATION_STEPS  # every action log has some
 _PATH_SUFFIXES = (".json", ".jsonl", ".txt", ".log")
 MAX_INPUT_BYTES = alfred.MAX_FILE_BYTES  # an input file larger than this is rejected unread
 ECHO_CHARS = 2_000  # the most of an input that a row or a message echoes back

@@ -2,7 +2,13 @@
 
 A query text (a plan, a compact action list) finds the train trajectories whose
 same view shares the most words with it: Jaccard overlap of the word multisets
-(commas are separators), ties to the first trajectory in record order. Two
+(commas are separators), ties to the first trajectory in record order. The
+words are those that say what was done to which objects: navigation steps
+(``MoveAhead``, ``RotateLeft``, ...) and the repeat counts of compact actions
+(``x11``) are left out unless asked for (``navigation``), or they would
+outweigh the few interactions of an action log (the floor of actions -> summary:
+.418 R-L with them, .447 without; for instructions, which say where to walk,
+they help a little: .428 with, .423 without). Two
 users: the retrieval floor (:mod:`alfsum_jax.baselines`: the nearest
 trajectory's first annotation) and minimum-Bayes-risk decoding with retrieved
 hypotheses (``decode.retrieved = K``: the annotations of the K nearest train
@@ -15,15 +21,27 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import re
 
 from alfsum_jax.data import shards, views
 
 __all__ = ["TrainIndex", "Trajectory", "bag", "overlap", "train_index"]
 
 
-def bag(text: str) -> collections.Counter:
-  """The word multiset of a view's text (commas separate words, as in the PDDL view)."""
-  return collections.Counter(text.replace(",", " ").split())
+_NAVIGATION = frozenset(views.NAVIGATION_STEPS)
+_REPEAT = re.compile(r"x\d+")  # actions_compact's run length: ``MoveAhead x11``
+
+
+def bag(text: str, navigation: bool = False) -> collections.Counter:
+  """The word multiset of a view's text (commas separate words, as in the PDDL view).
+
+  Navigation steps and run lengths are counted only with ``navigation`` (see the
+  module docstring).
+  """
+  words = text.replace(",", " ").split()
+  if not navigation:
+    words = [w for w in words if w not in _NAVIGATION and not _REPEAT.fullmatch(w)]
+  return collections.Counter(words)
 
 
 def overlap(a: collections.Counter, b: collections.Counter) -> float:
@@ -44,18 +62,29 @@ class Trajectory:
 class TrainIndex:
   """The trajectories of a split, searchable by input words (see the module docstring)."""
 
-  def __init__(self, trajectories: list[Trajectory], name: str = "<memory>"):
+  def __init__(
+    self, trajectories: list[Trajectory], name: str = "<memory>", navigation: bool = False
+  ):
     if not trajectories:
       raise ValueError(f"retrieval index {name}: no trajectories")
     self.trajectories = trajectories
     self.name = name
+    self.navigation = navigation  # how queries are bagged: as the trajectories' words were
     self._cache: dict[tuple[str, int], list[Trajectory]] = {}
 
   @classmethod
   def open(
-    cls, data_dir: str, source_view: str, target_view: str, split: str = "train"
+    cls,
+    data_dir: str,
+    source_view: str,
+    target_view: str,
+    split: str = "train",
+    navigation: bool = False,
   ) -> TrainIndex:
-    """The ``split`` shards of ``data_dir``, ``source_view`` -> ``target_view``."""
+    """The ``split`` shards of ``data_dir``, ``source_view`` -> ``target_view``.
+
+    ``navigation``: count navigation steps and run lengths too (:func:`bag`).
+    """
     data = shards.open_split(data_dir, split, ("task", "repeat_idx", source_view, target_view))
     by_task: dict[str, tuple[str, list[tuple[int, str]]]] = {}
     for i in range(len(data)):
@@ -65,10 +94,15 @@ class TrainIndex:
       entry = by_task.setdefault(task, (source, []))
       entry[1].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
     trajectories = [
-      Trajectory(task, bag(source), tuple(t for _, t in sorted(annotations, key=lambda a: a[0])))
+      Trajectory(
+        task,
+        bag(source, navigation),
+        tuple(t for _, t in sorted(annotations, key=lambda a: a[0])),
+      )
       for task, (source, annotations) in by_task.items()
     ]
-    return cls(trajectories, name=f"{data_dir}/{split} ({source_view} -> {target_view})")
+    name = f"{data_dir}/{split} ({source_view} -> {target_view})"
+    return cls(trajectories, name=name, navigation=navigation)
 
   def nearest(self, text: str, k: int) -> list[Trajectory]:
     """The ``k`` trajectories most like ``text``, nearest first (ties in record order)."""
@@ -76,7 +110,7 @@ class TrainIndex:
       raise ValueError(f"retrieval index {self.name}: k must be >= 1, got {k}")
     key = (text, k)
     if key not in self._cache:
-      query = bag(text)
+      query = bag(text, self.navigation)
       scores = [overlap(query, t.words) for t in self.trajectories]
       order = sorted(range(len(scores)), key=lambda i: -scores[i])  # stable: ties in order
       self._cache[key] = [self.trajectories[i] for i in order[:k]]

@@ -57,6 +57,8 @@ _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
 # Every character that a terminal may act on: C0 and C1 controls, DEL, and the bidirectional
 # overrides and isolates (which can make a printed line read differently from its bytes).
 _UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
+# The low-level steps that move the agent or its camera and touch no object.
+NAVIGATION_STEPS = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp")
 SHOWN_CHARS = 200  # how much of an untrusted value an error message or a report shows
 
 

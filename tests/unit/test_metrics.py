@@ -442,3 +442,20 @@ def test_mbr_choose_by_hand():
   assert M.mbr_choose(["a b c", "x y", "x y", "a b"], 3, "rougeL") == 1
   with pytest.raises(ValueError, match="5 samples among 4 candidates"):
     M.mbr_choose(cands, 5)
+
+
+def test_mbr_choose_weighted_expectation_by_hand():
+  # references 'a b', 'x y', 'x y' (the last 3). Equal weights: candidate 0 'a b' scores
+  # (1 + 0 + 0) / 3, candidate 1 'x y' (not a reference itself) (0 + 1 + 1) / 3 = 2/3.
+  cands = ["a b", "x y", "a b", "x y", "x y"]
+  assert M.mbr_choose(cands, 3) == 1
+  # weights 4, 1, 1: 'a b' (4 * 1) / 6 = 2/3 against 'x y' 2/6
+  assert M.mbr_choose(cands, 3, weights=[4, 1, 1]) == 0
+  # the weight of a left-out reference leaves the normaliser: the first reference 'a b' is
+  # compared only with the two 'x y' (0), a weight-0 reference counts for nothing
+  assert M.mbr_choose(["x y", "a b", "x y"], 2, weights=[1, 0]) == 0  # 'x y' vs 'a b': 0 = tie
+  assert M.mbr_choose(["a b", "x y", "a b"], 2, weights=[0, 1]) == 0  # 'a b' vs 'a b': 1
+  with pytest.raises(ValueError, match="expected 3 weights >= 0"):
+    M.mbr_choose(cands, 3, weights=[1, 1])
+  with pytest.raises(ValueError, match="expected 3 weights >= 0"):
+    M.mbr_choose(cands, 3, weights=[1, -1, 1])

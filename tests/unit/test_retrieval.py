@@ -25,6 +25,26 @@ def test_bag_and_overlap_by_hand():
   assert retrieval.overlap(collections.Counter(), collections.Counter()) == 0.0
 
 
+def test_action_logs_are_indexed_by_their_interactions():
+  log = "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject apple"
+  assert retrieval.bag(log) == collections.Counter({"PickupObject": 1, "apple": 1})
+  # a log that walks the same way but picks up a mug shares 7 of 9 words with navigation
+  # counted, 1 of 3 without; one that picks up the apple after another walk: 3 of 9, 2 of 2
+  walk = _traj("walk", "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject mug", "a")
+  apple = _traj("apple", "MoveAhead x2, PickupObject apple", "b")
+  assert retrieval.TrainIndex([walk, apple]).nearest(log, 1)[0].task == "apple"
+  assert retrieval.overlap(retrieval.bag(log), walk.words) == 1 / 3
+  # navigation=True (the baselines' --navigation): every word counts, the walk wins
+  assert sum(retrieval.bag(log, navigation=True).values()) == 8
+  counted = [
+    retrieval.Trajectory(t.task, retrieval.bag(plan, navigation=True), t.targets)
+    for t, plan in ((walk, "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject mug"),
+                    (apple, "MoveAhead x2, PickupObject apple"))
+  ]  # fmt: skip
+  index = retrieval.TrainIndex(counted, navigation=True)
+  assert index.nearest(log, 1)[0].task == "walk"
+
+
 def _traj(task, plan, *targets):
   return retrieval.Trajectory(task, retrieval.bag(plan), targets)
 
@@ -113,6 +133,26 @@ def test_mbr_over_retrieved_references_keeps_the_consensus_of_similar_plans(monk
   assert origins == ["output"]
   with pytest.raises(ValueError, match="1 rows need their input texts, got none"):
     evaluation.choose_candidates(exp, tokens, settings)
+
+
+def test_mbr_against_both_weighs_the_samples_by_the_sample_weight(monkeypatch):
+  exp = _fake(monkeypatch, [TABLE, DESK])
+
+  # ROUGE-L F1 by hand: the output 'put a knife on the bed' against the samples 1, 1, 4/6 (mean
+  # 8/9) and t0's annotations 4/6, 2/6 (mean 1/2); the first annotation against the samples 4/6,
+  # 4/6, 2/6 (5/9) and the other annotation 4/6. Share w on the samples: the output scores
+  # 8w/9 + (1 - w)/2, the annotation (5w/9 + (1 - w)/3) / (w + (1 - w)/2)
+  def both(w):
+    return decoding.DecodeSettings(
+      max_len=10, mbr_samples=3, retrieved=1, mbr_references="both", mbr_sample_weight=w
+    )
+
+  assert _choose(exp, both(0.5)) == ("put a knife on the bed", "output")  # .694 vs .593
+  assert _choose(exp, both(0.2)) == ("put a knife on a table", "retrieved")  # .578 vs .630
+  assert _choose(exp, both(0.0)) == ("put a knife on a table", "retrieved")  # as 'retrieved'
+  assert both(0.2).tag.endswith("_ret1_vsboth_sw0.2") and both(0.5).tag.endswith("_vsboth")
+  with pytest.raises(ValueError, match="mbr_sample_weight 1.5: expected a share in"):
+    both(1.5)
 
 
 def test_retrieved_texts_longer_than_the_decode_length_are_not_candidates(monkeypatch):
