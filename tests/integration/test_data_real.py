@@ -603,6 +603,17 @@ def test_retrieval_index_and_the_floor_on_real_data(real_preprocessed, real_load
   got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
   keys = ("rouge1_recall", "rouge2_recall", "rougeL_f1", "bleu", "bleu1_precision")
   assert [round(got[f"paper/{k}"], 3) for k in keys] == [0.503, 0.222, 0.440, 0.329, 0.691]
+  # actions -> summary: an action log's neighbours by its interactions (the default) against
+  # by every step, navigation counted (the floor measured before; docs/RESULTS.md)
+  for navigation, want in (
+    (False, [0.500, 0.222, 0.447, 0.325, 0.708]),
+    (True, [0.473, 0.189, 0.418, 0.231, 0.643]),
+  ):
+    rows, records = baselines.nearest_neighbour_rows(
+      real_preprocessed.data_dir, "actions_compact", "summary", navigation=navigation
+    )
+    got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
+    assert [round(got[f"paper/{k}"], 3) for k in keys] == want, navigation
 
 
 def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_loaded):
