@@ -30,17 +30,17 @@ def test_action_logs_are_indexed_by_their_interactions():
   assert retrieval.bag(log) == collections.Counter({"PickupObject": 1, "apple": 1})
   # a log that walks the same way but picks up a mug shares 7 of 9 words with navigation
   # counted, 1 of 3 without; one that picks up the apple after another walk: 3 of 9, 2 of 2
-  walk = _traj("walk", "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject mug", "a")
-  apple = _traj("apple", "MoveAhead x2, PickupObject apple", "b")
+  walk_log = "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject mug"
+  apple_log = "MoveAhead x2, PickupObject apple"
+  walk, apple = _traj("walk", walk_log, "a"), _traj("apple", apple_log, "b")
   assert retrieval.TrainIndex([walk, apple]).nearest(log, 1)[0].task == "apple"
   assert retrieval.overlap(retrieval.bag(log), walk.words) == 1 / 3
   # navigation=True (the baselines' --navigation): every word counts, the walk wins
   assert sum(retrieval.bag(log, navigation=True).values()) == 8
   counted = [
     retrieval.Trajectory(t.task, retrieval.bag(plan, navigation=True), t.targets)
-    for t, plan in ((walk, "LookDown, MoveAhead x11, RotateLeft, MoveAhead x4, PickupObject mug"),
-                    (apple, "MoveAhead x2, PickupObject apple"))
-  ]  # fmt: skip
+    for t, plan in ((walk, walk_log), (apple, apple_log))
+  ]
   index = retrieval.TrainIndex(counted, navigation=True)
   assert index.nearest(log, 1)[0].task == "walk"
 
