@@ -202,6 +202,12 @@ def _mixture(c: _Checks) -> None:
   except (TypeError, ValueError) as e:
     c.bad("data.mixture_rows", rows, str(e))
     rows = ()
+  context = c.get("data.mixture_context")
+  if context is not _MISSING and rows:
+    try:
+      mixture.check_context(rows, context)
+    except ValueError as e:
+      c.bad("data.mixture_context", context, str(e))
   evals = c.get("evals")
   for name, ecfg in ({} if evals in (_MISSING, None) else evals).items():
     if ecfg.get("row") not in rows:

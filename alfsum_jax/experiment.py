@@ -252,10 +252,12 @@ def build(
     mean_span=data.get("mean_span", pipeline.PipelineSpec.mean_span),
     mixture_rows=tuple(data.get("mixture_rows", ())),
     mixture_repeats=tuple(data.get("mixture_repeats", ())),
+    mixture_context=data.get("mixture_context", 0),
     step_context=data.get("step_context", pipeline.PipelineSpec.step_context),
   )
   if spec.task == mixture.MIXTURE and source_tok is not None:
-    _check_prefixes(source_tok, data.source_tokenizer, mixture.PREFIXES)
+    marks = {"retrieved context": mixture.CONTEXT_MARK} if spec.mixture_context else {}
+    _check_prefixes(source_tok, data.source_tokenizer, {**mixture.PREFIXES, **marks})
   if spec.task == stepwise.STEPWISE and source_tok is not None:
     _check_prefixes(source_tok, data.source_tokenizer, {"step-wise": stepwise.MARK})
   mesh = sharding.make_mesh(config.mesh.data, config.mesh.fsdp, devices)

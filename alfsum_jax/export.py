@@ -142,6 +142,12 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
       f"({', '.join(data.mixture_rows)}) of the ALFRED dataset: the input is the row's view "
       f"after a prefix naming the target ({prefixes})."
     )
+    if data.get("mixture_context", 0):
+      what += (
+        f" The prefixed input is followed by `{mixture.CONTEXT_MARK}` and the annotations of the "
+        f"{data.mixture_context} ALFRED train trajectories whose input words (navigation steps "
+        "left out) overlap it most, nearest first (`--mode=predict` in alfsum_jax builds it)."
+      )
   elif task == stepwise.STEPWISE:
     mark = stepwise.MARK
     if data.get("step_context", "local") == "plan":

@@ -21,33 +21,13 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
-import re
 
 from alfsum_jax.data import shards, views
 
 __all__ = ["TrainIndex", "Trajectory", "bag", "overlap", "train_index"]
 
 
-_NAVIGATION = frozenset(views.NAVIGATION_STEPS)
-_REPEAT = re.compile(r"x\d+")  # actions_compact's run length: ``MoveAhead x11``
-
-
-def bag(text: str, navigation: bool = False) -> collections.Counter:
-  """The word multiset of a view's text (commas separate words, as in the PDDL view).
-
-  Navigation steps and run lengths are counted only with ``navigation`` (see the
-  module docstring).
-  """
-  words = text.replace(",", " ").split()
-  if not navigation:
-    words = [w for w in words if w not in _NAVIGATION and not _REPEAT.fullmatch(w)]
-  return collections.Counter(words)
-
-
-def overlap(a: collections.Counter, b: collections.Counter) -> float:
-  """Jaccard overlap of two word multisets (0 when both are empty)."""
-  inter = sum((a & b).values())
-  return inter / max(sum((a | b).values()), 1)
+bag, overlap = views.bag, views.overlap  # the words a trajectory is found by, and their likeness
 
 
 @dataclasses.dataclass(frozen=True)

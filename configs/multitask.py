@@ -9,7 +9,8 @@ r"""One T5 for the four Table 1 text rows at once, the row named by a task prefi
 ``rows``: the rows trained together, joined by ``+`` (``data.mixture.ROWS``: ``pddl:summary``,
 ``pddl:instructions``, ``actions_compact:summary``, ``actions_compact:instructions``);
 ``repeats``: how many times each row's annotations are in an epoch, joined by ``+`` (the
-mixing rates; default each once). The input is the row's source view after a prefix that
+mixing rates; default each once); ``context``: how many nearest train trajectories' annotations
+follow the input (``data.mixture``'s retrieved context; summary rows only; default 0). The input is the row's source view after a prefix that
 names the target (``data.mixture.PREFIXES``). Every row is evaluated on valid_seen (dedup) as
 its own ``evals.<row>`` entry, with the paper's metrics of that row. Every other argument is
 ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
@@ -24,6 +25,7 @@ def get_config(arg=None):
     **config_lib.CPU_T5_ARGS,
     rows="pddl:summary+pddl:instructions+actions_compact:summary+actions_compact:instructions",
     repeats="",
+    context=0,
   )
   c = config_lib.t5_config(a, "pddl", "summary")
   rows = tuple(a.rows.split("+"))
@@ -33,8 +35,10 @@ def get_config(arg=None):
   c.data.mixture_repeats = (
     tuple(int(r) for r in a.repeats.split("+")) if a.repeats else (1,) * len(rows)
   )
-  # plans are short, compact actions up to ~200 words; summaries ~10 words, instructions ~80
-  c.data.source_buckets = (48, 96, 192)
+  c.data.mixture_context = a.context
+  # plans are short, compact actions up to ~200 words; summaries ~10 words, instructions ~80;
+  # a retrieved context adds ~40 words
+  c.data.source_buckets = (96, 160, 256) if a.context else (48, 96, 192)
   c.data.target_buckets = (24, 96, 160)
   if a.smoke:
     config_lib.apply_smoke(c)

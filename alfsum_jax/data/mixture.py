@@ -14,13 +14,27 @@ would read a prefix as unknown words). Mixing: row ``k`` holds every annotation
 ``repeats[k]`` times per epoch, shuffled together by the pipeline. An eval scores one row
 (``evals.<name>.row``): the records of that row alone, so references, dedup and the
 paper's protocol are the plain row's.
+
+Retrieved context (``context = K``, summary rows only): the input also holds what people
+said of the K train trajectories most like it, after the word ``like``::
+
+    prompt:   "what did you do GotoLocation countertop, PickupObject apple, ... like Put an
+               apple in the fridge. Chill an apple. ..."
+
+(:func:`retrieved_contexts`: the distinct annotations of the K nearest train trajectories by
+the words of what was done to which objects, :func:`views.bag`). The model learns to keep
+their phrasing and mend what differs (retrieve and edit). A train trajectory never finds
+itself or one with the same plan: valid_seen, deduplicated, holds no plan of train, so train's
+neighbours are as far as an eval's.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-from alfsum_jax.data import shards
+import numpy as np
+
+from alfsum_jax.data import shards, views
 
 MIXTURE = "mixture"  # PipelineSpec.task of a multi-task run
 SOURCE_VIEW, TARGET_VIEW = "prompt", "response"
@@ -31,6 +45,8 @@ ROWS = (
   "actions_compact:instructions",
 )
 PREFIXES = {"summary": "what did you do", "instructions": "what did you do step by step"}
+CONTEXT_MARK = "like"  # between a prompt's input and its retrieved context (no view holds it)
+CONTEXT_TARGETS = ("summary",)  # the rows that may take retrieved context: short targets
 _BASE = ("example_id", "task", "repeat_idx", "pddl_in_train")
 
 
@@ -42,16 +58,18 @@ def row_views(row: str) -> tuple[str, str]:
   return source, target
 
 
-def prompt(target_view: str, source_text: str) -> str:
-  return f"{PREFIXES[target_view]} {source_text}"
+def prompt(target_view: str, source_text: str, context: str = "") -> str:
+  text = f"{PREFIXES[target_view]} {source_text}"
+  return f"{text} {CONTEXT_MARK} {context}" if context else text
 
 
 def unprompt(target_view: str, prompt_text: str) -> str:
-  """The source text of a :func:`prompt` (raises if it lacks the row's prefix)."""
+  """The source text of a :func:`prompt`, without its context (raises if it lacks the row's
+  prefix)."""
   head = f"{PREFIXES[target_view]} "
   if not prompt_text.startswith(head):
     raise ValueError(f"multi-task prompt {prompt_text[:60]!r}: expected it to start {head!r}")
-  return prompt_text[len(head) :]
+  return prompt_text[len(head) :].split(f" {CONTEXT_MARK} ", 1)[0]
 
 
 def check_rows(rows: Sequence[str], repeats: Sequence[int]) -> None:
@@ -64,20 +82,108 @@ def check_rows(rows: Sequence[str], repeats: Sequence[int]) -> None:
     raise ValueError(f"mixture_repeats: expected one integer >= 1 per row of {rows}, got {repeats}")
 
 
+def check_context(rows: Sequence[str], context: int) -> None:
+  if not isinstance(context, int) or isinstance(context, bool) or context < 0:
+    raise ValueError(f"mixture_context: expected an integer >= 0 (0 = none), got {context!r}")
+  if context:
+    bad = [r for r in rows if row_views(r)[1] not in CONTEXT_TARGETS]
+    if bad:
+      raise ValueError(
+        f"mixture_context {context}: retrieved context is for rows to {CONTEXT_TARGETS} (short "
+        f"targets), got {bad}: set mixture_context=0 or leave those rows out"
+      )
+
+
+def _trajectories(data_dir: str, split: str, source_view: str, target_view: str | None):
+  """``{task: (source text, plan text, [target texts by repeat_idx])}`` in record order."""
+  fields = ("task", "repeat_idx", "pddl", source_view) + ((target_view,) if target_view else ())
+  records = shards.open_split(data_dir, split, tuple(dict.fromkeys(fields)))
+  by_task: dict[str, tuple[str, str, list]] = {}
+  for i in range(len(records)):
+    record = records[i]
+    task = views.as_text(record["task"])
+    entry = by_task.setdefault(
+      task, (views.as_text(record[source_view]), views.as_text(record["pddl"]), [])
+    )
+    if target_view:
+      entry[2].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
+  return {t: (s, p, [x for _, x in sorted(a)]) for t, (s, p, a) in by_task.items()}
+
+
+def retrieved_contexts(
+  data_dir: str, split: str, source_view: str, target_view: str, k: int
+) -> dict[str, str]:
+  """``{task: context}`` for every trajectory of ``split`` (:func:`nearest_contexts` among
+  train's; on train itself, leaving out the trajectory and those of its plan)."""
+  train = _trajectories(data_dir, "train", source_view, target_view)
+  if split == "train":
+    return nearest_contexts(train, {t: v[:2] for t, v in train.items()}, k, leave_out=True)
+  queries = {t: v[:2] for t, v in _trajectories(data_dir, split, source_view, None).items()}
+  return nearest_contexts(train, queries, k)
+
+
+def nearest_contexts(
+  train: dict[str, tuple[str, str, Sequence[str]]],
+  queries: dict[str, tuple[str, str]],
+  k: int,
+  leave_out: bool = False,
+) -> dict[str, str]:
+  """``{task: context}``: for each query ``(source text, plan)``, the distinct target texts of
+  the ``k`` ``train`` trajectories ``(source text, plan, targets)`` whose source words
+  (:func:`views.bag`) overlap its own most (:func:`views.overlap`; ties to the first in
+  ``train``'s order), nearest first, joined by spaces. ``leave_out``: a query never finds a
+  trajectory of its own plan (nor itself; none left: no context, ``""``)."""
+  if k < 1:
+    raise ValueError(f"retrieved context: k must be >= 1, got {k}")
+  names = list(train)
+  bags = [views.bag(train[t][0]) for t in names]
+  vocab = {w: i for i, w in enumerate(sorted({w for b in bags for w in b}))}
+  counts = np.zeros((len(names), max(len(vocab), 1)), np.int32)
+  for row, b in enumerate(bags):
+    for w, n in b.items():
+      counts[row, vocab[w]] = n
+  sizes = counts.sum(1)
+  plans = np.asarray([train[t][1] for t in names], object)
+  contexts = {}
+  for task, (source, plan) in queries.items():
+    query = views.bag(source)
+    known = [(vocab[w], n) for w, n in query.items() if w in vocab]
+    cols = np.asarray([c for c, _ in known], np.int64)
+    inter = np.minimum(counts[:, cols], np.asarray([n for _, n in known], np.int32)).sum(1)
+    score = inter / np.maximum(sizes + sum(query.values()) - inter, 1)
+    if leave_out:
+      score = np.where(plans == plan, -1.0, score)
+    order = [i for i in np.argsort(-score, kind="stable")[:k] if score[i] >= 0]
+    texts = (x for i in order for x in train[names[i]][2])
+    contexts[task] = " ".join(dict.fromkeys(texts))
+  return contexts
+
+
 class MixtureSource:
   """Random access to the records of ``rows``, row after row, each ``repeats[k]`` times.
 
   A record is the annotation's ``example_id, task, repeat_idx, pddl_in_train``, plus
-  ``prompt`` (prefix + source text), ``response`` (the target text) and ``row``.
+  ``prompt`` (prefix + source text [+ retrieved context]), ``response`` (the target text)
+  and ``row``. ``context``: the train trajectories whose annotations follow the input
+  (:func:`retrieved_contexts`; 0 = none).
   """
 
   def __init__(
-    self, data_dir: str, split: str, rows: Sequence[str], repeats: Sequence[int] | None = None
+    self,
+    data_dir: str,
+    split: str,
+    rows: Sequence[str],
+    repeats: Sequence[int] | None = None,
+    context: int = 0,
   ):
     rows = tuple(rows)
     repeats = tuple(repeats) if repeats else (1,) * len(rows)
     check_rows(rows, repeats)
+    check_context(rows, context)
     self.rows, self.repeats = rows, repeats
+    self._contexts = {
+      row: retrieved_contexts(data_dir, split, *row_views(row), context) for row in rows
+    } if context else {}  # fmt: skip
     views = tuple(dict.fromkeys(v for row in rows for v in row_views(row)))
     records = shards.open_split(data_dir, split, _BASE + views)
     self._records = [records[i] for i in range(len(records))]
@@ -99,9 +205,10 @@ class MixtureSource:
     record = self._records[(index - start) % len(self._records)]
     source, target = row_views(row)
     text = record[source].decode("utf-8")
+    context = self._contexts[row][views.as_text(record["task"])] if self._contexts else ""
     return {
       **{k: record[k] for k in _BASE},
-      SOURCE_VIEW: prompt(target, text).encode("utf-8"),
+      SOURCE_VIEW: prompt(target, text, context).encode("utf-8"),
       TARGET_VIEW: record[target],
       "row": row.encode(),
     }

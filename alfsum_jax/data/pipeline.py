@@ -106,6 +106,7 @@ class PipelineSpec:
   # (an eval reads one row: Evaluator.evaluate(row=...))
   mixture_rows: tuple[str, ...] = ()
   mixture_repeats: tuple[int, ...] = ()
+  mixture_context: int = 0  # train trajectories whose annotations follow the input (0 = none)
   # stepwise (data.stepwise): what a step's input holds (data.stepwise.CONTEXTS)
   step_context: str = "local"
 
@@ -141,6 +142,7 @@ class PipelineSpec:
       )
     if self.task == mixture.MIXTURE:
       mixture.check_rows(self.mixture_rows, self.mixture_repeats)
+      mixture.check_context(self.mixture_rows, self.mixture_context)
     if self.step_context not in stepwise.CONTEXTS:
       raise ValueError(
         f"step_context: expected one of {stepwise.CONTEXTS}, got {self.step_context!r}"
@@ -316,7 +318,9 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
     return pretrain.TextSource(data_dir, split, spec.pretrain_views)
   if spec.task == mixture.MIXTURE:
     repeats = spec.mixture_repeats if split == "train" else None
-    return mixture.MixtureSource(data_dir, split, spec.mixture_rows, repeats)
+    return mixture.MixtureSource(
+      data_dir, split, spec.mixture_rows, repeats, context=spec.mixture_context
+    )
   if spec.task == stepwise.STEPWISE:
     return stepwise.StepSource(data_dir, split, train=split == "train", context=spec.step_context)
   repeat = spec.summary_repeat if split == "train" else 1

@@ -42,6 +42,7 @@ the frame sequence of a trajectory is those frames followed by the last image
 
 from __future__ import annotations
 
+import collections
 from collections.abc import Sequence
 import re
 from typing import Any
@@ -59,6 +60,8 @@ _REPEATED_END_PUNCT = re.compile(r"([.!?])[.!?\s]*$")
 _UNPRINTABLE = re.compile(r"[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
 # The low-level steps that move the agent or its camera and touch no object.
 NAVIGATION_STEPS = ("MoveAhead", "RotateLeft", "RotateRight", "LookDown", "LookUp")
+_NAVIGATION = frozenset(NAVIGATION_STEPS)
+_REPEAT = re.compile(r"x\d+")  # actions_compact's run length: ``MoveAhead x11``
 SHOWN_CHARS = 200  # how much of an untrusted value an error message or a report shows
 
 
@@ -226,3 +229,22 @@ def frame_indices(images: Any, num_low_actions: int) -> tuple[int, ...]:
   if missing:
     raise FieldError("images", f"no frame for low-level action(s) {missing[:10]}")
   return tuple(first[a] for a in range(num_low_actions)) + (len(images) - 1,)
+
+
+def bag(text: str, navigation: bool = False) -> collections.Counter:
+  """The word multiset of a view's text (commas separate words, as in the PDDL view).
+
+  Navigation steps and compact actions' run lengths (``x11``) are counted only with
+  ``navigation``: what was done to which objects is what finds a like trajectory
+  (:mod:`alfsum_jax.retrieval`).
+  """
+  words = text.replace(",", " ").split()
+  if not navigation:
+    words = [w for w in words if w not in _NAVIGATION and not _REPEAT.fullmatch(w)]
+  return collections.Counter(words)
+
+
+def overlap(a: collections.Counter, b: collections.Counter) -> float:
+  """Jaccard overlap of two word multisets (0 when both are empty)."""
+  inter = sum((a & b).values())
+  return inter / max(sum((a | b).values()), 1)

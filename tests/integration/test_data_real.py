@@ -18,7 +18,7 @@ import pytest
 
 from alfsum_jax import baselines, evaluation, metrics, retrieval
 from alfsum_jax.contract import EOS_ID, UNK_ID
-from alfsum_jax.data import alfred, pipeline, shards, tokenizers
+from alfsum_jax.data import alfred, mixture, pipeline, shards, tokenizers
 
 pytestmark = pytest.mark.real_data
 
@@ -614,6 +614,38 @@ def test_retrieval_index_and_the_floor_on_real_data(real_preprocessed, real_load
     )
     got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
     assert [round(got[f"paper/{k}"], 3) for k in keys] == want, navigation
+
+
+def test_retrieved_contexts_on_real_data_are_the_index_neighbours(real_preprocessed):
+  """data.mixture's vectorised neighbours (a multi-task run's retrieved context) are
+  retrieval.TrainIndex's, to the text, for both summary rows' views."""
+  data_dir = real_preprocessed.data_dir
+  plain = shards.open_split(data_dir, "valid_seen", ("task", "pddl", "actions_compact"))
+  sources = {}
+  for i in range(len(plain)):
+    sources.setdefault(plain[i]["task"].decode(), plain[i])
+  for view in ("pddl", "actions_compact"):
+    index = retrieval.TrainIndex.open(data_dir, view, "summary")
+    for k in (1, 2):
+      got = mixture.retrieved_contexts(data_dir, "valid_seen", view, "summary", k)
+      assert got.keys() == sources.keys()
+      for task, record in sources.items():
+        assert got[task] == " ".join(index.targets(record[view].decode(), k)), (view, k, task)
+  # on train, the nearest of another plan (valid_seen's dedup holds no plan of train), checked
+  # by brute force on the first 150 trajectories
+  got = mixture.retrieved_contexts(data_dir, "train", "pddl", "summary", 1)
+  assert len(got) == TRAIN_TRAJECTORIES
+  index = retrieval.TrainIndex.open(data_dir, "pddl", "summary")
+  plans = {t.task: t.words for t in index.trajectories}  # a plan's words: the PDDL view's bag
+  texts = shards.open_split(data_dir, "train", ("task", "pddl"))
+  plan_of = {texts[i]["task"].decode(): texts[i]["pddl"].decode() for i in range(len(texts))}
+  differing = 0
+  for query in index.trajectories[:150]:
+    others = [t for t in index.trajectories if plan_of[t.task] != plan_of[query.task]]
+    best = max(others, key=lambda t: retrieval.overlap(plans[query.task], t.words))
+    assert got[query.task] == " ".join(dict.fromkeys(best.targets)), query.task
+    differing += index.nearest(" ".join(query.words.elements()), 1)[0].task != best.task
+  assert differing > 0  # without the rule some would find a trajectory of their own plan
 
 
 def test_sentencepiece_trained_on_train_round_trips(real_preprocessed, real_loaded):
