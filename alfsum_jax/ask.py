@@ -13,7 +13,10 @@ optional) asks each row's question of its own input, one output row each.
 The model input is the run's task prompt (:mod:`alfsum_jax.data.qa_shards`):
 ``question: <q> context: <view>`` for a question; ``summarize: <view>`` when a
 joint run is given no question. A summary-only run refuses a question, and a
-QA-only run an input without one.
+QA-only run an input without one. A multi-task run (:mod:`alfsum_jax.data.mixture`) reads
+one of its rows (``--config.eval_row``, default its first): the input in that row's source
+view after the row's prefix, and, where the run was trained with retrieved context, the
+annotations of the nearest train trajectories of its data_dir (:func:`row_prompts`).
 """
 
 from __future__ import annotations
@@ -22,8 +25,8 @@ import dataclasses
 import json
 import os
 
-from alfsum_jax import predict
-from alfsum_jax.data import qa_shards, stepwise
+from alfsum_jax import predict, retrieval
+from alfsum_jax.data import mixture, qa_shards, stepwise
 
 
 def is_question_jsonl(spec: str) -> bool:
@@ -113,3 +116,29 @@ def collect(spec: str, view: str, question: str = "", task: str = "summary") -> 
     inp if inp.rejected else dataclasses.replace(inp, text=qa_shards.summarize_source(inp.text))
     for inp in inputs
   ]
+
+
+def row_prompts(
+  inputs: list[predict.Input], row: str, context: int = 0, data_dir: str = ""
+) -> list[predict.Input]:
+  """A multi-task run's inputs (read in ``row``'s source view) as that row's prompts; with
+  ``context``, the annotations of the ``context`` train trajectories of ``data_dir`` nearest to
+  each input follow it (as in training: ``mixture.retrieved_contexts``)."""
+  source, target = mixture.row_views(row)
+  index = None
+  if context:
+    try:
+      index = retrieval.train_index(data_dir, source, target)
+    except (FileNotFoundError, OSError, ValueError) as e:
+      raise ValueError(
+        f"this run reads the annotations of its {context} nearest train trajectories after the "
+        f"input (data.mixture_context={context}): it needs the train split of data_dir "
+        f"{data_dir!r} to predict ({e})"
+      ) from e
+  out = []
+  for inp in inputs:
+    if not inp.rejected:
+      extra = " ".join(index.targets(inp.text, context)) if index is not None else ""
+      inp = dataclasses.replace(inp, text=mixture.prompt(target, inp.text, extra))
+    out.append(inp)
+  return out
