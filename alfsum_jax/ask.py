@@ -25,7 +25,7 @@ import dataclasses
 import json
 import os
 
-from alfsum_jax import predict, retrieval
+from alfsum_jax import predict
 from alfsum_jax.data import mixture, qa_shards, stepwise
 
 
@@ -90,9 +90,9 @@ def collect(spec: str, view: str, question: str = "", task: str = "summary") -> 
   """The inputs of ``--mode=predict`` with the run's task prompt (module docstring)."""
   question = (question or "").strip()
   batch = is_question_jsonl(spec)
-  if task in ("summary", stepwise.STEPWISE):
+  if task in ("summary", stepwise.STEPWISE, mixture.MIXTURE):
     if question or batch:
-      does = "summarises" if task == "summary" else "writes step instructions"
+      does = "writes step instructions" if task == stepwise.STEPWISE else "summarises"
       raise ValueError(
         f"this run {does} (data.task={task!r}): it was not trained to answer questions; "
         "use a run of configs/qa.py"
@@ -123,22 +123,22 @@ def row_prompts(
 ) -> list[predict.Input]:
   """A multi-task run's inputs (read in ``row``'s source view) as that row's prompts; with
   ``context``, the annotations of the ``context`` train trajectories of ``data_dir`` nearest to
-  each input follow it (as in training: ``mixture.retrieved_contexts``)."""
+  each input follow it (as in training: ``mixture.contexts_for``)."""
   source, target = mixture.row_views(row)
-  index = None
-  if context:
+  texts = [inp.text for inp in inputs if not inp.rejected]
+  extras = iter([""] * len(texts))
+  if context and texts:
     try:
-      index = retrieval.train_index(data_dir, source, target)
-    except (FileNotFoundError, OSError, ValueError) as e:
+      extras = iter(mixture.contexts_for(data_dir, source, target, texts, context))
+    except (FileNotFoundError, OSError, KeyError, ValueError) as e:
       raise ValueError(
         f"this run reads the annotations of its {context} nearest train trajectories after the "
         f"input (data.mixture_context={context}): it needs the train split of data_dir "
         f"{data_dir!r} to predict ({e})"
       ) from e
-  out = []
-  for inp in inputs:
-    if not inp.rejected:
-      extra = " ".join(index.targets(inp.text, context)) if index is not None else ""
-      inp = dataclasses.replace(inp, text=mixture.prompt(target, inp.text, extra))
-    out.append(inp)
-  return out
+  return [
+    inp
+    if inp.rejected
+    else dataclasses.replace(inp, text=mixture.prompt(target, inp.text, next(extras)))
+    for inp in inputs
+  ]

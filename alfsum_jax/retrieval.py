@@ -65,21 +65,11 @@ class TrainIndex:
 
     ``navigation``: count navigation steps and run lengths too (:func:`bag`).
     """
-    data = shards.open_split(data_dir, split, ("task", "repeat_idx", source_view, target_view))
-    by_task: dict[str, tuple[str, list[tuple[int, str]]]] = {}
-    for i in range(len(data)):
-      record = data[i]
-      task = views.as_text(record["task"])
-      source = views.as_text(record[source_view])
-      entry = by_task.setdefault(task, (source, []))
-      entry[1].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
     trajectories = [
-      Trajectory(
-        task,
-        bag(source, navigation),
-        tuple(t for _, t in sorted(annotations, key=lambda a: a[0])),
-      )
-      for task, (source, annotations) in by_task.items()
+      Trajectory(task, bag(source, navigation), targets)
+      for task, ((source,), targets) in shards.trajectories(
+        data_dir, split, (source_view,), target_view
+      ).items()
     ]
     name = f"{data_dir}/{split} ({source_view} -> {target_view})"
     return cls(trajectories, name=name, navigation=navigation)

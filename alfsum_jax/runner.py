@@ -120,19 +120,16 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
   source, target = pipeline.run_views(exp.spec.task, exp.spec.source_view, exp.spec.target_view)
+  row = None
   if exp.spec.task == mixture.MIXTURE:  # one row of a multi-task run: its view and prompt
     row = config.get("eval_row", "") or exp.spec.mixture_rows[0]
     if row not in exp.spec.mixture_rows:
       raise ValueError(f"eval_row {row!r}: this run's rows are {exp.spec.mixture_rows}")
-    if config.get("question", ""):
-      raise ValueError("this multi-task run summarises: it was not trained to answer questions")
     source = mixture.row_views(row)[0]
-    inputs = ask.row_prompts(
-      predict.collect_inputs(config.predict_input, source), row,
-      exp.spec.mixture_context, config.data.data_dir,
-    )  # fmt: skip
-  else:  # a question (--config.question, or per row of a .jsonl) for QA / joint runs
-    inputs = ask.collect(config.predict_input, source, config.get("question", ""), exp.spec.task)
+  # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
+  inputs = ask.collect(config.predict_input, source, config.get("question", ""), exp.spec.task)
+  if row:
+    inputs = ask.row_prompts(inputs, row, exp.spec.mixture_context, config.data.data_dir)
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar
   rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
   if len(rows) == 1 and not config.get("predict_output", ""):

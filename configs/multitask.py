@@ -10,8 +10,8 @@ r"""One T5 for the four Table 1 text rows at once, the row named by a task prefi
 ``pddl:instructions``, ``actions_compact:summary``, ``actions_compact:instructions``);
 ``repeats``: how many times each row's annotations are in an epoch, joined by ``+`` (the
 mixing rates; default each once); ``context``: how many nearest train trajectories' annotations
-follow the input (``data.mixture``'s retrieved context; summary rows only; default 0). The input is the row's source view after a prefix that
-names the target (``data.mixture.PREFIXES``). Every row is evaluated on valid_seen (dedup) as
+follow the input (``data.mixture``'s retrieved context; summary rows only; default 0). The
+input is the row's source view after a prefix that names the target (``data.mixture.PREFIXES``). Every row is evaluated on valid_seen (dedup) as
 its own ``evals.<row>`` entry, with the paper's metrics of that row. Every other argument is
 ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
 """

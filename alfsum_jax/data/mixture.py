@@ -30,7 +30,8 @@ neighbours are as far as an eval's.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Hashable, Mapping, Sequence
+import functools
 
 import numpy as np
 
@@ -94,45 +95,47 @@ def check_context(rows: Sequence[str], context: int) -> None:
       )
 
 
-def _trajectories(data_dir: str, split: str, source_view: str, target_view: str | None):
-  """``{task: (source text, plan text, [target texts by repeat_idx])}`` in record order."""
-  fields = ("task", "repeat_idx", "pddl", source_view) + ((target_view,) if target_view else ())
-  records = shards.open_split(data_dir, split, tuple(dict.fromkeys(fields)))
-  by_task: dict[str, tuple[str, str, list]] = {}
-  for i in range(len(records)):
-    record = records[i]
-    task = views.as_text(record["task"])
-    entry = by_task.setdefault(
-      task, (views.as_text(record[source_view]), views.as_text(record["pddl"]), [])
-    )
-    if target_view:
-      entry[2].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
-  return {t: (s, p, [x for _, x in sorted(a)]) for t, (s, p, a) in by_task.items()}
-
-
+@functools.lru_cache(maxsize=8)
 def retrieved_contexts(
   data_dir: str, split: str, source_view: str, target_view: str, k: int
 ) -> dict[str, str]:
   """``{task: context}`` for every trajectory of ``split`` (:func:`nearest_contexts` among
-  train's; on train itself, leaving out the trajectory and those of its plan)."""
-  train = _trajectories(data_dir, "train", source_view, target_view)
+  train's; on train itself, leaving out the trajectory and those of its plan). Computed once
+  per process (an eval opens its records twice); the dict is shared: read it only."""
+  train = _train(data_dir, source_view, target_view)
   if split == "train":
     return nearest_contexts(train, {t: v[:2] for t, v in train.items()}, k, leave_out=True)
-  queries = {t: v[:2] for t, v in _trajectories(data_dir, split, source_view, None).items()}
-  return nearest_contexts(train, queries, k)
+  queries = shards.trajectories(data_dir, split, (source_view, "pddl"))
+  return nearest_contexts(train, {t: sources for t, (sources, _) in queries.items()}, k)
+
+
+def contexts_for(
+  data_dir: str, source_view: str, target_view: str, texts: Sequence[str], k: int
+) -> list[str]:
+  """The context of each of ``texts`` (``source_view`` texts from anywhere: a user's logs),
+  as :func:`retrieved_contexts` gives an eval split's trajectories."""
+  train = _train(data_dir, source_view, target_view)
+  found = nearest_contexts(train, {i: (t, "") for i, t in enumerate(texts)}, k)
+  return [found[i] for i in range(len(texts))]
+
+
+def _train(data_dir: str, source_view: str, target_view: str):
+  """``{task: (source text, plan text, annotations)}`` of train (:func:`nearest_contexts`)."""
+  found = shards.trajectories(data_dir, "train", (source_view, "pddl"), target_view)
+  return {t: (source, plan, targets) for t, ((source, plan), targets) in found.items()}
 
 
 def nearest_contexts(
-  train: dict[str, tuple[str, str, Sequence[str]]],
-  queries: dict[str, tuple[str, str]],
+  train: Mapping[str, tuple[str, str, Sequence[str]]],
+  queries: Mapping[Hashable, tuple[str, str]],
   k: int,
   leave_out: bool = False,
-) -> dict[str, str]:
+) -> dict[Hashable, str]:
   """``{task: context}``: for each query ``(source text, plan)``, the distinct target texts of
   the ``k`` ``train`` trajectories ``(source text, plan, targets)`` whose source words
   (:func:`views.bag`) overlap its own most (:func:`views.overlap`; ties to the first in
-  ``train``'s order), nearest first, joined by spaces. ``leave_out``: a query never finds a
-  trajectory of its own plan (nor itself; none left: no context, ``""``)."""
+  ``train``'s order), nearest first, joined by spaces, keyed as ``queries``. ``leave_out``: a
+  query never finds a trajectory of its own plan (nor itself; none left: no context, ``""``)."""
   if k < 1:
     raise ValueError(f"retrieved context: k must be >= 1, got {k}")
   names = list(train)
@@ -143,7 +146,8 @@ def nearest_contexts(
     for w, n in b.items():
       counts[row, vocab[w]] = n
   sizes = counts.sum(1)
-  plans = np.asarray([train[t][1] for t in names], object)
+  plan_ids: dict[str, int] = {}
+  plans = np.asarray([plan_ids.setdefault(train[t][1], len(plan_ids)) for t in names])
   contexts = {}
   for task, (source, plan) in queries.items():
     query = views.bag(source)
@@ -152,7 +156,7 @@ def nearest_contexts(
     inter = np.minimum(counts[:, cols], np.asarray([n for _, n in known], np.int32)).sum(1)
     score = inter / np.maximum(sizes + sum(query.values()) - inter, 1)
     if leave_out:
-      score = np.where(plans == plan, -1.0, score)
+      score = np.where(plans == plan_ids.get(plan, -1), -1.0, score)
     order = [i for i in np.argsort(-score, kind="stable")[:k] if score[i] >= 0]
     texts = (x for i in order for x in train[names[i]][2])
     contexts[task] = " ".join(dict.fromkeys(texts))

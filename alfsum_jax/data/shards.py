@@ -272,6 +272,27 @@ def open_split(out_dir: str, split: str, fields: tuple[str, ...] | None = None):
   return source if fields is None else FieldSource(source, tuple(fields))
 
 
+def trajectories(
+  out_dir: str, split: str, source_views: tuple[str, ...], target_view: str | None = None
+) -> dict[str, tuple[tuple[str, ...], tuple[str, ...]]]:
+  """``{task: (its source_views' texts, its target_view texts by repeat_idx)}`` of a split, in
+  record order (the sources of a trajectory's first record; no targets without target_view)."""
+  fields = ("task", "repeat_idx", *source_views) + ((target_view,) if target_view else ())
+  records = open_split(out_dir, split, tuple(dict.fromkeys(fields)))
+  by_task: dict[str, tuple[tuple[str, ...], list[tuple[int, str]]]] = {}
+  for i in range(len(records)):
+    record = records[i]
+    entry = by_task.setdefault(
+      views.as_text(record["task"]), (tuple(views.as_text(record[v]) for v in source_views), [])
+    )
+    if target_view:
+      entry[1].append((int(record["repeat_idx"]), views.as_text(record[target_view])))
+  return {
+    task: (sources, tuple(t for _, t in sorted(targets, key=lambda a: a[0])))
+    for task, (sources, targets) in by_task.items()
+  }
+
+
 def read_manifest(out_dir: str) -> dict:
   path = os.path.join(out_dir, "manifest.json")
   try:
