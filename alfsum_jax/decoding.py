@@ -57,6 +57,7 @@ StepFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, Any]]
 TopK = Callable[[jax.Array, int], tuple[jax.Array, jax.Array]]
 
 NEG_INF = -1.0e9  # finite, so sums and comparisons never produce NaN
+_DEFAULT_SAMPLE_WEIGHT = 0.5  # DecodeSettings.mbr_sample_weight's default: an even split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +80,7 @@ class DecodeSettings:
   mbr_utility: str = "rougeL"
   retrieved: int = 0
   mbr_references: str = "samples"
-  mbr_sample_weight: float = 0.5
+  mbr_sample_weight: float = _DEFAULT_SAMPLE_WEIGHT
   seed: int = 0
 
   def __post_init__(self):
@@ -107,6 +108,12 @@ class DecodeSettings:
       raise ValueError(
         f"decode.mbr_sample_weight {self.mbr_sample_weight}: expected a share in [0, 1] (how much"
         f" of the expectation, with mbr_references 'both', is over the model's samples)"
+      )
+    if self.mbr_sample_weight != _DEFAULT_SAMPLE_WEIGHT and self.mbr_references != "both":
+      raise ValueError(
+        f"decode.mbr_sample_weight {self.mbr_sample_weight} is read only with decode."
+        f"mbr_references 'both' (got {self.mbr_references!r}): set mbr_references=both, or "
+        f"leave the weight at {_DEFAULT_SAMPLE_WEIGHT}"
       )
     if self.mbr_utility not in MBR_UTILITIES:
       raise ValueError(

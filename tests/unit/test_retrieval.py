@@ -153,6 +153,10 @@ def test_mbr_against_both_weighs_the_samples_by_the_sample_weight(monkeypatch):
   assert both(0.2).tag.endswith("_ret1_vsboth_sw0.2") and both(0.5).tag.endswith("_vsboth")
   with pytest.raises(ValueError, match="mbr_sample_weight 1.5: expected a share in"):
     both(1.5)
+  with pytest.raises(ValueError, match="mbr_sample_weight 0.2 is read only with decode.mbr_ref"):
+    decoding.DecodeSettings(
+      max_len=10, mbr_samples=3, retrieved=1, mbr_references="retrieved", mbr_sample_weight=0.2
+    )
 
 
 def test_retrieved_texts_longer_than_the_decode_length_are_not_candidates(monkeypatch):
