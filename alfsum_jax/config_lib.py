@@ -171,6 +171,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.keep_checkpoints = 3
   # eval / predict / export: the mean params of the newest N kept checkpoints (0 or 1: the newest)
   c.average_checkpoints = 0
+  # eval / predict: other runs of the same model and data (comma-separated workdirs) decoded with
+  # this one as an ensemble (the mean of the members' next-token probabilities)
+  c.ensemble = ""
   c.async_checkpoints = True
   c.progress_bar = True
   c.num_samples_logged = 8

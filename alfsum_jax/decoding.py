@@ -51,6 +51,7 @@ import ml_collections
 
 from alfsum_jax import backends
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
+from alfsum_jax.models import interface
 from alfsum_jax.models.interface import BeamLayout, beam_layout
 
 StepFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, Any]]
@@ -528,9 +529,34 @@ def _check_layout(layout: BeamLayout, cache: Any, module) -> None:
 
 
 def _reorder_beams_part(state: dict, flat_idx_N: jax.Array) -> dict:
-  """Reorders only ``cache['beams']`` (SHARED / ADDRESSED layouts)."""
-  cache = dict(state["cache"], beams=gather_beams(state["cache"]["beams"], flat_idx_N))
-  return {"encoded": state["encoded"], "cache": cache}
+  """Reorders only each member's ``cache['beams']`` (SHARED / ADDRESSED layouts)."""
+  caches = tuple(dict(c, beams=gather_beams(c["beams"], flat_idx_N)) for c in state["cache"])
+  return {"encoded": state["encoded"], "cache": caches}
+
+
+def _start(module, variables, batch, max_len: int, num_beams: int) -> tuple[StepFn, dict]:
+  """``(step_fn, state)`` of one model or of an ensemble (a tuple of one module's variables).
+
+  The state holds each member's encoding and cache (tuples, one entry per member); the
+  ensemble's logits are the log of its members' mean probabilities
+  (:func:`alfsum_jax.models.interface.mix_log_probs`), one model's are its own.
+  """
+  models = interface.members(variables)
+  encoded = tuple(module.apply(v, batch, method=module.encode) for v in models)
+  cache = tuple(
+    module.apply(v, e, max_len, num_beams, method=module.init_cache)
+    for v, e in zip(models, encoded)
+  )
+
+  def step_fn(tokens_N, state, step):
+    outs = [
+      module.apply(v, e, c, tokens_N, step, num_beams, method=module.decode_step)
+      for v, e, c in zip(models, state["encoded"], state["cache"])
+    ]
+    logits_NxV = interface.mix_log_probs([logits for logits, _ in outs])
+    return logits_NxV, {"encoded": state["encoded"], "cache": tuple(c for _, c in outs)}
+
+  return step_fn, {"encoded": encoded, "cache": cache}
 
 
 def decode_batch(
@@ -541,31 +567,19 @@ def decode_batch(
   Encodes once, lays the decoder state out as the model's ``beam_layout``
   says, and runs greedy search (``beam_size`` 1) or beam search (the best
   beam). Padding rows (``batch['example_valid']`` False) come back all PAD.
+  ``variables``: one model's, or an ensemble's tuple of several models of ``module``
+  (each step then follows the mean of their next-token probabilities).
   Jit it with ``module`` and ``settings`` bound (``functools.partial``).
   """
   layout = beam_layout(module)
   beams = settings.beam_size
   chosen = backends.kernel_set(settings.kernels)
-  encoded = module.apply(variables, batch, method=module.encode)
-  batch_size = jax.tree.leaves(encoded)[0].shape[0]
   num_beams = 1 if layout is BeamLayout.TILED else beams
-  cache = module.apply(variables, encoded, settings.max_len, num_beams, method=module.init_cache)
-  _check_layout(layout, cache, module)
+  step_fn, state = _start(module, variables, batch, settings.max_len, num_beams)
+  batch_size = jax.tree.leaves(state["encoded"])[0].shape[0]
+  for cache in state["cache"]:
+    _check_layout(layout, cache, module)
   valid_B = batch.get("example_valid")
-
-  def step_fn(tokens_N, state, step):
-    logits_NxV, cache = module.apply(
-      variables,
-      state["encoded"],
-      state["cache"],
-      tokens_N,
-      step,
-      num_beams,
-      method=module.decode_step,
-    )
-    return logits_NxV, {"encoded": state["encoded"], "cache": cache}
-
-  state = {"encoded": encoded, "cache": cache}
   if beams == 1:
     return greedy_decode(
       step_fn,
@@ -611,14 +625,7 @@ def decode_candidates(
   mode_BxT = decode_batch(module, variables, batch, settings)
   batch_size = mode_BxT.shape[0]
   rows = jax.tree.map(lambda x: jnp.repeat(x, num, axis=0), dict(batch))
-  encoded = module.apply(variables, rows, method=module.encode)
-  cache = module.apply(variables, encoded, settings.max_len, 1, method=module.init_cache)
-
-  def step_fn(tokens_N, state, step):
-    logits_NxV, cache = module.apply(
-      variables, state["encoded"], state["cache"], tokens_N, step, 1, method=module.decode_step
-    )
-    return logits_NxV, {"encoded": state["encoded"], "cache": cache}
+  step_fn, state = _start(module, variables, rows, settings.max_len, 1)
 
   base = jax.random.PRNGKey(settings.seed)
   per_example_B = jax.vmap(jax.random.fold_in, in_axes=(None, 0))(base, row_fingerprints(batch))
@@ -628,7 +635,7 @@ def decode_candidates(
   valid_B = _valid_or_all(batch.get("example_valid"), batch_size)
   samples_NxT = sample_decode(
     step_fn,
-    {"encoded": encoded, "cache": cache},
+    state,
     keys_BN,
     max_len=settings.max_len,
     temperature=settings.temperature,

@@ -370,6 +370,62 @@ def _with_run_tokenizers(config: ml_collections.ConfigDict, workdir: str):
   return config
 
 
+# what the members of an ensemble must share besides the model: what they read and write
+_ENSEMBLE_DATA_KEYS = _SHAPE_DATA_KEYS + ("task", "mixture_rows", "mixture_context", "qa_dir")
+
+
+def ensemble_dirs(config: ml_collections.ConfigDict) -> list[str]:
+  """The other runs ``config.ensemble`` names (comma-separated workdirs; empty: none)."""
+  value = config.get("ensemble", "") or ""
+  if not isinstance(value, str):
+    raise ConfigError(
+      f"config.ensemble: expected a comma-separated string of run folders, got {value!r}"
+    )
+  return [d.strip() for d in value.split(",") if d.strip()]
+
+
+def load_ensemble(config: ml_collections.ConfigDict, exp: Experiment, variables, workdir: str):
+  """``variables`` of ``workdir`` and of every run ``config.ensemble`` names, as a tuple.
+
+  One model's variables come back unchanged when it names none. Each member must be a run of
+  the same model, vocabularies and data (task, views, rows, retrieved context) as ``workdir``:
+  anything else is refused, naming the member and the field. Each loads its latest checkpoint
+  (``average_checkpoints`` applies to each); decoding and eval then follow the mean of the
+  members' next-token probabilities (:func:`alfsum_jax.models.interface.mix_log_probs`).
+  """
+  others = ensemble_dirs(config)
+  if not others:
+    return variables
+  own = tokenizers.run_hashes(workdir)
+  members = [variables]
+  for other in others:
+    if os.path.abspath(other) == os.path.abspath(workdir) or others.count(other) > 1:
+      raise ConfigError(f"config.ensemble: {other} is named twice (each member once)")
+    run = load_run_config(other)
+    path = os.path.join(other, RUN_CONFIG)
+    problems = [
+      f"{key}: {a!r} in {workdir}, {b!r} in {path}"
+      for key, a, b in _differences(_plain(config), _plain(run), _ENSEMBLE_DATA_KEYS)
+    ]
+    hashes = tokenizers.run_hashes(other)
+    if hashes != own:
+      problems.append(f"tokenizer copies: {own} in {workdir}, {hashes} in {other}")
+    if problems:
+      raise ConfigError(
+        f"config.ensemble: {other} is not a run of the same model and data as {workdir} "
+        f"({len(problems)} differences):\n  " + "\n  ".join(problems)
+      )
+    _, member, step = load_for_inference(config, other)
+    print(f"ensemble: {other} (step {step})", flush=True)
+    members.append(member)
+  return tuple(members)
+
+
+def _plain(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """``config`` with tuples as lists, as a run's JSON holds them (so the two compare equal)."""
+  return ml_collections.ConfigDict(json.loads(json.dumps(config.to_dict())))
+
+
 def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: int | None = None):
   """``(experiment, variables, step)`` of a trained run, or of an ``init_from`` T5 if it has none.
 

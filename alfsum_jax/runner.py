@@ -28,6 +28,11 @@ MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
 
 def run(mode: str, config: ml_collections.ConfigDict, workdir: str) -> dict:
+  if experiment.ensemble_dirs(config) and mode not in ("eval", "predict"):
+    raise ValueError(
+      f"config.ensemble ({config.ensemble}): an ensemble is decoded by --mode=eval and "
+      f"--mode=predict only, not --mode={mode} (export or compile each member's run on its own)"
+    )
   if mode == "train":
     result = train.train_and_evaluate(config, workdir)
     if jax.process_index() == 0:
@@ -56,6 +61,7 @@ def run_eval(
   split = split or config.eval_split
   dedup = config.eval_dedup if dedup is None else dedup
   exp, variables, step = experiment.load_for_inference(config, workdir)
+  variables = experiment.load_ensemble(config, exp, variables, workdir)
   task = config.get("eval_task", "") or None  # a joint run: summarize or qa (configs/qa.py)
   row = config.get("eval_row", "") or None  # a multi-task run: the row (configs/multitask.py)
   result, rows = evaluation.Evaluator(exp).evaluate(
@@ -64,9 +70,12 @@ def run_eval(
   result["checkpoint_step"] = step
   averaged = config.get("average_checkpoints", 0)
   result["average_checkpoints"] = max(averaged, 1)
+  members = len(experiment.ensemble_dirs(config)) + 1
+  result["ensemble"] = [workdir, *experiment.ensemble_dirs(config)]
   name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
   name += f"_{row.replace(':', '_to_')}" if row else ""
   tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "")
+  tag += f"_ens{members}" if members > 1 else ""
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
       os.path.join(workdir, "eval"), f"{name}_{tag}", result, rows
@@ -119,6 +128,7 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       "a glob or the text itself"
     )
   exp, variables, _ = experiment.load_for_inference(config, workdir)
+  variables = experiment.load_ensemble(config, exp, variables, workdir)
   source, target = pipeline.run_views(exp.spec.task, exp.spec.source_view, exp.spec.target_view)
   row = None
   if exp.spec.task == mixture.MIXTURE:  # one row of a multi-task run: its view and prompt
@@ -143,8 +153,10 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
     return {"input": row["input"], target: row[target], "num_tokens": row["num_tokens"],
             **summary, "rows": rows}  # fmt: skip
+  members = len(experiment.ensemble_dirs(config)) + 1
+  tag = exp.decode.tag + (f"_ens{members}" if members > 1 else "")
   path = config.get("predict_output", "") or os.path.join(
-    workdir, "predict", f"predictions_{exp.decode.tag}.jsonl"
+    workdir, "predict", f"predictions_{tag}.jsonl"
   )
   if jax.process_index() == 0:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

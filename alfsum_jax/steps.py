@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import optax
 
 from alfsum_jax.contract import model_inputs
+from alfsum_jax.models import interface
 
 Array = jax.Array
 
@@ -173,12 +174,15 @@ def make_train_step(
 def make_eval_step(module: nn.Module, loss_cfg: LossConfig = LossConfig()):
   """``eval_step(variables, batch) -> sums`` of loss, correct tokens and weights (padding rows weigh 0).
 
-  ``variables`` is what ``module.apply`` takes: ``{'params': ..., **model_state}``.
+  ``variables`` is what ``module.apply`` takes: ``{'params': ..., **model_state}``, or an
+  ensemble's tuple of them (scored on the mean of its members' probabilities).
   """
 
   def eval_step(variables, batch):
     batch = model_inputs(batch)
-    logits = module.apply(variables, batch, deterministic=True)
+    logits = interface.mix_log_probs(
+      [module.apply(v, batch, deterministic=True) for v in interface.members(variables)]
+    )
     _, stats = loss_and_stats(logits, batch, loss_cfg, jnp.float32(1.0))
     stats["examples"] = (
       jnp.sum(batch["example_valid"].astype(jnp.float32))

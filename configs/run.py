@@ -15,7 +15,7 @@ def get_config(arg=None):
   # Inference fields added after the run was trained keep their defaults, so that they can be
   # overridden on the command line (--config.decode.mbr_samples=16) for an older run too.
   base = config_lib.base_config()
-  for key in ("average_checkpoints",):
+  for key in ("average_checkpoints", "ensemble"):
     if key not in config:
       config[key] = base[key]
   if "decode" in config:

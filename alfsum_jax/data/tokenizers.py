@@ -347,3 +347,14 @@ def run_specs(run_dir: str) -> dict[str, str] | None:
       )
     mapped[spec] = copy
   return mapped
+
+
+def run_hashes(run_dir: str) -> dict[str, str | None] | None:
+  """``spec -> sha256`` of a run's verified tokenizer copies (None: ``hf:``), or None if it has none.
+
+  Two runs with equal hashes map every id to the same piece: what an ensemble of them needs.
+  """
+  if run_specs(run_dir) is None:  # verifies each copy against its manifest hash
+    return None
+  with open(os.path.join(run_dir, RUN_TOKENIZERS, MANIFEST)) as fh:
+    return {spec: entry["sha256"] for spec, entry in json.load(fh).items()}

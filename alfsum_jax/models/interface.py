@@ -26,6 +26,9 @@ from __future__ import annotations
 
 import enum
 
+import jax
+import jax.numpy as jnp
+
 
 class BeamLayout(enum.Enum):
   """Where a model keeps the state of the beams of one example.
@@ -63,3 +66,27 @@ class BeamLayout(enum.Enum):
 def beam_layout(module) -> BeamLayout:
   """The layout a model declares (``TILED`` when it declares none)."""
   return BeamLayout(getattr(module, "beam_layout", BeamLayout.TILED))
+
+
+# ------------------------------------------------------------------- ensembles
+#
+# An ensemble is a tuple of variables of one module (the same architecture, trained apart):
+# decoding and eval take it wherever they take one model's variables, and its next-token
+# distribution is the mean of the members' probabilities (not of their logits).
+
+
+def members(variables) -> tuple:
+  """The variables of each model ``variables`` holds: an ensemble's tuple, or one model's."""
+  return tuple(variables) if isinstance(variables, (tuple, list)) else (variables,)
+
+
+def mix_log_probs(logits: list):
+  """Log of the members' mean next-token probability (float32); one member: its logits.
+
+  ``logits``: each member's logits of one shape (``..., V``). The result is normalised
+  log-probabilities, so anything that applies ``log_softmax`` to it leaves it unchanged.
+  """
+  if len(logits) == 1:
+    return logits[0]
+  logp_MxV = jnp.stack([jax.nn.log_softmax(x.astype(jnp.float32), axis=-1) for x in logits])
+  return jax.nn.logsumexp(logp_MxV, axis=0) - jnp.log(jnp.float32(len(logits)))

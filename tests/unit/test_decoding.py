@@ -675,3 +675,48 @@ def test_decode_candidates_mode_first_then_samples_that_depend_on_the_row_only(t
   assert (np.asarray(other_seed(variables, batch))[:5, 1:] != cands[:5, 1:]).any()
   with pytest.raises(ValueError, match="mbr_samples >= 1"):
     D.decode_candidates(module, variables, batch, D.DecodeSettings(max_len=8))
+
+
+# ------------------------------------------------------------------------- ensembles
+
+
+def test_an_ensemble_decodes_the_argmax_of_its_members_mean_probability(tiny_model):
+  """Greedy over a tuple of variables follows the mean of the members' softmaxes at every
+  step (checked against each member's teacher-forced logits on the ensemble's output)."""
+  module, first, batch = tiny_model
+  second = _tiny_variables(module, batch, seed=3, eos_bias=0.0)
+  max_len = 8
+  settings = D.DecodeSettings(max_len=max_len)
+  tokens = np.asarray(decode(module, (first, second), batch, settings))
+  fed = dict(
+    batch,
+    decoder_input_tokens=jnp.asarray(
+      np.concatenate([np.zeros((6, 1), np.int32), tokens[:, :-1]], axis=1)
+    ),
+  )
+  probs = [np.asarray(jax.nn.softmax(module.apply(v, fed), axis=-1)) for v in (first, second)]
+  mean_argmax = ((probs[0] + probs[1]) / 2).argmax(-1)
+  for row in range(5):
+    end = list(tokens[row]).index(EOS) + 1 if EOS in tokens[row] else max_len
+    np.testing.assert_array_equal(tokens[row, :end], mean_argmax[row, :end])
+  assert (tokens[5] == 0).all()  # the padding row
+  singles = [np.asarray(decode(module, v, batch, settings)) for v in (first, second)]
+  assert all((tokens[:5] != s[:5]).any() for s in singles), "the mean is neither member"
+
+
+def test_an_ensemble_of_one_model_twice_is_that_model_in_every_search(tiny_model):
+  """Greedy, beam search (TILED and SHARED: each member's cache follows its beams) and MBR
+  candidates of (v, v) are those of v."""
+  module, _, batch = tiny_model
+  variables = _tiny_variables(module, batch, seed=3, eos_bias=0.0)
+  greedy, beam = D.DecodeSettings(max_len=8), D.DecodeSettings(8, beam_size=3)
+  cases = tuple((m, st) for m in (module, SharedTinyGRU()) for st in (greedy, beam))
+  alone = decode_cases(cases, variables, batch)
+  twice = decode_cases(cases, (variables, variables), batch)
+  for want, got in zip(alone, twice):
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+  settings = D.DecodeSettings(max_len=8, mbr_samples=4, epsilon=0.0)
+  fn = jax.jit(D.batch_decoder(module, settings))
+  np.testing.assert_array_equal(
+    np.asarray(fn((variables, variables), batch)), np.asarray(fn(variables, batch))
+  )

@@ -262,3 +262,52 @@ def test_load_for_inference_needs_a_run_and_writes_nothing(tmp_path):
     json.loads(json.dumps(checkpointing.config_to_json(config)))["model"]["t5"]["size"] == "tiny"
   )
   assert not os.listdir(tmp_path)
+
+
+# ----------------------------------------------------------------------------- ensembles
+
+
+def _save_untrained_run(config, workdir: str, seed: int) -> None:
+  exp = experiment.build(config)
+  state = steps.init_state(
+    exp.module, exp.optimizer()[0], exp.dummy_batch(1), jax.random.PRNGKey(seed)
+  )
+  manager = checkpointing.make_manager(workdir, async_save=False)
+  checkpointing.save(manager, 1, state, {}, checkpointing.config_to_json(config), force=True)
+  manager.wait_until_finished()
+  with open(os.path.join(workdir, experiment.RUN_CONFIG), "w") as f:  # as training writes it
+    json.dump(checkpointing.config_to_json(config), f)
+
+
+def test_an_ensemble_of_runs_evaluates_as_one_and_refuses_a_run_of_another_model(
+  synthetic_data, tmp_path
+):
+  config = load(f"size=tiny,data_dir={synthetic_data.data_dir}")
+  config.data.batch_size = 4
+  config.progress_bar = False
+  first, second, wider = (str(tmp_path / name) for name in ("first", "second", "wider"))
+  _save_untrained_run(config, first, seed=0)
+  _save_untrained_run(config, second, seed=1)
+  other = ml_collections.ConfigDict(config.to_dict())
+  other.model.t5.d_ff = 2 * experiment.build(config).module.config.d_ff
+  _save_untrained_run(other, wider, seed=2)
+  alone = [runner.run_eval(config, run)["loss"] for run in (first, second)]
+
+  config.ensemble = second
+  result = runner.run_eval(config, first)
+  assert result["ensemble"] == [first, second]
+  # the cross-entropy of the mean probability: below the members' mean loss, unlike either
+  assert result["loss"] <= sum(alone) / 2 and not np.isclose(result["loss"], alone[0])
+  names = os.listdir(os.path.join(first, "eval"))
+  assert any(n.startswith("metrics_") and n.endswith("_ens2.json") for n in names), names
+
+  config.ensemble = wider
+  with pytest.raises(experiment.ConfigError, match="wider is not a run of the same model") as e:
+    runner.run_eval(config, first)
+  assert "config.model.t5.d_ff" in str(e.value)
+  config.ensemble = f"{second},{second}"
+  with pytest.raises(experiment.ConfigError, match="named twice"):
+    runner.run_eval(config, first)
+  config.ensemble = second
+  with pytest.raises(ValueError, match="--mode=eval and --mode=predict only, not --mode=export"):
+    runner.run("export", config, first)

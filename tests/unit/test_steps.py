@@ -410,3 +410,20 @@ def test_batch_norm_statistics_are_carried_by_the_shared_step():
     steps.init_state(module, tx, batch, jax.random.PRNGKey(0)), batch, jax.random.PRNGKey(1)
   )
   assert jax.tree.structure(state2.model_state) == jax.tree.structure(state.model_state)
+
+
+def test_eval_step_of_an_ensemble_scores_its_members_mean_probability():
+  """The loss of a tuple of variables is the cross-entropy of the mean of the members'
+  softmaxes (so never above the mean of their own losses)."""
+  batch = _tiny_batch()
+  other = np.random.default_rng(5).normal(size=LOGITS.shape).astype(np.float32) * 3
+  eval_step = jax.jit(steps.make_eval_step(FixedLogits()))
+  members = tuple({"params": {"logits": jnp.asarray(x)}} for x in (LOGITS, other))
+  stats = eval_step(members, batch)
+  softmax = [np.exp(x - x.max(-1, keepdims=True)) for x in (LOGITS, other)]
+  mean_p = sum(p / p.sum(-1, keepdims=True) for p in softmax) / 2
+  want = hand_loss(np.log(mean_p), TARGETS, WEIGHTS)["loss"] * float(WEIGHTS.sum())
+  np.testing.assert_allclose(float(stats["loss_sum"]), want, rtol=1e-5)
+  alone = [float(eval_step(m, batch)["loss_sum"]) for m in members]
+  assert float(stats["loss_sum"]) <= sum(alone) / 2
+  assert float(stats["weight_sum"]) == float(WEIGHTS.sum())
