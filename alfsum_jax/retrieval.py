@@ -51,6 +51,7 @@ class TrainIndex:
     self.name = name
     self.navigation = navigation  # how queries are bagged: as the trajectories' words were
     self._cache: dict[tuple[str, int], list[Trajectory]] = {}
+    self._index = views.BagIndex([t.words for t in trajectories])  # the search data.mixture runs
 
   @classmethod
   def open(
@@ -80,10 +81,8 @@ class TrainIndex:
       raise ValueError(f"retrieval index {self.name}: k must be >= 1, got {k}")
     key = (text, k)
     if key not in self._cache:
-      query = bag(text, self.navigation)
-      scores = [overlap(query, t.words) for t in self.trajectories]
-      order = sorted(range(len(scores)), key=lambda i: -scores[i])  # stable: ties in order
-      self._cache[key] = [self.trajectories[i] for i in order[:k]]
+      found = self._index.nearest(bag(text, self.navigation), k)
+      self._cache[key] = [self.trajectories[i] for i in found]
     return self._cache[key]
 
   def targets(self, text: str, k: int) -> list[str]:

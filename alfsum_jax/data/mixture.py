@@ -139,22 +139,12 @@ def nearest_contexts(
   if k < 1:
     raise ValueError(f"retrieved context: k must be >= 1, got {k}")
   names = list(train)
-  bags = [views.bag(train[t][0]) for t in names]
-  vocab = {w: i for i, w in enumerate(sorted({w for b in bags for w in b}))}
-  counts = np.zeros((len(names), max(len(vocab), 1)), np.int32)
-  for row, b in enumerate(bags):
-    for w, n in b.items():
-      counts[row, vocab[w]] = n
-  sizes = counts.sum(1)
+  index = views.BagIndex([views.bag(train[t][0]) for t in names])
   plan_ids: dict[str, int] = {}
   plans = np.asarray([plan_ids.setdefault(train[t][1], len(plan_ids)) for t in names])
   contexts = {}
   for task, (source, plan) in queries.items():
-    query = views.bag(source)
-    known = [(vocab[w], n) for w, n in query.items() if w in vocab]
-    cols = np.asarray([c for c, _ in known], np.int64)
-    inter = np.minimum(counts[:, cols], np.asarray([n for _, n in known], np.int32)).sum(1)
-    score = inter / np.maximum(sizes + sum(query.values()) - inter, 1)
+    score = index.overlaps(views.bag(source))
     if leave_out:
       score = np.where(plans == plan_ids.get(plan, -1), -1.0, score)
     order = [i for i in np.argsort(-score, kind="stable")[:k] if score[i] >= 0]

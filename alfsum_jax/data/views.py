@@ -47,6 +47,8 @@ from collections.abc import Sequence
 import re
 from typing import Any
 
+import numpy as np
+
 _CONTROL = re.compile(
   r"[\x00-\x08\x0e-\x1b\x7f-\x84\x86-\x9f]"
 )  # control characters that \s does not cover
@@ -248,3 +250,31 @@ def overlap(a: collections.Counter, b: collections.Counter) -> float:
   """Jaccard overlap of two word multisets (0 when both are empty)."""
   inter = sum((a & b).values())
   return inter / max(sum((a | b).values()), 1)
+
+
+class BagIndex:
+  """Word multisets as rows of counts: a query's :func:`overlap` with every row at once.
+
+  ``overlaps(query)[i]`` equals ``overlap(query, bags[i])`` to the last bit (the same integer
+  intersection and union, one division), so an order by it, ties included, is the loop's.
+  """
+
+  def __init__(self, bags: Sequence[collections.Counter]):
+    self.vocab = {w: i for i, w in enumerate(sorted({w for b in bags for w in b}))}
+    self.counts = np.zeros((len(bags), max(len(self.vocab), 1)), np.int32)
+    for row, b in enumerate(bags):
+      for w, n in b.items():
+        self.counts[row, self.vocab[w]] = n
+    self.sizes = self.counts.sum(1)
+
+  def overlaps(self, query: collections.Counter) -> np.ndarray:
+    """float64 ``[len(bags)]``: the Jaccard overlap of ``query`` with each bag."""
+    known = [(self.vocab[w], n) for w, n in query.items() if w in self.vocab]
+    cols = np.asarray([c for c, _ in known], np.int64)
+    needed = np.asarray([n for _, n in known], np.int32)
+    inter = np.minimum(self.counts[:, cols], needed).sum(1)
+    return inter / np.maximum(self.sizes + sum(query.values()) - inter, 1)
+
+  def nearest(self, query: collections.Counter, k: int) -> np.ndarray:
+    """The rows of the ``k`` best overlaps, best first, ties in row order."""
+    return np.argsort(-self.overlaps(query), kind="stable")[:k]

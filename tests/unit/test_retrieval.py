@@ -12,7 +12,7 @@ import pytest
 
 from alfsum_jax import baselines, decoding, evaluation, retrieval
 from alfsum_jax.contract import EOS_ID
-from alfsum_jax.data import mixture, tokenizers
+from alfsum_jax.data import mixture, tokenizers, views
 
 
 def test_bag_and_overlap_by_hand():
@@ -199,3 +199,17 @@ def test_one_row_of_a_multitask_model_retrieves_by_its_own_views():
   plain = types.SimpleNamespace(task="summary", source_view="pddl", target_view="summary")
   assert evaluation.retrieval_views(plain) == ("pddl", "summary")
   assert evaluation.retrieval_query(plain, {"pddl": b"GotoLocation desk"}) == "GotoLocation desk"
+
+
+def test_bag_index_overlaps_are_the_loops_to_the_bit_and_its_order_keeps_ties_in_row_order():
+  rng = np.random.default_rng(0)
+  words = ["put", "knife", "table", "apple", "fridge", "x3"]
+  bags = [collections.Counter(rng.choice(words, size=rng.integers(0, 6))) for _ in range(200)]
+  index = views.BagIndex(bags)
+  for query in bags[:40] + [collections.Counter(), collections.Counter(["sofa", "put"])]:
+    want = [views.overlap(query, b) for b in bags]
+    got = index.overlaps(query)
+    assert got.dtype == np.float64 and list(got) == want  # equal floats, not close ones
+    order = sorted(range(len(bags)), key=lambda i: -want[i])  # stable: ties in row order
+    assert list(index.nearest(query, 7)) == order[:7]
+  assert len({float(x) for x in index.overlaps(bags[0])}) < len(bags) / 4  # ties were tested
