@@ -370,8 +370,11 @@ def _with_run_tokenizers(config: ml_collections.ConfigDict, workdir: str):
   return config
 
 
-# what the members of an ensemble must share besides the model: what they read and write
-_ENSEMBLE_DATA_KEYS = _SHAPE_DATA_KEYS + ("task", "mixture_rows", "mixture_context", "qa_dir")
+# what the members of an ensemble must share besides the model: what they read and write, and
+# the optimizer whose state their checkpoints hold (each restores into the same state layout)
+_ENSEMBLE_DATA_KEYS = _SHAPE_DATA_KEYS + (
+  "task", "mixture_rows", "mixture_context", "qa_dir", "optimizer.name",
+)  # fmt: skip
 
 
 def ensemble_dirs(config: ml_collections.ConfigDict) -> list[str]:
@@ -398,9 +401,12 @@ def load_ensemble(config: ml_collections.ConfigDict, exp: Experiment, variables,
     return variables
   own = tokenizers.run_hashes(workdir)
   members = [variables]
+  named = [os.path.abspath(d) for d in [workdir, *others]]
   for other in others:
-    if os.path.abspath(other) == os.path.abspath(workdir) or others.count(other) > 1:
+    if named.count(os.path.abspath(other)) > 1:
       raise ConfigError(f"config.ensemble: {other} is named twice (each member once)")
+    if checkpointing.latest_step(other) is None:
+      raise checkpointing.CheckpointError(f"config.ensemble: {other}: no checkpoint to load")
     run = load_run_config(other)
     path = os.path.join(other, RUN_CONFIG)
     problems = [
@@ -415,7 +421,7 @@ def load_ensemble(config: ml_collections.ConfigDict, exp: Experiment, variables,
         f"config.ensemble: {other} is not a run of the same model and data as {workdir} "
         f"({len(problems)} differences):\n  " + "\n  ".join(problems)
       )
-    _, member, step = load_for_inference(config, other)
+    member, step = _restore_variables(exp, config, other)  # exp: the same model, checked above
     print(f"ensemble: {other} (step {step})", flush=True)
     members.append(member)
   return tuple(members)
@@ -444,6 +450,13 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
   if os.path.isfile(run_config):
     check_against_run(config, load_run_config(workdir), run_config)
   exp = build(_with_run_tokenizers(config, workdir))
+  variables, restored_step = _restore_variables(exp, config, workdir, step)
+  return exp, variables, restored_step
+
+
+def _restore_variables(exp: Experiment, config, workdir: str, step: int | None = None):
+  """``(variables, step)`` of ``workdir``'s checkpoint (the latest unless ``step``) in ``exp``'s
+  state layout; ``config.average_checkpoints`` applies to the latest."""
   tx, _ = exp.optimizer()
   _, abstract, shardings = exp.state_setup(tx, jax.random.PRNGKey(0))
   manager = checkpointing.make_manager(workdir, async_save=False, create=False)
@@ -459,4 +472,4 @@ def load_for_inference(config: ml_collections.ConfigDict, workdir: str, step: in
     )
     print(f"{workdir}: parameters averaged over checkpoints {steps}", flush=True)
     variables = {**variables, "params": params}
-  return exp, variables, restored_step
+  return variables, restored_step

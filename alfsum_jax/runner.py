@@ -23,6 +23,7 @@ from alfsum_jax import (
   train,
 )  # fmt: skip
 from alfsum_jax.data import mixture, pipeline
+from alfsum_jax.models import interface
 
 MODES = ("train", "eval", "predict", "pipeline", "compile", "export")
 
@@ -70,12 +71,10 @@ def run_eval(
   result["checkpoint_step"] = step
   averaged = config.get("average_checkpoints", 0)
   result["average_checkpoints"] = max(averaged, 1)
-  members = len(experiment.ensemble_dirs(config)) + 1
   result["ensemble"] = [workdir, *experiment.ensemble_dirs(config)]
   name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
   name += f"_{row.replace(':', '_to_')}" if row else ""
-  tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "")
-  tag += f"_ens{members}" if members > 1 else ""
+  tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "") + _ensemble_tag(variables)
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
       os.path.join(workdir, "eval"), f"{name}_{tag}", result, rows
@@ -86,6 +85,12 @@ def run_eval(
       print(qa_metrics.type_table(result))
     print(f"wrote {paths[0]}, {paths[1]} and {report}")
   return result
+
+
+def _ensemble_tag(variables) -> str:
+  """``_ensN`` for an ensemble of N runs (file names tell it from its first member's own)."""
+  count = len(interface.members(variables))
+  return f"_ens{count}" if count > 1 else ""
 
 
 def table1_row(exp: experiment.Experiment) -> tuple[str, str]:
@@ -153,8 +158,7 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
       print(f"warning: the input is longer than {summary['max_source_tokens']} tokens: cut")
     return {"input": row["input"], target: row[target], "num_tokens": row["num_tokens"],
             **summary, "rows": rows}  # fmt: skip
-  members = len(experiment.ensemble_dirs(config)) + 1
-  tag = exp.decode.tag + (f"_ens{members}" if members > 1 else "")
+  tag = exp.decode.tag + _ensemble_tag(variables)
   path = config.get("predict_output", "") or os.path.join(
     workdir, "predict", f"predictions_{tag}.jsonl"
   )
