@@ -121,24 +121,9 @@ def collect(spec: str, view: str, question: str = "", task: str = "summary") -> 
 def row_prompts(
   inputs: list[predict.Input], row: str, context: int = 0, data_dir: str = ""
 ) -> list[predict.Input]:
-  """A multi-task run's inputs (read in ``row``'s source view) as that row's prompts; with
-  ``context``, the annotations of the ``context`` train trajectories of ``data_dir`` nearest to
-  each input follow it (as in training: ``mixture.contexts_for``)."""
-  source, target = mixture.row_views(row)
-  texts = [inp.text for inp in inputs if not inp.rejected]
-  extras = iter([""] * len(texts))
-  if context and texts:
-    try:
-      extras = iter(mixture.contexts_for(data_dir, source, target, texts, context))
-    except (FileNotFoundError, OSError, KeyError, ValueError) as e:
-      raise ValueError(
-        f"this run reads the annotations of its {context} nearest train trajectories after the "
-        f"input (data.mixture_context={context}): it needs the train split of data_dir "
-        f"{data_dir!r} to predict ({e})"
-      ) from e
-  return [
-    inp
-    if inp.rejected
-    else dataclasses.replace(inp, text=mixture.prompt(target, inp.text, next(extras)))
-    for inp in inputs
-  ]
+  """A multi-task run's inputs (read in ``row``'s source view) as that row's prompts
+  (:func:`mixture.row_prompts`, with the retrieved context the run was trained with)."""
+  texts = iter(
+    mixture.row_prompts([i.text for i in inputs if not i.rejected], row, context, data_dir)
+  )
+  return [inp if inp.rejected else dataclasses.replace(inp, text=next(texts)) for inp in inputs]

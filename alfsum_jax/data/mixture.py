@@ -119,6 +119,24 @@ def contexts_for(
   return [found[i] for i in range(len(texts))]
 
 
+def row_prompts(texts: Sequence[str], row: str, context: int = 0, data_dir: str = "") -> list[str]:
+  """``texts`` (read in ``row``'s source view: a user's logs, a first model's outputs) as that
+  row's prompts, as in training; with ``context``, the annotations of the ``context`` train
+  trajectories of ``data_dir`` nearest to each text follow it (:func:`contexts_for`)."""
+  source, target = row_views(row)
+  extras = [""] * len(texts)
+  if context and texts:
+    try:
+      extras = contexts_for(data_dir, source, target, list(texts), context)
+    except (FileNotFoundError, OSError, KeyError, ValueError) as e:
+      raise ValueError(
+        f"this run reads the annotations of its {context} nearest train trajectories after the "
+        f"input (data.mixture_context={context}): it needs the train split of data_dir "
+        f"{data_dir!r} ({e})"
+      ) from e
+  return [prompt(target, text, extra) for text, extra in zip(texts, extras)]
+
+
 def _train(data_dir: str, source_view: str, target_view: str):
   """``{task: (source text, plan text, annotations)}`` of train (:func:`nearest_contexts`)."""
   found = shards.trajectories(data_dir, "train", (source_view, "pddl"), target_view)

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import os
 
 import pytest
 
-from alfsum_jax import evaluation, experiment, retrieval, runner
+from alfsum_jax import config_lib, evaluation, experiment, predict, retrieval, runner
 from alfsum_jax.data import mixture, pipeline
 
 
@@ -72,3 +73,47 @@ def test_one_row_decodes_with_annotations_retrieved_by_its_own_input_view(
   # the whole mixture at once has no one pair of views to retrieve by
   with pytest.raises(ValueError, match="or one row of a multi-task model"):
     evaluation.check_retrieval(exp, settings)
+
+
+def test_the_pipeline_mode_feeds_one_row_its_prompts(
+  multitask_run, synthetic_data, tmp_path, train_quietly, monkeypatch
+):
+  _, text_dir, _ = multitask_run
+  data_dir = synthetic_data.data_dir
+  first_dir = str(tmp_path / "actions_pddl")
+  spec = f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}"
+  train_quietly(spec, first_dir)
+  config = config_lib.load_config_file("configs/pipeline.py:max_examples=4")
+  config.pipeline.frames_workdir, config.pipeline.text_workdir = first_dir, text_dir
+  _, plain = pipeline.eval_records(data_dir, "valid_seen", True)
+  exp, variables, _ = experiment.load_for_inference(experiment.load_run_config(text_dir), text_dir)
+  fed = []  # what the text model is given (a smoke model may write the same for any input)
+  real_outputs = predict.output_texts
+  monkeypatch.setattr(
+    predict,
+    "output_texts",
+    lambda e, v, texts, *a: fed.append(texts) or real_outputs(e, v, texts, *a),
+  )
+  for row in ("", "pddl:instructions"):  # the first row reading plans, then the one named
+    config.eval_row = row
+    with contextlib.redirect_stdout(io.StringIO()):
+      result = runner.run("pipeline", config, str(tmp_path / "pipe"))
+    row = row or "pddl:summary"
+    target = mixture.row_views(row)[1]
+    assert result["final"]["num_examples"] == 4 and result["final"]["text_row"] == row
+    name = f"predictions_pipeline_valid_seen_dedup_{row.replace(':', '_to_')}"
+    with open(tmp_path / "pipe" / "eval" / f"{name}.jsonl") as f:
+      rows = [json.loads(line) for line in f]
+    assert len(rows) == 4
+    prompts = [mixture.prompt(target, r["input"]) for r in rows]
+    assert fed.pop() == prompts
+    assert [r["prediction"] for r in rows] == real_outputs(exp, variables, prompts)
+    for got, want in zip(rows, plain):
+      assert got["reference"] == want[target].decode()
+  # a row that reads actions cannot take the first stage's plans; a row the run lacks is named
+  config.eval_row = "actions_compact:summary"
+  with pytest.raises(ValueError, match="generates 'pddl' but the text model reads 'actions_comp"):
+    runner.run("pipeline", config, str(tmp_path / "pipe2"))
+  config.eval_row = "pddl:answer"
+  with pytest.raises(ValueError, match="eval_row 'pddl:answer': the text run's rows are"):
+    runner.run("pipeline", config, str(tmp_path / "pipe3"))

@@ -98,6 +98,20 @@ def test_a_prompt_with_context_and_its_source_round_trip():
   assert mixture.prompt("summary", "PutObject knife desk") == "what did you do PutObject knife desk"
 
 
+def test_row_prompts_of_a_splits_own_inputs_are_its_records_prompts(synthetic_data, tmp_path):
+  data_dir = synthetic_data.data_dir
+  plain = shards.open_split(data_dir, "valid_seen", ("pddl",))
+  texts = [plain[i]["pddl"].decode() for i in range(3)]
+  source = mixture.MixtureSource(data_dir, "valid_seen", ("pddl:summary",), context=1)
+  want = [source[i]["prompt"].decode() for i in range(3)]
+  assert mixture.row_prompts(texts, "pddl:summary", 1, data_dir) == want
+  assert " like " in want[0]
+  plain_prompts = [mixture.prompt("summary", t) for t in texts]
+  assert mixture.row_prompts(texts, "pddl:summary") == plain_prompts
+  with pytest.raises(ValueError, match="needs the train split of data_dir"):
+    mixture.row_prompts(texts, "pddl:summary", 1, str(tmp_path))
+
+
 def test_records_carry_the_retrieved_context_and_instruction_rows_refuse_it(synthetic_data):
   data_dir = synthetic_data.data_dir
   rows = ("pddl:summary", "actions_compact:summary")
