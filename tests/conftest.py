@@ -181,6 +181,18 @@ def _train_quietly(config_spec: str, workdir: str, **overrides):
 
 
 @pytest.fixture(scope="session")
+def actions_pddl_run(synthetic_data, tmp_path_factory) -> str:
+  """The workdir of a smoke compact actions -> PDDL run: the first stage of the pipeline tests."""
+  workdir = str(tmp_path_factory.mktemp("actions_pddl"))
+  data_dir = synthetic_data.data_dir
+  _train_quietly(
+    f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}",
+    workdir,
+  )
+  return workdir
+
+
+@pytest.fixture(scope="session")
 def train_quietly():
   """Trains a config in a workdir without its output: ``train_quietly(spec, workdir, **set)``
   -> ``(config, results)``."""

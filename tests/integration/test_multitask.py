@@ -76,13 +76,11 @@ def test_one_row_decodes_with_annotations_retrieved_by_its_own_input_view(
 
 
 def test_the_pipeline_mode_feeds_one_row_its_prompts(
-  multitask_run, synthetic_data, tmp_path, train_quietly, monkeypatch
+  multitask_run, synthetic_data, tmp_path, actions_pddl_run, monkeypatch
 ):
   _, text_dir, _ = multitask_run
   data_dir = synthetic_data.data_dir
-  first_dir = str(tmp_path / "actions_pddl")
-  spec = f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}"
-  train_quietly(spec, first_dir)
+  first_dir = actions_pddl_run
   config = config_lib.load_config_file("configs/pipeline.py:max_examples=4")
   config.pipeline.frames_workdir, config.pipeline.text_workdir = first_dir, text_dir
   _, plain = pipeline.eval_records(data_dir, "valid_seen", True)

@@ -82,13 +82,11 @@ def test_the_model_card_says_how_the_input_is_marked(stepwise_run):
 
 
 def test_the_pipeline_mode_chains_an_actions_to_pddl_run_into_it(
-  stepwise_run, synthetic_data, tmp_path, train_quietly
+  stepwise_run, synthetic_data, tmp_path, actions_pddl_run
 ):
   _, step_dir, _ = stepwise_run
   data_dir = synthetic_data.data_dir
-  first_dir = str(tmp_path / "actions_pddl")
-  spec = f"configs/t5.py:input=actions_compact,target=pddl,smoke,tokenizer=spm,data_dir={data_dir}"
-  train_quietly(spec, first_dir)
+  first_dir = actions_pddl_run
   config = config_lib.load_config_file("configs/pipeline.py:max_examples=4")
   config.pipeline.frames_workdir, config.pipeline.text_workdir = first_dir, step_dir
   with contextlib.redirect_stdout(io.StringIO()) as out:
