@@ -127,7 +127,7 @@ def row_prompts(texts: Sequence[str], row: str, context: int = 0, data_dir: str 
   extras = [""] * len(texts)
   if context and texts:
     try:
-      extras = contexts_for(data_dir, source, target, list(texts), context)
+      extras = contexts_for(data_dir, source, target, texts, context)
     except (FileNotFoundError, OSError, KeyError, ValueError) as e:
       raise ValueError(
         f"this run reads the annotations of its {context} nearest train trajectories after the "
@@ -162,11 +162,8 @@ def nearest_contexts(
   plans = np.asarray([plan_ids.setdefault(train[t][1], len(plan_ids)) for t in names])
   contexts = {}
   for task, (source, plan) in queries.items():
-    score = index.overlaps(views.bag(source))
-    if leave_out:
-      score = np.where(plans == plan_ids.get(plan, -1), -1.0, score)
-    order = [i for i in np.argsort(-score, kind="stable")[:k] if score[i] >= 0]
-    texts = (x for i in order for x in train[names[i]][2])
+    own_plan = plans == plan_ids.get(plan, -1) if leave_out else None
+    texts = (x for i in index.nearest(views.bag(source), k, own_plan) for x in train[names[i]][2])
     contexts[task] = " ".join(dict.fromkeys(texts))
   return contexts
 

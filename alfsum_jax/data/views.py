@@ -275,6 +275,13 @@ class BagIndex:
     inter = np.minimum(self.counts[:, cols], needed).sum(1)
     return inter / np.maximum(self.sizes + sum(query.values()) - inter, 1)
 
-  def nearest(self, query: collections.Counter, k: int) -> np.ndarray:
-    """The rows of the ``k`` best overlaps, best first, ties in row order."""
-    return np.argsort(-self.overlaps(query), kind="stable")[:k]
+  def nearest(
+    self, query: collections.Counter, k: int, skip: np.ndarray | None = None
+  ) -> np.ndarray:
+    """The rows of the ``k`` best overlaps, best first, ties in row order; ``skip``: a bool per
+    row, those never found (fewer than ``k`` rows when too few are left)."""
+    score = self.overlaps(query)
+    if skip is not None:
+      score = np.where(skip, -1.0, score)
+    order = np.argsort(-score, kind="stable")[:k]
+    return order[score[order] >= 0]

@@ -212,4 +212,9 @@ def test_bag_index_overlaps_are_the_loops_to_the_bit_and_its_order_keeps_ties_in
     assert got.dtype == np.float64 and list(got) == want  # equal floats, not close ones
     order = sorted(range(len(bags)), key=lambda i: -want[i])  # stable: ties in row order
     assert list(index.nearest(query, 7)) == order[:7]
+    skip = np.arange(len(bags)) % 3 == 0  # rows never found, the rest in the same order
+    assert list(index.nearest(query, 7, skip)) == [i for i in order if i % 3][:7]
+  assert list(index.nearest(bags[0], 500, np.arange(len(bags)) > 4)) == sorted(
+    range(5), key=lambda i: -views.overlap(bags[0], bags[i])
+  )  # fewer than k left
   assert len({float(x) for x in index.overlaps(bags[0])}) < len(bags) / 4  # ties were tested
