@@ -318,6 +318,13 @@ def run_specs(run_dir: str) -> dict[str, str] | None:
   Every copied file is checked against its manifest hash: a changed or
   truncated vocabulary would silently map ids to other words.
   """
+  verified = _verified_copies(run_dir)
+  return None if verified is None else verified[0]
+
+
+def _verified_copies(run_dir: str) -> tuple[dict[str, str], dict[str, str | None]] | None:
+  """``(spec -> verified copy, spec -> sha256)`` of a run's tokenizer copies, from one read of
+  its manifest (:func:`run_specs`, :func:`run_hashes`); None if the run has none."""
   folder = os.path.join(run_dir, RUN_TOKENIZERS)
   path = os.path.join(folder, MANIFEST)
   if not os.path.isfile(path):
@@ -329,10 +336,11 @@ def run_specs(run_dir: str) -> dict[str, str] | None:
     raise TokenizerError(f"{path}: not a readable tokenizer manifest ({e})") from None
   if not isinstance(manifest, dict):
     raise TokenizerError(f"{path}: expected an object of spec -> {{file, sha256}}")
-  mapped = {}
+  mapped, hashes = {}, {}
   for spec, entry in manifest.items():
     if not isinstance(entry, dict) or "file" not in entry or "sha256" not in entry:
       raise TokenizerError(f"{path}: entry {spec!r}: expected {{'file': ..., 'sha256': ...}}")
+    hashes[spec] = entry["sha256"]
     if entry["file"] is None:
       mapped[spec] = spec
       continue
@@ -346,15 +354,14 @@ def run_specs(run_dir: str) -> dict[str, str] | None:
         "the run's vocabulary was changed or corrupted"
       )
     mapped[spec] = copy
-  return mapped
+  return mapped, hashes
 
 
 def run_hashes(run_dir: str) -> dict[str, str | None] | None:
   """``spec -> sha256`` of a run's verified tokenizer copies (None: ``hf:``), or None if it has none.
 
   Two runs with equal hashes map every id to the same piece: what an ensemble of them needs.
+  The hashes are those of the manifest the copies were verified against (one read of it).
   """
-  if run_specs(run_dir) is None:  # verifies each copy against its manifest hash
-    return None
-  with open(os.path.join(run_dir, RUN_TOKENIZERS, MANIFEST)) as fh:
-    return {spec: entry["sha256"] for spec, entry in json.load(fh).items()}
+  verified = _verified_copies(run_dir)
+  return None if verified is None else verified[1]

@@ -1043,6 +1043,24 @@ def test_word_tokenizer_unknown_words_save_load(tmp_path):
     tokenizers.WordTokenizer.load(str(tmp_path / "bad.json"))
 
 
+def test_run_tokenizer_copies_specs_and_hashes_from_one_verified_manifest(tmp_path):
+  data_dir, run_dir = str(tmp_path / "data"), str(tmp_path / "run")
+  assert tokenizers.run_specs(run_dir) is None and tokenizers.run_hashes(run_dir) is None
+  tok = tokenizers.WordTokenizer.build(["Put the mug on the shelf."])
+  tok.save(tokenizers.spec_file("words:summary", data_dir))
+  manifest = tokenizers.snapshot(["words:summary", "hf:t5-small"], data_dir, run_dir)
+  copy = os.path.join(run_dir, tokenizers.RUN_TOKENIZERS, "words_summary.json")
+  assert tokenizers.run_specs(run_dir) == {"words:summary": copy, "hf:t5-small": "hf:t5-small"}
+  digest = manifest["words:summary"]["sha256"]
+  assert len(digest) == 64 and digest == tokenizers._sha256(copy)
+  assert tokenizers.run_hashes(run_dir) == {"words:summary": digest, "hf:t5-small": None}
+  with open(copy, "a") as fh:  # a changed copy: neither its path nor its hash is given out
+    fh.write(" ")
+  for read in (tokenizers.run_specs, tokenizers.run_hashes):
+    with pytest.raises(tokenizers.TokenizerError, match="words_summary.json: sha256 .* corrupted"):
+      read(run_dir)
+
+
 def test_sentencepiece_round_trip_and_ids(synthetic_data, synthetic_alfred, spm):
   results, _ = alfred.load_alfred(*synthetic_alfred, ["train"])
   texts = [
