@@ -119,11 +119,17 @@ def collect(spec: str, view: str, question: str = "", task: str = "summary") -> 
 
 
 def row_prompts(
-  inputs: list[predict.Input], row: str, context: int = 0, data_dir: str = ""
+  inputs: list[predict.Input],
+  row: str,
+  context: int = 0,
+  data_dir: str = "",
+  retrieval: str = "words",
 ) -> list[predict.Input]:
   """A multi-task run's inputs (read in ``row``'s source view) as that row's prompts
   (:func:`mixture.row_prompts`, with the retrieved context the run was trained with)."""
   texts = iter(
-    mixture.row_prompts([i.text for i in inputs if not i.rejected], row, context, data_dir)
+    mixture.row_prompts(
+      [i.text for i in inputs if not i.rejected], row, context, data_dir, retrieval
+    )
   )
   return [inp if inp.rejected else dataclasses.replace(inp, text=next(texts)) for inp in inputs]

@@ -22,7 +22,7 @@ from __future__ import annotations
 from absl import app, flags
 
 from alfsum_jax import evaluation, metrics, retrieval
-from alfsum_jax.data import pipeline
+from alfsum_jax.data import pipeline, views
 
 
 def consensus(index: retrieval.TrainIndex, text: str, k: int) -> str:
@@ -39,8 +39,11 @@ def nearest_neighbour_rows(
   dedup: bool = True,
   consensus_of: int = 0,
   navigation: bool = False,
+  retrieval_by: str = "words",
 ) -> tuple[list[dict], list[dict]]:
-  index = retrieval.TrainIndex.open(data_dir, source, target, navigation=navigation)
+  index = retrieval.TrainIndex.open(
+    data_dir, source, target, navigation=navigation, retrieval=retrieval_by
+  )
   _, records = pipeline.eval_records(data_dir, split, dedup)
   chosen: dict[str, str] = {}  # per input: a trajectory's annotations share it
   rows = []
@@ -75,6 +78,11 @@ def _define_flags() -> None:
   flags.DEFINE_bool(
     "navigation", False, "Count navigation steps (MoveAhead, ...) in the retrieval key too."
   )
+  flags.DEFINE_enum(
+    "retrieval", "words", list(views.RETRIEVALS),
+    "How the nearest trajectory is found: words (Jaccard of the word multisets) or steps_idf "
+    "(whole steps too, every key weighted by its inverse document frequency).",
+  )  # fmt: skip
 
 
 def main(argv):
@@ -82,11 +90,12 @@ def main(argv):
   f = flags.FLAGS
   rows, records = nearest_neighbour_rows(
     f.data_dir, f.source, f.target, f.split, consensus_of=f.consensus_of,
-    navigation=f.navigation,
+    navigation=f.navigation, retrieval_by=f.retrieval,
   )  # fmt: skip
   result = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, f.target))
   what = f"consensus of {f.consensus_of} nearest" if f.consensus_of else "nearest"
   what += " (navigation counted)" if f.navigation else ""
+  what += f" by {f.retrieval}" if f.retrieval != "words" else ""
   print(metrics.protocol_table(result, name=f"{what} train {f.source} -> {f.target}"))
   print(f"{result['num_examples']} examples, {result['num_trajectories']} trajectories")
 

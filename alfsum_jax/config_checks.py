@@ -18,7 +18,7 @@ import jax
 import ml_collections
 
 from alfsum_jax import backends, optim, sharding
-from alfsum_jax.data import mixture, pipeline, pretrain, qa_shards, stepwise
+from alfsum_jax.data import mixture, pipeline, pretrain, qa_shards, stepwise, views
 from alfsum_jax.data.pretrain import SPAN_CORRUPTION, TEXT_VIEW
 from alfsum_jax.models import registry, t5
 
@@ -120,6 +120,7 @@ def _model_and_data(c: _Checks) -> None:
   c.one_of("model.kernels", backends.KERNELS)
   c.buckets("data.target_buckets")
   c.one_of("data.target_view", pipeline.TARGET_VIEWS)
+  c.one_of("data.retrieval", views.RETRIEVALS)
   fam = registry.FAMILIES.get(name) if isinstance(name, str) else None
   if (
     fam is not None and fam.reads_text and not (fam.text_optional and not c.get("data.source_view"))

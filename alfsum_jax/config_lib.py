@@ -73,6 +73,8 @@ _DECODE = dict(
   retrieved=0,
   mbr_references="samples",
   mbr_sample_weight=0.5,
+  retrieval="",
+  retrieved_sharpness=0.0,
   seed=0,
 )
 
@@ -137,6 +139,9 @@ def base_config() -> ml_collections.ConfigDict:
       feature_channels=512,
       batch_size=32,
       dedup_eval=True,
+      # how a trajectory's nearest train trajectories are found (the retrieved context of
+      # data.mixture_context, MBR's retrieved references): data.views.RETRIEVALS
+      retrieval="words",
       length_grouping=0,  # > 0: length-grouped train batches, sorted in windows of this many batches
       read_threads=1,
       prefetch_batches=4,
@@ -184,7 +189,9 @@ def base_config() -> ml_collections.ConfigDict:
   # retrieved = K > 0: the annotations of the K train trajectories with the most similar input
   # join the candidates (alfsum_jax.retrieval); mbr_references: what the expected utility is
   # taken over ('samples', the 'retrieved' annotations, or 'both': mbr_sample_weight of it over
-  # the samples, the rest over the annotations)
+  # the samples, the rest over the annotations); retrieval: how those trajectories are found
+  # ('' = data.retrieval); retrieved_sharpness p > 0: each annotation weighs its trajectory's
+  # overlap to the power p in the expectation
   c.decode = ml_collections.ConfigDict(dict(_DECODE))
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(

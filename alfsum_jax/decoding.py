@@ -51,6 +51,7 @@ import ml_collections
 
 from alfsum_jax import backends
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
+from alfsum_jax.data.views import RETRIEVALS
 from alfsum_jax.models import interface
 from alfsum_jax.models.interface import BeamLayout, beam_layout
 
@@ -82,6 +83,10 @@ class DecodeSettings:
   retrieved: int = 0
   mbr_references: str = "samples"
   mbr_sample_weight: float = _DEFAULT_SAMPLE_WEIGHT
+  # how the retrieved references are found ('': as the run's data.retrieval; views.RETRIEVALS)
+  # and weighed: each by its trajectory's overlap to this power (0: all alike)
+  retrieval: str = ""
+  retrieved_sharpness: float = 0.0
   seed: int = 0
 
   def __post_init__(self):
@@ -115,6 +120,19 @@ class DecodeSettings:
         f"decode.mbr_sample_weight {self.mbr_sample_weight} is read only with decode."
         f"mbr_references 'both' (got {self.mbr_references!r}): set mbr_references=both, or "
         f"leave the weight at {_DEFAULT_SAMPLE_WEIGHT}"
+      )
+    if self.retrieval not in ("", *RETRIEVALS):
+      raise ValueError(
+        f"decode.retrieval {self.retrieval!r}: expected '' (the run's data.retrieval) or one of "
+        f"{list(RETRIEVALS)}"
+      )
+    if self.retrieved_sharpness < 0 or (
+      self.retrieved_sharpness and self.mbr_references not in ("retrieved", "both")
+    ):
+      raise ValueError(
+        f"decode.retrieved_sharpness {self.retrieved_sharpness}: expected 0, or a power > 0 "
+        f"with decode.mbr_references 'retrieved' or 'both' (it weighs the retrieved references;"
+        f" got {self.mbr_references!r})"
       )
     if self.mbr_utility not in MBR_UTILITIES:
       raise ValueError(
@@ -158,6 +176,8 @@ class DecodeSettings:
       tag += f"_vs{self.mbr_references}" if self.mbr_references != "samples" else ""
       if self.mbr_references == "both" and self.mbr_sample_weight != 0.5:
         tag += f"_sw{self.mbr_sample_weight:g}"
+      tag += f"_by{self.retrieval}" if self.retrieval and self.retrieved else ""
+      tag += f"_sh{self.retrieved_sharpness:g}" if self.retrieved_sharpness else ""
       tag += f"_seed{self.seed}" if self.seed else ""
     return tag
 
@@ -168,7 +188,7 @@ MBR_UTILITIES = ("rougeL", "rouge1", "rouge2")
 MBR_REFERENCES = ("samples", "retrieved", "both")
 _MBR_FIELDS = (
   "mbr_samples", "epsilon", "temperature", "mbr_utility", "retrieved", "mbr_references",
-  "mbr_sample_weight", "seed",
+  "mbr_sample_weight", "retrieval", "retrieved_sharpness", "seed",
 )  # fmt: skip
 
 

@@ -290,7 +290,11 @@ def choose_candidates(
   model's ``samples``, the ``retrieved`` annotations (people's phrasings of
   similar plans) or ``both`` (``settings.mbr_sample_weight`` of the expectation
   over the samples, the rest over the annotations); without retrieved texts,
-  the samples.
+  the samples. The neighbours are found by ``settings.retrieval`` (or the spec's
+  ``retrieval``); ``settings.retrieved_sharpness`` p > 0 weighs each annotation
+  in the expectation by its trajectory's overlap with the input to the power p
+  (:meth:`retrieval.TrainIndex.weighted_targets`), so the nearest neighbours'
+  phrasings count more.
   """
   if tokens.ndim == 2:
     return tokens, ["output"] * len(tokens)
@@ -302,17 +306,22 @@ def choose_candidates(
         f"{'none' if sources is None else len(sources)}"
       )
     check_retrieval(exp, settings, spec)
-    index = retrieval.train_index(exp.config.data.data_dir, *retrieval_views(spec or exp.spec))
+    by = settings.retrieval or (spec or exp.spec).retrieval
+    views_ = retrieval_views(spec or exp.spec)
+    index = retrieval.train_index(exp.config.data.data_dir, *views_, retrieval=by)
   length = tokens.shape[-1]
   chosen, origins = [], []
   for b, candidates in enumerate(tokens):
     texts = [exp.target_tok.decode(c) for c in candidates]
-    extra = []
+    extra, extra_weights = [], []
     if index is not None and sources[b]:
-      for target in index.targets(sources[b], settings.retrieved):
+      found = index.weighted_targets(sources[b], settings.retrieved, settings.retrieved_sharpness)
+      for target, weight in found.items():
         ids = [*exp.target_tok.encode(target), EOS_ID]
         if len(ids) <= length:
           extra.append(np.pad(np.asarray(ids, candidates.dtype), (0, length - len(ids))))
+          extra_weights.append(weight)
+    alike = not settings.retrieved_sharpness or not sum(extra_weights)  # (none overlaps at all)
     extra_texts = [exp.target_tok.decode(e) for e in extra]
     samples, sample_texts = list(candidates[1:]), texts[1:]
     # the pseudo-references come last (metrics.mbr_choose); ties go to the model's own output
@@ -323,11 +332,16 @@ def choose_candidates(
     else:
       pool, texts = [candidates[0], *samples, *extra], [texts[0], *sample_texts, *extra_texts]
       names = ["output"] + ["sample"] * len(samples) + ["retrieved"] * len(extra)
-      references, weights = len(extra), None
+      total = sum(extra_weights)
+      references = len(extra)
+      weights = None if alike else [w / total for w in extra_weights]
       if settings.mbr_references == "both":  # mbr_sample_weight of the expectation on the samples
         share = settings.mbr_sample_weight
         references += len(samples)
-        weights = [share / len(samples)] * len(samples) + [(1 - share) / len(extra)] * len(extra)
+        ours = (
+          [(1 - share) / len(extra)] * len(extra) if alike else [(1 - share) * w for w in weights]
+        )
+        weights = [share / len(samples)] * len(samples) + ours
     pick = metrics.mbr_choose(texts, references, settings.mbr_utility, weights)
     chosen.append(pool[pick])
     origins.append(names[pick])

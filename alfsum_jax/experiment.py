@@ -253,6 +253,7 @@ def build(
     mixture_rows=tuple(data.get("mixture_rows", ())),
     mixture_repeats=tuple(data.get("mixture_repeats", ())),
     mixture_context=data.get("mixture_context", 0),
+    retrieval=data.get("retrieval", "words"),
     step_context=data.get("step_context", pipeline.PipelineSpec.step_context),
   )
   if spec.task == mixture.MIXTURE and source_tok is not None:

@@ -148,6 +148,11 @@ def model_card(config: ml_collections.ConfigDict, workdir: str, step: int, tok_c
         f"{data.mixture_context} ALFRED train trajectories whose input words (navigation steps "
         "left out) overlap it most, nearest first (`--mode=predict` in alfsum_jax builds it)."
       )
+      if data.get("retrieval", "words") == "steps_idf":
+        what += (
+          " The overlap counts whole steps as well as words, each weighted by its inverse "
+          "document frequency over the train trajectories."
+        )
   elif task == stepwise.STEPWISE:
     mark = stepwise.MARK
     if data.get("step_context", "local") == "plan":

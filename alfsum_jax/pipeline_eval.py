@@ -67,7 +67,8 @@ def run(config: ml_collections.ConfigDict, workdir: str) -> dict:
   generated = [r["prediction"] for r in rows1]
   if row:  # the row's prompt, and the retrieved context the text run was trained with
     context = text_cfg.data.get("mixture_context", 0)
-    generated = mixture.row_prompts(generated, row, context, text_cfg.data.data_dir)
+    retrieval = text_cfg.data.get("retrieval", "words")
+    generated = mixture.row_prompts(generated, row, context, text_cfg.data.data_dir, retrieval)
   outputs = predict.output_texts(exp2, variables2, generated, decode2)
   _, records = pipeline.eval_records(text_cfg.data.data_dir, split, dedup)
   by_id = {evaluation.text(r["example_id"]): r for r in records}

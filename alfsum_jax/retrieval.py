@@ -2,7 +2,11 @@
 
 A query text (a plan, a compact action list) finds the train trajectories whose
 same view shares the most words with it: Jaccard overlap of the word multisets
-(commas are separators), ties to the first trajectory in record order. The
+(commas are separators), ties to the first trajectory in record order; with
+``retrieval="steps_idf"`` (:data:`alfsum_jax.data.views.RETRIEVALS`) whole steps
+are keys too and every key weighs its inverse document frequency, which finds
+trajectories that did the same things to the same objects (the PDDL -> summary
+floor: .483 R-L against .440 by words). The
 words are those that say what was done to which objects: navigation steps
 (``MoveAhead``, ``RotateLeft``, ...) and the repeat counts of compact actions
 (``x11``) are left out unless asked for (``navigation``), or they would
@@ -43,15 +47,23 @@ class TrainIndex:
   """The trajectories of a split, searchable by input words (see the module docstring)."""
 
   def __init__(
-    self, trajectories: list[Trajectory], name: str = "<memory>", navigation: bool = False
+    self,
+    trajectories: list[Trajectory],
+    name: str = "<memory>",
+    navigation: bool = False,
+    retrieval: str = "words",
   ):
     if not trajectories:
       raise ValueError(f"retrieval index {name}: no trajectories")
+    views.check_retrieval(retrieval)
     self.trajectories = trajectories
     self.name = name
     self.navigation = navigation  # how queries are bagged: as the trajectories' words were
-    self._cache: dict[tuple[str, int], list[Trajectory]] = {}
-    self._index = views.BagIndex([t.words for t in trajectories])  # the search data.mixture runs
+    self.retrieval = retrieval
+    self._cache: dict[tuple[str, int], list[tuple[Trajectory, float]]] = {}
+    self._index = views.BagIndex(  # the search data.mixture runs
+      [t.words for t in trajectories], weighted=retrieval == "steps_idf"
+    )
 
   @classmethod
   def open(
@@ -61,36 +73,60 @@ class TrainIndex:
     target_view: str,
     split: str = "train",
     navigation: bool = False,
+    retrieval: str = "words",
   ) -> TrainIndex:
     """The ``split`` shards of ``data_dir``, ``source_view`` -> ``target_view``.
 
-    ``navigation``: count navigation steps and run lengths too (:func:`bag`).
+    ``navigation``: count navigation steps and run lengths too (:func:`bag`);
+    ``retrieval``: the keys and their weights (:data:`alfsum_jax.data.views.RETRIEVALS`).
     """
+    views.check_retrieval(retrieval)
     trajectories = [
-      Trajectory(task, bag(source, navigation), targets)
+      Trajectory(task, views.retrieval_bag(source, retrieval, navigation), targets)
       for task, ((source,), targets) in shards.trajectories(
         data_dir, split, (source_view,), target_view
       ).items()
     ]
-    name = f"{data_dir}/{split} ({source_view} -> {target_view})"
-    return cls(trajectories, name=name, navigation=navigation)
+    name = f"{data_dir}/{split} ({source_view} -> {target_view}, by {retrieval})"
+    return cls(trajectories, name=name, navigation=navigation, retrieval=retrieval)
 
-  def nearest(self, text: str, k: int) -> list[Trajectory]:
-    """The ``k`` trajectories most like ``text``, nearest first (ties in record order)."""
+  def neighbours(self, text: str, k: int) -> list[tuple[Trajectory, float]]:
+    """The ``k`` trajectories most like ``text`` and their overlaps, nearest first (ties in
+    record order)."""
     if k < 1:
       raise ValueError(f"retrieval index {self.name}: k must be >= 1, got {k}")
     key = (text, k)
     if key not in self._cache:
-      found = self._index.nearest(bag(text, self.navigation), k)
-      self._cache[key] = [self.trajectories[i] for i in found]
+      query = views.retrieval_bag(text, self.retrieval, self.navigation)
+      score = self._index.overlaps(query)
+      found = self._index.nearest(query, k)
+      self._cache[key] = [(self.trajectories[i], float(score[i])) for i in found]
     return self._cache[key]
+
+  def nearest(self, text: str, k: int) -> list[Trajectory]:
+    """The ``k`` trajectories most like ``text``, nearest first (ties in record order)."""
+    return [t for t, _ in self.neighbours(text, k)]
 
   def targets(self, text: str, k: int) -> list[str]:
     """The distinct annotation targets of the ``k`` nearest trajectories, nearest first."""
     return list(dict.fromkeys(t for traj in self.nearest(text, k) for t in traj.targets))
 
+  def weighted_targets(self, text: str, k: int, sharpness: float = 0.0) -> dict[str, float]:
+    """:meth:`targets` -> weight: the overlap of the nearest trajectory holding the target,
+    to the power ``sharpness`` (0: every target 1; larger: the nearest neighbours' phrasings
+    count more than the 10th's)."""
+    if sharpness < 0:
+      raise ValueError(f"retrieval index {self.name}: sharpness must be >= 0, got {sharpness}")
+    weights: dict[str, float] = {}
+    for traj, score in self.neighbours(text, k):
+      for target in traj.targets:
+        weights.setdefault(target, score**sharpness if sharpness else 1.0)
+    return weights
+
 
 @functools.lru_cache(maxsize=4)
-def train_index(data_dir: str, source_view: str, target_view: str) -> TrainIndex:
+def train_index(
+  data_dir: str, source_view: str, target_view: str, retrieval: str = "words"
+) -> TrainIndex:
   """:meth:`TrainIndex.open` of ``data_dir``'s train split, opened once per process."""
-  return TrainIndex.open(data_dir, source_view, target_view)
+  return TrainIndex.open(data_dir, source_view, target_view, retrieval=retrieval)

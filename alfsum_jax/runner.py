@@ -144,7 +144,9 @@ def run_predict(config: ml_collections.ConfigDict, workdir: str) -> dict:
   # a question (--config.question, or per row of a .jsonl) for QA / joint runs: alfsum_jax.ask
   inputs = ask.collect(config.predict_input, source, config.get("question", ""), exp.spec.task)
   if row:
-    inputs = ask.row_prompts(inputs, row, exp.spec.mixture_context, config.data.data_dir)
+    inputs = ask.row_prompts(
+      inputs, row, exp.spec.mixture_context, config.data.data_dir, exp.spec.retrieval
+    )
   progress = len(inputs) > exp.spec.batch_size and config.progress_bar
   rows, summary = predict.predict_inputs(exp, variables, inputs, progress=progress)
   if len(rows) == 1 and not config.get("predict_output", ""):

@@ -10,7 +10,9 @@ r"""One T5 for the four Table 1 text rows at once, the row named by a task prefi
 ``pddl:instructions``, ``actions_compact:summary``, ``actions_compact:instructions``);
 ``repeats``: how many times each row's annotations are in an epoch, joined by ``+`` (the
 mixing rates; default each once); ``context``: how many nearest train trajectories' annotations
-follow the input (``data.mixture``'s retrieved context; summary rows only; default 0). The
+follow the input (``data.mixture``'s retrieved context; summary rows only; default 0);
+``retrieval``: how those trajectories are found (``data.views.RETRIEVALS``: ``words``, the
+default, or ``steps_idf``, whole steps too and every key weighted by its rarity). The
 input is the row's source view after a prefix that names the target (``data.mixture.PREFIXES``). Every row is evaluated on valid_seen (dedup) as
 its own ``evals.<row>`` entry, with the paper's metrics of that row. Every other argument is
 ``configs/t5.py``'s (``size``, ``init_from``, ``tokenizer``, ``data_dir``, ``smoke``).
@@ -26,6 +28,7 @@ def get_config(arg=None):
     rows="pddl:summary+pddl:instructions+actions_compact:summary+actions_compact:instructions",
     repeats="",
     context=0,
+    retrieval="words",
   )
   c = config_lib.t5_config(a, "pddl", "summary")
   rows = tuple(a.rows.split("+"))
@@ -36,6 +39,7 @@ def get_config(arg=None):
     tuple(int(r) for r in a.repeats.split("+")) if a.repeats else (1,) * len(rows)
   )
   c.data.mixture_context = a.context
+  c.data.retrieval = a.retrieval
   # plans are short, compact actions up to ~200 words; summaries ~10 words, instructions ~80;
   # a retrieved context adds ~40 words
   c.data.source_buckets = (96, 160, 256) if a.context else (48, 96, 192)

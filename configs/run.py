@@ -18,6 +18,8 @@ def get_config(arg=None):
   for key in ("average_checkpoints", "ensemble"):
     if key not in config:
       config[key] = base[key]
+  if "data" in config and "retrieval" not in config.data:  # runs before data.retrieval: words
+    config.data.retrieval = base.data.retrieval
   if "decode" in config:
     for key, value in base.decode.items():
       if key not in config.decode:

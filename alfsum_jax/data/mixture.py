@@ -97,37 +97,47 @@ def check_context(rows: Sequence[str], context: int) -> None:
 
 @functools.lru_cache(maxsize=8)
 def retrieved_contexts(
-  data_dir: str, split: str, source_view: str, target_view: str, k: int
+  data_dir: str, split: str, source_view: str, target_view: str, k: int, retrieval: str = "words"
 ) -> dict[str, str]:
   """``{task: context}`` for every trajectory of ``split`` (:func:`nearest_contexts` among
   train's; on train itself, leaving out the trajectory and those of its plan). Computed once
   per process (an eval opens its records twice); the dict is shared: read it only."""
   train = _train(data_dir, source_view, target_view)
   if split == "train":
-    return nearest_contexts(train, {t: v[:2] for t, v in train.items()}, k, leave_out=True)
-  queries = shards.trajectories(data_dir, split, (source_view, "pddl"))
-  return nearest_contexts(train, {t: sources for t, (sources, _) in queries.items()}, k)
+    queries = {t: v[:2] for t, v in train.items()}
+    return nearest_contexts(train, queries, k, leave_out=True, retrieval=retrieval)
+  found = shards.trajectories(data_dir, split, (source_view, "pddl"))
+  queries = {t: sources for t, (sources, _) in found.items()}
+  return nearest_contexts(train, queries, k, retrieval=retrieval)
 
 
 def contexts_for(
-  data_dir: str, source_view: str, target_view: str, texts: Sequence[str], k: int
+  data_dir: str,
+  source_view: str,
+  target_view: str,
+  texts: Sequence[str],
+  k: int,
+  retrieval: str = "words",
 ) -> list[str]:
   """The context of each of ``texts`` (``source_view`` texts from anywhere: a user's logs),
   as :func:`retrieved_contexts` gives an eval split's trajectories."""
   train = _train(data_dir, source_view, target_view)
-  found = nearest_contexts(train, {i: (t, "") for i, t in enumerate(texts)}, k)
+  found = nearest_contexts(train, {i: (t, "") for i, t in enumerate(texts)}, k, retrieval=retrieval)
   return [found[i] for i in range(len(texts))]
 
 
-def row_prompts(texts: Sequence[str], row: str, context: int = 0, data_dir: str = "") -> list[str]:
+def row_prompts(
+  texts: Sequence[str], row: str, context: int = 0, data_dir: str = "", retrieval: str = "words"
+) -> list[str]:
   """``texts`` (read in ``row``'s source view: a user's logs, a first model's outputs) as that
   row's prompts, as in training; with ``context``, the annotations of the ``context`` train
-  trajectories of ``data_dir`` nearest to each text follow it (:func:`contexts_for`)."""
+  trajectories of ``data_dir`` nearest to each text (by ``retrieval``) follow it
+  (:func:`contexts_for`)."""
   source, target = row_views(row)
   extras = [""] * len(texts)
   if context and texts:
     try:
-      extras = contexts_for(data_dir, source, target, texts, context)
+      extras = contexts_for(data_dir, source, target, texts, context, retrieval)
     except (FileNotFoundError, OSError, KeyError, ValueError) as e:
       raise ValueError(
         f"this run reads the annotations of its {context} nearest train trajectories after the "
@@ -148,22 +158,27 @@ def nearest_contexts(
   queries: Mapping[Hashable, tuple[str, str]],
   k: int,
   leave_out: bool = False,
+  retrieval: str = "words",
 ) -> dict[Hashable, str]:
   """``{task: context}``: for each query ``(source text, plan)``, the distinct target texts of
   the ``k`` ``train`` trajectories ``(source text, plan, targets)`` whose source words
   (:func:`views.bag`) overlap its own most (:func:`views.overlap`; ties to the first in
   ``train``'s order), nearest first, joined by spaces, keyed as ``queries``. ``leave_out``: a
-  query never finds a trajectory of its own plan (nor itself; none left: no context, ``""``)."""
+  query never finds a trajectory of its own plan (nor itself; none left: no context, ``""``).
+  ``retrieval``: the keys and their weights (:data:`views.RETRIEVALS`; ``words``: as above)."""
   if k < 1:
     raise ValueError(f"retrieved context: k must be >= 1, got {k}")
+  views.check_retrieval(retrieval)
   names = list(train)
-  index = views.BagIndex([views.bag(train[t][0]) for t in names])
+  keyed = [views.retrieval_bag(train[t][0], retrieval) for t in names]
+  index = views.BagIndex(keyed, weighted=retrieval == "steps_idf")
   plan_ids: dict[str, int] = {}
   plans = np.asarray([plan_ids.setdefault(train[t][1], len(plan_ids)) for t in names])
   contexts = {}
   for task, (source, plan) in queries.items():
     own_plan = plans == plan_ids.get(plan, -1) if leave_out else None
-    texts = (x for i in index.nearest(views.bag(source), k, own_plan) for x in train[names[i]][2])
+    query = views.retrieval_bag(source, retrieval)
+    texts = (x for i in index.nearest(query, k, own_plan) for x in train[names[i]][2])
     contexts[task] = " ".join(dict.fromkeys(texts))
   return contexts
 
@@ -174,7 +189,7 @@ class MixtureSource:
   A record is the annotation's ``example_id, task, repeat_idx, pddl_in_train``, plus
   ``prompt`` (prefix + source text [+ retrieved context]), ``response`` (the target text)
   and ``row``. ``context``: the train trajectories whose annotations follow the input
-  (:func:`retrieved_contexts`; 0 = none).
+  (:func:`retrieved_contexts`; 0 = none), found by ``retrieval`` (:data:`views.RETRIEVALS`).
   """
 
   def __init__(
@@ -184,6 +199,7 @@ class MixtureSource:
     rows: Sequence[str],
     repeats: Sequence[int] | None = None,
     context: int = 0,
+    retrieval: str = "words",
   ):
     rows = tuple(rows)
     repeats = tuple(repeats) if repeats else (1,) * len(rows)
@@ -191,7 +207,7 @@ class MixtureSource:
     check_context(rows, context)
     self.rows, self.repeats = rows, repeats
     self._contexts = {
-      row: retrieved_contexts(data_dir, split, *row_views(row), context) for row in rows
+      row: retrieved_contexts(data_dir, split, *row_views(row), context, retrieval) for row in rows
     } if context else {}  # fmt: skip
     views = tuple(dict.fromkeys(v for row in rows for v in row_views(row)))
     records = shards.open_split(data_dir, split, _BASE + views)

@@ -107,6 +107,8 @@ class PipelineSpec:
   mixture_rows: tuple[str, ...] = ()
   mixture_repeats: tuple[int, ...] = ()
   mixture_context: int = 0  # train trajectories whose annotations follow the input (0 = none)
+  # how those trajectories, and MBR's retrieved references, are found (views.RETRIEVALS)
+  retrieval: str = "words"
   # stepwise (data.stepwise): what a step's input holds (data.stepwise.CONTEXTS)
   step_context: str = "local"
 
@@ -143,6 +145,7 @@ class PipelineSpec:
     if self.task == mixture.MIXTURE:
       mixture.check_rows(self.mixture_rows, self.mixture_repeats)
       mixture.check_context(self.mixture_rows, self.mixture_context)
+    views.check_retrieval(self.retrieval)
     if self.step_context not in stepwise.CONTEXTS:
       raise ValueError(
         f"step_context: expected one of {stepwise.CONTEXTS}, got {self.step_context!r}"
@@ -319,7 +322,12 @@ def open_records(data_dir: str, split: str, spec: PipelineSpec, fields=None):
   if spec.task == mixture.MIXTURE:
     repeats = spec.mixture_repeats if split == "train" else None
     return mixture.MixtureSource(
-      data_dir, split, spec.mixture_rows, repeats, context=spec.mixture_context
+      data_dir,
+      split,
+      spec.mixture_rows,
+      repeats,
+      context=spec.mixture_context,
+      retrieval=spec.retrieval,
     )
   if spec.task == stepwise.STEPWISE:
     return stepwise.StepSource(data_dir, split, train=split == "train", context=spec.step_context)

@@ -252,28 +252,72 @@ def overlap(a: collections.Counter, b: collections.Counter) -> float:
   return inter / max(sum((a | b).values()), 1)
 
 
+# How a trajectory is found by its input (data.retrieval): ``words``, the Jaccard overlap of the
+# word multisets (:func:`bag`); ``steps_idf``, the same words and every whole step
+# (``PutObject potato microwave`` is one more key: which object went where), each key weighted
+# by its inverse document frequency over the indexed trajectories (:class:`BagIndex`).
+RETRIEVALS = ("words", "steps_idf")
+STEP_MARK = "step:"  # a whole step's key, never a word of a view (words hold no colon)
+
+
+def check_retrieval(retrieval: str) -> None:
+  if retrieval not in RETRIEVALS:
+    raise ValueError(f"retrieval: expected one of {RETRIEVALS}, got {retrieval!r}")
+
+
+def retrieval_bag(
+  text: str, retrieval: str = "words", navigation: bool = False
+) -> collections.Counter:
+  """The keys ``text`` is found by under ``retrieval`` (:data:`RETRIEVALS`): its :func:`bag`,
+  with ``steps_idf`` also each of its comma-separated steps whole (navigation steps only with
+  ``navigation``, as the words)."""
+  check_retrieval(retrieval)
+  keys = bag(text, navigation)
+  if retrieval == "steps_idf":
+    for step in text.split(","):
+      words = step.split()
+      if words and (navigation or words[0] not in _NAVIGATION):
+        keys[STEP_MARK + "_".join(words)] += 1
+  return keys
+
+
 class BagIndex:
-  """Word multisets as rows of counts: a query's :func:`overlap` with every row at once.
+  """Multisets of keys as rows of counts: a query's :func:`overlap` with every row at once.
 
   ``overlaps(query)[i]`` equals ``overlap(query, bags[i])`` to the last bit (the same integer
   intersection and union, one division), so an order by it, ties included, is the loop's.
+  ``weighted``: each key counts its inverse document frequency ``log(rows / rows holding it)``
+  in the intersection and the union instead of 1 (a key no row holds: ``log(rows)``), so a
+  rare object or step outweighs the ``GotoLocation`` of every plan.
   """
 
-  def __init__(self, bags: Sequence[collections.Counter]):
+  def __init__(self, bags: Sequence[collections.Counter], weighted: bool = False):
     self.vocab = {w: i for i, w in enumerate(sorted({w for b in bags for w in b}))}
     self.counts = np.zeros((len(bags), max(len(self.vocab), 1)), np.int32)
     for row, b in enumerate(bags):
       for w, n in b.items():
         self.counts[row, self.vocab[w]] = n
     self.sizes = self.counts.sum(1)
+    self.weights = None
+    if weighted:
+      rows = max(len(bags), 1)
+      self.unseen = float(np.log(rows))
+      self.weights = np.log(rows / np.maximum((self.counts > 0).sum(0), 1))
+      self.sizes = self.counts @ self.weights
 
   def overlaps(self, query: collections.Counter) -> np.ndarray:
-    """float64 ``[len(bags)]``: the Jaccard overlap of ``query`` with each bag."""
+    """float64 ``[len(bags)]``: the (weighted) Jaccard overlap of ``query`` with each bag."""
     known = [(self.vocab[w], n) for w, n in query.items() if w in self.vocab]
     cols = np.asarray([c for c, _ in known], np.int64)
     needed = np.asarray([n for _, n in known], np.int32)
-    inter = np.minimum(self.counts[:, cols], needed).sum(1)
-    return inter / np.maximum(self.sizes + sum(query.values()) - inter, 1)
+    if self.weights is None:
+      inter = np.minimum(self.counts[:, cols], needed).sum(1)
+      return inter / np.maximum(self.sizes + sum(query.values()) - inter, 1)
+    w = self.weights[cols]
+    inter = np.minimum(self.counts[:, cols], needed) @ w
+    size = float(needed @ w) + self.unseen * sum(n for k, n in query.items() if k not in self.vocab)
+    union = self.sizes + size - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
   def nearest(
     self, query: collections.Counter, k: int, skip: np.ndarray | None = None

@@ -8,6 +8,7 @@ their raw ``traj_data.json`` following the documented forms in
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import random
 
@@ -614,6 +615,17 @@ def test_retrieval_index_and_the_floor_on_real_data(real_preprocessed, real_load
     )
     got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
     assert [round(got[f"paper/{k}"], 3) for k in keys] == want, navigation
+  # by whole steps too, every key weighted by its rarity (retrieval="steps_idf"): the nearest
+  # trajectory did the same things to the same objects more often, +.043 / +.013 R-L
+  for view, want in (
+    ("pddl", [0.545, 0.259, 0.483, 0.377, 0.741]),
+    ("actions_compact", [0.520, 0.232, 0.460, 0.342, 0.709]),
+  ):
+    rows, records = baselines.nearest_neighbour_rows(
+      real_preprocessed.data_dir, view, "summary", retrieval_by="steps_idf"
+    )
+    got = metrics.score_protocols(rows, evaluation.references_by_trajectory(records, "summary"))
+    assert [round(got[f"paper/{k}"], 3) for k in keys] == want, view
 
 
 def test_retrieved_contexts_on_real_data_are_the_index_neighbours(real_preprocessed):
@@ -624,13 +636,16 @@ def test_retrieved_contexts_on_real_data_are_the_index_neighbours(real_preproces
   sources = {}
   for i in range(len(plain)):
     sources.setdefault(plain[i]["task"].decode(), plain[i])
-  for view in ("pddl", "actions_compact"):
-    index = retrieval.TrainIndex.open(data_dir, view, "summary")
+  for view, by in itertools.product(("pddl", "actions_compact"), ("words", "steps_idf")):
+    index = retrieval.TrainIndex.open(data_dir, view, "summary", retrieval=by)
     for k in (1, 2):
-      got = mixture.retrieved_contexts(data_dir, "valid_seen", view, "summary", k)
+      got = mixture.retrieved_contexts(data_dir, "valid_seen", view, "summary", k, by)
       assert got.keys() == sources.keys()
       for task, record in sources.items():
-        assert got[task] == " ".join(index.targets(record[view].decode(), k)), (view, k, task)
+        assert got[task] == " ".join(index.targets(record[view].decode(), k)), (view, by, k, task)
+  words = mixture.retrieved_contexts(data_dir, "valid_seen", "pddl", "summary", 1)
+  steps = mixture.retrieved_contexts(data_dir, "valid_seen", "pddl", "summary", 1, "steps_idf")
+  assert sum(words[t] != steps[t] for t in words) > len(words) / 4  # another neighbour, often
   # on train, the nearest of another plan (valid_seen's dedup holds no plan of train), checked
   # by brute force on the first 150 trajectories
   got = mixture.retrieved_contexts(data_dir, "train", "pddl", "summary", 1)

@@ -522,7 +522,8 @@ def test_decode_settings_from_config():
   assert settings.as_dict() == dict(
     max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla",
     mbr_samples=0, epsilon=0.02, temperature=1.0, mbr_utility="rougeL", retrieved=0,
-    mbr_references="samples", mbr_sample_weight=0.5, seed=0,
+    mbr_references="samples", mbr_sample_weight=0.5, retrieval="", retrieved_sharpness=0.0,
+    seed=0,
   )  # fmt: skip
   block.update(dict(mbr_samples=8, epsilon=0.05, seed=3))
   mbr = D.DecodeSettings.from_config(block, (16, 48), "xla")

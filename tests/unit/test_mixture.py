@@ -91,6 +91,38 @@ def test_retrieved_context_is_the_nearest_trajectories_annotations_by_hand():
     mixture.nearest_contexts(TRAIN, train, 0)
 
 
+def test_retrieved_context_by_steps_idf_weighs_rare_keys():
+  train = {  # three plans to the countertop, one with the apple
+    "mug": ("GotoLocation countertop, PickupObject mug, PutObject mug countertop", "P1", ["mug."]),
+    "cup": ("GotoLocation countertop, PickupObject cup, PutObject cup countertop", "P2", ["cup."]),
+    "pan": ("GotoLocation countertop, PickupObject pan, PutObject pan countertop", "P3", ["pan."]),
+    "apple": (
+      "GotoLocation fridge, PickupObject apple, GotoLocation sinkbasin, PutObject apple sinkbasin",
+      "P4",
+      ["ap."],
+    ),
+  }
+  query = {"q": ("GotoLocation countertop, PickupObject apple, PutObject apple countertop", "P9")}
+  # words: each countertop plan shares 5 of 9 words, the apple plan 5 of 11
+  assert mixture.nearest_contexts(train, query, 1) == {"q": "mug."}
+  # steps_idf: 'countertop' is in 3 of 4 plans, 'apple' and 'PickupObject apple' in one
+  assert mixture.nearest_contexts(train, query, 1, retrieval="steps_idf") == {"q": "ap."}
+  with pytest.raises(ValueError, match="retrieval: expected one of"):
+    mixture.nearest_contexts(train, query, 1, retrieval="bm25")
+  c = config_lib.load_config_file("configs/multitask.py:smoke,context=1,rows=pddl:summary")
+  c.data.retrieval = "bm25"
+  with pytest.raises(config_checks.ConfigError, match="data.retrieval"):
+    config_checks.validate_config(c)
+  c = config_lib.load_config_file(
+    "configs/multitask.py:smoke,context=1,rows=pddl:summary,retrieval=steps_idf"
+  )
+  config_checks.validate_config(c)
+  assert c.data.retrieval == "steps_idf"
+  with pytest.raises(ValueError, match="retrieval: expected one of"):
+    pipeline.PipelineSpec("prompt", "response", task="mixture", mixture_rows=("pddl:summary",),
+                          mixture_repeats=(1,), retrieval="bm25")  # fmt: skip
+
+
 def test_a_prompt_with_context_and_its_source_round_trip():
   text = mixture.prompt("summary", "PutObject knife desk", "put a knife on a desk.")
   assert text == "what did you do PutObject knife desk like put a knife on a desk."
@@ -154,6 +186,15 @@ def test_predict_prompts_a_row_as_training_did(synthetic_data):
     want = mixture.prompt("summary", inputs[i].text, contexts[plain[i]["task"].decode()])
     assert got[i].text == want and got[i].id == f"r{i}"
   assert got[3] == inputs[3]  # a rejected input stays as it was, with its reason
+  # a run trained with retrieval=steps_idf prompts with its own neighbours
+  steps = mixture.retrieved_contexts(
+    data_dir, "valid_seen", "actions_compact", "summary", 2, "steps_idf"
+  )
+  got = ask.row_prompts(inputs, "actions_compact:summary", 2, data_dir, "steps_idf")
+  for i in range(3):
+    assert got[i].text == mixture.prompt(
+      "summary", inputs[i].text, steps[plain[i]["task"].decode()]
+    )
   plain_prompt = ask.row_prompts(inputs[:1], "pddl:summary")[0].text
   assert plain_prompt == "what did you do " + inputs[0].text
   with pytest.raises(ValueError, match="needs the train split of data_dir"):

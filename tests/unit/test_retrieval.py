@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from alfsum_jax import baselines, decoding, evaluation, retrieval
+from alfsum_jax import metrics as metrics_lib
 from alfsum_jax.contract import EOS_ID
 from alfsum_jax.data import mixture, tokenizers, views
 
@@ -87,12 +88,19 @@ def test_consensus_is_the_most_central_annotation_of_the_nearest():
 SAMPLES = ["put a knife on the bed", "put a knife on the bed", "put the knife in the bed"]
 
 
-def _fake(monkeypatch, trajectories, task="summary", source_view="pddl"):
+def _fake(monkeypatch, trajectories, task="summary", source_view="pddl", opened=None):
   tok = tokenizers.WordTokenizer.build(SAMPLES + [t for traj in trajectories for t in traj.targets])
-  monkeypatch.setattr(
-    retrieval, "train_index", lambda *views: retrieval.TrainIndex(list(trajectories))
+
+  def train_index(*views, retrieval):
+    if opened is not None:
+      opened.append(retrieval)
+    return retrieval_lib.TrainIndex(list(trajectories))
+
+  retrieval_lib = retrieval
+  monkeypatch.setattr(retrieval, "train_index", train_index)
+  spec = types.SimpleNamespace(
+    task=task, source_view=source_view, target_view="summary", retrieval="words"
   )
-  spec = types.SimpleNamespace(task=task, source_view=source_view, target_view="summary")
   config = ml_collections.ConfigDict({"data": {"data_dir": "unused"}})
   return types.SimpleNamespace(target_tok=tok, spec=spec, config=config)
 
@@ -218,3 +226,156 @@ def test_bag_index_overlaps_are_the_loops_to_the_bit_and_its_order_keeps_ties_in
     range(5), key=lambda i: -views.overlap(bags[0], bags[i])
   )  # fewer than k left
   assert len({float(x) for x in index.overlaps(bags[0])}) < len(bags) / 4  # ties were tested
+
+
+# ------------------------------------------------------------------ retrieval="steps_idf"
+
+
+def test_steps_idf_keys_are_the_words_and_each_whole_step():
+  plan = "GotoLocation desk, PutObject book desk"
+  assert views.retrieval_bag(plan) == retrieval.bag(plan)  # words: the bag alone
+  assert views.retrieval_bag(plan, "steps_idf") == retrieval.bag(plan) + collections.Counter(
+    {"step:GotoLocation_desk": 1, "step:PutObject_book_desk": 1}
+  )
+  log = "MoveAhead x11, PickupObject apple, MoveAhead x11"
+  assert views.retrieval_bag(log, "steps_idf") == collections.Counter(
+    {"PickupObject": 1, "apple": 1, "step:PickupObject_apple": 1}
+  )  # navigation steps are no keys, whole or in words
+  with_walks = views.retrieval_bag(log, "steps_idf", navigation=True)
+  assert with_walks["step:MoveAhead_x11"] == 2 and with_walks["MoveAhead"] == 2
+  with pytest.raises(
+    ValueError, match=r"retrieval: expected one of \('words', 'steps_idf'\), got 'bm25'"
+  ):
+    views.retrieval_bag(plan, "bm25")
+
+
+def test_weighted_bag_index_overlaps_by_hand():
+  # 3 rows: 'a' in all (idf log 1 = 0), 'b' and 'c' in one each (idf log 3)
+  bags = [collections.Counter(a=1, b=1), collections.Counter(a=1, c=1), collections.Counter(a=1)]
+  index = views.BagIndex(bags, weighted=True)
+  assert list(index.overlaps(collections.Counter(a=1, b=1))) == [1.0, 0.0, 0.0]
+  # 'z' is in no row (weight log 3 per count): row 0 shares b, log 3 of a union of 3 log 3
+  got = index.overlaps(collections.Counter(b=1, z=2))
+  assert got[0] == pytest.approx(1 / 3) and list(got[1:]) == [0.0, 0.0]
+  assert list(index.overlaps(collections.Counter())) == [0.0, 0.0, 0.0]
+  assert list(index.nearest(collections.Counter(a=1, c=1), 2)) == [1, 0]  # ties in row order
+  # unweighted, 'a' alone makes every row alike
+  assert list(views.BagIndex(bags).overlaps(collections.Counter(a=1, c=1))) == [1 / 3, 1, 1 / 2]
+
+
+PLANS = {
+  "mug": "GotoLocation countertop, PickupObject mug, GotoLocation countertop, PutObject mug countertop",
+  "bowl": "GotoLocation countertop, PickupObject bowl, GotoLocation shelf, PutObject bowl shelf",
+  "cup": "GotoLocation countertop, PickupObject cup, GotoLocation sinkbasin, PutObject cup sinkbasin",
+  "apple": "GotoLocation fridge, PickupObject apple, GotoLocation diningtable, PutObject apple "
+  "diningtable",
+}
+APPLE_ON_COUNTER = (
+  "GotoLocation countertop, PickupObject apple, GotoLocation countertop, PutObject apple countertop"
+)
+
+
+def test_steps_idf_finds_the_same_object_where_words_find_the_same_counter():
+  def index(by):
+    trajectories = [
+      retrieval.Trajectory(task, views.retrieval_bag(plan, by), (f"a {task}",))
+      for task, plan in PLANS.items()
+    ]
+    return retrieval.TrainIndex(trajectories, retrieval=by)
+
+  # words: the mug plan shares 7 of 11 words (every countertop); the apple plan 5 of 10
+  words = index("words").neighbours(APPLE_ON_COUNTER, 2)
+  assert [(t.task, s) for t, s in words] == [("mug", 7 / 11), ("apple", 5 / 10)]
+  # steps_idf: 'countertop' is in 3 of 4 plans, 'apple' and its pick-up step in one
+  assert [t.task for t in index("steps_idf").nearest(APPLE_ON_COUNTER, 4)] == [
+    "apple", "mug", "bowl", "cup",
+  ]  # fmt: skip
+  with pytest.raises(ValueError, match="retrieval: expected one of"):
+    retrieval.TrainIndex(list(index("words").trajectories), retrieval="tfidf")
+
+
+def test_weighted_targets_weigh_each_annotation_by_its_nearest_holders_overlap():
+  index = retrieval.TrainIndex([TABLE, DESK])
+  query = "GotoLocation table, PutObject knife table"  # t0 shares 3 of 5 words, t1 2 of 6
+  assert index.weighted_targets(query, 2) == {
+    "put a knife on a table": 1.0, "place the knife on a table": 1.0, "put a knife on a desk": 1.0,
+  }  # fmt: skip
+  got = index.weighted_targets(query, 2, sharpness=2)
+  assert list(got) == index.targets(query, 2)  # the same texts, nearest first
+  assert got == pytest.approx(
+    {
+      "put a knife on a table": 0.36,
+      "place the knife on a table": 0.36,
+      "put a knife on a desk": 1 / 9,
+    }
+  )  # t1's 'put a knife on a table' is t0's already: it keeps t0's weight
+  with pytest.raises(ValueError, match="sharpness must be >= 0, got -1"):
+    index.weighted_targets(query, 2, sharpness=-1)
+
+
+def test_mbr_weighs_retrieved_references_by_sharpness_and_retrieves_as_told(monkeypatch):
+  opened = []
+  exp = _fake(monkeypatch, [TABLE, DESK], opened=opened)
+  seen = []
+  choose = metrics_lib.mbr_choose
+  monkeypatch.setattr(
+    metrics_lib, "mbr_choose", lambda t, n, u, w: seen.append((list(t), n, w)) or choose(t, n, u, w)
+  )
+
+  def settings(**kw):
+    return decoding.DecodeSettings(
+      max_len=10, mbr_samples=3, retrieved=2, mbr_references="both", mbr_sample_weight=0.2, **kw
+    )
+
+  _choose(exp, settings())
+  texts, n, weights = seen[-1]
+  assert n == 6 and texts[4:] == index_targets()  # 3 samples, then the 3 annotations
+  assert weights == [0.2 / 3] * 3 + [0.8 / 3] * 3  # alike: as before sharpness existed
+  _choose(exp, settings(retrieved_sharpness=2.0, retrieval="steps_idf"))
+  _, _, weights = seen[-1]
+  total = 0.36 + 0.36 + 1 / 9
+  assert weights == pytest.approx([0.2 / 3] * 3 + [0.8 * x / total for x in (0.36, 0.36, 1 / 9)])
+  assert opened == ["words", "steps_idf"]  # the run's data.retrieval, then the decode's own
+  exp.spec.retrieval = "steps_idf"
+  _choose(exp, settings())
+  assert opened[-1] == "steps_idf"
+  # retrieved only: the weights alone, normalised
+  _choose(exp, decoding.DecodeSettings(
+    max_len=10, mbr_samples=3, retrieved=2, mbr_references="retrieved", retrieved_sharpness=2.0
+  ))  # fmt: skip
+  _, n, weights = seen[-1]
+  assert n == 3 and weights == pytest.approx([x / total for x in (0.36, 0.36, 1 / 9)])
+  assert settings(retrieved_sharpness=4.0, retrieval="steps_idf").tag.endswith(
+    "_ret2_vsboth_sw0.2_bysteps_idf_sh4"
+  )
+
+
+def index_targets():
+  return retrieval.TrainIndex([TABLE, DESK]).targets("GotoLocation table, PutObject knife table", 2)
+
+
+def test_decode_settings_refuse_a_sharpness_or_retrieval_they_cannot_use():
+  with pytest.raises(ValueError, match="retrieved_sharpness 2.0: expected 0, or a power > 0 with"):
+    decoding.DecodeSettings(max_len=10, mbr_samples=3, retrieved=2, retrieved_sharpness=2.0)
+  with pytest.raises(ValueError, match="retrieved_sharpness -1.0"):
+    decoding.DecodeSettings(
+      max_len=10, mbr_samples=3, retrieved=2, mbr_references="both", retrieved_sharpness=-1.0
+    )
+  with pytest.raises(ValueError, match="decode.retrieval 'bm25': expected '' .* or one of"):
+    decoding.DecodeSettings(max_len=10, mbr_samples=3, retrieved=2, retrieval="bm25")
+
+
+def test_a_run_trained_before_data_retrieval_is_read_as_words_and_takes_the_new_fields(tmp_path):
+  import json
+
+  from alfsum_jax import config_lib
+
+  old = config_lib.load_config_file("configs/multitask.py:smoke,context=1,rows=pddl:summary")
+  old = old.to_dict()
+  del old["data"]["retrieval"], old["decode"]["retrieval"], old["decode"]["retrieved_sharpness"]
+  (tmp_path / "config.json").write_text(json.dumps(old, default=list))
+  config = config_lib.load_config_file(f"run:{tmp_path}")
+  assert config.data.retrieval == "words"  # as it was trained: contexts found by words
+  assert (config.decode.retrieval, config.decode.retrieved_sharpness) == ("", 0.0)
+  config.decode.retrieved_sharpness = 8.0  # an override on the command line takes
+  config.data.retrieval = "steps_idf"
