@@ -74,6 +74,8 @@ def run_eval(
   result["ensemble"] = [workdir, *experiment.ensemble_dirs(config)]
   name = f"{split}{'_dedup' if dedup else ''}{f'_{task}' if task else ''}"
   name += f"_{row.replace(':', '_to_')}" if row else ""
+  name += context_tag(exp.spec, workdir)
+  result["context_retrieval"] = exp.spec.retrieval if exp.spec.mixture_context else ""
   tag = exp.decode.tag + (f"_avg{averaged}" if averaged > 1 else "") + _ensemble_tag(variables)
   if jax.process_index() == 0:  # file names carry the decode settings: a beam eval keeps greedy's
     paths = evaluation.write_eval_outputs(
@@ -85,6 +87,18 @@ def run_eval(
       print(qa_metrics.type_table(result))
     print(f"wrote {paths[0]}, {paths[1]} and {report}")
   return result
+
+
+def context_tag(spec, workdir: str) -> str:
+  """``_ctxby<retrieval>`` when an eval finds a context run's neighbours otherwise than the run
+  was trained to (``--config.data.retrieval``), so its files never overwrite the run's own."""
+  if not spec.mixture_context:
+    return ""
+  try:
+    trained = experiment.load_run_config(workdir).get("data", {}).get("retrieval", "words")
+  except (FileNotFoundError, experiment.ConfigError):
+    return ""
+  return f"_ctxby{spec.retrieval}" if spec.retrieval != trained else ""
 
 
 def _ensemble_tag(variables) -> str:

@@ -379,3 +379,20 @@ def test_a_run_trained_before_data_retrieval_is_read_as_words_and_takes_the_new_
   assert (config.decode.retrieval, config.decode.retrieved_sharpness) == ("", 0.0)
   config.decode.retrieved_sharpness = 8.0  # an override on the command line takes
   config.data.retrieval = "steps_idf"
+
+
+def test_an_eval_with_another_context_retrieval_than_trained_is_named_apart(tmp_path):
+  import json
+
+  from alfsum_jax import runner
+
+  (tmp_path / "config.json").write_text(json.dumps({"data": {"mixture_context": 1}}))
+  spec = types.SimpleNamespace(mixture_context=1, retrieval="words")
+  assert runner.context_tag(spec, str(tmp_path)) == ""  # as trained (words: the old default)
+  spec.retrieval = "steps_idf"
+  assert runner.context_tag(spec, str(tmp_path)) == "_ctxbysteps_idf"
+  spec.mixture_context = 0  # no context: nothing retrieved into the input
+  assert runner.context_tag(spec, str(tmp_path)) == ""
+  (tmp_path / "config.json").write_text(json.dumps({"data": {"retrieval": "steps_idf"}}))
+  spec.mixture_context = 1
+  assert runner.context_tag(spec, str(tmp_path)) == ""
