@@ -645,7 +645,12 @@ def test_retrieved_contexts_on_real_data_are_the_index_neighbours(real_preproces
         assert got[task] == " ".join(index.targets(record[view].decode(), k)), (view, by, k, task)
   words = mixture.retrieved_contexts(data_dir, "valid_seen", "pddl", "summary", 1)
   steps = mixture.retrieved_contexts(data_dir, "valid_seen", "pddl", "summary", 1, "steps_idf")
-  assert sum(words[t] != steps[t] for t in words) > len(words) / 4  # another neighbour, often
+  # a plan that is also in train is found by either (181 of 251); of the 70 whose plan is not
+  # (dedup), 32 read another neighbour's annotations
+  _, records = pipeline.eval_records(data_dir, "valid_seen", dedup=True)
+  dedup = {r["task"].decode() for r in records}
+  assert (len(words), len(dedup)) == (251, 70)
+  assert sum(words[t] != steps[t] for t in words) == sum(words[t] != steps[t] for t in dedup) == 32
   # on train, the nearest of another plan (valid_seen's dedup holds no plan of train), checked
   # by brute force on the first 150 trajectories
   got = mixture.retrieved_contexts(data_dir, "train", "pddl", "summary", 1)
