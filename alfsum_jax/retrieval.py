@@ -55,15 +55,12 @@ class TrainIndex:
   ):
     if not trajectories:
       raise ValueError(f"retrieval index {name}: no trajectories")
-    views.check_retrieval(retrieval)
     self.trajectories = trajectories
     self.name = name
     self.navigation = navigation  # how queries are bagged: as the trajectories' words were
     self.retrieval = retrieval
     self._cache: dict[tuple[str, int], list[tuple[Trajectory, float]]] = {}
-    self._index = views.BagIndex(  # the search data.mixture runs
-      [t.words for t in trajectories], weighted=retrieval == "steps_idf"
-    )
+    self._index = views.BagIndex.of([t.words for t in trajectories], retrieval)  # data.mixture's
 
   @classmethod
   def open(
@@ -80,7 +77,6 @@ class TrainIndex:
     ``navigation``: count navigation steps and run lengths too (:func:`bag`);
     ``retrieval``: the keys and their weights (:data:`alfsum_jax.data.views.RETRIEVALS`).
     """
-    views.check_retrieval(retrieval)
     trajectories = [
       Trajectory(task, views.retrieval_bag(source, retrieval, navigation), targets)
       for task, ((source,), targets) in shards.trajectories(
@@ -98,9 +94,8 @@ class TrainIndex:
     key = (text, k)
     if key not in self._cache:
       query = views.retrieval_bag(text, self.retrieval, self.navigation)
-      score = self._index.overlaps(query)
-      found = self._index.nearest(query, k)
-      self._cache[key] = [(self.trajectories[i], float(score[i])) for i in found]
+      found, score = self._index.ranked(query, k)
+      self._cache[key] = [(self.trajectories[i], float(s)) for i, s in zip(found, score)]
     return self._cache[key]
 
   def nearest(self, text: str, k: int) -> list[Trajectory]:

@@ -168,10 +168,8 @@ def nearest_contexts(
   ``retrieval``: the keys and their weights (:data:`views.RETRIEVALS`; ``words``: as above)."""
   if k < 1:
     raise ValueError(f"retrieved context: k must be >= 1, got {k}")
-  views.check_retrieval(retrieval)
   names = list(train)
-  keyed = [views.retrieval_bag(train[t][0], retrieval) for t in names]
-  index = views.BagIndex(keyed, weighted=retrieval == "steps_idf")
+  index = views.BagIndex.of([views.retrieval_bag(train[t][0], retrieval) for t in names], retrieval)
   plan_ids: dict[str, int] = {}
   plans = np.asarray([plan_ids.setdefault(train[t][1], len(plan_ids)) for t in names])
   contexts = {}

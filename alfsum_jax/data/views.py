@@ -305,6 +305,12 @@ class BagIndex:
       self.weights = np.log(rows / np.maximum((self.counts > 0).sum(0), 1))
       self.sizes = self.counts @ self.weights
 
+  @classmethod
+  def of(cls, bags: Sequence[collections.Counter], retrieval: str) -> BagIndex:
+    """The index ``retrieval`` (:data:`RETRIEVALS`) searches: ``steps_idf``'s keys weighted."""
+    check_retrieval(retrieval)
+    return cls(bags, weighted=retrieval == "steps_idf")
+
   def overlaps(self, query: collections.Counter) -> np.ndarray:
     """float64 ``[len(bags)]``: the (weighted) Jaccard overlap of ``query`` with each bag."""
     known = [(self.vocab[w], n) for w, n in query.items() if w in self.vocab]
@@ -319,13 +325,20 @@ class BagIndex:
     union = self.sizes + size - inter
     return np.where(union > 0, inter / np.where(union > 0, union, 1.0), 0.0)
 
-  def nearest(
+  def ranked(
     self, query: collections.Counter, k: int, skip: np.ndarray | None = None
-  ) -> np.ndarray:
-    """The rows of the ``k`` best overlaps, best first, ties in row order; ``skip``: a bool per
-    row, those never found (fewer than ``k`` rows when too few are left)."""
+  ) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, overlaps)`` of the ``k`` best overlaps, best first, ties in row order; ``skip``:
+    a bool per row, those never found (fewer than ``k`` rows when too few are left)."""
     score = self.overlaps(query)
     if skip is not None:
       score = np.where(skip, -1.0, score)
     order = np.argsort(-score, kind="stable")[:k]
-    return order[score[order] >= 0]
+    found = order[score[order] >= 0]
+    return found, score[found]
+
+  def nearest(
+    self, query: collections.Counter, k: int, skip: np.ndarray | None = None
+  ) -> np.ndarray:
+    """The rows of :meth:`ranked`."""
+    return self.ranked(query, k, skip)[0]
