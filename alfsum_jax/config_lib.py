@@ -75,6 +75,8 @@ _DECODE = dict(
   mbr_sample_weight=0.5,
   retrieval="",
   retrieved_sharpness=0.0,
+  mbr_likelihood=0.0,
+  mbr_likelihood_alpha=0.5,
   seed=0,
 )
 
@@ -191,7 +193,9 @@ def base_config() -> ml_collections.ConfigDict:
   # taken over ('samples', the 'retrieved' annotations, or 'both': mbr_sample_weight of it over
   # the samples, the rest over the annotations); retrieval: how those trajectories are found
   # ('' = data.retrieval); retrieved_sharpness p > 0: each annotation weighs its trajectory's
-  # overlap to the power p in the expectation
+  # overlap to the power p in the expectation; mbr_likelihood lam > 0: each candidate's expected
+  # utility gains lam * log p(candidate | input) / length ** mbr_likelihood_alpha (the model judges
+  # its own and the retrieved candidates alike)
   c.decode = ml_collections.ConfigDict(dict(_DECODE))
   c.evals = ml_collections.ConfigDict()
   c.evals.valid_seen = ml_collections.ConfigDict(

@@ -35,7 +35,11 @@ annotations (``mbr_references = 'retrieved'``: people's phrasings of similar
 plans) or against both (``mbr_sample_weight`` of the expectation over the
 samples, the rest over the annotations). Each row's random stream is a function
 of ``seed`` and of that row's inputs alone, so an example gets the same samples
-in any batch, at any position.
+in any batch, at any position. With ``mbr_likelihood = lam > 0`` the model also
+judges every candidate, its own and the retrieved ones alike: each candidate's
+expected utility gains ``lam * log p(candidate | input) / length ** alpha``
+(``mbr_likelihood_alpha``; :func:`candidate_log_probs` gives the log-probabilities,
+teacher-forced, without the sampler's epsilon cut).
 """
 
 from __future__ import annotations
@@ -48,6 +52,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import ml_collections
+import numpy as np
 
 from alfsum_jax import backends
 from alfsum_jax.contract import DECODER_START_ID, EOS_ID, PAD_ID
@@ -60,6 +65,7 @@ TopK = Callable[[jax.Array, int], tuple[jax.Array, jax.Array]]
 
 NEG_INF = -1.0e9  # finite, so sums and comparisons never produce NaN
 _DEFAULT_SAMPLE_WEIGHT = 0.5  # DecodeSettings.mbr_sample_weight's default: an even split
+_DEFAULT_LIKELIHOOD_ALPHA = 0.5  # DecodeSettings.mbr_likelihood_alpha's default
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +93,10 @@ class DecodeSettings:
   # and weighed: each by its trajectory's overlap to this power (0: all alike)
   retrieval: str = ""
   retrieved_sharpness: float = 0.0
+  # the model's own judgement in MBR's choice: lam * log p(candidate) / length ** alpha
+  # joins each candidate's expected utility (0: the expected utility alone)
+  mbr_likelihood: float = 0.0
+  mbr_likelihood_alpha: float = _DEFAULT_LIKELIHOOD_ALPHA
   seed: int = 0
 
   def __post_init__(self):
@@ -134,6 +144,20 @@ class DecodeSettings:
         f"with decode.mbr_references 'retrieved' or 'both' (it weighs the retrieved references;"
         f" got {self.mbr_references!r})"
       )
+    if self.mbr_likelihood < 0 or (self.mbr_likelihood and not self.mbr_samples):
+      raise ValueError(
+        f"decode.mbr_likelihood {self.mbr_likelihood}: expected 0, or a weight > 0 with "
+        f"decode.mbr_samples > 0 (it adds the model's log-probability of each MBR candidate to "
+        f"its expected utility; got mbr_samples {self.mbr_samples})"
+      )
+    if not 0.0 <= self.mbr_likelihood_alpha <= 2.0 or (
+      self.mbr_likelihood_alpha != _DEFAULT_LIKELIHOOD_ALPHA and not self.mbr_likelihood
+    ):
+      raise ValueError(
+        f"decode.mbr_likelihood_alpha {self.mbr_likelihood_alpha}: expected a length exponent "
+        f"in [0, 2], read only with decode.mbr_likelihood > 0 (got {self.mbr_likelihood}); "
+        f"leave it at {_DEFAULT_LIKELIHOOD_ALPHA} otherwise"
+      )
     if self.mbr_utility not in MBR_UTILITIES:
       raise ValueError(
         f"decode.mbr_utility {self.mbr_utility!r}: expected one of {list(MBR_UTILITIES)}"
@@ -178,6 +202,9 @@ class DecodeSettings:
         tag += f"_sw{self.mbr_sample_weight:g}"
       tag += f"_by{self.retrieval}" if self.retrieval and self.retrieved else ""
       tag += f"_sh{self.retrieved_sharpness:g}" if self.retrieved_sharpness else ""
+      tag += f"_lik{self.mbr_likelihood:g}" if self.mbr_likelihood else ""
+      if self.mbr_likelihood and self.mbr_likelihood_alpha != _DEFAULT_LIKELIHOOD_ALPHA:
+        tag += f"_la{self.mbr_likelihood_alpha:g}"
       tag += f"_seed{self.seed}" if self.seed else ""
     return tag
 
@@ -188,7 +215,8 @@ MBR_UTILITIES = ("rougeL", "rouge1", "rouge2")
 MBR_REFERENCES = ("samples", "retrieved", "both")
 _MBR_FIELDS = (
   "mbr_samples", "epsilon", "temperature", "mbr_utility", "retrieved", "mbr_references",
-  "mbr_sample_weight", "retrieval", "retrieved_sharpness", "seed",
+  "mbr_sample_weight", "retrieval", "retrieved_sharpness", "mbr_likelihood",
+  "mbr_likelihood_alpha", "seed",
 )  # fmt: skip
 
 
@@ -665,6 +693,83 @@ def decode_candidates(
   )
   samples_BxNxT = samples_NxT.reshape(batch_size, num, settings.max_len)
   return jnp.concatenate([mode_BxT[:, None, :], samples_BxNxT], axis=1)
+
+
+def candidate_log_probs(
+  module, variables, batch: Mapping[str, Any], candidates_BxCxT: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+  """``(log_prob_BxC, length_BxC)``: each candidate's teacher-forced log-probability
+  given its example's input (float32, summed over its tokens up to and including its
+  first EOS) and how many tokens that sum counts (0 for an all-PAD filler candidate).
+
+  ``candidates_BxCxT``: C token sequences per example of ``batch``, each as decoding
+  returns them (EOS-ended, PAD after; one never ended counts all of its T tokens).
+  Encodes each example once; a model with a teacher-forced ``decode(encoded,
+  decoder_input_tokens)`` (T5) scores each example's C candidates in one pass, any
+  other model of :mod:`alfsum_jax.models.interface` through its cached decoder, the
+  candidates laid out as beams. An ensemble is scored on the mean of its members'
+  probabilities, as it decodes. Jit it with ``module`` bound.
+  """
+  batch_size, num, length = candidates_BxCxT.shape
+  targets_BxCxT = candidates_BxCxT.astype(jnp.int32)
+  is_eos = targets_BxCxT == EOS_ID
+  ended_before = (jnp.cumsum(is_eos, axis=-1) - is_eos) > 0
+  weights_BxCxT = ((targets_BxCxT != PAD_ID) & ~ended_before).astype(jnp.float32)
+  start = jnp.full((batch_size, num, 1), DECODER_START_ID, jnp.int32)
+  inputs_BxCxT = jnp.concatenate([start, targets_BxCxT[..., :-1]], axis=-1)
+  if callable(getattr(module, "decode", None)):
+    logp_BxCxT = _teacher_forced(module, variables, batch, inputs_BxCxT, targets_BxCxT)
+  else:
+    logp_BxCxT = _stepped(module, variables, batch, inputs_BxCxT, targets_BxCxT)
+  return jnp.sum(logp_BxCxT * weights_BxCxT, axis=-1), weights_BxCxT.sum(-1)
+
+
+def _teacher_forced(module, variables, batch, inputs_BxCxT, targets_BxCxT) -> jax.Array:
+  """Token log-probs [B, C, T] from a model's one-pass ``decode(encoded, decoder_inputs)``,
+  one example at a time (its C candidates' logits, not the whole batch's, are in memory)."""
+  models = interface.members(variables)
+  encoded = tuple(module.apply(v, batch, method=module.encode) for v in models)
+  num = inputs_BxCxT.shape[1]
+
+  def one(args):
+    encoded_1, inputs_CxT, targets_CxT = args
+    logits = [
+      module.apply(v, tile_beams(jax.tree.map(lambda x: x[None], e), num), inputs_CxT,
+                   method=module.decode)
+      for v, e in zip(models, encoded_1)
+    ]  # fmt: skip
+    logp_CxTxV = jax.nn.log_softmax(interface.mix_log_probs(logits).astype(jnp.float32), axis=-1)
+    return jnp.take_along_axis(logp_CxTxV, targets_CxT[..., None], axis=-1)[..., 0]
+
+  return jax.lax.map(one, (encoded, inputs_BxCxT, targets_BxCxT))
+
+
+def _stepped(module, variables, batch, inputs_BxCxT, targets_BxCxT) -> jax.Array:
+  """Token log-probs [B, C, T] through the cached decoder, the candidates laid out as beam
+  search lays out its beams (the model's ``beam_layout``): any model of the interface."""
+  batch_size, num, length = inputs_BxCxT.shape
+  layout = beam_layout(module)
+  step_fn, state = _start(
+    module, variables, batch, length, 1 if layout is BeamLayout.TILED else num
+  )
+  if layout is BeamLayout.TILED:
+    state = tile_beams(state, num)  # row b * C + c: candidate c of example b
+
+  def body(state, xs):
+    tokens_N, target_N, step = xs
+    logits_NxV, state = step_fn(tokens_N, state, step)
+    logp_NxV = jax.nn.log_softmax(logits_NxV.astype(jnp.float32), axis=-1)
+    return state, jnp.take_along_axis(logp_NxV, target_N[:, None], axis=-1)[:, 0]
+
+  flat = [x.reshape(batch_size * num, length).T for x in (inputs_BxCxT, targets_BxCxT)]
+  _, logp_TxN = jax.lax.scan(body, state, (*flat, jnp.arange(length, dtype=jnp.int32)))
+  return logp_TxN.T.reshape(batch_size, num, length)
+
+
+def likelihood_bonus(log_prob: Any, length: Any, settings: DecodeSettings) -> np.ndarray:
+  """``mbr_likelihood * log_prob / length ** mbr_likelihood_alpha`` (length at least 1), on host."""
+  scale = np.maximum(np.asarray(length, np.float64), 1.0) ** settings.mbr_likelihood_alpha
+  return settings.mbr_likelihood * np.asarray(log_prob, np.float64) / scale
 
 
 def batch_decoder(module, settings: DecodeSettings) -> Callable:

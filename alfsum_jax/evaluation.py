@@ -11,8 +11,9 @@ compare with the paper; :mod:`alfsum_jax.metrics`).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -23,7 +24,7 @@ import numpy as np
 import tqdm
 
 from alfsum_jax import decoding, metrics, qa_metrics, retrieval, sharding, steps
-from alfsum_jax.contract import EOS_ID, model_inputs
+from alfsum_jax.contract import EOS_ID, PAD_ID, model_inputs
 from alfsum_jax.data import mixture, pipeline, qa_shards, stepwise, views
 from alfsum_jax.experiment import Experiment
 
@@ -49,6 +50,23 @@ class Evaluator:
       sharding.under_mesh(steps.make_eval_step(exp.module), exp.mesh), out_shardings=repl
     )
     self._decoders: dict[decoding.DecodeSettings, object] = {}
+    self._scorer = None
+    self._replicated = repl
+
+  def scorer(self, variables, gbatch) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """``fn(pool_BxCxT)``: :func:`decoding.candidate_log_probs` of ``gbatch``'s rows (every
+    process holds the whole pool: it goes in replicated)."""
+    if self._scorer is None:
+      fn = functools.partial(decoding.candidate_log_probs, self.exp.module)
+      self._scorer = jax.jit(sharding.under_mesh(fn, self.exp.mesh), out_shardings=self._replicated)
+
+    def score(pool_BxCxT: np.ndarray):
+      pool = jax.make_array_from_callback(
+        pool_BxCxT.shape, self._replicated, lambda index: pool_BxCxT[index]
+      )
+      return jax.device_get(self._scorer(variables, gbatch, pool))
+
+    return score
 
   def decoder(self, settings: decoding.DecodeSettings):
     if settings not in self._decoders:
@@ -117,7 +135,8 @@ class Evaluator:
         sources = [
           retrieval_query(spec, records[position[i]]) if i >= 0 else "" for i in example_index
         ]
-      tokens, kept = choose_candidates(exp, tokens, settings, sources, spec)
+      scorer = self.scorer(variables, gbatch) if settings.mbr_likelihood else None
+      tokens, kept = choose_candidates(exp, tokens, settings, sources, spec, scorer)
       for row, index, origin in zip(tokens, example_index, kept):
         if index >= 0:
           predicted[int(index)] = row
@@ -173,6 +192,7 @@ class Evaluator:
       no_repeat_ngram=settings.no_repeat_ngram,
       mbr_samples=settings.mbr_samples,
       retrieved=settings.retrieved,
+      mbr_likelihood=settings.mbr_likelihood,
       decode_tag=settings.tag,
     )
     if settings.mbr_samples:  # how often MBR kept the usual output, a sample, a train annotation
@@ -275,6 +295,7 @@ def choose_candidates(
   settings,
   sources: Sequence[str] | None = None,
   spec=None,
+  scorer: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, list[str]]:
   """``(tokens_BxT, origins)``: the output each row keeps and where it came from.
 
@@ -294,7 +315,10 @@ def choose_candidates(
   ``retrieval``); ``settings.retrieved_sharpness`` p > 0 weighs each annotation
   in the expectation by its trajectory's overlap with the input to the power p
   (:meth:`retrieval.TrainIndex.weighted_targets`), so the nearest neighbours'
-  phrasings count more.
+  phrasings count more. ``settings.mbr_likelihood`` > 0 needs ``scorer``:
+  ``scorer(pool_BxCxT) -> (log_prob_BxC, length_BxC)`` of every row's candidates
+  (:func:`decoding.candidate_log_probs` on this batch); each candidate's expected
+  utility then gains :func:`decoding.likelihood_bonus` of it.
   """
   if tokens.ndim == 2:
     return tokens, ["output"] * len(tokens)
@@ -309,8 +333,13 @@ def choose_candidates(
     by = settings.retrieval or (spec or exp.spec).retrieval
     views_ = retrieval_views(spec or exp.spec)
     index = retrieval.train_index(exp.config.data.data_dir, *views_, retrieval=by)
+  if settings.mbr_likelihood and scorer is None:
+    raise ValueError(
+      f"decode.mbr_likelihood {settings.mbr_likelihood}: the candidates need the model's "
+      f"log-probabilities (a scorer), and none was given"
+    )
   length = tokens.shape[-1]
-  chosen, origins = [], []
+  rows = []  # per row: (pool, texts, names, references, weights)
   for b, candidates in enumerate(tokens):
     texts = [exp.target_tok.decode(c) for c in candidates]
     extra, extra_weights = [], []
@@ -342,10 +371,43 @@ def choose_candidates(
           [(1 - share) / len(extra)] * len(extra) if alike else [(1 - share) * w for w in weights]
         )
         weights = [share / len(samples)] * len(samples) + ours
-    pick = metrics.mbr_choose(texts, references, settings.mbr_utility, weights)
+    rows.append((pool, texts, names, references, weights))
+  bonus = [None] * len(rows)
+  if settings.mbr_likelihood:
+    bonus = _likelihood_bonus(scorer, [pool for pool, *_ in rows], settings)
+  chosen, origins = [], []
+  for (pool, texts, names, references, weights), extra_score in zip(rows, bonus):
+    pick = metrics.mbr_choose(texts, references, settings.mbr_utility, weights, extra_score)
     chosen.append(pool[pick])
     origins.append(names[pick])
   return np.stack(chosen), origins
+
+
+# Candidate counts and lengths are padded to multiples of these, so the scorer compiles for a
+# few shapes only.
+_POOL_QUANTUM, _LENGTH_QUANTUM = 16, 8
+
+
+def _likelihood_bonus(scorer, pools: list[list[np.ndarray]], settings) -> list[np.ndarray]:
+  """Each row's candidates' :func:`decoding.likelihood_bonus`, from one scorer call over all
+  rows: each distinct candidate of a row once (samples repeat), cut after the longest one's
+  last token, the pools padded with all-PAD candidates, which are never read."""
+  distinct, where = [], []  # per row: its distinct candidates; each candidate's index among them
+  for pool in pools:
+    seen: dict[bytes, int] = {}
+    for candidate in pool:
+      seen.setdefault(candidate.tobytes(), len(seen))
+    where.append([seen[c.tobytes()] for c in pool])
+    distinct.append([pool[where[-1].index(i)] for i in range(len(seen))])
+  used = max(int(np.flatnonzero(c != PAD_ID).max(initial=-1)) + 1 for row in distinct for c in row)
+  length = min(-(-max(used, 1) // _LENGTH_QUANTUM) * _LENGTH_QUANTUM, pools[0][0].shape[-1])
+  num = -(-max(len(row) for row in distinct) // _POOL_QUANTUM) * _POOL_QUANTUM
+  padded = np.full((len(pools), num, length), PAD_ID, pools[0][0].dtype)
+  for b, row in enumerate(distinct):
+    padded[b, : len(row)] = np.stack(row)[:, :length]
+  log_prob, counted = (np.asarray(x) for x in scorer(padded))
+  bonus = decoding.likelihood_bonus(log_prob, counted, settings)
+  return [bonus[b, where[b]] for b in range(len(pools))]
 
 
 def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) -> tuple[str, str]:

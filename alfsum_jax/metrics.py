@@ -495,6 +495,7 @@ def mbr_choose(
   num_samples: int,
   utility: str = "rougeL",
   weights: Sequence[float] | None = None,
+  bonus: Sequence[float] | None = None,
 ) -> int:
   """Index of the candidate with the highest expected ``utility`` against the samples.
 
@@ -503,10 +504,14 @@ def mbr_choose(
   model's distribution. A sample is not compared with itself (leave one out),
   so it gains nothing from being one; ties go to the earliest candidate.
   ``weights`` (one per sample, >= 0; default equal): a weighted expectation, the
-  left-out sample's weight taken out of the normaliser.
+  left-out sample's weight taken out of the normaliser. ``bonus`` (one per
+  candidate; default none): added to each candidate's expected utility, e.g. the
+  model's length-normalised log-probability of it (``decode.mbr_likelihood``).
   """
   if not 1 <= num_samples <= len(candidates):
     raise ValueError(f"{num_samples} samples among {len(candidates)} candidates")
+  if bonus is not None and len(bonus) != len(candidates):
+    raise ValueError(f"mbr bonus: expected {len(candidates)} values, got {len(bonus)}")
   if weights is None:
     weights = [1.0] * num_samples
   if len(weights) != num_samples or min(weights) < 0:
@@ -514,7 +519,7 @@ def mbr_choose(
   tokens = [tuple(_ROUGE_TOKENIZER.tokenize(c)) for c in candidates]
   first_sample = len(candidates) - num_samples
   cache: dict[tuple[tuple[str, ...], tuple[str, ...]], float] = {}  # F1 is symmetric
-  best, best_score = 0, -1.0
+  best, best_score = 0, float("-inf")
   for i, cand in enumerate(tokens):
     total, mass = 0.0, 0.0
     for j in range(first_sample, len(candidates)):
@@ -526,6 +531,8 @@ def mbr_choose(
         cache[key] = rouge_f1_tokens(cand, tokens[j], utility)
       total, mass = total + w * cache[key], mass + w
     score = total / mass if mass else 0.0
+    if bonus is not None:
+      score += float(bonus[i])
     if score > best_score:
       best, best_score = i, score
   return best

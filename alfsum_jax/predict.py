@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import glob
 import json
 import os
@@ -238,6 +239,7 @@ def decode_sources(
   settings = settings or exp.decode
   evaluation.check_retrieval(exp, settings)
   fn = jax.jit(decoding.batch_decoder(exp.module, settings))
+  score = jax.jit(functools.partial(decoding.candidate_log_probs, exp.module))
   rows = spec.batch_size
   outputs = []
   starts = range(0, len(sources), rows)
@@ -251,8 +253,11 @@ def decode_sources(
     queries = None
     if texts is not None:
       queries = texts[start : start + rows] + [""] * (rows - len(chunk))
+    scorer = None
+    if settings.mbr_likelihood:
+      scorer = functools.partial(score, variables, batch)
     tokens, _ = evaluation.choose_candidates(
-      exp, np.asarray(fn(variables, batch)), settings, queries
+      exp, np.asarray(fn(variables, batch)), settings, queries, scorer=scorer
     )
     for row in tokens[: len(chunk)]:
       ends = np.flatnonzero(row == EOS_ID)

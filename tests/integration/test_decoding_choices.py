@@ -9,16 +9,29 @@ or decodes with minimum-Bayes-risk selection.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import json
 import os
 
 import jax
+import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
 
-from alfsum_jax import averaging, checkpointing, config_lib, experiment, retrieval, runner, train
+from alfsum_jax import (
+  averaging,
+  checkpointing,
+  config_lib,
+  decoding,
+  experiment,
+  predict,
+  retrieval,
+  runner,
+  train,
+)
+from alfsum_jax.contract import EOS_ID
 from alfsum_jax.data import pipeline
 
 
@@ -128,3 +141,74 @@ def test_truncation_is_counted_at_train_start_and_in_every_eval(trained):
     valid.target_truncated,
   )
   assert valid.examples == result["num_examples"]
+
+
+def test_candidate_log_probs_of_t5_equal_its_teacher_forced_log_softmax(trained):
+  """T5's cached decoder (its configured beam layout, and each other one) scores MBR's
+  candidates as the full teacher-forced forward pass does."""
+  config, workdir, _ = trained
+  exp, variables, _ = experiment.load_for_inference(config, workdir)
+  rng = np.random.default_rng(0)
+  vocab = exp.module.vocab_size
+  encoder = rng.integers(3, vocab, size=(2, 8)).astype(np.int32)
+  pool = rng.integers(3, vocab, size=(2, 4, 6)).astype(np.int32)
+  pool[:, 0, 2], pool[:, 0, 3:] = EOS_ID, 0  # 3 tokens, EOS last; candidate 1 never ends
+  pool[:, 3] = 0  # a filler
+  batch = {"encoder_input_tokens": jnp.asarray(encoder)}
+  want = np.zeros((2, 4))
+  for c in range(4):
+    shifted = np.concatenate([np.zeros((2, 1), np.int32), pool[:, c, :-1]], axis=1)
+    fed = dict(batch, decoder_input_tokens=jnp.asarray(shifted))
+    logp = np.asarray(jax.nn.log_softmax(exp.module.apply(variables, fed, deterministic=True), -1))
+    for b in range(2):
+      end = {0: 3, 1: 6, 2: 6, 3: 0}[c]
+      want[b, c] = logp[b, np.arange(end), pool[b, c, :end]].sum()
+  for layout in ("tiled", "shared", "addressed"):
+    module = exp.module.clone(config=dataclasses.replace(exp.module.config, beam_layout=layout))
+    got, length = decoding.candidate_log_probs(module, variables, batch, jnp.asarray(pool))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4, atol=1e-4, err_msg=layout)
+    np.testing.assert_array_equal(np.asarray(length)[0], [3, 6, 6, 0])
+
+
+def test_eval_with_the_model_judging_mbr_candidates_keeps_its_likeliest(trained):
+  """With a weight that drowns the utilities, MBR keeps the candidate the model finds likeliest
+  per token, so nothing it kept is less likely than the greedy output, which is a candidate."""
+  config, workdir, _ = trained
+  c = config.copy_and_resolve_references()
+  c.decode.update(dict(mbr_samples=4, mbr_likelihood=1e3, mbr_likelihood_alpha=1.0))
+  with contextlib.redirect_stdout(io.StringIO()):
+    result = runner.run_eval(c, workdir)
+  tag = "greedy_mbr4_eps0.02_lik1000_la1"
+  assert result["decode_tag"] == tag and result["mbr_likelihood"] == 1e3
+  with open(os.path.join(workdir, "eval", f"predictions_valid_seen_dedup_{tag}.jsonl")) as f:
+    rows = [json.loads(line) for line in f]
+  with contextlib.redirect_stdout(io.StringIO()):
+    greedy = runner.run_eval(config, workdir)
+  with open(
+    os.path.join(workdir, "eval", f"predictions_valid_seen_dedup_{greedy['decode_tag']}.jsonl")
+  ) as f:
+    greedy_rows = [json.loads(line) for line in f]
+  assert [r["example_id"] for r in greedy_rows] == [r["example_id"] for r in rows]
+  exp, variables, _ = experiment.load_for_inference(config, workdir)
+  per_token = [
+    [_per_token_log_prob(exp, variables, r["input"], t) for t in (r["prediction"], g["prediction"])]
+    for r, g in zip(rows, greedy_rows)
+  ]
+  per_token = np.asarray(per_token)
+  assert (per_token[:, 0] >= per_token[:, 1] - 1e-4).all()
+  # --mode=predict's path (decode_sources) judges the same way
+  inputs = [r["input"] for r in greedy_rows[:4]]
+  settings = exp.decode_settings(mbr_samples=4, mbr_likelihood=1e3, mbr_likelihood_alpha=1.0)
+  judged = predict.predict_texts(exp, variables, inputs, settings)
+  for source, text, g in zip(inputs, judged, greedy_rows):
+    got = _per_token_log_prob(exp, variables, source, text)
+    assert got >= _per_token_log_prob(exp, variables, source, g["prediction"]) - 1e-4
+
+
+def _per_token_log_prob(exp, variables, source_text, text):
+  ids = [*exp.target_tok.encode(text), EOS_ID]
+  source = predict.encode_sources(exp, [source_text])[0][0]
+  batch = {"encoder_input_tokens": jnp.asarray([source])}
+  pool = jnp.asarray([[ids]], jnp.int32)
+  logp, n = decoding.candidate_log_probs(exp.module, variables, batch, pool)
+  return float(np.asarray(logp)[0, 0] / np.asarray(n)[0, 0])

@@ -523,7 +523,7 @@ def test_decode_settings_from_config():
     max_len=20, beam_size=4, length_penalty=1.0, no_repeat_ngram=3, kernels="xla",
     mbr_samples=0, epsilon=0.02, temperature=1.0, mbr_utility="rougeL", retrieved=0,
     mbr_references="samples", mbr_sample_weight=0.5, retrieval="", retrieved_sharpness=0.0,
-    seed=0,
+    mbr_likelihood=0.0, mbr_likelihood_alpha=0.5, seed=0,
   )  # fmt: skip
   block.update(dict(mbr_samples=8, epsilon=0.05, seed=3))
   mbr = D.DecodeSettings.from_config(block, (16, 48), "xla")
@@ -721,3 +721,75 @@ def test_an_ensemble_of_one_model_twice_is_that_model_in_every_search(tiny_model
   np.testing.assert_array_equal(
     np.asarray(fn((variables, variables), batch)), np.asarray(fn(variables, batch))
   )
+
+
+def _teacher_forced_log_probs(module, variables, batch, candidates_BxCxT):
+  """Each candidate's summed log-probability by module.apply, one candidate at a time."""
+  batch_size, num, length = candidates_BxCxT.shape
+  out = np.zeros((batch_size, num))
+  for c in range(num):
+    targets = candidates_BxCxT[:, c]
+    fed = dict(
+      batch,
+      decoder_input_tokens=jnp.asarray(
+        np.concatenate([np.zeros((batch_size, 1), np.int32), targets[:, :-1]], axis=1)
+      ),
+    )
+    members = variables if isinstance(variables, tuple) else (variables,)
+    probs = np.mean([np.asarray(jax.nn.softmax(module.apply(v, fed), -1)) for v in members], 0)
+    for b in range(batch_size):
+      row = list(targets[b])
+      end = row.index(EOS) + 1 if EOS in row else (row.index(0) if 0 in row else length)
+      out[b, c] = np.log(probs[b, np.arange(end), targets[b, :end]]).sum()
+  return out
+
+
+def _pool(vocab_size, batch_size=6, num=5, length=8):
+  """Candidates per example: one ending early, one never ending, one all PAD, random others."""
+  rng = np.random.default_rng(4)
+  pool = rng.integers(2, vocab_size, size=(batch_size, num, length)).astype(np.int32)
+  pool[:, 0, 3], pool[:, 0, 4:] = EOS, 0  # 4 tokens, EOS last
+  pool[:, 2] = 0  # a filler: nothing to score
+  pool[:, 3, 5] = EOS  # EOS, then tokens after it that are not scored
+  return pool
+
+
+@pytest.mark.parametrize("layout", ["tiled", "shared"])
+def test_candidate_log_probs_equal_teacher_forced_sums(tiny_model, layout):
+  module, variables, batch = tiny_model
+  pool = _pool(module.vocab_size)
+  scorer = SharedTinyGRU() if layout == "shared" else module
+  fn = jax.jit(functools.partial(D.candidate_log_probs, scorer))
+  log_prob, length = (np.asarray(x) for x in fn(variables, batch, jnp.asarray(pool)))
+  np.testing.assert_allclose(
+    log_prob, _teacher_forced_log_probs(module, variables, batch, pool), rtol=1e-5, atol=1e-5
+  )
+  np.testing.assert_array_equal(length[0], [4, 8, 0, 6, 8])
+  assert (log_prob[:, 2] == 0).all() and (log_prob[:, [0, 1, 3, 4]] < 0).all()
+  # an ensemble: the log of its members' mean probability, token by token
+  second = _tiny_variables(module, batch, seed=3, eos_bias=0.0)
+  both, _ = fn((variables, second), batch, jnp.asarray(pool))
+  np.testing.assert_allclose(
+    np.asarray(both),
+    _teacher_forced_log_probs(module, (variables, second), batch, pool),
+    rtol=1e-5,
+    atol=1e-5,
+  )
+
+
+def test_likelihood_bonus_and_its_settings():
+  settings = D.DecodeSettings(max_len=8, mbr_samples=4, mbr_likelihood=0.5)
+  np.testing.assert_allclose(
+    D.likelihood_bonus([-4.0, -4.0, 0.0], [4, 16, 0], settings), [-1.0, -0.5, 0.0]
+  )
+  alpha = D.DecodeSettings(max_len=8, mbr_samples=4, mbr_likelihood=0.5, mbr_likelihood_alpha=1)
+  np.testing.assert_allclose(D.likelihood_bonus([-4.0], [4], alpha), [-0.5])
+  assert settings.tag == "greedy_mbr4_eps0.02_lik0.5" and alpha.tag.endswith("_lik0.5_la1")
+  with pytest.raises(ValueError, match="mbr_likelihood 0.5: expected 0, or a weight > 0 with"):
+    D.DecodeSettings(max_len=8, mbr_likelihood=0.5)
+  with pytest.raises(ValueError, match="mbr_likelihood -1.0"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, mbr_likelihood=-1.0)
+  with pytest.raises(ValueError, match="mbr_likelihood_alpha 3.0: expected a length exponent"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, mbr_likelihood=0.5, mbr_likelihood_alpha=3.0)
+  with pytest.raises(ValueError, match="mbr_likelihood_alpha 1.0: .* read only with"):
+    D.DecodeSettings(max_len=8, mbr_samples=4, mbr_likelihood_alpha=1.0)

@@ -444,6 +444,20 @@ def test_mbr_choose_by_hand():
     M.mbr_choose(cands, 5)
 
 
+def test_mbr_choose_adds_a_bonus_per_candidate_by_hand():
+  # 'a b c' expects 4/9 unigram F1 and 'a b d' 1/3 (test_mbr_choose_by_hand): a bonus .2
+  # higher on 'a b d' makes it 1/3 + .2 > 4/9 + 0; a smaller one (.1) does not
+  cands = ["a b c", "a b d", "a b e", "x y z"]
+  assert M.mbr_choose(cands, 3, "rouge1", bonus=[0.0, 0.2, 0.0, 0.0]) == 1
+  assert M.mbr_choose(cands, 3, "rouge1", bonus=[0.0, 0.1, 0.0, 0.0]) == 0
+  # log-probabilities are negative: scores below -1 are still compared, not left at index 0
+  assert M.mbr_choose(cands, 3, "rouge1", bonus=[-9.0, -2.0, -9.0, -9.0]) == 1
+  # an equal bonus everywhere changes nothing
+  assert M.mbr_choose(cands, 3, "rouge1", bonus=[-3.0] * 4) == M.mbr_choose(cands, 3, "rouge1")
+  with pytest.raises(ValueError, match="mbr bonus: expected 4 values, got 3"):
+    M.mbr_choose(cands, 3, bonus=[0.0] * 3)
+
+
 def test_mbr_choose_weighted_expectation_by_hand():
   # references 'a b', 'x y', 'x y' (the last 3). Equal weights: candidate 0 'a b' scores
   # (1 + 0 + 0) / 3, candidate 1 'x y' (not a reference itself) (0 + 1 + 1) / 3 = 2/3.

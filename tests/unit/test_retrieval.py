@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import collections
+import functools
 import types
 
 import ml_collections
@@ -319,7 +320,9 @@ def test_mbr_weighs_retrieved_references_by_sharpness_and_retrieves_as_told(monk
   seen = []
   choose = metrics_lib.mbr_choose
   monkeypatch.setattr(
-    metrics_lib, "mbr_choose", lambda t, n, u, w: seen.append((list(t), n, w)) or choose(t, n, u, w)
+    metrics_lib,
+    "mbr_choose",
+    lambda t, n, u, w, bonus=None: seen.append((list(t), n, w)) or choose(t, n, u, w, bonus),
   )
 
   def settings(**kw):
@@ -348,6 +351,43 @@ def test_mbr_weighs_retrieved_references_by_sharpness_and_retrieves_as_told(monk
   assert settings(retrieved_sharpness=4.0, retrieval="steps_idf").tag.endswith(
     "_ret2_vsboth_sw0.2_bysteps_idf_sh4"
   )
+
+
+def test_mbr_likelihood_lets_the_model_judge_its_own_and_the_retrieved_candidates(monkeypatch):
+  exp = _fake(monkeypatch, [TABLE, DESK])
+  seen = []
+
+  def scorer(pool_BxCxT, favourite):
+    """log p 0 for the favourite candidate, -10 per token for any other."""
+    seen.append(pool_BxCxT)
+    texts = [exp.target_tok.decode(c) for c in pool_BxCxT[0]]
+    lengths = (pool_BxCxT != 0).sum(-1)
+    return np.where([[t == favourite for t in texts]], 0.0, -10.0 * lengths), lengths
+
+  def settings(lam):
+    return decoding.DecodeSettings(
+      max_len=10, mbr_samples=3, retrieved=1, mbr_references="retrieved", mbr_likelihood=lam
+    )
+
+  query = ["GotoLocation table, PutObject knife table"]
+  tokens = _candidates(exp.target_tok, [SAMPLES[0], *SAMPLES], 10)
+  # without the model's judgement the first of t0's annotations wins (the test above)
+  assert _choose(exp, settings(0.0)) == ("put a knife on a table", "retrieved")
+  # the model finds the third sample far likelier than anything else: with weight 1 it is kept
+  third = functools.partial(scorer, favourite="put the knife in the bed")
+  out, origins = evaluation.choose_candidates(exp, tokens, settings(1.0), query, scorer=third)
+  assert (exp.target_tok.decode(out[0]), origins) == ("put the knife in the bed", ["sample"])
+  # the scorer saw each distinct candidate once (the output and the first two samples are one
+  # text): 4, padded to 16 with PAD, cut to 8 tokens (the longest has 7 with its EOS)
+  (pool,) = seen
+  assert pool.shape == (1, 16, 8) and (pool[0, 4:] == 0).all() and (pool[0, :4] != 0).any(-1).all()
+  texts = [exp.target_tok.decode(c) for c in pool[0, :4]]
+  assert texts == [SAMPLES[0], SAMPLES[2], "put a knife on a table", "place the knife on a table"]
+  # a weight small against the utilities' differences leaves the choice to them
+  out, _ = evaluation.choose_candidates(exp, tokens, settings(1e-4), query, scorer=third)
+  assert exp.target_tok.decode(out[0]) == "put a knife on a table"
+  with pytest.raises(ValueError, match="mbr_likelihood 1.0: the candidates need the model's"):
+    evaluation.choose_candidates(exp, tokens, settings(1.0), query)
 
 
 def index_targets():
