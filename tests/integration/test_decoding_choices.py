@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -190,25 +191,29 @@ def test_eval_with_the_model_judging_mbr_candidates_keeps_its_likeliest(trained)
     greedy_rows = [json.loads(line) for line in f]
   assert [r["example_id"] for r in greedy_rows] == [r["example_id"] for r in rows]
   exp, variables, _ = experiment.load_for_inference(config, workdir)
-  per_token = [
-    [_per_token_log_prob(exp, variables, r["input"], t) for t in (r["prediction"], g["prediction"])]
-    for r, g in zip(rows, greedy_rows)
-  ]
-  per_token = np.asarray(per_token)
+  pairs = [(r["prediction"], g["prediction"]) for r, g in zip(rows, greedy_rows)]
+  per_token = _per_token_log_probs(exp, variables, [r["input"] for r in rows], pairs)
   assert (per_token[:, 0] >= per_token[:, 1] - 1e-4).all()
   # --mode=predict's path (decode_sources) judges the same way
   inputs = [r["input"] for r in greedy_rows[:4]]
   settings = exp.decode_settings(mbr_samples=4, mbr_likelihood=1e3, mbr_likelihood_alpha=1.0)
   judged = predict.predict_texts(exp, variables, inputs, settings)
-  for source, text, g in zip(inputs, judged, greedy_rows):
-    got = _per_token_log_prob(exp, variables, source, text)
-    assert got >= _per_token_log_prob(exp, variables, source, g["prediction"]) - 1e-4
+  pairs = [(text, g["prediction"]) for text, g in zip(judged, greedy_rows)]
+  per_token = _per_token_log_probs(exp, variables, inputs, pairs)
+  assert (per_token[:, 0] >= per_token[:, 1] - 1e-4).all()
 
 
-def _per_token_log_prob(exp, variables, source_text, text):
-  ids = [*exp.target_tok.encode(text), EOS_ID]
-  source = predict.encode_sources(exp, [source_text])[0][0]
-  batch = {"encoder_input_tokens": jnp.asarray([source])}
-  pool = jnp.asarray([[ids]], jnp.int32)
-  logp, n = decoding.candidate_log_probs(exp.module, variables, batch, pool)
-  return float(np.asarray(logp)[0, 0] / np.asarray(n)[0, 0])
+def _per_token_log_probs(exp, variables, source_texts, candidates):
+  """[B, C] log p / tokens of each source's candidate texts, in one scorer call."""
+  sources = [ids for ids, _ in predict.encode_sources(exp, source_texts)]
+  ids = [[[*exp.target_tok.encode(t), EOS_ID] for t in texts] for texts in candidates]
+  encoder = np.zeros((len(sources), max(map(len, sources))), np.int32)
+  for b, source in enumerate(sources):
+    encoder[b, : len(source)] = source
+  pool = np.zeros((len(ids), len(ids[0]), max(len(x) for row in ids for x in row)), np.int32)
+  for b, row in enumerate(ids):
+    for c, x in enumerate(row):
+      pool[b, c, : len(x)] = x
+  score = jax.jit(functools.partial(decoding.candidate_log_probs, exp.module))
+  logp, n = score(variables, {"encoder_input_tokens": jnp.asarray(encoder)}, jnp.asarray(pool))
+  return np.asarray(logp) / np.asarray(n)
