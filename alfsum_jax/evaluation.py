@@ -50,15 +50,13 @@ class Evaluator:
       sharding.under_mesh(steps.make_eval_step(exp.module), exp.mesh), out_shardings=repl
     )
     self._decoders: dict[decoding.DecodeSettings, object] = {}
-    self._scorer = None
     self._replicated = repl
+    score = functools.partial(decoding.candidate_log_probs, exp.module)
+    self._scorer = jax.jit(sharding.under_mesh(score, exp.mesh), out_shardings=repl)
 
   def scorer(self, variables, gbatch) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
     """``fn(pool_BxCxT)``: :func:`decoding.candidate_log_probs` of ``gbatch``'s rows (every
     process holds the whole pool: it goes in replicated)."""
-    if self._scorer is None:
-      fn = functools.partial(decoding.candidate_log_probs, self.exp.module)
-      self._scorer = jax.jit(sharding.under_mesh(fn, self.exp.mesh), out_shardings=self._replicated)
 
     def score(pool_BxCxT: np.ndarray):
       pool = jax.make_array_from_callback(
@@ -394,17 +392,23 @@ def _likelihood_bonus(scorer, pools: list[list[np.ndarray]], settings) -> list[n
   last token, the pools padded with all-PAD candidates, which are never read."""
   distinct, where = [], []  # per row: its distinct candidates; each candidate's index among them
   for pool in pools:
-    seen: dict[bytes, int] = {}
+    index: dict[bytes, int] = {}
+    row, at = [], []
     for candidate in pool:
-      seen.setdefault(candidate.tobytes(), len(seen))
-    where.append([seen[c.tobytes()] for c in pool])
-    distinct.append([pool[where[-1].index(i)] for i in range(len(seen))])
-  used = max(int(np.flatnonzero(c != PAD_ID).max(initial=-1)) + 1 for row in distinct for c in row)
-  length = min(-(-max(used, 1) // _LENGTH_QUANTUM) * _LENGTH_QUANTUM, pools[0][0].shape[-1])
+      key = candidate.tobytes()
+      if key not in index:
+        index[key] = len(row)
+        row.append(candidate)
+      at.append(index[key])
+    distinct.append(row)
+    where.append(at)
   num = -(-max(len(row) for row in distinct) // _POOL_QUANTUM) * _POOL_QUANTUM
-  padded = np.full((len(pools), num, length), PAD_ID, pools[0][0].dtype)
+  padded = np.full((len(pools), num, pools[0][0].shape[-1]), PAD_ID, pools[0][0].dtype)
   for b, row in enumerate(distinct):
-    padded[b, : len(row)] = np.stack(row)[:, :length]
+    padded[b, : len(row)] = np.stack(row)
+  used = np.flatnonzero((padded != PAD_ID).any(axis=(0, 1)))  # the columns any candidate fills
+  length = -(-(int(used[-1]) + 1 if used.size else 1) // _LENGTH_QUANTUM) * _LENGTH_QUANTUM
+  padded = padded[..., : min(length, padded.shape[-1])]
   log_prob, counted = (np.asarray(x) for x in scorer(padded))
   bonus = decoding.likelihood_bonus(log_prob, counted, settings)
   return [bonus[b, where[b]] for b in range(len(pools))]
