@@ -223,6 +223,9 @@ def base_config() -> ml_collections.ConfigDict:
   c.eval_dedup = True
   c.eval_task = ""  # a QA / joint run (configs/qa.py): 'qa' or 'summarize' ('' = its own task)
   c.eval_row = ""  # a multi-task run (configs/multitask.py): the row --mode=eval scores
+  # MBR decoding: also write eval/pools_*.json, every candidate MBR chose from with the model's
+  # log-probability of it, for python -m alfsum_jax.mbr_tune to choose again under other settings
+  c.eval_save_pools = False
   c.predict_input = ""
   c.predict_output = ""  # several inputs: the JSONL to write ('' = workdir/predict/...)
   c.question = ""  # a QA / joint run (configs/qa.py): the question asked of predict_input

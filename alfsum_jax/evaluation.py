@@ -82,13 +82,17 @@ class Evaluator:
     decode: decoding.DecodeSettings | None = None,
     task: str | None = None,
     row: str | None = None,
+    keep_pools: bool = False,
   ) -> tuple[dict, list[dict]]:
     """``(metrics, rows)``: rows hold id, input, reference and prediction per example.
 
     ``variables``: ``{'params': ..., **model_state}`` (``TrainState.variables``);
     ``decode``: the experiment's settings unless given; ``task``: another task of the
     experiment's data (a joint model on ``summarize`` or ``qa``; ``data.qa_shards``);
-    ``row``: the one row of a multi-task model to score (``data.mixture``).
+    ``row``: the one row of a multi-task model to score (``data.mixture``); ``keep_pools``
+    (MBR decoding): each row also holds ``mbr_pool``, the :func:`mbr_pools` record MBR chose
+    from, with the model's log-probability of every candidate, and ``references``, every
+    annotation of its trajectory (:func:`write_mbr_pools`).
     """
     exp = self.exp
     spec = dataclasses.replace(exp.spec, task=task) if task else exp.spec
@@ -114,6 +118,13 @@ class Evaluator:
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
     origins: dict[int, str] = {}  # which MBR candidate each example kept
+    records_of: dict[int, dict] = {}  # with keep_pools: what MBR chose from
+    keep_pools = bool(keep_pools and settings.mbr_samples)
+    if keep_pools and spec.task == stepwise.STEPWISE:
+      raise ValueError(
+        f"eval {split}: MBR pools are kept per decoded example, and a step-wise run's rows are "
+        f"its steps joined: keep_pools needs a run that decodes one text per annotation"
+      )
     check_retrieval(exp, settings, spec)
     decoder = self.decoder(settings)
     batches = -(-len(chosen) // exp.spec.batch_size)
@@ -133,8 +144,18 @@ class Evaluator:
         sources = [
           retrieval_query(spec, records[position[i]]) if i >= 0 else "" for i in example_index
         ]
-      scorer = self.scorer(variables, gbatch) if settings.mbr_likelihood else None
-      tokens, kept = choose_candidates(exp, tokens, settings, sources, spec, scorer)
+      wants_scores = settings.mbr_likelihood or keep_pools
+      scorer = self.scorer(variables, gbatch) if wants_scores else None
+      if keep_pools:
+        pools = mbr_pools(exp, tokens, settings, sources, spec, scorer)
+        picks = [mbr_pick(record, settings) for _, record in pools]
+        tokens = np.stack([pool[pick] for (pool, _), pick in zip(pools, picks)])
+        kept = [record["origins"][pick] for (_, record), pick in zip(pools, picks)]
+        for (_, record), index in zip(pools, example_index):
+          if index >= 0:
+            records_of[int(index)] = record
+      else:
+        tokens, kept = choose_candidates(exp, tokens, settings, sources, spec, scorer)
       for row, index, origin in zip(tokens, example_index, kept):
         if index >= 0:
           predicted[int(index)] = row
@@ -167,6 +188,9 @@ class Evaluator:
       references = references_by_trajectory(list(one_each), "instructions")
     else:
       references = references_by_trajectory(records, exp.spec.target_view)
+    if keep_pools:
+      for r, index in zip(rows, chosen):
+        r.update(mbr_pool=records_of[index], references=references[r["task"]])
     seconds = time.perf_counter() - start
     if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
       print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "
@@ -299,27 +323,43 @@ def choose_candidates(
 
   Plain decoding's tokens_BxT are kept as they are (``output``). MBR's
   tokens_BxCxT (the usual output, then the samples) -> the candidate with the
-  highest expected utility against the samples: ``output``, ``sample`` or, with
-  ``settings.retrieved = K``, ``retrieved``: one of the train annotations of the
-  K trajectories nearest to the row's input text (``sources``, one per row; the
-  views of ``spec``, the experiment's unless given: :func:`retrieval_views`),
-  encoded with the target tokenizer. A retrieved text longer than the decode
-  length is not a candidate (the model could not have written it either).
-  ``settings.mbr_references`` says what the expectation is taken over: the
-  model's ``samples``, the ``retrieved`` annotations (people's phrasings of
-  similar plans) or ``both`` (``settings.mbr_sample_weight`` of the expectation
-  over the samples, the rest over the annotations); without retrieved texts,
-  the samples. The neighbours are found by ``settings.retrieval`` (or the spec's
-  ``retrieval``); ``settings.retrieved_sharpness`` p > 0 weighs each annotation
-  in the expectation by its trajectory's overlap with the input to the power p
-  (:meth:`retrieval.TrainIndex.weighted_targets`), so the nearest neighbours'
-  phrasings count more. ``settings.mbr_likelihood`` > 0 needs ``scorer``:
-  ``scorer(pool_BxCxT) -> (log_prob_BxC, length_BxC)`` of every row's candidates
-  (:func:`decoding.candidate_log_probs` on this batch); each candidate's expected
-  utility then gains :func:`decoding.likelihood_bonus` of it.
+  highest expected utility (:func:`mbr_pick` of each row's :func:`mbr_pools`
+  record): ``output``, ``sample`` or, with ``settings.retrieved = K``,
+  ``retrieved``: one of the train annotations of the K trajectories nearest to
+  the row's input text. ``settings.mbr_likelihood`` > 0 needs ``scorer``
+  (:func:`mbr_pools`).
   """
   if tokens.ndim == 2:
     return tokens, ["output"] * len(tokens)
+  pools = mbr_pools(exp, tokens, settings, sources, spec, scorer)
+  picks = [mbr_pick(record, settings) for _, record in pools]
+  chosen = np.stack([pool[pick] for (pool, _), pick in zip(pools, picks)])
+  return chosen, [record["origins"][pick] for (_, record), pick in zip(pools, picks)]
+
+
+def mbr_pools(
+  exp: Experiment,
+  tokens: np.ndarray,
+  settings,
+  sources: Sequence[str] | None = None,
+  spec=None,
+  scorer: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+) -> list[tuple[list[np.ndarray], dict]]:
+  """Per row of MBR's tokens_BxCxT: ``(candidate tokens, record)``, both in the order output,
+  samples, retrieved annotations.
+
+  The record (plain JSON) holds what :func:`mbr_pick` chooses from: each candidate's ``texts``
+  and ``origins``; for a retrieved one, the ``overlap`` with the input of the nearest of the
+  ``settings.retrieved = K`` train trajectories that holds it and that trajectory's ``rank``
+  (0 = nearest; the views of ``spec``, the experiment's unless given, found by
+  ``settings.retrieval`` or the spec's ``retrieval``: :func:`retrieval_views`), encoded with
+  the target tokenizer; a retrieved text longer than the decode length is not a candidate
+  (the model could not have written it either). With ``scorer``
+  (``scorer(pool_BxCxT) -> (log_prob_BxC, length_BxC)``, :func:`decoding.candidate_log_probs`
+  on this batch), also each candidate's ``log_prob`` and ``length``, which
+  ``settings.mbr_likelihood`` > 0 needs; a saved record lets another setting choose again
+  without decoding (``python -m alfsum_jax.mbr_tune``).
+  """
   index = None
   if settings.retrieved:
     if sources is None or len(sources) != len(tokens):
@@ -337,48 +377,78 @@ def choose_candidates(
       f"log-probabilities (a scorer), and none was given"
     )
   length = tokens.shape[-1]
-  rows = []  # per row: (pool, texts, names, references, weights)
+  pools = []
   for b, candidates in enumerate(tokens):
-    texts = [exp.target_tok.decode(c) for c in candidates]
-    extra, extra_weights = [], []
+    pool = list(candidates)
+    origins = ["output"] + ["sample"] * (len(pool) - 1)
+    overlap, rank = [0.0] * len(pool), [-1] * len(pool)
     if index is not None and sources[b]:
-      found = index.weighted_targets(sources[b], settings.retrieved, settings.retrieved_sharpness)
-      for target, weight in found.items():
+      for target, (score, at) in index.nearest_targets(sources[b], settings.retrieved).items():
         ids = [*exp.target_tok.encode(target), EOS_ID]
         if len(ids) <= length:
-          extra.append(np.pad(np.asarray(ids, candidates.dtype), (0, length - len(ids))))
-          extra_weights.append(weight)
-    alike = not settings.retrieved_sharpness or not sum(extra_weights)  # (none overlaps at all)
-    extra_texts = [exp.target_tok.decode(e) for e in extra]
-    samples, sample_texts = list(candidates[1:]), texts[1:]
-    # the pseudo-references come last (metrics.mbr_choose); ties go to the model's own output
-    if settings.mbr_references == "samples" or not extra:
-      pool, texts = [candidates[0], *extra, *samples], [texts[0], *extra_texts, *sample_texts]
-      names = ["output"] + ["retrieved"] * len(extra) + ["sample"] * len(samples)
-      references, weights = len(samples), None
-    else:
-      pool, texts = [candidates[0], *samples, *extra], [texts[0], *sample_texts, *extra_texts]
-      names = ["output"] + ["sample"] * len(samples) + ["retrieved"] * len(extra)
-      total = sum(extra_weights)
-      references = len(extra)
-      weights = None if alike else [w / total for w in extra_weights]
-      if settings.mbr_references == "both":  # mbr_sample_weight of the expectation on the samples
-        share = settings.mbr_sample_weight
-        references += len(samples)
-        ours = (
-          [(1 - share) / len(extra)] * len(extra) if alike else [(1 - share) * w for w in weights]
-        )
-        weights = [share / len(samples)] * len(samples) + ours
-    rows.append((pool, texts, names, references, weights))
-  bonus = [None] * len(rows)
+          pool.append(np.pad(np.asarray(ids, candidates.dtype), (0, length - len(ids))))
+          origins.append("retrieved")
+          overlap.append(score)
+          rank.append(at)
+    texts = [exp.target_tok.decode(c) for c in pool]
+    record = dict(texts=texts, origins=origins, overlap=overlap, rank=rank)
+    pools.append((pool, record))
+  if scorer is not None:
+    for (_, record), (log_prob, counted) in zip(
+      pools, _candidate_log_probs(scorer, [pool for pool, _ in pools])
+    ):
+      record.update(log_prob=[float(x) for x in log_prob], length=[int(x) for x in counted])
+  return pools
+
+
+def mbr_pick(record: dict, settings, cache: dict | None = None) -> int:
+  """The index in ``record`` (:func:`mbr_pools`) of the candidate MBR keeps under ``settings``.
+
+  The candidates are the output, the first ``settings.mbr_samples`` samples and the retrieved
+  annotations of trajectories ranked below ``settings.retrieved``. ``settings.mbr_references``
+  says what the expected utility is taken over: the model's ``samples``, the ``retrieved``
+  annotations (people's phrasings of similar plans) or ``both`` (``settings.mbr_sample_weight``
+  of the expectation over the samples, the rest over the annotations); without retrieved
+  texts, the samples. ``settings.retrieved_sharpness`` p > 0 weighs each annotation by its
+  trajectory's overlap to the power p, so the nearest neighbours' phrasings count more;
+  ``settings.mbr_likelihood`` adds :func:`decoding.likelihood_bonus` of each candidate's
+  ``log_prob`` to its expected utility. Ties go to the model's own output. ``cache``: kept
+  across calls on one record (:func:`metrics.mbr_choose`).
+  """
+  origins, texts = record["origins"], record["texts"]
+  samples = [i for i, o in enumerate(origins) if o == "sample"][: settings.mbr_samples]
+  extra = [
+    i for i, o in enumerate(origins) if o == "retrieved" and record["rank"][i] < settings.retrieved
+  ]
+  power = settings.retrieved_sharpness
+  extra_weights = [record["overlap"][i] ** power if power else 1.0 for i in extra]
+  alike = not power or not sum(extra_weights)  # (none overlaps at all)
+  # the pseudo-references come last (metrics.mbr_choose); ties go to the model's own output
+  if settings.mbr_references == "samples" or not extra:
+    order, references, weights = [0, *extra, *samples], len(samples), None
+  else:
+    order, references = [0, *samples, *extra], len(extra)
+    total = sum(extra_weights)
+    weights = None if alike else [w / total for w in extra_weights]
+    if settings.mbr_references == "both":  # mbr_sample_weight of the expectation on the samples
+      share = settings.mbr_sample_weight
+      references += len(samples)
+      ours = (
+        [(1 - share) / len(extra)] * len(extra) if alike else [(1 - share) * w for w in weights]
+      )
+      weights = [share / len(samples)] * len(samples) + ours
+  bonus = None
   if settings.mbr_likelihood:
-    bonus = _likelihood_bonus(scorer, [pool for pool, *_ in rows], settings)
-  chosen, origins = [], []
-  for (pool, texts, names, references, weights), extra_score in zip(rows, bonus):
-    pick = metrics.mbr_choose(texts, references, settings.mbr_utility, weights, extra_score)
-    chosen.append(pool[pick])
-    origins.append(names[pick])
-  return np.stack(chosen), origins
+    if "log_prob" not in record:
+      raise ValueError(
+        f"decode.mbr_likelihood {settings.mbr_likelihood}: this MBR pool holds no "
+        f"log-probabilities of its candidates (it was made without the model's scorer)"
+      )
+    log_prob = np.asarray(record["log_prob"], np.float64)[order]
+    bonus = decoding.likelihood_bonus(log_prob, np.asarray(record["length"])[order], settings)
+  candidates = [texts[i] for i in order]
+  pick = metrics.mbr_choose(candidates, references, settings.mbr_utility, weights, bonus, cache)
+  return order[pick]
 
 
 # Candidate counts and lengths are padded to multiples of these, so the scorer compiles for a
@@ -386,10 +456,12 @@ def choose_candidates(
 _POOL_QUANTUM, _LENGTH_QUANTUM = 16, 8
 
 
-def _likelihood_bonus(scorer, pools: list[list[np.ndarray]], settings) -> list[np.ndarray]:
-  """Each row's candidates' :func:`decoding.likelihood_bonus`, from one scorer call over all
-  rows: each distinct candidate of a row once (samples repeat), cut after the longest one's
-  last token, the pools padded with all-PAD candidates, which are never read."""
+def _candidate_log_probs(
+  scorer, pools: list[list[np.ndarray]]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+  """Each row's candidates' ``(log_prob, length)``, from one scorer call over all rows: each
+  distinct candidate of a row once (samples repeat), cut after the longest one's last token,
+  the pools padded with all-PAD candidates, which are never read."""
   distinct, where = [], []  # per row: its distinct candidates; each candidate's index among them
   for pool in pools:
     index: dict[bytes, int] = {}
@@ -410,8 +482,7 @@ def _likelihood_bonus(scorer, pools: list[list[np.ndarray]], settings) -> list[n
   length = -(-(int(used[-1]) + 1 if used.size else 1) // _LENGTH_QUANTUM) * _LENGTH_QUANTUM
   padded = padded[..., : min(length, padded.shape[-1])]
   log_prob, counted = (np.asarray(x) for x in scorer(padded))
-  bonus = decoding.likelihood_bonus(log_prob, counted, settings)
-  return [bonus[b, where[b]] for b in range(len(pools))]
+  return [(log_prob[b, where[b]], counted[b, where[b]]) for b in range(len(pools))]
 
 
 def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) -> tuple[str, str]:
@@ -424,6 +495,64 @@ def write_eval_outputs(out_dir: str, name: str, result: dict, rows: list[dict]) 
     for row in rows:
       f.write(json.dumps(row) + "\n")
   return metrics_path, preds_path
+
+
+POOLS_FORMAT = "alfsum_jax/mbr_pools/1"
+
+
+def split_pools(rows: list[dict]) -> tuple[list[dict], list[dict]]:
+  """``evaluate(..., keep_pools=True)``'s rows -> (the rows as without it, the pool rows)."""
+  plain = [{k: v for k, v in r.items() if k not in ("mbr_pool", "references")} for r in rows]
+  pooled = [
+    {k: r[k] for k in ("example_id", "task", "repeat_idx", "reference", "prediction", "mbr_kept")}
+    | {"references": r["references"], "pool": r["mbr_pool"]}
+    for r in rows
+  ]
+  return plain, pooled
+
+
+def write_mbr_pools(path: str, settings, split: str, dedup: bool, pool_rows: list[dict]) -> str:
+  """The candidates MBR chose from, per example, as one JSON file (``python -m
+  alfsum_jax.mbr_tune`` chooses again from it under other settings)."""
+  payload = dict(
+    format=POOLS_FORMAT, decode=settings.as_dict(), split=split, dedup=bool(dedup), rows=pool_rows
+  )
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(payload, f)
+  return path
+
+
+def read_mbr_pools(path: str) -> dict:
+  """A :func:`write_mbr_pools` file, checked: names the file and the field that is wrong."""
+  with open(path) as f:
+    try:
+      payload = json.load(f)
+    except json.JSONDecodeError as e:
+      raise ValueError(f"{path}: not a JSON file of MBR pools ({e})") from None
+  if not isinstance(payload, dict) or payload.get("format") != POOLS_FORMAT:
+    got = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+    raise ValueError(f"{path}: field 'format': expected {POOLS_FORMAT!r}, got {got!r}")
+  for field, kind in (("decode", dict), ("rows", list), ("split", str)):
+    if not isinstance(payload.get(field), kind):
+      raise ValueError(f"{path}: field {field!r}: expected a {kind.__name__}")
+  need = ("texts", "origins", "overlap", "rank")
+  for n, row in enumerate(payload["rows"]):
+    pool = row.get("pool") if isinstance(row, dict) else None
+    if not isinstance(pool, dict) or any(not isinstance(pool.get(k), list) for k in need):
+      raise ValueError(f"{path}: rows[{n}].pool: expected lists {list(need)}")
+    sizes = {k: len(pool[k]) for k in (*need, "log_prob", "length") if k in pool}
+    if len(set(sizes.values())) != 1 or not pool["texts"] or pool["origins"][0] != "output":
+      raise ValueError(
+        f"{path}: rows[{n}].pool: expected one entry per candidate in each list, the model's "
+        f"output first (got lengths {sizes})"
+      )
+    for field in ("task", "reference", "prediction"):
+      if not isinstance(row.get(field), str):
+        raise ValueError(f"{path}: rows[{n}].{field}: expected a string")
+    if not isinstance(row.get("references"), list) or not row["references"]:
+      raise ValueError(f"{path}: rows[{n}].references: expected the trajectory's annotations")
+  return payload
 
 
 def format_brief(result: dict) -> str:

@@ -496,6 +496,7 @@ def mbr_choose(
   utility: str = "rougeL",
   weights: Sequence[float] | None = None,
   bonus: Sequence[float] | None = None,
+  cache: dict | None = None,
 ) -> int:
   """Index of the candidate with the highest expected ``utility`` against the samples.
 
@@ -506,7 +507,9 @@ def mbr_choose(
   ``weights`` (one per sample, >= 0; default equal): a weighted expectation, the
   left-out sample's weight taken out of the normaliser. ``bonus`` (one per
   candidate; default none): added to each candidate's expected utility, e.g. the
-  model's length-normalised log-probability of it (``decode.mbr_likelihood``).
+  model's length-normalised log-probability of it (``decode.mbr_likelihood``). ``cache``: a
+  dict kept across calls on the same texts (their tokens and utilities, computed once; the
+  choice is the same with it or without).
   """
   if not 1 <= num_samples <= len(candidates):
     raise ValueError(f"{num_samples} samples among {len(candidates)} candidates")
@@ -516,9 +519,13 @@ def mbr_choose(
     weights = [1.0] * num_samples
   if len(weights) != num_samples or min(weights) < 0:
     raise ValueError(f"mbr weights: expected {num_samples} weights >= 0, got {list(weights)}")
-  tokens = [tuple(_ROUGE_TOKENIZER.tokenize(c)) for c in candidates]
+  cache = {} if cache is None else cache
+  tokens = []
+  for c in candidates:
+    if c not in cache:
+      cache[c] = tuple(_ROUGE_TOKENIZER.tokenize(c))
+    tokens.append(cache[c])
   first_sample = len(candidates) - num_samples
-  cache: dict[tuple[tuple[str, ...], tuple[str, ...]], float] = {}  # F1 is symmetric
   best, best_score = 0, float("-inf")
   for i, cand in enumerate(tokens):
     total, mass = 0.0, 0.0
@@ -526,8 +533,8 @@ def mbr_choose(
       w = weights[j - first_sample]
       if j == i or not w:
         continue
-      key = (cand, tokens[j]) if cand <= tokens[j] else (tokens[j], cand)
-      if key not in cache:
+      key = (utility, cand, tokens[j]) if cand <= tokens[j] else (utility, tokens[j], cand)
+      if key not in cache:  # F1 is symmetric
         cache[key] = rouge_f1_tokens(cand, tokens[j], utility)
       total, mass = total + w * cache[key], mass + w
     score = total / mass if mass else 0.0

@@ -112,11 +112,19 @@ class TrainIndex:
     count more than the 10th's)."""
     if sharpness < 0:
       raise ValueError(f"retrieval index {self.name}: sharpness must be >= 0, got {sharpness}")
-    weights: dict[str, float] = {}
-    for traj, score in self.neighbours(text, k):
+    return {
+      target: score**sharpness if sharpness else 1.0
+      for target, (score, _) in self.nearest_targets(text, k).items()
+    }
+
+  def nearest_targets(self, text: str, k: int) -> dict[str, tuple[float, int]]:
+    """:meth:`targets` -> ``(overlap, rank)`` of the nearest trajectory holding the target
+    (rank 0: the nearest); the targets of the ``j < k`` nearest are this dict's first ones."""
+    found: dict[str, tuple[float, int]] = {}
+    for rank, (traj, score) in enumerate(self.neighbours(text, k)):
       for target in traj.targets:
-        weights.setdefault(target, score**sharpness if sharpness else 1.0)
-    return weights
+        found.setdefault(target, (score, rank))
+    return found
 
 
 @functools.lru_cache(maxsize=4)

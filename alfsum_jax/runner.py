@@ -65,9 +65,18 @@ def run_eval(
   variables = experiment.load_ensemble(config, exp, variables, workdir)
   task = config.get("eval_task", "") or None  # a joint run: summarize or qa (configs/qa.py)
   row = config.get("eval_row", "") or None  # a multi-task run: the row (configs/multitask.py)
+  keep_pools = bool(config.get("eval_save_pools", False))
+  if keep_pools and not exp.decode.mbr_samples:
+    raise ValueError(
+      "config.eval_save_pools: MBR pools are what MBR decoding chooses from: set "
+      "decode.mbr_samples > 0 (got 0)"
+    )
   result, rows = evaluation.Evaluator(exp).evaluate(
-    variables, split, dedup=dedup, task=task, row=row
+    variables, split, dedup=dedup, task=task, row=row, keep_pools=keep_pools
   )
+  pool_rows = []
+  if keep_pools:
+    rows, pool_rows = evaluation.split_pools(rows)
   result["checkpoint_step"] = step
   averaged = config.get("average_checkpoints", 0)
   result["average_checkpoints"] = max(averaged, 1)
@@ -81,6 +90,10 @@ def run_eval(
     paths = evaluation.write_eval_outputs(
       os.path.join(workdir, "eval"), f"{name}_{tag}", result, rows
     )
+    if pool_rows:
+      pools = os.path.join(workdir, "eval", f"pools_{name}_{tag}.json")
+      evaluation.write_mbr_pools(pools, exp.decode, split, dedup, pool_rows)
+      print(f"wrote {pools} (python -m alfsum_jax.mbr_tune {pools} chooses again from it)")
     report = write_report(exp, result, rows, split, os.path.join(workdir, "eval"), name)
     print(metrics.protocol_table(result, name=name))
     if "qa/em" in result:

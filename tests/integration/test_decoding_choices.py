@@ -26,7 +26,9 @@ from alfsum_jax import (
   checkpointing,
   config_lib,
   decoding,
+  evaluation,
   experiment,
+  mbr_tune,
   predict,
   retrieval,
   runner,
@@ -217,3 +219,61 @@ def _per_token_log_probs(exp, variables, source_texts, candidates):
   score = jax.jit(functools.partial(decoding.candidate_log_probs, exp.module))
   logp, n = score(variables, {"encoder_input_tokens": jnp.asarray(encoder)}, jnp.asarray(pool))
   return np.asarray(logp) / np.asarray(n)
+
+
+def test_saved_mbr_pools_choose_again_as_an_eval_with_those_settings_would(trained, tmp_path):
+  """An eval's saved pools, chosen from again under other settings by mbr_tune, give the
+  predictions an eval with those settings makes (the same samples: the same seed), and its own
+  settings give its own predictions."""
+  config, workdir, _ = trained
+  base = dict(
+    mbr_samples=4, retrieved=3, mbr_references="both", mbr_sample_weight=0.3,
+    retrieved_sharpness=2.0,
+  )  # fmt: skip
+
+  def eval_with(save=False, **changes):
+    c = config.copy_and_resolve_references()
+    c.decode.update({**base, **changes})
+    c.eval_save_pools = save
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+      result = runner.run_eval(c, workdir)
+    path = os.path.join(
+      workdir, "eval", f"predictions_valid_seen_dedup_{result['decode_tag']}.jsonl"
+    )
+    with open(path) as f:
+      return result, [json.loads(line) for line in f], out.getvalue()
+
+  result, rows, printed = eval_with(save=True)
+  pools = os.path.join(workdir, "eval", f"pools_valid_seen_dedup_{result['decode_tag']}.json")
+  assert f"wrote {pools}" in printed
+  payload = evaluation.read_mbr_pools(pools)
+  assert len(payload["rows"]) == len(rows) == result["num_examples"]
+  assert "mbr_pool" not in rows[0]  # the predictions file is as without the pools
+  pool = payload["rows"][0]["pool"]
+  assert pool["origins"][:5] == ["output"] + ["sample"] * 4 and len(pool["log_prob"]) == len(
+    pool["texts"]
+  )
+  assert {r for r, o in zip(pool["rank"], pool["origins"]) if o == "retrieved"} <= {0, 1, 2}
+  # its own settings: the eval's figures
+  entries = mbr_tune.tune([pools], {})
+  for key in mbr_tune.HEADLINE:
+    assert entries[0]["mean"][key] == pytest.approx(result[key], abs=1e-12)
+  # other settings, offline and online
+  for changes in (
+    dict(mbr_likelihood=1e3, mbr_likelihood_alpha=1.0),
+    dict(retrieved=1),
+    dict(mbr_references="retrieved", retrieved_sharpness=0.0, mbr_sample_weight=0.5),
+    dict(mbr_sample_weight=0.9, mbr_utility="rouge2"),
+  ):
+    online, online_rows, _ = eval_with(**changes)
+    offline = mbr_tune.rechoose(payload, mbr_tune.variant(mbr_tune.settings_of(payload), changes))
+    assert [r["prediction"] for r in offline] == [r["prediction"] for r in online_rows], changes
+    assert [r["mbr_kept"] for r in offline] == [r["mbr_kept"] for r in online_rows], changes
+  with pytest.raises(ValueError, match="retrieved 5: the pools hold 3"):
+    mbr_tune.tune([pools], {"retrieved": [5]})
+  # a pool that its settings do not choose from as its eval did is refused, by row
+  payload["rows"][0]["prediction"] = "not what was chosen"
+  broken = tmp_path / "pools.json"
+  broken.write_text(json.dumps(payload))
+  with pytest.raises(ValueError, match=r"choose otherwise than its eval did on 1 of .*rows\[0\]"):
+    mbr_tune.tune([str(broken)], {})

@@ -444,6 +444,16 @@ def test_mbr_choose_by_hand():
     M.mbr_choose(cands, 5)
 
 
+def test_mbr_choose_with_a_cache_kept_across_utilities_chooses_as_without():
+  # unigram F1 keeps 'b c d' (candidate 2), bigram F1 'a d b c' (1): a cache keyed without the
+  # utility would carry one utility's values into the other's choice
+  cands = ["d d d b", "a d b c", "b c d", "b d b d"]
+  assert (M.mbr_choose(cands, 3, "rouge1"), M.mbr_choose(cands, 3, "rouge2")) == (2, 1)
+  cache: dict = {}
+  for utility in ("rouge1", "rouge2", "rougeL", "rouge2", "rouge1"):
+    assert M.mbr_choose(cands, 3, utility, cache=cache) == M.mbr_choose(cands, 3, utility), utility
+
+
 def test_mbr_choose_adds_a_bonus_per_candidate_by_hand():
   # 'a b c' expects 4/9 unigram F1 and 'a b d' 1/3 (test_mbr_choose_by_hand): a bonus .2
   # higher on 'a b d' makes it 1/3 + .2 > 4/9 + 0; a smaller one (.1) does not

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import functools
+import json
 import types
 
 import ml_collections
@@ -322,7 +323,9 @@ def test_mbr_weighs_retrieved_references_by_sharpness_and_retrieves_as_told(monk
   monkeypatch.setattr(
     metrics_lib,
     "mbr_choose",
-    lambda t, n, u, w, bonus=None: seen.append((list(t), n, w)) or choose(t, n, u, w, bonus),
+    lambda t, n, u, w, bonus=None, cache=None: (
+      seen.append((list(t), n, w)) or choose(t, n, u, w, bonus, cache)
+    ),
   )
 
   def settings(**kw):
@@ -436,3 +439,47 @@ def test_an_eval_with_another_context_retrieval_than_trained_is_named_apart(tmp_
   (tmp_path / "config.json").write_text(json.dumps({"data": {"retrieval": "steps_idf"}}))
   spec.mixture_context = 1
   assert runner.context_tag(spec, str(tmp_path)) == ""
+
+
+def test_nearest_targets_give_each_annotation_its_holders_overlap_and_rank_nearest_first():
+  index = retrieval.TrainIndex([TABLE, DESK])
+  query = "GotoLocation table, PutObject knife table"
+  assert index.nearest_targets(query, 2) == {
+    "put a knife on a table": (0.6, 0), "place the knife on a table": (0.6, 0),
+    "put a knife on a desk": (pytest.approx(1 / 3), 1),
+  }  # fmt: skip
+  assert index.nearest_targets(query, 1) == {
+    t: v for t, v in index.nearest_targets(query, 2).items() if v[1] < 1
+  }  # the nearest one's are the first K' = 1 of K = 2's: a saved pool can choose with fewer
+
+
+def test_mbr_pool_records_hold_what_mbr_chose_from_and_choose_as_choose_candidates(monkeypatch):
+  exp = _fake(monkeypatch, [TABLE, DESK])
+  settings = decoding.DecodeSettings(
+    max_len=10, mbr_samples=3, retrieved=2, mbr_references="both", mbr_sample_weight=0.2,
+    retrieved_sharpness=2.0, mbr_likelihood=0.05,
+  )  # fmt: skip
+  tokens = _candidates(exp.target_tok, [SAMPLES[0], *SAMPLES], 10)
+  query = ["GotoLocation table, PutObject knife table"]
+
+  def scorer(pool_BxCxT):
+    lengths = (pool_BxCxT != 0).sum(-1)
+    return -np.arange(pool_BxCxT.shape[1], dtype=np.float32)[None] * lengths, lengths
+
+  ((pool, record),) = evaluation.mbr_pools(exp, tokens, settings, query, scorer=scorer)
+  assert record["origins"] == ["output"] + ["sample"] * 3 + ["retrieved"] * 3
+  assert record["texts"] == [SAMPLES[0], *SAMPLES, *index_targets()]
+  assert record["rank"] == [-1] * 4 + [0, 0, 1]
+  assert record["overlap"] == pytest.approx([0.0] * 4 + [0.6, 0.6, 1 / 3])
+  # the log-probabilities of each distinct candidate, repeated where a text repeats
+  assert record["log_prob"][0] == record["log_prob"][1] == 0.0
+  assert record["length"] == [int((c != 0).sum()) for c in pool]
+  json.dumps(record)  # plain JSON, as a pools file holds it
+  out, origins = evaluation.choose_candidates(exp, tokens, settings, query, scorer=scorer)
+  pick = evaluation.mbr_pick(record, settings)
+  assert (record["texts"][pick], record["origins"][pick]) == (
+    exp.target_tok.decode(out[0]),
+    origins[0],
+  )
+  with pytest.raises(ValueError, match="holds no log-probabilities"):
+    evaluation.mbr_pick({k: v for k, v in record.items() if k != "log_prob"}, settings)
