@@ -89,16 +89,18 @@ def settings_of(payload: dict, path: str = "pools") -> decoding.DecodeSettings:
 
 
 def variant(base: decoding.DecodeSettings, changes: dict) -> decoding.DecodeSettings:
-  """``base`` with ``changes``; a field another change makes unread goes back to its default
-  (the sample weight without 'both', the length exponent without the judgement, the
-  sharpness with the samples alone), as the settings' checks ask."""
+  """``base`` with ``changes``; a field the others leave unread goes back to its default (the
+  sample weight without 'both', the length exponent without the judgement, the sharpness
+  with the samples alone), as the settings' checks ask, so a grid's product never names a
+  setting that cannot be (two that differ only there are one setting: :func:`tune` scores
+  it once)."""
   values = {**dataclasses.asdict(base), **changes}
   defaults = {f.name: f.default for f in dataclasses.fields(decoding.DecodeSettings)}
-  if values["mbr_references"] != "both" and "mbr_sample_weight" not in changes:
+  if values["mbr_references"] != "both":
     values["mbr_sample_weight"] = defaults["mbr_sample_weight"]
-  if not values["mbr_likelihood"] and "mbr_likelihood_alpha" not in changes:
+  if not values["mbr_likelihood"]:
     values["mbr_likelihood_alpha"] = defaults["mbr_likelihood_alpha"]
-  if values["mbr_references"] == "samples" and "retrieved_sharpness" not in changes:
+  if values["mbr_references"] == "samples":
     values["retrieved_sharpness"] = 0.0
   return decoding.DecodeSettings(**values)
 
@@ -160,14 +162,17 @@ def tune(paths: Sequence[str], grid: dict[str, list]) -> list[dict]:
       )
   names = list(grid)
   changes_list = [{}] + [dict(zip(names, values)) for values in itertools.product(*grid.values())]
-  out = []
+  out, seen = [], set()
   for changes in changes_list:
+    try:
+      resolved = tuple(variant(base, changes) for base in bases)
+    except ValueError as e:
+      raise ValueError(f"setting {changes}: {e}") from None
+    if resolved in seen:  # the same setting as an earlier entry's (an unread field differs)
+      continue
+    seen.add(resolved)
     per_file = []
-    for payload, base, path, cache in zip(payloads, bases, paths, caches):
-      try:
-        settings = variant(base, changes)
-      except ValueError as e:
-        raise ValueError(f"{path}: setting {changes}: {e}") from None
+    for payload, base, settings, path, cache in zip(payloads, bases, resolved, paths, caches):
       check_within(base, settings, path)
       per_file.append(score(payload, rechoose(payload, settings, cache)))
     keys = [k for k, v in per_file[0].items() if isinstance(v, float)]
@@ -176,22 +181,34 @@ def tune(paths: Sequence[str], grid: dict[str, list]) -> list[dict]:
   return out
 
 
-def table(entries: Sequence[dict], paths: Sequence[str]) -> str:
-  """A markdown table: each setting, the mean headline figures, each file's R-L, the shares kept."""
+def table(entries: Sequence[dict], labels: Sequence[str]) -> str:
+  """A markdown table: each setting, the mean headline figures, each file's R-L (headed by
+  ``labels``, one per file: :func:`labels_of`), the shares kept."""
   head = ["setting", "R-1 R", "R-2 R", "R-L F1", "BLEU", "BLEU-1"]
-  head += [f"R-L {os.path.basename(p)[:40]}" for p in paths] if len(paths) > 1 else []
+  head += [f"R-L {label}" for label in labels] if len(labels) > 1 else []
   head += ["kept output / sample / retrieved"]
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for e in entries:
     name = ", ".join(f"{k}={v}" for k, v in e["changes"].items()) or "(each file's own)"
     cells = [name, *(f"{e['mean'][k]:.3f}" for k in HEADLINE)]
-    if len(paths) > 1:
+    if len(labels) > 1:
       cells += [f"{r['paper/rougeL_f1']:.3f}" for r in e["per_file"]]
     cells.append(
       " / ".join(f"{e['mean'][f'kept_{k}']:.2f}" for k in ("output", "sample", "retrieved"))
     )
     lines.append("| " + " | ".join(cells) + " |")
   return "\n".join(lines)
+
+
+def labels_of(paths: Sequence[str]) -> list[str]:
+  """What tells the files apart: each one's sample seed where those differ, else its name."""
+  seeds = []
+  for path in paths:
+    with open(path) as f:
+      seeds.append(json.load(f).get("decode", {}).get("seed"))
+  if len(set(seeds)) == len(seeds):
+    return [f"seed {s}" for s in seeds]
+  return [os.path.basename(p) for p in paths]
 
 
 def _define_flags():
@@ -211,7 +228,7 @@ def main(argv):
     entries = tune(paths, parse_grid(f.grid))
   except (ValueError, OSError) as e:
     raise SystemExit(f"mbr_tune: {e}") from None
-  print(table(entries, paths))
+  print(table(entries, labels_of(paths)))
   if f.out:
     with open(f.out, "w") as out:
       json.dump(dict(pools=list(paths), settings=entries), out, indent=1)

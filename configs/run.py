@@ -15,9 +15,9 @@ def get_config(arg=None):
   # Inference fields added after the run was trained keep their defaults, so that they can be
   # overridden on the command line (--config.decode.mbr_samples=16) for an older run too.
   base = config_lib.base_config()
-  for key in ("average_checkpoints", "ensemble"):
-    if key not in config:
-      config[key] = base[key]
+  for key, value in base.items():  # top-level fields (eval_save_pools, ensemble, ...)
+    if key not in config and not isinstance(value, type(base)):
+      config[key] = value
   if "data" in config and "retrieval" not in config.data:  # runs before data.retrieval: words
     config.data.retrieval = base.data.retrieval
   if "decode" in config:

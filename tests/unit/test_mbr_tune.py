@@ -61,6 +61,9 @@ def test_a_variant_resets_what_its_changes_leave_unread():
   assert v.mbr_likelihood_alpha == 0.5 and v.mbr_sample_weight == 0.2
   v = mbr_tune.variant(BASE, {"mbr_references": "samples"})
   assert (v.mbr_sample_weight, v.retrieved_sharpness) == (0.5, 0.0)
+  # a value the others leave unread is reset, so a grid's product names only real settings
+  v = mbr_tune.variant(BASE, {"mbr_likelihood": 0.0, "mbr_likelihood_alpha": 1.0})
+  assert v == mbr_tune.variant(BASE, {"mbr_likelihood": 0.0})
   with pytest.raises(ValueError, match="mbr_sample_weight 2.0: expected a share in"):
     mbr_tune.variant(BASE, {"mbr_sample_weight": 2.0})
 
@@ -91,11 +94,19 @@ def test_tune_chooses_by_hand_and_its_first_row_is_the_files_own(tmp_path):
   assert chosen(entries[4]["changes"]) == ("place a fork on a desk", "retrieved")
   assert entries[4]["mean"]["kept_retrieved"] == 1.0
   assert len(entries[0]["per_file"]) == 2
-  text = mbr_tune.table(entries, [path, path])
+  text = mbr_tune.table(entries, ["seed 0", "seed 1"])
+  assert "| R-L seed 0 | R-L seed 1 |" in text.splitlines()[0]
   assert text.splitlines()[2].startswith("| (each file's own) |")
   assert "| mbr_likelihood=0.0, retrieved=1 | 0.833 |" in text  # R-1 recall 5/6 too
   with pytest.raises(ValueError, match="mbr_samples 3: the pools hold 2"):
     mbr_tune.tune([path], {"mbr_samples": [3]})
+  # the length exponent is unread without the judgement: lam 0 is one setting, scored once
+  entries = mbr_tune.tune([path], {"mbr_likelihood": [0.0, 1.0], "mbr_likelihood_alpha": [0.5, 1]})
+  assert [e["changes"] for e in entries[1:]] == [
+    {"mbr_likelihood": 0.0, "mbr_likelihood_alpha": 0.5},
+    {"mbr_likelihood": 1.0, "mbr_likelihood_alpha": 0.5},
+    {"mbr_likelihood": 1.0, "mbr_likelihood_alpha": 1.0},
+  ]
 
 
 @pytest.mark.parametrize(

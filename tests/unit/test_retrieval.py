@@ -416,8 +416,11 @@ def test_a_run_trained_before_data_retrieval_is_read_as_words_and_takes_the_new_
   old = config_lib.load_config_file("configs/multitask.py:smoke,context=1,rows=pddl:summary")
   old = old.to_dict()
   del old["data"]["retrieval"], old["decode"]["retrieval"], old["decode"]["retrieved_sharpness"]
+  del old["eval_save_pools"]  # a top-level inference field added later
   (tmp_path / "config.json").write_text(json.dumps(old, default=list))
   config = config_lib.load_config_file(f"run:{tmp_path}")
+  assert config.eval_save_pools is False
+  config.eval_save_pools = True  # and takes an override
   assert config.data.retrieval == "words"  # as it was trained: contexts found by words
   assert (config.decode.retrieval, config.decode.retrieved_sharpness) == ("", 0.0)
   config.decode.retrieved_sharpness = 8.0  # an override on the command line takes
