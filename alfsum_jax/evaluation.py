@@ -90,7 +90,7 @@ class Evaluator:
     ``decode``: the experiment's settings unless given; ``task``: another task of the
     experiment's data (a joint model on ``summarize`` or ``qa``; ``data.qa_shards``);
     ``row``: the one row of a multi-task model to score (``data.mixture``); ``keep_pools``
-    (MBR decoding): each row also holds ``mbr_pool``, the :func:`mbr_pools` record MBR chose
+    (MBR decoding): each row also holds ``mbr_pool``, the :func:`choose_candidates` record MBR chose
     from, with the model's log-probability of every candidate, and ``references``, every
     annotation of its trajectory (:func:`write_mbr_pools`).
     """
@@ -118,7 +118,7 @@ class Evaluator:
     sums: dict[str, float] = {}
     predicted: dict[int, np.ndarray] = {}
     origins: dict[int, str] = {}  # which MBR candidate each example kept
-    records_of: dict[int, dict] = {}  # with keep_pools: what MBR chose from
+    pool_of: dict[int, dict] = {}  # with keep_pools: what MBR chose from
     keep_pools = bool(keep_pools and settings.mbr_samples)
     if keep_pools and spec.task == stepwise.STEPWISE:
       raise ValueError(
@@ -146,16 +146,11 @@ class Evaluator:
         ]
       wants_scores = settings.mbr_likelihood or keep_pools
       scorer = self.scorer(variables, gbatch) if wants_scores else None
-      if keep_pools:
-        pools = mbr_pools(exp, tokens, settings, sources, spec, scorer)
-        picks = [mbr_pick(record, settings) for _, record in pools]
-        tokens = np.stack([pool[pick] for (pool, _), pick in zip(pools, picks)])
-        kept = [record["origins"][pick] for (_, record), pick in zip(pools, picks)]
-        for (_, record), index in zip(pools, example_index):
-          if index >= 0:
-            records_of[int(index)] = record
-      else:
-        tokens, kept = choose_candidates(exp, tokens, settings, sources, spec, scorer)
+      pools = [] if keep_pools else None
+      tokens, kept = choose_candidates(exp, tokens, settings, sources, spec, scorer, pools)
+      for pool, index in zip(pools or [], example_index):
+        if index >= 0:
+          pool_of[int(index)] = pool
       for row, index, origin in zip(tokens, example_index, kept):
         if index >= 0:
           predicted[int(index)] = row
@@ -190,7 +185,7 @@ class Evaluator:
       references = references_by_trajectory(records, exp.spec.target_view)
     if keep_pools:
       for r, index in zip(rows, chosen):
-        r.update(mbr_pool=records_of[index], references=references[r["task"]])
+        r.update(mbr_pool=pool_of[index], references=references[r["task"]])
     seconds = time.perf_counter() - start
     if jax.process_index() == 0 and not show:  # cluster logs: one line per eval
       print(f"eval {split}: {len(rows)} examples decoded in {seconds:.1f} s "
@@ -318,48 +313,29 @@ def choose_candidates(
   sources: Sequence[str] | None = None,
   spec=None,
   scorer: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+  records: list | None = None,
 ) -> tuple[np.ndarray, list[str]]:
   """``(tokens_BxT, origins)``: the output each row keeps and where it came from.
 
-  Plain decoding's tokens_BxT are kept as they are (``output``). MBR's
-  tokens_BxCxT (the usual output, then the samples) -> the candidate with the
-  highest expected utility (:func:`mbr_pick` of each row's :func:`mbr_pools`
-  record): ``output``, ``sample`` or, with ``settings.retrieved = K``,
-  ``retrieved``: one of the train annotations of the K trajectories nearest to
-  the row's input text. ``settings.mbr_likelihood`` > 0 needs ``scorer``
-  (:func:`mbr_pools`).
-  """
-  if tokens.ndim == 2:
-    return tokens, ["output"] * len(tokens)
-  pools = mbr_pools(exp, tokens, settings, sources, spec, scorer)
-  picks = [mbr_pick(record, settings) for _, record in pools]
-  chosen = np.stack([pool[pick] for (pool, _), pick in zip(pools, picks)])
-  return chosen, [record["origins"][pick] for (_, record), pick in zip(pools, picks)]
+  Plain decoding's tokens_BxT are kept as they are (``output``). MBR's tokens_BxCxT (the usual
+  output, then the samples) -> the candidate :func:`mbr_pick` keeps from each row's record:
+  ``output``, ``sample`` or, with ``settings.retrieved = K``, ``retrieved``: one of the train
+  annotations of the K trajectories nearest to the row's input text (``sources``, one per row).
 
-
-def mbr_pools(
-  exp: Experiment,
-  tokens: np.ndarray,
-  settings,
-  sources: Sequence[str] | None = None,
-  spec=None,
-  scorer: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-) -> list[tuple[list[np.ndarray], dict]]:
-  """Per row of MBR's tokens_BxCxT: ``(candidate tokens, record)``, both in the order output,
-  samples, retrieved annotations.
-
-  The record (plain JSON) holds what :func:`mbr_pick` chooses from: each candidate's ``texts``
-  and ``origins``; for a retrieved one, the ``overlap`` with the input of the nearest of the
-  ``settings.retrieved = K`` train trajectories that holds it and that trajectory's ``rank``
-  (0 = nearest; the views of ``spec``, the experiment's unless given, found by
-  ``settings.retrieval`` or the spec's ``retrieval``: :func:`retrieval_views`), encoded with
-  the target tokenizer; a retrieved text longer than the decode length is not a candidate
+  A record (plain JSON; appended to ``records`` when given, one per row) holds each candidate's
+  ``texts`` and ``origins`` in the order output, samples, retrieved annotations; for a retrieved
+  one, the ``overlap`` with the input of the nearest train trajectory that holds it and that
+  trajectory's ``rank`` (0 = nearest; the views of ``spec``, the experiment's unless given,
+  found by ``settings.retrieval`` or the spec's ``retrieval``: :func:`retrieval_views`), encoded
+  with the target tokenizer; a retrieved text longer than the decode length is not a candidate
   (the model could not have written it either). With ``scorer``
   (``scorer(pool_BxCxT) -> (log_prob_BxC, length_BxC)``, :func:`decoding.candidate_log_probs`
   on this batch), also each candidate's ``log_prob`` and ``length``, which
   ``settings.mbr_likelihood`` > 0 needs; a saved record lets another setting choose again
   without decoding (``python -m alfsum_jax.mbr_tune``).
   """
+  if tokens.ndim == 2:
+    return tokens, ["output"] * len(tokens)
   index = None
   if settings.retrieved:
     if sources is None or len(sources) != len(tokens):
@@ -398,11 +374,18 @@ def mbr_pools(
       pools, _candidate_log_probs(scorer, [pool for pool, _ in pools])
     ):
       record.update(log_prob=[float(x) for x in log_prob], length=[int(x) for x in counted])
-  return pools
+  chosen, origins = [], []
+  for pool, record in pools:
+    pick = mbr_pick(record, settings)
+    chosen.append(pool[pick])
+    origins.append(record["origins"][pick])
+    if records is not None:
+      records.append(record)
+  return np.stack(chosen), origins
 
 
 def mbr_pick(record: dict, settings, cache: dict | None = None) -> int:
-  """The index in ``record`` (:func:`mbr_pools`) of the candidate MBR keeps under ``settings``.
+  """The index in ``record`` (:func:`choose_candidates`) of the candidate MBR keeps under ``settings``.
 
   The candidates are the output, the first ``settings.mbr_samples`` samples and the retrieved
   annotations of trajectories ranked below ``settings.retrieved``. ``settings.mbr_references``

@@ -8,7 +8,7 @@ r"""MBR's choice made again, without decoding, from the pools an eval saved.
 A pools file holds, per example, every candidate MBR chose from (the model's
 output, its samples, the retrieved train annotations with their trajectories'
 overlap and rank) with the model's log-probability of each
-(:func:`alfsum_jax.evaluation.mbr_pools`). Each setting of the grid (the
+(:func:`alfsum_jax.evaluation.choose_candidates`). Each setting of the grid (the
 product of the ``--grid`` values over the file's own decode settings) chooses
 again by :func:`alfsum_jax.evaluation.mbr_pick`, the rule the eval itself runs,
 and is scored in both protocols; with several files (draws of the samples,

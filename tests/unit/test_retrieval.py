@@ -456,7 +456,7 @@ def test_nearest_targets_give_each_annotation_its_holders_overlap_and_rank_neare
   }  # the nearest one's are the first K' = 1 of K = 2's: a saved pool can choose with fewer
 
 
-def test_mbr_pool_records_hold_what_mbr_chose_from_and_choose_as_choose_candidates(monkeypatch):
+def test_mbr_records_hold_what_mbr_chose_from_and_mbr_pick_chooses_from_them_alike(monkeypatch):
   exp = _fake(monkeypatch, [TABLE, DESK])
   settings = decoding.DecodeSettings(
     max_len=10, mbr_samples=3, retrieved=2, mbr_references="both", mbr_sample_weight=0.2,
@@ -469,16 +469,20 @@ def test_mbr_pool_records_hold_what_mbr_chose_from_and_choose_as_choose_candidat
     lengths = (pool_BxCxT != 0).sum(-1)
     return -np.arange(pool_BxCxT.shape[1], dtype=np.float32)[None] * lengths, lengths
 
-  ((pool, record),) = evaluation.mbr_pools(exp, tokens, settings, query, scorer=scorer)
+  records = []
+  out, origins = evaluation.choose_candidates(
+    exp, tokens, settings, query, scorer=scorer, records=records
+  )
+  (record,) = records
   assert record["origins"] == ["output"] + ["sample"] * 3 + ["retrieved"] * 3
   assert record["texts"] == [SAMPLES[0], *SAMPLES, *index_targets()]
   assert record["rank"] == [-1] * 4 + [0, 0, 1]
   assert record["overlap"] == pytest.approx([0.0] * 4 + [0.6, 0.6, 1 / 3])
   # the log-probabilities of each distinct candidate, repeated where a text repeats
   assert record["log_prob"][0] == record["log_prob"][1] == 0.0
-  assert record["length"] == [int((c != 0).sum()) for c in pool]
+  ids = [[*exp.target_tok.encode(t), EOS_ID] for t in record["texts"]]
+  assert record["length"] == [len(x) for x in ids]
   json.dumps(record)  # plain JSON, as a pools file holds it
-  out, origins = evaluation.choose_candidates(exp, tokens, settings, query, scorer=scorer)
   pick = evaluation.mbr_pick(record, settings)
   assert (record["texts"][pick], record["origins"][pick]) == (
     exp.target_tok.decode(out[0]),
