@@ -145,21 +145,24 @@ def score(payload: dict, rows: Sequence[dict]) -> dict:
   return result
 
 
-def tune(paths: Sequence[str], grid: dict[str, list]) -> list[dict]:
+def _check_own(path: str, payload: dict, own: list[dict]) -> None:
+  """Refuses a file whose own settings do not choose what its eval chose."""
+  wrong = [n for n, (r, saved) in enumerate(zip(own, payload["rows"]))
+           if r["prediction"] != saved["prediction"]]  # fmt: skip
+  if wrong:
+    raise ValueError(
+      f"{path}: its own settings choose otherwise than its eval did on {len(wrong)} of "
+      f"{len(own)} rows (first: rows[{wrong[0]}]): the file does not match its settings"
+    )
+
+
+def tune(paths: Sequence[str], grid: dict[str, list], payloads: Sequence[dict] | None = None):
   """One entry per setting (the files' own first, then the grid's product in order): its
-  changes and the mean over ``paths`` of every figure, with each file's figures."""
-  payloads = [evaluation.read_mbr_pools(p) for p in paths]
+  changes and the mean over ``paths`` of every figure, with each file's figures.
+  ``payloads``: the files already read (:func:`evaluation.read_mbr_pools`), else read here."""
+  payloads = payloads or [evaluation.read_mbr_pools(p) for p in paths]
   bases = [settings_of(payload, path) for payload, path in zip(payloads, paths)]
   caches = [[{} for _ in payload["rows"]] for payload in payloads]
-  for payload, base, path, cache in zip(payloads, bases, paths, caches):
-    own = rechoose(payload, base, cache)
-    wrong = [n for n, (r, saved) in enumerate(zip(own, payload["rows"]))
-             if r["prediction"] != saved["prediction"]]  # fmt: skip
-    if wrong:
-      raise ValueError(
-        f"{path}: its own settings choose otherwise than its eval did on {len(wrong)} of "
-        f"{len(own)} rows (first: rows[{wrong[0]}]): the file does not match its settings"
-      )
   names = list(grid)
   changes_list = [{}] + [dict(zip(names, values)) for values in itertools.product(*grid.values())]
   out, seen = [], set()
@@ -174,7 +177,10 @@ def tune(paths: Sequence[str], grid: dict[str, list]) -> list[dict]:
     per_file = []
     for payload, base, settings, path, cache in zip(payloads, bases, resolved, paths, caches):
       check_within(base, settings, path)
-      per_file.append(score(payload, rechoose(payload, settings, cache)))
+      rows = rechoose(payload, settings, cache)
+      if not changes:  # the file's own setting comes first: it must choose as its eval did
+        _check_own(path, payload, rows)
+      per_file.append(score(payload, rows))
     keys = [k for k, v in per_file[0].items() if isinstance(v, float)]
     mean = {k: sum(r[k] for r in per_file) / len(per_file) for k in keys}
     out.append(dict(changes=changes, mean=mean, per_file=per_file))
@@ -200,12 +206,9 @@ def table(entries: Sequence[dict], labels: Sequence[str]) -> str:
   return "\n".join(lines)
 
 
-def labels_of(paths: Sequence[str]) -> list[str]:
+def labels_of(paths: Sequence[str], payloads: Sequence[dict]) -> list[str]:
   """What tells the files apart: each one's sample seed where those differ, else its name."""
-  seeds = []
-  for path in paths:
-    with open(path) as f:
-      seeds.append(json.load(f).get("decode", {}).get("seed"))
+  seeds = [payload["decode"].get("seed") for payload in payloads]
   if len(set(seeds)) == len(seeds):
     return [f"seed {s}" for s in seeds]
   return [os.path.basename(p) for p in paths]
@@ -225,10 +228,11 @@ def main(argv):
     raise app.UsageError("give one or more pools files (eval/pools_*.json)")
   f = flags.FLAGS
   try:
-    entries = tune(paths, parse_grid(f.grid))
+    payloads = [evaluation.read_mbr_pools(p) for p in paths]
+    entries = tune(paths, parse_grid(f.grid), payloads)
   except (ValueError, OSError) as e:
     raise SystemExit(f"mbr_tune: {e}") from None
-  print(table(entries, labels_of(paths)))
+  print(table(entries, labels_of(paths, payloads)))
   if f.out:
     with open(f.out, "w") as out:
       json.dump(dict(pools=list(paths), settings=entries), out, indent=1)

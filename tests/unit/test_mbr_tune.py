@@ -94,6 +94,10 @@ def test_tune_chooses_by_hand_and_its_first_row_is_the_files_own(tmp_path):
   assert chosen(entries[4]["changes"]) == ("place a fork on a desk", "retrieved")
   assert entries[4]["mean"]["kept_retrieved"] == 1.0
   assert len(entries[0]["per_file"]) == 2
+  other = _payload()
+  other["decode"]["seed"] = 1
+  assert mbr_tune.labels_of([path, "b.json"], [payload, other]) == ["seed 0", "seed 1"]
+  assert mbr_tune.labels_of([path, "b.json"], [payload, payload]) == ["pools.json", "b.json"]
   text = mbr_tune.table(entries, ["seed 0", "seed 1"])
   assert "| R-L seed 0 | R-L seed 1 |" in text.splitlines()[0]
   assert text.splitlines()[2].startswith("| (each file's own) |")
