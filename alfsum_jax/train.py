@@ -327,7 +327,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
   )  # fmt: skip
   window = _Window()
   pending = []
-  step = start_step
+  step, timed_out = start_step, False
   try:
     while step < num_steps:
       local = next(train_iter)
@@ -341,11 +341,10 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
       window.add(local, flops_of_shape[shapes])
       pending.append(metrics)
       stop = step < num_steps and signals.requested(step % config.log_every == 0)
-      is_last = (
-        step == num_steps
-        or stop
-        or (step % config.log_every == 0 and _out_of_time(config, run_start))
+      timed_out = (
+        step < num_steps and step % config.log_every == 0 and _out_of_time(config, run_start)
       )
+      is_last = step == num_steps or stop or timed_out
       if step % config.log_every == 0 or is_last:
         fetched = jax.device_get(pending)
         pending = []
@@ -373,6 +372,16 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
     writer.close()
   if signals.signum is not None and step < num_steps:
     raise TrainingInterrupted(signals.signum, step, str(manager.directory))
+  if timed_out and is_main:
+    lr = scalars.get("learning_rate")
+    print(
+      f"stopped at step {step} of {num_steps}: max_train_seconds {config.max_train_seconds:g} "
+      f"spent ({time.time() - run_start:.0f} s since the loop began), so the schedule for "
+      f"{num_steps} steps did not reach its end"
+      + (f" (learning rate {lr:.3g})" if lr is not None else "")
+      + f"; the same command resumes the {num_steps - step} steps left",
+      flush=True,
+    )
   if is_main:
     _plot(workdir)
   return final_metrics

@@ -305,6 +305,28 @@ def test_non_finite_loss_stops_with_the_last_good_checkpoint(synthetic_data, tmp
   assert max(train_losses(workdir)) == 4  # nothing non-finite was logged
 
 
+def test_a_time_limit_stops_with_a_checkpoint_says_so_and_the_same_command_finishes(
+  synthetic_data, tmp_path
+):
+  # Any first step (its compile included) outlasts 1 microsecond: the run stops at step 2, the
+  # first check (every 2 steps), with a checkpoint there; the same config then runs the rest.
+  config = synthetic_config(
+    synthetic_data.data_dir, num_train_steps=6, log_every=2, checkpoint_every=4
+  )
+  config.max_train_seconds = 1e-6
+  workdir = str(tmp_path / "timed")
+  _, out = run_train(config, workdir)
+  assert checkpoint_steps(workdir) == [2]
+  said = [line for line in out.splitlines() if line.startswith("stopped at step")]
+  assert len(said) == 1, out[-2000:]
+  assert said[0].startswith("stopped at step 2 of 6: max_train_seconds 1e-06 spent"), said
+  assert said[0].endswith("; the same command resumes the 4 steps left"), said
+  config.max_train_seconds = 3600.0
+  _, out = run_train(config, workdir)
+  assert checkpoint_steps(workdir)[-1] == 6
+  assert "stopped at step" not in out, out[-2000:]
+
+
 # ----------------------------------------------------------------------------- workdir checks
 
 
