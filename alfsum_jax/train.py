@@ -345,6 +345,8 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
         step < num_steps and step % config.log_every == 0 and _out_of_time(config, run_start)
       )
       is_last = step == num_steps or stop or timed_out
+      if timed_out:  # the budget's figure, before the checkpoint and the final eval add theirs
+        spent = time.time() - run_start
       if step % config.log_every == 0 or is_last:
         fetched = jax.device_get(pending)
         pending = []
@@ -376,7 +378,7 @@ def _train(config: ml_collections.ConfigDict, workdir: str, signals: StopSignals
     lr = scalars.get("learning_rate")
     print(
       f"stopped at step {step} of {num_steps}: max_train_seconds {config.max_train_seconds:g} "
-      f"spent ({time.time() - run_start:.0f} s since the loop began), so the schedule for "
+      f"spent ({spent:.0f} s since the loop began), so the schedule for "
       f"{num_steps} steps did not reach its end"
       + (f" (learning rate {lr:.3g})" if lr is not None else "")
       + f"; the same command resumes the {num_steps - step} steps left",
