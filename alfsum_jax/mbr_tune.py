@@ -156,7 +156,9 @@ def _check_own(path: str, payload: dict, own: list[dict]) -> None:
     )
 
 
-def tune(paths: Sequence[str], grid: dict[str, list], payloads: Sequence[dict] | None = None):
+def tune(
+  paths: Sequence[str], grid: dict[str, list], payloads: Sequence[dict] | None = None
+) -> list[dict]:
   """One entry per setting (the files' own first, then the grid's product in order): its
   changes and the mean over ``paths`` of every figure, with each file's figures.
   ``payloads``: the files already read (:func:`evaluation.read_mbr_pools`), else read here."""
