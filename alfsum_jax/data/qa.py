@@ -468,7 +468,8 @@ def generate(
     handled = sorted(
       t for t in episode.objects & universe if not t.endswith("sliced")
     )  # a slice is made by the robot, never placed in the scene
-    absent = [(t, n) for t, n in stats.movable if t not in episode.scene_objects | episode.objects]
+    present = episode.scene_objects | episode.objects  # once: `objects` walks the whole plan
+    absent = [(t, n) for t, n in stats.movable if t not in present]
     made = 0
     for obj in _sample(rng, handled, per["was_there"]):
       neg = _weighted(rng, absent)
