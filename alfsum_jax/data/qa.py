@@ -465,10 +465,11 @@ def generate(
     skip("was_there", "no scene.object_poses (scene objects not read)")
   else:
     universe = {t for t, _ in stats.movable}
+    objects = episode.objects  # once: it walks the whole plan and actions
     handled = sorted(
-      t for t in episode.objects & universe if not t.endswith("sliced")
+      t for t in objects & universe if not t.endswith("sliced")
     )  # a slice is made by the robot, never placed in the scene
-    present = episode.scene_objects | episode.objects  # once: `objects` walks the whole plan
+    present = episode.scene_objects | objects
     absent = [(t, n) for t, n in stats.movable if t not in present]
     made = 0
     for obj in _sample(rng, handled, per["was_there"]):
